@@ -1,0 +1,168 @@
+"""The ``simplace`` command. Subcommands import their heavy modules lazily, so ``--help`` is instant."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW such as 88x120, got {text!r}") from None
+    if h < 1 or w < 1:
+        raise argparse.ArgumentTypeError(f"sizes must be positive, got {text!r}")
+    return h, w
+
+
+def _cmd_models(args: argparse.Namespace) -> int:
+    from app.models import registry
+    from app.models.descriptors import DESCRIPTOR_NAMES
+
+    if args.json:
+        print(
+            json.dumps(
+                {"segmenters": [e.summary() for e in registry.ENTRIES.values()], "descriptors": list(DESCRIPTOR_NAMES)},
+                indent=2,
+            )
+        )
+        return 0
+    for e in registry.ENTRIES.values():
+        s = e.summary()
+        acc = ", ".join(f"{k} {v}" for k, v in e.reference_accuracy.items()) or "not measured here"
+        p = e.preprocessing
+        print(f"{e.name}")
+        print(f"  classes ({len(e.class_names)}): {', '.join(e.class_names)}; road = {s['road_class']}")
+        print(f"  input: {s['input_size']}, {p.channel_order}, mean {p.mean}, std {p.std}")
+        print(f"  weights: {e.weights.filename} sha256 {e.weights.sha256 or 'not pinned'}")
+        print(f"  reference accuracy (CamVid): {acc}")
+        if e.notes:
+            print(f"  {e.notes}")
+    print("descriptors: " + ", ".join(DESCRIPTOR_NAMES) + " (or a TorchScript feature extractor file)")
+    return 0
+
+
+def _cmd_segment(args: argparse.Namespace) -> int:
+    from index_builder.segment import segment_paths
+
+    return segment_paths(args)
+
+
+def _cmd_index(args: argparse.Namespace) -> int:
+    from index_builder import build
+
+    return build.main(args)
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from index_builder import evaluate
+
+    return evaluate.main(args)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from app.main import serve
+
+    return serve(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="simplace", description="Road segmentation with similar place priors.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    m = sub.add_parser("models", help="list the built-in segmenters and descriptors")
+    m.add_argument("--json", action="store_true", help="machine-readable output")
+    m.set_defaults(func=_cmd_models)
+
+    s = sub.add_parser("segment", help="segment images and write road masks (255 = road)")
+    s.add_argument("inputs", nargs="+", help="image files or folders")
+    s.add_argument("--segmenter", default=None, help="registry name or TorchScript/ONNX file (default: the index's)")
+    s.add_argument("-o", "--out", required=True, type=Path, help="output folder")
+    s.add_argument("--overlay", action="store_true", help="also write a colour overlay per image")
+    s.add_argument("--index", type=Path, help="apply similar place priors from this index")
+    s.add_argument("--method", default=None, help="fusion method with --index (default: the product's)")
+    s.add_argument("--k", type=int, default=None)
+    s.add_argument("--l", type=int, default=None)
+    s.add_argument("--batch-size", type=int, default=4)
+    s.add_argument("--weights-dir", type=Path, default=None, help="local folder of weight files")
+    s.add_argument("--threads", type=int, default=None, help="torch threads")
+    s.set_defaults(func=_cmd_segment)
+
+    i = sub.add_parser("index", help="build, inspect and verify a reference index")
+    isub = i.add_subparsers(dest="index_command", required=True)
+    b = isub.add_parser("build", help="precompute reference logits, coverage and descriptors")
+    b.add_argument("--images", required=True, type=Path, help="folder of daytime reference images")
+    b.add_argument("--labels", type=Path, help="folder of label PNGs with the same names (for --gt-priors)")
+    b.add_argument("--meta", type=Path, help="CSV with image,place[,lat,lon] per reference")
+    b.add_argument(
+        "--place-pattern",
+        default=None,
+        help="regex whose first group gives a place id from the file name (default: CamVid's prefix)",
+    )
+    b.add_argument("--segmenter", required=True, help="registry name or TorchScript/ONNX file")
+    b.add_argument("--descriptor", default="thumbnail", help="thumbnail, encoder-grid or a TorchScript file")
+    b.add_argument("--out", required=True, type=Path, help="index folder to create")
+    b.add_argument("--batch-size", type=int, default=8)
+    b.add_argument("--store-resolution", type=_size, default=None, help="HxW of stored logits (default 1/4)")
+    b.add_argument("--gt-priors", action="store_true", help="also store ground-truth pseudo-logits (needs --labels)")
+    b.add_argument("--label-map", default=None, help="label set the --labels use (default: the segmenter's only map)")
+    b.add_argument("--search", default="auto", help="FAISS index type: auto, flat, hnsw, ivf, ivfpq")
+    b.add_argument("--no-thumbnails", action="store_true", help="do not keep reference thumbnails")
+    b.add_argument("--weights-dir", type=Path, default=None)
+    b.add_argument("--threads", type=int, default=None)
+    b.add_argument("--checkpoint-every", type=int, default=32, help="images between resumable checkpoints")
+    b.set_defaults(func=_cmd_index)
+    inf = isub.add_parser("info", help="summarise an index")
+    inf.add_argument("index", type=Path)
+    inf.add_argument("--json", action="store_true")
+    inf.set_defaults(func=_cmd_index)
+    v = isub.add_parser("verify", help="recompute every checksum and check shapes against the manifest")
+    v.add_argument("index", type=Path)
+    v.set_defaults(func=_cmd_index)
+
+    e = sub.add_parser("evaluate", help="score methods on labelled queries (road IoU, per frame)")
+    e.add_argument("--index", required=True, type=Path)
+    e.add_argument("--queries", required=True, type=Path)
+    e.add_argument("--labels", required=True, type=Path)
+    e.add_argument("--condition", default="none", help="none, night, fog, snow, rain (synthetic, seeded)")
+    e.add_argument("--severity", type=int, default=3)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--k", type=int, default=5)
+    e.add_argument("--l", type=int, default=20)
+    e.add_argument("--methods", default=None, help="comma-separated method names (default: all)")
+    e.add_argument("--limit", type=int, default=None, help="only the first N queries")
+    e.add_argument("--label-map", default="camvid")
+    e.add_argument("--out", type=Path, default=Path("evaluation"))
+    e.add_argument("--weights-dir", type=Path, default=None)
+    e.add_argument("--threads", type=int, default=None)
+    e.add_argument("--no-figures", action="store_true")
+    e.set_defaults(func=_cmd_evaluate)
+
+    sv = sub.add_parser("serve", help="run the REST service")
+    sv.add_argument("--index", type=Path, default=None, help="index folder (or SIMPLACE_INDEX)")
+    sv.add_argument("--host", default=None)
+    sv.add_argument("--port", type=int, default=None)
+    sv.add_argument("--workers", type=int, default=None)
+    sv.set_defaults(func=_cmd_serve)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from app.errors import UserError
+
+    try:
+        return int(args.func(args) or 0)
+    except UserError as e:
+        print(f"simplace: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("simplace: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

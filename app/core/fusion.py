@@ -1,0 +1,333 @@
+"""Similar place fusion (Malone et al., RA-L 2022), as specified in docs/METHOD.md.
+
+Pure NumPy: arrays in, arrays out. Shapes follow the paper's notation: ``C`` classes, logits
+``(C, H, W)``, per-class vectors ``(C,)``. Scalars that feed the gain (sigma, coverage, omega) are
+computed in float64; the per-pixel work stays in float32.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.core import checks
+from app.core.checks import CoreInputError
+
+Variant = Literal["bayes", "paper-literal"]
+VARIANTS: tuple[str, ...] = ("bayes", "paper-literal")
+
+#: Floor for every class spread, so that a gain never divides by zero (METHOD.md, sigma decision).
+SIGMA_FLOOR = 1e-3
+#: A class spread needs at least this share of the image's pixels (and at least 2) to be trusted.
+SIGMA_MIN_PIXEL_SHARE = 0.001
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    """Everything the fusion computed for one query.
+
+    Attributes:
+        logits: (C, H, W) float32, fused logits (query logits outside the union).
+        labels: (H, W) int64, argmax of ``logits``.
+        road_mask: (H, W) bool, ``labels == road`` (the first target class).
+        union: (H, W) bool, the pixels the update touched.
+        omega: (C,) float64, tempering factor; large = trust the query.
+        gain: (C,) float64 in [0, 1], weight of the template inside the union.
+        sigma_query, sigma_template: (C,) float64, class-wise spreads used.
+        coverage_query: (C,) float64, fraction of query pixels per argmax class.
+    """
+
+    logits: NDArray[np.float32]
+    labels: NDArray[np.int64]
+    road_mask: NDArray[np.bool_]
+    union: NDArray[np.bool_]
+    omega: NDArray[np.float64]
+    gain: NDArray[np.float64]
+    sigma_query: NDArray[np.float64]
+    sigma_template: NDArray[np.float64]
+    coverage_query: NDArray[np.float64]
+
+
+# ----------------------------------------------------------------------------- resizing and template
+
+
+def _interp_matrix(n_out: int, n_in: int) -> NDArray[np.float32]:
+    """(n_out, n_in) bilinear weights, half-pixel centres (``align_corners=False``, as torch's default)."""
+    if n_out == n_in:
+        return np.eye(n_out, dtype=np.float32)
+    scale = n_in / n_out
+    src = (np.arange(n_out, dtype=np.float64) + 0.5) * scale - 0.5
+    src = np.clip(src, 0.0, n_in - 1)
+    lo = np.floor(src).astype(np.int64)
+    hi = np.minimum(lo + 1, n_in - 1)
+    frac = src - lo
+    m = np.zeros((n_out, n_in), dtype=np.float64)
+    rows = np.arange(n_out)
+    np.add.at(m, (rows, lo), 1.0 - frac)
+    np.add.at(m, (rows, hi), frac)
+    return m.astype(np.float32)
+
+
+def resize_logits(logits: NDArray[np.floating], size: tuple[int, int]) -> NDArray[np.float32]:
+    """Bilinearly resize (C, h, w) logits to (C, H, W) as two small matrix products.
+
+    Logits are resized as logits, never as labels (METHOD.md). Separable weights make it linear,
+    so resizing a mean equals the mean of the resized maps.
+    """
+    arr = np.asarray(logits)
+    if arr.ndim != 3:
+        raise CoreInputError(f"logits must be (C, h, w), got shape {arr.shape}")
+    h_out, w_out = size
+    if h_out < 1 or w_out < 1:
+        raise CoreInputError(f"target size must be positive, got {size}")
+    x = arr.astype(np.float32, copy=False)
+    _, h, w = x.shape
+    if (h, w) == (h_out, w_out):
+        return np.ascontiguousarray(x)
+    ry = _interp_matrix(h_out, h)  # (H, h)
+    rx = _interp_matrix(w_out, w)  # (W, w)
+    return np.ascontiguousarray(ry @ (x @ rx.T))  # (C, H, W)
+
+
+def make_template(reference_logits: NDArray[np.floating], size: tuple[int, int]) -> NDArray[np.float32]:
+    """Similar place template ``S``: mean of the top-k reference logits, resized to ``size``.
+
+    Args:
+        reference_logits: (k, C, h, w) stored logits of the top-k references (any float dtype).
+        size: (H, W) of the query's logits.
+
+    Returns:
+        (C, H, W) float32.
+    """
+    refs = np.asarray(reference_logits)
+    if refs.ndim != 4 or refs.shape[0] < 1:
+        raise CoreInputError(f"reference_logits must be (k, C, h, w) with k >= 1, got shape {refs.shape}")
+    mean = refs.astype(np.float32).mean(axis=0)  # averaging first: the resize is linear
+    return resize_logits(mean, size)
+
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def argmax_labels(logits: NDArray[np.floating]) -> NDArray[np.int64]:
+    """(C, H, W) -> (H, W) int64 argmax over classes (ties go to the lower class index)."""
+    return np.asarray(logits).argmax(axis=0).astype(np.int64)
+
+
+def coverage(labels: NDArray[np.integer], n_classes: int) -> NDArray[np.float64]:
+    """(H, W) labels -> (C,) fraction of pixels per class."""
+    lab = np.asarray(labels).ravel()
+    if lab.size == 0:
+        raise CoreInputError("coverage of an empty label map is undefined")
+    return np.bincount(lab, minlength=n_classes)[:n_classes].astype(np.float64) / lab.size
+
+
+def class_sigma(
+    logits: NDArray[np.floating],
+    labels: NDArray[np.integer] | None = None,
+    fallback: NDArray[np.floating] | None = None,
+    floor: float = SIGMA_FLOOR,
+    min_pixel_share: float = SIGMA_MIN_PIXEL_SHARE,
+) -> NDArray[np.float64]:
+    """Class-wise spread: ``sigma[n]`` = std (ddof 1) of ``logits[n]`` over the pixels labelled ``n``.
+
+    Args:
+        logits: (C, H, W).
+        labels: (H, W) argmax of ``logits`` (computed when omitted).
+        fallback: (C,) spread used where a class has fewer than ``max(2, min_pixel_share*H*W)`` pixels
+            or a non-finite spread; ``floor`` where no fallback is given.
+        floor: every returned sigma is at least this.
+
+    Returns:
+        (C,) float64, all finite and >= ``floor``.
+    """
+    x = np.asarray(logits)
+    n_classes, h, w = x.shape
+    lab = argmax_labels(x) if labels is None else np.asarray(labels, dtype=np.int64)
+    flat = lab.ravel()
+    # The logit of each pixel's own class: one gather instead of a loop over classes.
+    vals = np.take_along_axis(x.reshape(n_classes, -1), flat[None, :], axis=0)[0].astype(np.float64)
+    counts = np.bincount(flat, minlength=n_classes)[:n_classes].astype(np.float64)
+    sums = np.bincount(flat, weights=vals, minlength=n_classes)[:n_classes]
+    means = np.divide(sums, counts, out=np.zeros(n_classes), where=counts > 0)
+    sq = np.bincount(flat, weights=(vals - means[flat]) ** 2, minlength=n_classes)[:n_classes]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sigma = np.sqrt(sq / (counts - 1.0))
+    min_pixels = max(2.0, min_pixel_share * h * w)
+    fb = (
+        np.full(n_classes, floor, dtype=np.float64)
+        if fallback is None
+        else checks.class_vector(fallback, n_classes, "sigma_fallback")
+    )
+    undefined = (counts < min_pixels) | ~np.isfinite(sigma)
+    sigma = np.where(undefined, fb, sigma)
+    return np.maximum(sigma, floor)
+
+
+def omega_and_gain(
+    coverage_query: NDArray[np.floating],
+    coverage_k: NDArray[np.floating],
+    coverage_l: NDArray[np.floating],
+    sigma_query: NDArray[np.floating],
+    sigma_template: NDArray[np.floating],
+    n_pixels: int,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Safe tempering factor and gain (METHOD.md).
+
+    ``omega = (a + eps) / (d + eps)`` with ``a = |C_l - C_k|``, ``d = |C_q - C_l|``, ``eps = 1/n_pixels``;
+    ``g = sq^2 (d+eps)^2 / (sq^2 (d+eps)^2 + ss^2 (a+eps)^2)`` = ``sq^2 / (sq^2 + (omega ss)^2)``.
+
+    Returns:
+        omega (C,), gain (C,) in [0, 1], both float64.
+    """
+    eps = 1.0 / float(n_pixels)
+    a = np.abs(np.asarray(coverage_l, np.float64) - np.asarray(coverage_k, np.float64)) + eps
+    d = np.abs(np.asarray(coverage_query, np.float64) - np.asarray(coverage_l, np.float64)) + eps
+    omega = a / d
+    sq2 = np.asarray(sigma_query, np.float64) ** 2
+    ss2 = np.asarray(sigma_template, np.float64) ** 2
+    num = sq2 * d * d
+    gain = num / (num + ss2 * a * a)
+    return omega, np.clip(gain, 0.0, 1.0)
+
+
+def gain_from_omega(
+    omega: NDArray[np.floating], sigma_query: NDArray[np.floating], sigma_template: NDArray[np.floating]
+) -> NDArray[np.float64]:
+    """``g = sq^2 / (sq^2 + (omega*ss)^2)`` for an omega given directly (in [0, 1] for omega >= 0)."""
+    sq2 = np.asarray(sigma_query, np.float64) ** 2
+    tau2 = (np.asarray(omega, np.float64) * np.asarray(sigma_template, np.float64)) ** 2
+    with np.errstate(over="ignore"):
+        return np.clip(sq2 / (sq2 + tau2), 0.0, 1.0)
+
+
+def union_mask(
+    query_labels: NDArray[np.integer], template_labels: NDArray[np.integer], targets: Sequence[int]
+) -> NDArray[np.bool_]:
+    """Pixels where the query or the template predicts any target class: ``(a_q in T) or (a_s in T)``."""
+    t = np.asarray(targets, dtype=np.int64)
+    return np.isin(query_labels, t) | np.isin(template_labels, t)
+
+
+def bayes_update(
+    query_logits: NDArray[np.floating],
+    template_logits: NDArray[np.floating],
+    gain: NDArray[np.floating],
+    mask: NDArray[np.bool_],
+) -> NDArray[np.float32]:
+    """Posterior mean inside ``mask``: ``x* = Q + g (S - Q)`` per class; ``Q`` unchanged elsewhere.
+
+    Args:
+        query_logits, template_logits: (C, H, W).
+        gain: (C,) in [0, 1], or (C, H, W) for a per-pixel gain.
+        mask: (H, W) bool.
+    """
+    q = np.asarray(query_logits, dtype=np.float32)
+    s = np.asarray(template_logits, dtype=np.float32)
+    g = np.asarray(gain, dtype=np.float32)
+    if g.ndim == 1:
+        g = g[:, None, None]
+    out = q.copy()
+    fused = q + g * (s - q)
+    np.copyto(out, fused, where=mask[None, :, :])
+    return out
+
+
+def paper_literal_update(
+    query_logits: NDArray[np.floating],
+    template_logits: NDArray[np.floating],
+    omega: NDArray[np.floating],
+    sigma_query: NDArray[np.floating],
+    sigma_template: NDArray[np.floating],
+    mask: NDArray[np.bool_],
+) -> NDArray[np.float32]:
+    """The formula as printed: ``(Q/sq^2 + S/tau^2) / (sq^2 + tau^2)``, ``tau = omega*ss``.
+
+    Kept only to compare with the paper (it rescales each class differently and can flip labels).
+    """
+    sq2 = np.asarray(sigma_query, np.float64) ** 2
+    tau2 = np.maximum((np.asarray(omega, np.float64) * np.asarray(sigma_template, np.float64)) ** 2, 1e-300)
+    wq = (1.0 / sq2 / (sq2 + tau2))[:, None, None]
+    ws = (1.0 / tau2 / (sq2 + tau2))[:, None, None]
+    q = np.asarray(query_logits, dtype=np.float32)
+    big = float(np.finfo(np.float32).max)
+    with np.errstate(over="ignore", invalid="ignore"):
+        wide = wq * q.astype(np.float64) + ws * np.asarray(template_logits, dtype=np.float64)
+    fused = np.clip(np.nan_to_num(wide, nan=0.0), -big, big).astype(np.float32)  # stay finite in float32
+    out = q.copy()
+    np.copyto(out, fused, where=mask[None, :, :])
+    return out
+
+
+# ----------------------------------------------------------------------------- entry point
+
+
+def similar_place_fusion(
+    query_logits: NDArray[np.floating],
+    template_logits: NDArray[np.floating],
+    coverage_k: NDArray[np.floating] | Sequence[float],
+    coverage_l: NDArray[np.floating] | Sequence[float],
+    road_class: int | Sequence[int],
+    sigma_fallback: NDArray[np.floating] | Sequence[float] | None = None,
+    variant: Variant = "bayes",
+) -> FusionResult:
+    """Fuse a query's logits with its similar place template (METHOD.md, "Prior+Query").
+
+    Args:
+        query_logits: (C, H, W) pre-softmax logits of the query.
+        template_logits: (C, H, W) mean logits of the top-k references, resized to the query's size.
+        coverage_k: (C,) mean per-reference argmax coverage over the top-k.
+        coverage_l: (C,) the same over the top-l.
+        road_class: the road class index, or a sequence of target classes (road first) for the
+            multi-class extension; the update applies on the union of their pixels.
+        sigma_fallback: (C,) per-class spread over the reference set, used where a class is too
+            small in an image to estimate its spread.
+        variant: ``"bayes"`` (the corrected Gaussian product) or ``"paper-literal"`` (as printed).
+
+    Returns:
+        FusionResult.
+
+    Example:
+        >>> q = np.zeros((2, 2, 2), np.float32); q[1] = 1.0  # query: all class 1
+        >>> r = similar_place_fusion(q, q.copy(), [0.0, 1.0], [0.0, 1.0], road_class=1)
+        >>> bool(r.road_mask.all()), bool(np.array_equal(r.logits, q))
+        (True, True)
+    """
+    q = checks.logits_chw(query_logits, "query_logits")
+    s = checks.logits_chw(template_logits, "template_logits")
+    checks.same_shape(q, s, "query_logits", "template_logits")
+    n_classes, h, w = q.shape
+    ck = checks.coverage_vector(coverage_k, n_classes, "coverage_k")
+    cl = checks.coverage_vector(coverage_l, n_classes, "coverage_l")
+    targets = checks.target_classes(road_class, n_classes)
+    if variant not in VARIANTS:
+        raise CoreInputError(f"variant must be one of {VARIANTS}, got {variant!r}")
+    fallback = None if sigma_fallback is None else checks.class_vector(sigma_fallback, n_classes, "sigma_fallback")
+
+    a_q = argmax_labels(q)
+    a_s = argmax_labels(s)
+    sigma_q = class_sigma(q, a_q, fallback)
+    sigma_s = class_sigma(s, a_s, fallback)
+    cov_q = coverage(a_q, n_classes)
+    omega, gain = omega_and_gain(cov_q, ck, cl, sigma_q, sigma_s, h * w)
+    union = union_mask(a_q, a_s, targets)
+    if variant == "bayes":
+        fused = bayes_update(q, s, gain, union)
+    else:
+        fused = paper_literal_update(q, s, omega, sigma_q, sigma_s, union)
+    labels = argmax_labels(fused)
+    return FusionResult(
+        logits=fused,
+        labels=labels,
+        road_mask=labels == targets[0],
+        union=union,
+        omega=omega,
+        gain=gain,
+        sigma_query=sigma_q,
+        sigma_template=sigma_s,
+        coverage_query=cov_q,
+    )

@@ -1,0 +1,241 @@
+"""One query: segment -> describe -> search -> template -> fuse. Used by the service, the CLI and the evaluation.
+
+The engine holds what is loaded once (segmenter, descriptor, index) and knows nothing of HTTP.
+``analyse`` does the expensive, method-independent part once; ``apply`` turns it into any method's
+answer, so an evaluation scores every method from one forward pass.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.core import fusion as fu
+from app.core.baselines import dataset_average_labels
+from app.errors import UserError
+from app.models.descriptors import Descriptor, get_descriptor
+from app.models.registry import ENTRIES, get_segmenter
+from app.models.segmenter import Image, Segmenter
+from app.store.index import Neighbour, ReferenceIndex, StoreError
+
+#: Method names. "prior+query" is the product's default; the paper's variants are kept for comparison.
+METHODS: dict[str, str] = {
+    "base": "the segmentation network alone (argmax of the query's logits)",
+    "dataset-avg": "argmax of the mean logits over all references (query-independent prior)",
+    "prior": "similar place prior: argmax of the template (mean logits of the top-k references)",
+    "paper": "the paper's Prior+Query, Gaussian product corrected (METHOD.md, variant bayes)",
+    "paper-literal": "the paper's Prior+Query formula as printed (for comparison only)",
+    "prior+query": "the product's fusion (see README: calibrated, confidence-aware Prior+Query)",
+    "gt-prior": "template from ground-truth pseudo-logits of the top-k references (index built with --gt-priors)",
+    "gt-prior+query": "the product's fusion with ground-truth pseudo-logit templates",
+}
+DEFAULT_METHOD = "prior+query"
+DEFAULT_K = 5
+DEFAULT_L = 20
+#: GPS exclusion radius around the query's position, in metres.
+DEFAULT_EXCLUSION_RADIUS_M = 100.0
+
+
+class EngineError(UserError):
+    code = "engine_error"
+
+
+@dataclass
+class Analysis:
+    """The method-independent work for one query."""
+
+    image_size: tuple[int, int]
+    query_logits: NDArray[np.float32]  # (C, H, W)
+    descriptor: NDArray[np.float32]  # (D,)
+    neighbours: list[Neighbour]  # top-l, best first
+    k: int
+    l: int  # noqa: E741
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    _templates: dict[bool, NDArray[np.float32]] = field(default_factory=dict)
+    _coverages: dict[bool, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
+
+    @property
+    def top_k(self) -> list[Neighbour]:
+        return self.neighbours[: self.k]
+
+
+@dataclass
+class MethodResult:
+    """One method's answer for one query (arrays at the image's size)."""
+
+    method: str
+    labels: NDArray[np.int64]
+    road_mask: NDArray[np.bool_]
+    omega: NDArray[np.float64] | None = None
+    gain: NDArray[np.float64] | None = None
+    coverage_query: NDArray[np.float64] | None = None
+    coverage_k: NDArray[np.float64] | None = None
+    coverage_l: NDArray[np.float64] | None = None
+    template_road: NDArray[np.bool_] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class Engine:
+    """Answers queries against one index with one segmenter and one descriptor."""
+
+    def __init__(
+        self,
+        index: ReferenceIndex,
+        segmenter: Segmenter,
+        descriptor: Descriptor,
+        exclusion_radius_m: float = DEFAULT_EXCLUSION_RADIUS_M,
+    ) -> None:
+        m = index.manifest
+        if list(segmenter.class_names) != index.class_names:
+            raise EngineError(
+                f"segmenter {segmenter.name} has classes {segmenter.class_names}, the index has "
+                f"{index.class_names}: use the segmenter the index was built with"
+            )
+        want_sha = m.get("segmenter", {}).get("weights_sha256")
+        if want_sha and segmenter.weights_sha256 and want_sha != segmenter.weights_sha256:
+            raise EngineError(
+                f"segmenter weights {segmenter.weights_sha256[:12]} differ from the index's "
+                f"{want_sha[:12]}: rebuild the index or load the same weights"
+            )
+        if descriptor.dim != m["counts"]["descriptor_dim"]:
+            raise EngineError(
+                f"descriptor {descriptor.name} has {descriptor.dim} dims, the index {m['counts']['descriptor_dim']}"
+            )
+        self.index = index
+        self.segmenter = segmenter
+        self.descriptor = descriptor
+        self.exclusion_radius_m = exclusion_radius_m
+        self.road = index.road_class
+        self.n_classes = len(index.class_names)
+
+    @classmethod
+    def from_index(
+        cls,
+        path: Path | str,
+        weights_dir: Path | str | None = None,
+        threads: int | None = None,
+        verify: bool = True,
+        exclusion_radius_m: float = DEFAULT_EXCLUSION_RADIUS_M,
+    ) -> Engine:
+        """Open an index and load the segmenter and descriptor it was built with."""
+        index = ReferenceIndex(path, verify=verify)
+        settings = index.manifest.get("build_settings", {})
+        seg_src = str(settings.get("segmenter") or index.manifest["segmenter"]["name"])
+        if seg_src not in ENTRIES and not Path(seg_src).is_file():
+            raise EngineError(
+                f"the index was built with segmenter {seg_src!r}, which is neither a registry name nor an existing file"
+            )
+        seg = get_segmenter(seg_src, weights_dir, threads)
+        desc = get_descriptor(str(settings.get("descriptor") or index.manifest["descriptor"]["name"]), seg)
+        return cls(index, seg, desc, exclusion_radius_m)
+
+    # ------------------------------------------------------------------ the expensive part
+    def analyse(
+        self,
+        image: Image,
+        k: int = DEFAULT_K,
+        l: int = DEFAULT_L,  # noqa: E741
+        place: str | None = None,
+        gps: tuple[float, float] | None = None,
+        exclude_ids: Sequence[int] = (),
+    ) -> Analysis:
+        """Forward pass, descriptor (from the same pass where it allows), and the top-l search."""
+        if not 1 <= k < l:
+            raise EngineError(f"need 1 <= k < l, got k={k}, l={l}")
+        if l > len(self.index):
+            raise EngineError(f"l={l} exceeds the {len(self.index)} references in the index")
+        t: dict[str, float] = {}
+        t0 = time.perf_counter()
+        out = self.segmenter.run([image])
+        t1 = time.perf_counter()
+        desc = self.descriptor.describe_batch([image], out.features if self.descriptor.needs_features else None)[0]
+        t2 = time.perf_counter()
+        try:
+            neigh = self.index.search(
+                desc, l, exclude_place=place, exclude_gps=gps, radius_m=self.exclusion_radius_m, exclude_ids=exclude_ids
+            )
+        except StoreError as e:
+            raise EngineError(str(e)) from e
+        t3 = time.perf_counter()
+        t.update(forward=(t1 - t0) * 1e3, descriptor=(t2 - t1) * 1e3, search=(t3 - t2) * 1e3)
+        h, w = image.shape[:2]
+        return Analysis((h, w), out.logits[0], desc, neigh, k, l, t)
+
+    def _template(self, a: Analysis, gt: bool) -> NDArray[np.float32]:
+        if gt not in a._templates:
+            t0 = time.perf_counter()
+            rows = self.index.stored_logits([n.id for n in a.top_k], gt=gt)
+            a._templates[gt] = fu.make_template(rows, a.image_size)
+            a.timings_ms["template"] = a.timings_ms.get("template", 0.0) + (time.perf_counter() - t0) * 1e3
+        return a._templates[gt]
+
+    def _coverages(self, a: Analysis, gt: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        if gt not in a._coverages:
+            ids = [n.id for n in a.neighbours]
+            if gt:
+                rows = self.index.stored_logits(ids, gt=True)
+                cov = np.stack([fu.coverage(fu.argmax_labels(r), self.n_classes) for r in rows])
+            else:
+                cov = self.index.coverage[ids].astype(np.float64)
+            a._coverages[gt] = (cov[: a.k].mean(0), cov.mean(0))
+        return a._coverages[gt]
+
+    # ------------------------------------------------------------------ methods
+    def apply(self, a: Analysis, method: str = DEFAULT_METHOD) -> MethodResult:
+        if method not in METHODS:
+            raise EngineError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+        q = a.query_logits
+        if method == "base":
+            lab = fu.argmax_labels(q)
+            return MethodResult(method, lab, lab == self.road)
+        if method == "dataset-avg":
+            lab = dataset_average_labels(self.index.mean_logits, a.image_size)
+            return MethodResult(method, lab, lab == self.road)
+        gt = method.startswith("gt-")
+        s = self._template(a, gt)
+        ck, cl = self._coverages(a, gt)
+        if method in ("prior", "gt-prior"):
+            lab = fu.argmax_labels(s)
+            return MethodResult(
+                method, lab, lab == self.road, coverage_k=ck, coverage_l=cl, template_road=lab == self.road
+            )
+        t0 = time.perf_counter()
+        variant: fu.Variant = "paper-literal" if method == "paper-literal" else "bayes"
+        r = fu.similar_place_fusion(q, s, ck, cl, self.road, sigma_fallback=self.index.sigma_ref, variant=variant)
+        a.timings_ms["fusion"] = a.timings_ms.get("fusion", 0.0) + (time.perf_counter() - t0) * 1e3
+        return MethodResult(
+            method,
+            r.labels,
+            r.road_mask,
+            omega=r.omega,
+            gain=r.gain,
+            coverage_query=r.coverage_query,
+            coverage_k=ck,
+            coverage_l=cl,
+            template_road=fu.argmax_labels(s) == self.road,
+        )
+
+    def query(
+        self,
+        image: Image,
+        method: str = DEFAULT_METHOD,
+        k: int = DEFAULT_K,
+        l: int = DEFAULT_L,  # noqa: E741
+        place: str | None = None,
+        gps: tuple[float, float] | None = None,
+    ) -> tuple[Analysis, MethodResult]:
+        a = self.analyse(image, k, l, place, gps)
+        return a, self.apply(a, method)
+
+    def identity(self) -> dict[str, Any]:
+        return {
+            "segmenter": self.segmenter.describe(),
+            "descriptor": self.descriptor.info(),
+            "index": self.index.identity,
+        }

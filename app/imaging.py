@@ -1,0 +1,136 @@
+"""Decoding images from files or bytes into (H, W, 3) uint8 RGB, with limits; writing masks and overlays."""
+
+from __future__ import annotations
+
+import io
+import warnings
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from PIL import Image, ImageOps, UnidentifiedImageError
+
+from app.errors import UserError
+
+#: Default limit on decoded pixels (a decompression bomb is refused before it is decoded).
+DEFAULT_MAX_PIXELS = 40_000_000
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+#: Overlay colour of the road mask (RGB) and its opacity.
+ROAD_COLOUR = (255, 0, 180)
+OVERLAY_ALPHA = 0.45
+
+
+class ImageError(UserError, ValueError):
+    """An image could not be used. ``code`` names the kind for callers that map it to a status."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def decode(
+    data: bytes | Path | str,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    min_side: int = 1,
+    formats: tuple[str, ...] | None = None,
+) -> NDArray[np.uint8]:
+    """Decode to RGB, honouring EXIF orientation; the first frame of an animation.
+
+    Raises:
+        ImageError: code ``unsupported_format`` (not an image / format not accepted), ``too_many_pixels``,
+            ``too_small`` or ``corrupt`` (truncated or undecodable data).
+    """
+    src: io.BytesIO | Path = io.BytesIO(data) if isinstance(data, bytes) else Path(data)
+    if isinstance(data, bytes) and not data:
+        raise ImageError("corrupt", "the body is empty: send the image's bytes (PNG or JPEG)")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # our own limit below decides
+            img = Image.open(src)
+    except Image.DecompressionBombError as e:
+        raise ImageError("too_many_pixels", f"image declares too many pixels: {e}") from e
+    except (UnidentifiedImageError, OSError) as e:
+        raise ImageError("unsupported_format", "the data is not an image Pillow can read (send PNG or JPEG)") from e
+    with img:
+        fmt = (img.format or "").upper()
+        if formats is not None and fmt not in formats:
+            raise ImageError(
+                "unsupported_format", f"format {fmt or 'unknown'} is not accepted; send {', '.join(formats)}"
+            )
+        w, h = img.size
+        if w * h > max_pixels:
+            raise ImageError("too_many_pixels", f"image is {w}x{h} = {w * h} pixels; the limit is {max_pixels}")
+        if min(w, h) < min_side:
+            raise ImageError("too_small", f"image is {w}x{h}; both sides must be at least {min_side} pixels")
+        try:
+            img.seek(0)
+            img.load()
+            rgb = _to_rgb(ImageOps.exif_transpose(img) or img)
+        except (OSError, ValueError, SyntaxError) as e:
+            raise ImageError("corrupt", f"the {fmt or 'image'} data is truncated or corrupt: {e}") from e
+    return rgb
+
+
+def _to_rgb(img: Image.Image) -> NDArray[np.uint8]:
+    if img.mode in ("I;16", "I;16B", "I;16L", "I"):
+        a = np.asarray(img, dtype=np.float64)
+        peak = 65535.0 if a.max() > 255 else 255.0
+        g = np.clip(a / peak * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return np.ascontiguousarray(np.repeat(g[:, :, None], 3, axis=2))
+    if img.mode == "F":
+        a = np.asarray(img, dtype=np.float64)
+        g = np.clip(a * (255.0 if a.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+        return np.ascontiguousarray(np.repeat(g[:, :, None], 3, axis=2))
+    if img.mode in ("RGBA", "LA", "PA") or (img.mode == "P" and "transparency" in img.info):
+        img = img.convert("RGBA")
+        bg = Image.new("RGBA", img.size, (0, 0, 0, 255))
+        img = Image.alpha_composite(bg, img)
+    return np.ascontiguousarray(np.asarray(img.convert("RGB"), dtype=np.uint8))
+
+
+def load_label(path: Path | str) -> NDArray[np.int64]:
+    """A single-channel label PNG -> (H, W) int64 class ids."""
+    with Image.open(path) as im:
+        if im.mode not in ("L", "P", "I", "I;16"):
+            raise ImageError(
+                "unsupported_format", f"label {path} has mode {im.mode}; expected one channel of class ids"
+            )
+        return np.asarray(im, dtype=np.int64)
+
+
+def list_images(folder: Path | str) -> list[Path]:
+    """Image files under ``folder`` (recursively), sorted by relative path for deterministic ids."""
+    root = Path(folder)
+    return sorted(
+        (p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
+        key=lambda p: p.relative_to(root).as_posix(),
+    )
+
+
+def mask_png(mask: NDArray[np.bool_]) -> bytes:
+    """(H, W) bool -> 8-bit PNG bytes, 255 = road, 0 = not road."""
+    buf = io.BytesIO()
+    Image.fromarray(np.where(mask, 255, 0).astype(np.uint8), mode="L").save(buf, format="PNG", optimize=False)
+    return buf.getvalue()
+
+
+def overlay(
+    image: NDArray[np.uint8], mask: NDArray[np.bool_], colour: tuple[int, int, int] = ROAD_COLOUR
+) -> NDArray[np.uint8]:
+    """The image with the road mask blended in ``colour`` (for people to look at)."""
+    out = image.astype(np.float32)
+    c = np.asarray(colour, dtype=np.float32)
+    out[mask] = (1 - OVERLAY_ALPHA) * out[mask] + OVERLAY_ALPHA * c
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def encode_png(image: NDArray[np.uint8]) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def encode_jpeg(image: NDArray[np.uint8], quality: int = 85) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()

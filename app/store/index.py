@@ -1,0 +1,543 @@
+"""The reference index on disk: the one module that writes and reads its format.
+
+Layout of an index folder (format version 1)::
+
+    manifest.json      what built it, counts, shapes, settings, and the sha256 of every other file
+    references.json    per reference: id, name (relative path), place, lat, lon
+    logits.npy         (N, C, h, w) float16 class logits at the store resolution (memory-mapped)
+    coverage.npy       (N, C) float32 fraction of each reference's pixels per argmax class
+    descriptors.npy    (N, D) float32 L2-normalised place descriptors
+    search.faiss       FAISS inner-product index over the descriptors
+    sigma_ref.npy      (C,) float64 per-class logit spread over the whole set (the sigma fallback)
+    mean_logits.npy    (C, h, w) float32 mean logits over all references (the Dataset-Avg prior)
+    gt_logits.npy      optional (N, C, h, w) float16 ground-truth pseudo-logits
+    thumbnails.npy     optional (N, th, tw, 3) uint8 small copies of the reference images
+
+Arrays are plain ``.npy`` files read with ``allow_pickle=False``; the large ones are memory-mapped, so
+an index may be larger than RAM. A build writes into ``<out>.partial/`` (with ``progress.json`` for
+resuming) and renames it to ``<out>`` only once everything is written and hashed.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import shutil
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import faiss
+import numpy as np
+from numpy.typing import NDArray
+
+from app.errors import UserError
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+REFERENCES = "references.json"
+PROGRESS = "progress.json"
+PARTIAL_SUFFIX = ".partial"
+#: Below this many references the search is exact (IndexFlatIP); above, HNSW (see choose_search).
+AUTO_EXACT_MAX = 100_000
+#: Above this many references "auto" compresses with IVF-PQ to keep the descriptors in RAM.
+AUTO_HNSW_MAX = 2_000_000
+SEARCH_TYPES = ("auto", "flat", "hnsw", "ivf", "ivfpq")
+HNSW_M = 32
+HNSW_EF_SEARCH = 128
+IVF_NPROBE = 16
+EARTH_RADIUS_M = 6_371_000.0
+
+_ARRAYS = ("logits", "coverage", "descriptors", "gt_logits", "thumbnails")
+
+
+class StoreError(UserError):
+    """The index is missing, incomplete, tampered with, or was asked for something it cannot give."""
+
+    code = "index_error"
+
+
+@dataclass(frozen=True)
+class Reference:
+    id: int
+    name: str
+    place: str
+    lat: float | None = None
+    lon: float | None = None
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    id: int
+    similarity: float
+    place: str
+    name: str
+
+
+def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w") as f:
+        json.dump(obj, f, indent=2, sort_keys=False)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+
+
+def choose_search(n: int, requested: str = "auto") -> str:
+    """The FAISS index type for ``n`` references (recorded in the manifest)."""
+    if requested not in SEARCH_TYPES:
+        raise StoreError(f"search type must be one of {', '.join(SEARCH_TYPES)}, got {requested!r}")
+    if requested != "auto":
+        return requested
+    if n <= AUTO_EXACT_MAX:
+        return "flat"
+    return "hnsw" if n <= AUTO_HNSW_MAX else "ivfpq"
+
+
+def build_search_index(descriptors: NDArray[np.float32], kind: str) -> faiss.Index:
+    """A FAISS inner-product index of ``kind`` over L2-normalised rows."""
+    x = np.ascontiguousarray(descriptors, dtype=np.float32)
+    n, d = x.shape
+    index: Any
+    if kind == "flat":
+        index = faiss.IndexFlatIP(d)
+    elif kind == "hnsw":
+        index = faiss.IndexHNSWFlat(d, HNSW_M, faiss.METRIC_INNER_PRODUCT)
+        index.hnsw.efSearch = HNSW_EF_SEARCH
+    elif kind in ("ivf", "ivfpq"):
+        nlist = max(1, min(int(4 * math.sqrt(n)), n // 39 or 1))
+        quantizer = faiss.IndexFlatIP(d)
+        if kind == "ivf":
+            index = faiss.IndexIVFFlat(quantizer, d, nlist, faiss.METRIC_INNER_PRODUCT)
+        else:
+            m = next(m for m in (64, 32, 16, 8, 4, 2, 1) if d % m == 0)
+            index = faiss.IndexIVFPQ(quantizer, d, nlist, m, 8, faiss.METRIC_INNER_PRODUCT)
+        index.train(x)
+        index.nprobe = min(IVF_NPROBE, nlist)
+    else:
+        raise StoreError(f"unknown search type {kind!r}")
+    index.add(x)
+    return index
+
+
+def haversine_m(lat1: float, lon1: float, lat2: NDArray[np.float64], lon2: NDArray[np.float64]) -> NDArray[np.float64]:
+    p1, p2 = math.radians(lat1), np.radians(lat2)
+    dp = p2 - p1
+    dl = np.radians(lon2) - math.radians(lon1)
+    a = np.sin(dp / 2) ** 2 + math.cos(p1) * np.cos(p2) * np.sin(dl / 2) ** 2
+    return 2 * EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(a, 0, 1)))
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+@dataclass
+class BuildPlan:
+    """What a build will write: fixed before the first image, checked again on resume."""
+
+    references: list[Reference]
+    class_names: list[str]
+    road_class: int
+    void_class: int | None
+    store_resolution: tuple[int, int]
+    descriptor_dim: int
+    gt_priors: bool
+    thumbnail_size: tuple[int, int] | None
+    settings: dict[str, Any]
+
+    def fingerprint(self) -> str:
+        d = asdict(self)
+        return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
+
+
+class IndexWriter:
+    """Writes an index into ``<out>.partial`` row block by row block; resumable; ``finish`` renames."""
+
+    def __init__(self, out: Path, plan: BuildPlan) -> None:
+        self.out = Path(out)
+        self.plan = plan
+        self.partial = self.out.with_name(self.out.name + PARTIAL_SUFFIX)
+        self.done = 0
+        self._arrays: dict[str, np.memmap] = {}
+
+    # -- lifecycle
+    def open(self) -> int:
+        """Create the partial folder, or reopen a matching one; returns how many rows are already done."""
+        fp = self.plan.fingerprint()
+        prog_path = self.partial / PROGRESS
+        if prog_path.is_file():
+            try:
+                prog = json.loads(prog_path.read_text())
+            except (OSError, json.JSONDecodeError):
+                prog = {}
+            if prog.get("fingerprint") == fp and all((self.partial / f"{a}.npy").is_file() for a in self._names()):
+                self.done = int(prog.get("done", 0))
+                self._arrays = {a: np.load(self.partial / f"{a}.npy", mmap_mode="r+") for a in self._names()}
+                return self.done
+        if self.partial.exists():
+            shutil.rmtree(self.partial)  # different settings or unreadable state: start over
+        self.partial.mkdir(parents=True)
+        for name, shape, dtype in self._shapes():
+            path = self.partial / f"{name}.npy"
+            arr = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
+            _reserve(path)
+            self._arrays[name] = arr
+        self._save_progress({})
+        return 0
+
+    def _names(self) -> list[str]:
+        return [s[0] for s in self._shapes()]
+
+    def _shapes(self) -> list[tuple[str, tuple[int, ...], Any]]:
+        p = self.plan
+        n, c = len(p.references), len(p.class_names)
+        h, w = p.store_resolution
+        out: list[tuple[str, tuple[int, ...], Any]] = [
+            ("logits", (n, c, h, w), np.float16),
+            ("coverage", (n, c), np.float32),
+            ("descriptors", (n, p.descriptor_dim), np.float32),
+        ]
+        if p.thumbnail_size is not None:
+            out.append(("thumbnails", (n, *p.thumbnail_size, 3), np.uint8))
+        return out
+
+    def _save_progress(self, accumulators: dict[str, Any]) -> None:
+        _write_json_atomic(
+            self.partial / PROGRESS,
+            {"fingerprint": self.plan.fingerprint(), "done": self.done, "accumulators": accumulators},
+        )
+
+    def accumulators(self) -> dict[str, Any]:
+        """Running statistics saved with the last checkpoint (for resuming the set-wide sums)."""
+        try:
+            return dict(json.loads((self.partial / PROGRESS).read_text()).get("accumulators", {}))
+        except (OSError, json.JSONDecodeError):
+            return {}
+
+    def write(self, start: int, rows: dict[str, NDArray[Any]]) -> None:
+        """Write rows ``start .. start+len`` of each named array (not yet durable: see checkpoint)."""
+        for name, values in rows.items():
+            arr = self._arrays[name]
+            arr[start : start + len(values)] = values
+
+    def checkpoint(self, done: int, accumulators: dict[str, Any]) -> None:
+        """Flush arrays to disk, then record ``done`` (in this order: a crash never records unwritten rows)."""
+        for arr in self._arrays.values():
+            arr.flush()
+        self.done = done
+        self._save_progress(accumulators)
+
+    def read(self, name: str) -> NDArray[Any]:
+        return self._arrays[name]
+
+    def finish(
+        self,
+        extra_arrays: dict[str, NDArray[Any]],
+        manifest_extra: dict[str, Any],
+        search: str,
+        skipped: Sequence[dict[str, str]],
+    ) -> Path:
+        """Write the derived files, the FAISS index and the manifest, then move the index into place."""
+        p = self.plan
+        n = len(p.references)
+        if self.done != n:
+            raise StoreError(f"cannot finish: {self.done} of {n} references written")
+        for arr in self._arrays.values():
+            arr.flush()
+        for name, values in extra_arrays.items():
+            np.save(self.partial / f"{name}.npy", np.ascontiguousarray(values), allow_pickle=False)
+        kind = choose_search(n, search)
+        desc = np.asarray(self._arrays["descriptors"])
+        faiss.write_index(build_search_index(desc, kind), str(self.partial / "search.faiss"))
+        _write_json_atomic(self.partial / REFERENCES, [asdict(r) for r in p.references])
+        self._arrays.clear()
+        (self.partial / PROGRESS).unlink(missing_ok=True)
+        files = {f.name: sha256_file(f) for f in sorted(self.partial.iterdir()) if f.is_file()}
+        cov = np.load(self.partial / "coverage.npy", allow_pickle=False)
+        manifest = {
+            "format_version": FORMAT_VERSION,
+            "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            **manifest_extra,
+            "class_names": p.class_names,
+            "road_class": p.road_class,
+            "void_class": p.void_class,
+            "store_resolution": list(p.store_resolution),
+            "counts": {
+                "references": n,
+                "places": len({r.place for r in p.references}),
+                "skipped": len(skipped),
+                "classes": len(p.class_names),
+                "descriptor_dim": p.descriptor_dim,
+            },
+            "search": {"type": kind, "requested": search, "metric": "inner_product"},
+            "gt_priors": p.gt_priors,
+            "thumbnail_size": list(p.thumbnail_size) if p.thumbnail_size else None,
+            "road_coverage": {
+                "mean": float(cov[:, p.road_class].mean()),
+                "min": float(cov[:, p.road_class].min()),
+                "max": float(cov[:, p.road_class].max()),
+            },
+            "build_settings": p.settings,
+            "skipped": list(skipped),
+            "files": files,
+        }
+        _write_json_atomic(self.partial / MANIFEST, manifest)
+        _fsync_dir(self.partial)
+        if self.out.exists():
+            old = self.out.with_name(self.out.name + ".old")
+            shutil.rmtree(old, ignore_errors=True)
+            self.out.replace(old)
+            self.partial.replace(self.out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            self.partial.replace(self.out)
+        return self.out
+
+
+def _reserve(path: Path) -> None:
+    """Allocate a memory-mapped file's blocks now: a full disk is then an OSError here, not a SIGBUS later."""
+    size = path.stat().st_size
+    fd = os.open(path, os.O_RDWR)
+    try:
+        if hasattr(os, "posix_fallocate"):
+            os.posix_fallocate(fd, 0, size)
+    finally:
+        os.close(fd)
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def read_manifest(path: Path) -> dict[str, Any]:
+    mpath = Path(path) / MANIFEST
+    if not mpath.is_file():
+        partial = Path(path).with_name(Path(path).name + PARTIAL_SUFFIX)
+        hint = (
+            f" (an unfinished build is in {partial}: run the same build command again to resume)"
+            if partial.exists()
+            else ""
+        )
+        raise StoreError(f"{path} is not an index: {MANIFEST} is missing{hint}")
+    try:
+        manifest = json.loads(mpath.read_text())
+    except json.JSONDecodeError as e:
+        raise StoreError(f"{mpath} is not valid JSON: {e}") from e
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise StoreError(
+            f"{path} has format version {manifest.get('format_version')}; this build reads version {FORMAT_VERSION}: "
+            "rebuild the index"
+        )
+    return dict(manifest)
+
+
+def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str]:
+    """Recompute every checksum and check shapes against the manifest; returns the problems found."""
+    root = Path(path)
+    m = manifest or read_manifest(root)
+    problems: list[str] = []
+    files: dict[str, str] = m.get("files", {})
+    for name, want in files.items():
+        f = root / name
+        if not f.is_file():
+            problems.append(f"{name}: missing")
+        elif sha256_file(f) != want:
+            problems.append(f"{name}: sha256 differs from the manifest (file changed or corrupt)")
+    present = {f.name for f in root.iterdir() if f.is_file()} - {MANIFEST}
+    for extra in sorted(present - set(files)):
+        problems.append(f"{extra}: not listed in the manifest")
+    if problems:
+        return problems
+    n = m["counts"]["references"]
+    c = m["counts"]["classes"]
+    h, w = m["store_resolution"]
+    expect = {
+        "logits.npy": (n, c, h, w),
+        "coverage.npy": (n, c),
+        "descriptors.npy": (n, m["counts"]["descriptor_dim"]),
+        "sigma_ref.npy": (c,),
+        "mean_logits.npy": (c, h, w),
+    }
+    if m.get("gt_priors"):
+        expect["gt_logits.npy"] = (n, c, h, w)
+    if m.get("thumbnail_size"):
+        expect["thumbnails.npy"] = (n, *m["thumbnail_size"], 3)
+    for name, shape in expect.items():
+        try:
+            arr = np.load(root / name, mmap_mode="r", allow_pickle=False)
+        except (OSError, ValueError) as e:
+            problems.append(f"{name}: unreadable ({e})")
+            continue
+        if tuple(arr.shape) != tuple(shape):
+            problems.append(f"{name}: shape {tuple(arr.shape)}, manifest implies {tuple(shape)}")
+    try:
+        refs = json.loads((root / REFERENCES).read_text())
+        if len(refs) != n:
+            problems.append(f"{REFERENCES}: {len(refs)} entries, manifest says {n}")
+    except (OSError, json.JSONDecodeError) as e:
+        problems.append(f"{REFERENCES}: unreadable ({e})")
+    try:
+        if faiss.read_index(str(root / "search.faiss")).ntotal != n:
+            problems.append(f"search.faiss: holds a different number of vectors than {n}")
+    except RuntimeError as e:
+        problems.append(f"search.faiss: unreadable ({str(e).splitlines()[0]})")
+    return problems
+
+
+class ReferenceIndex:
+    """A read-only index: search, stored logits (memory-mapped), coverages and set-wide statistics."""
+
+    def __init__(self, path: Path | str, verify: bool = True) -> None:
+        self.path = Path(path)
+        self.manifest = read_manifest(self.path)
+        if verify:
+            problems = verify_files(self.path, self.manifest)
+            if problems:
+                raise StoreError(f"index {self.path} failed verification: " + "; ".join(problems))
+        root = self.path
+        self.references = [Reference(**r) for r in json.loads((root / REFERENCES).read_text())]
+        self.logits = np.load(root / "logits.npy", mmap_mode="r", allow_pickle=False)
+        self.coverage = np.load(root / "coverage.npy", allow_pickle=False)
+        self.descriptors = np.load(root / "descriptors.npy", mmap_mode="r", allow_pickle=False)
+        self.sigma_ref = np.load(root / "sigma_ref.npy", allow_pickle=False)
+        self.mean_logits = np.load(root / "mean_logits.npy", allow_pickle=False)
+        self.gt_logits = (
+            np.load(root / "gt_logits.npy", mmap_mode="r", allow_pickle=False)
+            if self.manifest.get("gt_priors")
+            else None
+        )
+        self.thumbnails = (
+            np.load(root / "thumbnails.npy", mmap_mode="r", allow_pickle=False)
+            if self.manifest.get("thumbnail_size")
+            else None
+        )
+        try:
+            self.search_index = faiss.read_index(str(root / "search.faiss"))
+        except RuntimeError as e:
+            raise StoreError(f"{root / 'search.faiss'} is unreadable: {str(e).splitlines()[0]}") from e
+        self.places = np.array([r.place for r in self.references])
+        lat = [np.nan if r.lat is None else r.lat for r in self.references]
+        lon = [np.nan if r.lon is None else r.lon for r in self.references]
+        self.lat = np.asarray(lat, dtype=np.float64)
+        self.lon = np.asarray(lon, dtype=np.float64)
+        self._place_counts: dict[str, int] = {}
+        for pl in self.places:
+            self._place_counts[str(pl)] = self._place_counts.get(str(pl), 0) + 1
+
+    def __len__(self) -> int:
+        return len(self.references)
+
+    @property
+    def class_names(self) -> list[str]:
+        return list(self.manifest["class_names"])
+
+    @property
+    def road_class(self) -> int:
+        return int(self.manifest["road_class"])
+
+    @property
+    def identity(self) -> dict[str, Any]:
+        """What /version and results files report about this index."""
+        m = self.manifest
+        return {
+            "path": str(self.path),
+            "created": m["created"],
+            "manifest_sha256": sha256_file(self.path / MANIFEST),
+            "references": m["counts"]["references"],
+            "segmenter": m.get("segmenter", {}).get("name"),
+            "descriptor": m.get("descriptor", {}).get("name"),
+            "search": m["search"]["type"],
+        }
+
+    def search(
+        self,
+        descriptor: NDArray[np.float32],
+        l: int,  # noqa: E741 (the paper's name)
+        exclude_place: str | None = None,
+        exclude_gps: tuple[float, float] | None = None,
+        radius_m: float = 0.0,
+        exclude_ids: Iterable[int] = (),
+    ) -> list[Neighbour]:
+        """The top ``l`` references by cosine similarity, best first (ties by id), skipping excluded ones.
+
+        Raises:
+            StoreError: fewer than ``l`` references remain after the exclusions.
+        """
+        n = len(self)
+        q = np.ascontiguousarray(np.asarray(descriptor, dtype=np.float32).reshape(1, -1))
+        if q.shape[1] != self.search_index.d:
+            raise StoreError(f"descriptor has {q.shape[1]} values, the index expects {self.search_index.d}")
+        excluded = np.zeros(n, dtype=bool)
+        if exclude_place is not None:
+            excluded |= self.places == exclude_place
+        if exclude_gps is not None:
+            with np.errstate(invalid="ignore"):
+                excluded |= haversine_m(exclude_gps[0], exclude_gps[1], self.lat, self.lon) <= radius_m
+        for i in exclude_ids:
+            excluded[int(i)] = True
+        available = n - int(excluded.sum())
+        if available < l:
+            raise StoreError(
+                f"only {available} references remain after excluding the query's place; need l={l}: "
+                "lower l or index more places"
+            )
+        want = min(n, l + int(excluded.sum()))
+        while True:
+            scores, ids = self.search_index.search(q, want)
+            keep = ids[0] >= 0
+            ids_k, sc_k = ids[0][keep], scores[0][keep]
+            ok = ~excluded[ids_k]
+            ids_k, sc_k = ids_k[ok], sc_k[ok]
+            if len(ids_k) >= l or want >= n:
+                break
+            want = min(n, want * 2)  # approximate indexes may return fewer: widen the search
+        order = np.lexsort((ids_k, -sc_k))[:l]
+        if len(order) < l:
+            raise StoreError(f"the search returned {len(order)} usable references, fewer than l={l}")
+        return [
+            Neighbour(
+                int(ids_k[i]), float(sc_k[i]), self.references[int(ids_k[i])].place, self.references[int(ids_k[i])].name
+            )
+            for i in order
+        ]
+
+    def stored_logits(self, ids: Sequence[int], gt: bool = False) -> NDArray[np.float16]:
+        """(k, C, h, w) float16 rows for ``ids`` (read from the memory map, in the given order)."""
+        src = self.gt_logits if gt else self.logits
+        if src is None:
+            raise StoreError("this index has no ground-truth priors: build it with --labels and --gt-priors")
+        idx = np.asarray(ids, dtype=np.int64)
+        order = np.argsort(idx)
+        rows = src[idx[order]]  # sorted reads are kinder to the page cache
+        out = np.empty_like(rows)
+        out[order] = rows
+        return out
+
+    def thumbnail(self, ref_id: int) -> NDArray[np.uint8]:
+        if self.thumbnails is None:
+            raise StoreError("this index keeps no thumbnails (it was built with --no-thumbnails)")
+        if not 0 <= ref_id < len(self):
+            raise StoreError(f"reference id {ref_id} is outside 0..{len(self) - 1}")
+        return np.asarray(self.thumbnails[ref_id])

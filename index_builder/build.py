@@ -1,0 +1,455 @@
+"""``simplace index build|info|verify``: the batch pipeline from reference images to an index.
+
+The network runs once per image; everything set-wide (sigma fallback, dataset mean, ground-truth
+priors) is derived from the stored rows at the end, so an interrupted build resumes to exactly the
+index an uninterrupted one gives.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import errno
+import json
+import re
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from PIL import Image as PILImage
+from torch.nn import functional as F
+from tqdm import tqdm
+
+from app import imaging
+from app.core.baselines import class_mean_logits, gt_pseudo_logits
+from app.core.fusion import argmax_labels, coverage, resize_logits
+from app.errors import UserError
+from app.models.descriptors import Descriptor, get_descriptor
+from app.models.registry import get_segmenter
+from app.models.segmenter import Segmenter
+from app.store.index import BuildPlan, IndexWriter, Reference, StoreError, read_manifest, verify_files
+
+#: Default place id: the file name up to its first underscore (CamVid's sequence prefix).
+DEFAULT_PLACE_PATTERN = r"^(.+?)_"
+#: Stored logits default to this fraction of the first image's size.
+DEFAULT_STORE_DIVISOR = 4
+#: Width of the stored reference thumbnails (height follows the first image's aspect).
+THUMBNAIL_WIDTH = 96
+
+
+class BuildError(UserError):
+    code = "build_error"
+
+
+@dataclass
+class Source:
+    path: Path
+    name: str
+    place: str
+    lat: float | None
+    lon: float | None
+    label: Path | None
+    size: tuple[int, int]
+
+
+def _read_meta(meta: Path) -> dict[str, dict[str, str]]:
+    try:
+        with meta.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as e:
+        raise BuildError(f"cannot read --meta {meta}: {e}") from e
+    if not rows or "image" not in rows[0] or "place" not in rows[0]:
+        raise BuildError(f"--meta {meta} needs a header with at least the columns image,place[,lat,lon]")
+    out: dict[str, dict[str, str]] = {}
+    for r in rows:
+        out[r["image"]] = r
+        out.setdefault(Path(r["image"]).name, r)
+    return out
+
+
+def _float_or_none(v: str | None) -> float | None:
+    if v is None or v.strip() == "":
+        return None
+    try:
+        return float(v)
+    except ValueError:
+        raise BuildError(f"latitude/longitude must be numbers, got {v!r}") from None
+
+
+def scan_sources(
+    images: Path,
+    labels: Path | None,
+    meta: Path | None,
+    place_pattern: str | None,
+    n_label_classes: int | None,
+) -> tuple[list[Source], list[dict[str, str]]]:
+    """Every readable image under ``images`` (sorted), with place ids and labels; and those skipped."""
+    if not images.is_dir():
+        raise BuildError(f"--images {images} is not a folder")
+    files = sorted(
+        (p for p in images.rglob("*") if p.is_file() and not p.name.startswith(".")),
+        key=lambda p: p.relative_to(images).as_posix(),
+    )
+    if not files:
+        raise BuildError(f"--images {images} holds no files: put the daytime reference images there")
+    table = _read_meta(meta) if meta else None
+    pattern = re.compile(place_pattern or DEFAULT_PLACE_PATTERN)
+    sources: list[Source] = []
+    skipped: list[dict[str, str]] = []
+    for p in tqdm(files, desc="checking images", unit="img", leave=False, disable=None):
+        rel = p.relative_to(images).as_posix()
+        try:
+            with PILImage.open(p) as im:
+                w, h = im.size
+            imaging.decode(p)  # a full decode: truncated files are caught here, not mid-build
+        except (imaging.ImageError, OSError) as e:
+            skipped.append({"name": rel, "reason": str(e)})
+            continue
+        if table is not None:
+            row = table.get(rel) or table.get(p.name)
+            if row is None:
+                raise BuildError(f"--meta has no row for {rel}; every image needs image,place")
+            place, lat, lon = row["place"], _float_or_none(row.get("lat")), _float_or_none(row.get("lon"))
+        else:
+            m = pattern.search(p.stem)
+            place, lat, lon = (m.group(1) if m and m.groups() else p.stem), None, None
+        label = None
+        if labels is not None:
+            label = _find_label(labels, rel)
+            _check_label(label, (h, w), n_label_classes)
+        sources.append(Source(p, rel, place, lat, lon, label, (h, w)))
+    if not sources:
+        raise BuildError(f"none of the {len(files)} files under {images} is a readable image")
+    return sources, skipped
+
+
+def _find_label(labels: Path, rel: str) -> Path:
+    for cand in (labels / rel, (labels / rel).with_suffix(".png")):
+        if cand.is_file():
+            return cand
+    raise BuildError(f"no label for {rel} under {labels} (expected the same relative name, as PNG)")
+
+
+def _check_label(path: Path, size: tuple[int, int], n_classes: int | None) -> None:
+    lab = imaging.load_label(path)
+    if lab.shape != size:
+        raise BuildError(f"label {path} is {lab.shape[1]}x{lab.shape[0]}, its image is {size[1]}x{size[0]}")
+    if n_classes is not None and (lab.min() < 0 or lab.max() >= n_classes):
+        raise BuildError(
+            f"label {path} holds values {lab.min()}..{lab.max()}, outside the class set 0..{n_classes - 1}"
+        )
+
+
+def _label_map(seg: Segmenter, name: str | None) -> tuple[str | None, NDArray[np.int64] | None, int]:
+    """(map name, network class -> label id table, number of label values)."""
+    if name is None:
+        if len(seg.label_maps) == 1:
+            name = next(iter(seg.label_maps))
+        else:
+            return None, None, seg.num_classes
+    if name not in seg.label_maps:
+        raise BuildError(f"{seg.name} has no label map {name!r}; it has: {', '.join(seg.label_maps) or 'none'}")
+    table = np.asarray(seg.label_maps[name], dtype=np.int64)
+    return name, table, int(table.max()) + 1
+
+
+def downsample_logits(logits: NDArray[np.float32], size: tuple[int, int]) -> NDArray[np.float16]:
+    """(N, C, H, W) -> (N, C, h, w) float16 by area averaging (linear, so means are preserved)."""
+    t = torch.from_numpy(np.ascontiguousarray(logits))
+    if tuple(t.shape[2:]) != size:
+        t = F.interpolate(t, size=size, mode="area")
+    return t.numpy().astype(np.float16)
+
+
+def thumbnail(image: NDArray[np.uint8], size: tuple[int, int]) -> NDArray[np.uint8]:
+    h, w = size
+    return np.asarray(PILImage.fromarray(image).resize((w, h), PILImage.Resampling.BILINEAR), dtype=np.uint8)
+
+
+def build_index(
+    images: Path,
+    out: Path,
+    segmenter: str,
+    descriptor: str = "thumbnail",
+    labels: Path | None = None,
+    meta: Path | None = None,
+    place_pattern: str | None = None,
+    batch_size: int = 8,
+    store_resolution: tuple[int, int] | None = None,
+    gt_priors: bool = False,
+    label_map: str | None = None,
+    search: str = "auto",
+    thumbnails: bool = True,
+    weights_dir: Path | None = None,
+    threads: int | None = None,
+    checkpoint_every: int = 32,
+    progress: bool = True,
+    seg: Segmenter | None = None,
+    desc: Descriptor | None = None,
+) -> Path:
+    """Build (or resume building) an index at ``out``; returns its path."""
+    if batch_size < 1:
+        raise BuildError("--batch-size must be at least 1")
+    if gt_priors and labels is None:
+        raise BuildError("--gt-priors needs --labels (the reference label folder)")
+    seg = seg or get_segmenter(segmenter, weights_dir, threads)
+    desc = desc or get_descriptor(descriptor, seg)
+    map_name, table, n_label = _label_map(seg, label_map) if labels is not None else (None, None, seg.num_classes)
+    sources, skipped = scan_sources(images, labels, meta, place_pattern, n_label if labels is not None else None)
+    h0, w0 = sources[0].size
+    res = store_resolution or (max(1, h0 // DEFAULT_STORE_DIVISOR), max(1, w0 // DEFAULT_STORE_DIVISOR))
+    thumb = (max(1, round(THUMBNAIL_WIDTH * h0 / w0)), THUMBNAIL_WIDTH) if thumbnails else None
+    every = max(batch_size, (checkpoint_every // batch_size) * batch_size)  # batches align across resumes
+    settings = {
+        "segmenter": segmenter,
+        "descriptor": descriptor,
+        "batch_size": batch_size,
+        "images": str(images),
+        "labels": str(labels) if labels else None,
+        "label_map": map_name,
+        "place_pattern": None if meta else (place_pattern or DEFAULT_PLACE_PATTERN),
+        "meta": str(meta) if meta else None,
+        "weights_sha256": seg.weights_sha256,
+    }
+    plan = BuildPlan(
+        references=[Reference(i, s.name, s.place, s.lat, s.lon) for i, s in enumerate(sources)],
+        class_names=list(seg.class_names),
+        road_class=seg.road_class,
+        void_class=seg.void_class,
+        store_resolution=res,
+        descriptor_dim=desc.dim,
+        gt_priors=gt_priors,
+        thumbnail_size=thumb,
+        settings=settings,
+    )
+    writer = IndexWriter(out, plan)
+    try:
+        return _run(
+            writer, plan, sources, seg, desc, batch_size, every, progress, skipped, table, n_label, map_name, search
+        )
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise BuildError(
+                f"the disk under {writer.partial} is full ({e.strerror}); free space and run the same command "
+                f"again to resume (no index was written at {out})"
+            ) from e
+        raise
+
+
+def _run(
+    writer: IndexWriter,
+    plan: BuildPlan,
+    sources: list[Source],
+    seg: Segmenter,
+    desc: Descriptor,
+    batch_size: int,
+    every: int,
+    progress: bool,
+    skipped: list[dict[str, str]],
+    table: NDArray[np.int64] | None,
+    n_label: int,
+    map_name: str | None,
+    search: str,
+) -> Path:
+    done = writer.open()
+    n = len(sources)
+    started = time.perf_counter()
+    bar = tqdm(total=n, initial=done, desc="indexing", unit="img", disable=not progress or None, file=sys.stderr)
+    since_ckpt = 0
+    for start in range(done, n, batch_size):
+        batch = sources[start : start + batch_size]
+        imgs = [imaging.decode(s.path) for s in batch]
+        rows = _process(imgs, seg, desc, plan)
+        writer.write(start, rows)
+        since_ckpt += len(batch)
+        end = start + len(batch)
+        if since_ckpt >= every or end == n:
+            writer.checkpoint(end, {})
+            since_ckpt = 0
+        bar.update(len(batch))
+    bar.close()
+    forward_s = time.perf_counter() - started
+    extra = _derive(writer, plan, sources, table, n_label)
+    manifest = {
+        "segmenter": seg.describe(),
+        "descriptor": desc.info(),
+        "label_map": map_name,
+        "build": {"seconds_last_run": round(forward_s, 2), "images_last_run": n - done},
+    }
+    return writer.finish(extra, manifest, search, skipped)
+
+
+def _process(imgs: list[NDArray[np.uint8]], seg: Segmenter, desc: Descriptor, plan: BuildPlan) -> dict[str, Any]:
+    """One batch through the network and the descriptor -> the rows the store keeps."""
+    n_classes = len(plan.class_names)
+    logits_rows, cov_rows, desc_rows, thumb_rows = [], [], [], []
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, im in enumerate(imgs):
+        groups.setdefault((im.shape[0], im.shape[1]), []).append(i)
+    order: list[int] = []
+    for idx in groups.values():
+        group = [imgs[i] for i in idx]
+        out = seg.run(group)
+        d = desc.describe_batch(group, out.features if desc.needs_features else None)
+        logits_rows.append(downsample_logits(out.logits, plan.store_resolution))
+        cov_rows.append(np.stack([coverage(argmax_labels(lg), n_classes) for lg in out.logits]))
+        desc_rows.append(d)
+        if plan.thumbnail_size is not None:
+            thumb_rows.append(np.stack([thumbnail(im, plan.thumbnail_size) for im in group]))
+        order.extend(idx)
+    inv = np.argsort(np.asarray(order))
+    rows: dict[str, Any] = {
+        "logits": np.concatenate(logits_rows)[inv],
+        "coverage": np.concatenate(cov_rows).astype(np.float32)[inv],
+        "descriptors": np.concatenate(desc_rows)[inv],
+    }
+    if plan.thumbnail_size is not None:
+        rows["thumbnails"] = np.concatenate(thumb_rows)[inv]
+    return rows
+
+
+def _derive(
+    writer: IndexWriter, plan: BuildPlan, sources: list[Source], table: NDArray[np.int64] | None, n_label: int
+) -> dict[str, NDArray[Any]]:
+    """Set-wide statistics from the stored rows: sigma fallback, dataset mean, GT pseudo-logits."""
+    logits = writer.read("logits")
+    n, c, h, w = logits.shape
+    counts = np.zeros(c)
+    sums = np.zeros(c)
+    sq = np.zeros(c)
+    total = np.zeros((c, h, w), dtype=np.float64)
+    for i in range(n):
+        x = np.asarray(logits[i], dtype=np.float32)
+        total += x
+        lab = x.argmax(0).ravel()
+        v = np.take_along_axis(x.reshape(c, -1), lab[None], 0)[0].astype(np.float64)
+        counts += np.bincount(lab, minlength=c)[:c]
+        sums += np.bincount(lab, weights=v, minlength=c)[:c]
+        sq += np.bincount(lab, weights=v * v, minlength=c)[:c]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = (sq - sums**2 / np.maximum(counts, 1)) / np.maximum(counts - 1, 1)
+    sigma_ref = np.where(counts >= 2, np.sqrt(np.maximum(var, 0)), 1.0)
+    extra: dict[str, NDArray[Any]] = {
+        "sigma_ref": sigma_ref.astype(np.float64),
+        "mean_logits": (total / n).astype(np.float32),
+    }
+    if plan.gt_priors:
+        extra["gt_logits"] = _gt_priors(logits, sources, table, n_label, _void_label(plan, table))
+    return extra
+
+
+def _gt_priors(
+    logits: NDArray[np.float16],
+    sources: list[Source],
+    table: NDArray[np.int64] | None,
+    n_label: int,
+    void_label: int | None,
+) -> NDArray[np.float16]:
+    """GT pseudo-logits: each reference's labels painted with the network's mean logit vector per label."""
+    n, c, h, w = logits.shape
+    sums = np.zeros((n_label, c))
+    counts = np.zeros(n_label, dtype=np.int64)
+    overall = np.zeros(c)
+    n_pix = 0
+    for i, s in enumerate(sources):
+        assert s.label is not None
+        lab = imaging.load_label(s.label)
+        full = resize_logits(np.asarray(logits[i], dtype=np.float32), lab.shape)  # as used at query time
+        ps, po, pc = class_mean_logits(full, lab, n_label, void_label)
+        sums += ps
+        overall += po
+        counts += pc
+        n_pix += lab.size
+    overall_mean = overall / max(n_pix, 1)
+    mu = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], overall_mean[None])
+    out = np.empty((n, c, h, w), dtype=np.float16)
+    for i, s in enumerate(sources):
+        assert s.label is not None
+        pseudo = gt_pseudo_logits(imaging.load_label(s.label), mu, overall_mean, void_label)
+        out[i] = downsample_logits(pseudo[None], (h, w))[0]
+    return out
+
+
+def _void_label(plan: BuildPlan, table: NDArray[np.int64] | None) -> int | None:
+    """The label value that means void: where the network's void class maps to (or itself)."""
+    if plan.void_class is None:
+        return None
+    return int(table[plan.void_class]) if table is not None else plan.void_class
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def info(path: Path) -> dict[str, Any]:
+    m = read_manifest(path)
+    size = sum(f.stat().st_size for f in path.iterdir() if f.is_file())
+    n = m["counts"]["references"]
+    return {
+        "path": str(path),
+        "created": m["created"],
+        "references": n,
+        "places": m["counts"]["places"],
+        "skipped": m["counts"]["skipped"],
+        "classes": m["class_names"],
+        "road_class": m["class_names"][m["road_class"]],
+        "segmenter": m["segmenter"]["name"],
+        "segmenter_sha256": m["segmenter"]["weights_sha256"],
+        "descriptor": m["descriptor"],
+        "search": m["search"]["type"],
+        "store_resolution": m["store_resolution"],
+        "gt_priors": m["gt_priors"],
+        "size_bytes": size,
+        "bytes_per_reference": round(size / max(n, 1)),
+        "road_coverage": m["road_coverage"],
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    cmd = args.index_command
+    if cmd == "build":
+        out = build_index(
+            images=args.images,
+            out=args.out,
+            segmenter=args.segmenter,
+            descriptor=args.descriptor,
+            labels=args.labels,
+            meta=args.meta,
+            place_pattern=args.place_pattern,
+            batch_size=args.batch_size,
+            store_resolution=args.store_resolution,
+            gt_priors=args.gt_priors,
+            label_map=args.label_map,
+            search=args.search,
+            thumbnails=not args.no_thumbnails,
+            weights_dir=args.weights_dir,
+            threads=args.threads,
+            checkpoint_every=args.checkpoint_every,
+        )
+        summary = info(out)
+        print(
+            f"index written to {out}: {summary['references']} references, {summary['places']} places, "
+            f"{summary['skipped']} skipped, {summary['size_bytes'] / 1e6:.1f} MB"
+        )
+        return 0
+    if cmd == "info":
+        summary = info(args.index)
+        if args.json:
+            print(json.dumps(summary, indent=2))
+        else:
+            for k, v in summary.items():
+                print(f"{k}: {v}")
+        return 0
+    if cmd == "verify":
+        problems = verify_files(args.index)
+        if problems:
+            for p in problems:
+                print(f"FAIL {args.index}/{p}", file=sys.stderr)
+            return 1
+        print(f"OK {args.index}: every checksum and shape matches the manifest")
+        return 0
+    raise StoreError(f"unknown index command {cmd!r}")

@@ -1,0 +1,42 @@
+"""Shared fixtures: where the research assets are (tests that need them skip with a reason where absent)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def assets_dir() -> Path | None:
+    """$SIMPLACE_ASSETS_DIR, else ../shared/assets beside the checkout."""
+    env = os.environ.get("SIMPLACE_ASSETS_DIR")
+    cand = Path(env) if env else REPO.parent / "shared" / "assets"
+    return cand if (cand / "camvid").is_dir() and (cand / "weights").is_dir() else None
+
+
+ASSETS = assets_dir()
+needs_assets = pytest.mark.skipif(
+    ASSETS is None,
+    reason="research assets absent: set SIMPLACE_ASSETS_DIR to a folder with camvid/ and weights/ "
+    "(CI has ../shared/assets)",
+)
+
+
+@pytest.fixture(scope="session")
+def assets() -> Path:
+    if ASSETS is None:
+        pytest.skip("research assets absent (set SIMPLACE_ASSETS_DIR)")
+    return ASSETS
+
+
+@pytest.fixture(scope="session")
+def weights_dir(assets: Path) -> Path:
+    return assets / "weights"
+
+
+@pytest.fixture(scope="session")
+def camvid(assets: Path) -> Path:
+    return assets / "camvid"
