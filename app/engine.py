@@ -55,7 +55,7 @@ class Analysis:
     descriptor: NDArray[np.float32]  # (D,)
     neighbours: list[Neighbour]  # top-l, best first
     k: int
-    l: int  # noqa: E741
+    l: int
     timings_ms: dict[str, float] = field(default_factory=dict)
     _templates: dict[bool, NDArray[np.float32]] = field(default_factory=dict)
     _coverages: dict[bool, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
@@ -140,7 +140,7 @@ class Engine:
         self,
         image: Image,
         k: int = DEFAULT_K,
-        l: int = DEFAULT_L,  # noqa: E741
+        l: int = DEFAULT_L,
         place: str | None = None,
         gps: tuple[float, float] | None = None,
         exclude_ids: Sequence[int] = (),
@@ -226,7 +226,7 @@ class Engine:
         image: Image,
         method: str = DEFAULT_METHOD,
         k: int = DEFAULT_K,
-        l: int = DEFAULT_L,  # noqa: E741
+        l: int = DEFAULT_L,
         place: str | None = None,
         gps: tuple[float, float] | None = None,
     ) -> tuple[Analysis, MethodResult]:

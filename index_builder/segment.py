@@ -39,7 +39,7 @@ def segment_paths(args: argparse.Namespace) -> int:
 
         engine = Engine.from_index(args.index, args.weights_dir, args.threads)
         method = args.method or DEFAULT_METHOD
-        k, l = args.k or DEFAULT_K, args.l or DEFAULT_L  # noqa: E741
+        k, l = args.k or DEFAULT_K, args.l or DEFAULT_L
     else:
         from app.models.registry import get_segmenter
 

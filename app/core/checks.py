@@ -72,6 +72,6 @@ def same_shape(a: NDArray[np.generic], b: NDArray[np.generic], name_a: str, name
         )
 
 
-def k_and_l(k: int, l: int) -> None:  # noqa: E741 (k and l are the paper's names)
+def k_and_l(k: int, l: int) -> None:
     if not 1 <= k < l:
         raise CoreInputError(f"need 1 <= k < l, got k={k}, l={l}")

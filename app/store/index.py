@@ -474,7 +474,7 @@ class ReferenceIndex:
     def search(
         self,
         descriptor: NDArray[np.float32],
-        l: int,  # noqa: E741 (the paper's name)
+        l: int,
         exclude_place: str | None = None,
         exclude_gps: tuple[float, float] | None = None,
         radius_m: float = 0.0,

@@ -1,0 +1,130 @@
+"""Synthetic adverse conditions for evaluation, deterministic for a seed.
+
+Fog and snow come from ``imagecorruptions`` (Michaelis et al., 2019, the corruption suite used by
+published robustness benchmarks of segmentation), patched here for NumPy 2 and current
+scikit-image. That library has no night and no rain, so those two are written here:
+
+- **night**: exposure cut and a gamma curve (low light), a cool colour cast (sodium-free street
+  light and the camera's white balance), then shot (Poisson) and read (Gaussian) sensor noise.
+  and the camera's gain brightening what is left, noise included. Severity s in 1..5: exposure
+  0.6 - 0.08 s, gamma 1.2 + 0.15 s, gain 2, photons per unit 120 / s, read noise 0.006 s.
+- **rain**: seeded streaks (density 350 s per megapixel, length 12 + 4 s px, slanted 15 degrees),
+  drawn semi-transparent and blurred, over a darkened (1 - 0.05 s), slightly blurred frame.
+"""
+
+from __future__ import annotations
+
+import sys
+import types
+import zlib
+from collections.abc import Callable
+from importlib import resources
+
+import numpy as np
+from numpy.typing import NDArray
+from PIL import Image, ImageDraw, ImageFilter
+
+from app.errors import UserError
+
+CONDITIONS = ("none", "night", "fog", "snow", "rain")
+SEVERITIES = (1, 2, 3, 4, 5)
+
+
+class ConditionError(UserError):
+    code = "bad_condition"
+
+
+def _imagecorruptions() -> Callable[..., NDArray[np.uint8]]:
+    """Import imagecorruptions with the small fixes it needs on current NumPy / scikit-image."""
+    if "pkg_resources" not in sys.modules:
+        try:
+            import pkg_resources  # noqa: F401
+        except ImportError:  # setuptools >= 81 dropped it; the library only needs resource_filename
+            shim = types.ModuleType("pkg_resources")
+            shim.resource_filename = lambda pkg, name: str(resources.files(pkg.split(".")[0]) / name)  # type: ignore[attr-defined]
+            sys.modules["pkg_resources"] = shim
+    if not hasattr(np, "float_"):
+        np.float_ = np.float64  # type: ignore[attr-defined]  # removed in NumPy 2; used by its fog
+    try:
+        from imagecorruptions import corruptions
+    except ImportError as e:
+        raise ConditionError("fog and snow need imagecorruptions: pip install 'simplace[eval]'") from e
+    gaussian = corruptions.gaussian
+    if not getattr(gaussian, "_simplace_patched", False):
+
+        def patched(
+            image: NDArray[np.floating], *args: object, multichannel: bool | None = None, **kw: object
+        ) -> object:
+            if multichannel:
+                kw.setdefault("channel_axis", -1)
+            return gaussian(image, *args, **kw)
+
+        patched._simplace_patched = True  # type: ignore[attr-defined]
+        corruptions.gaussian = patched
+    from imagecorruptions import corrupt
+
+    return corrupt
+
+
+def _night(img: NDArray[np.uint8], s: int, rng: np.random.Generator) -> NDArray[np.uint8]:
+    x = img.astype(np.float64) / 255.0
+    x = (x * (0.6 - 0.08 * s)) ** (1.2 + 0.15 * s)
+    x = x * np.array([0.85, 0.95, 1.15])  # cool cast
+    photons = 120.0 / s
+    x = rng.poisson(np.clip(x, 0, 1) * photons * 255.0) / (photons * 255.0)
+    x = x + rng.normal(0.0, 0.006 * s, size=x.shape)
+    # the camera's auto-exposure brightens what is left, noise included
+    x = x * 2.0
+    return np.clip(x * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _rain(img: NDArray[np.uint8], s: int, rng: np.random.Generator) -> NDArray[np.uint8]:
+    h, w = img.shape[:2]
+    base = Image.fromarray((img.astype(np.float64) * (1 - 0.05 * s)).astype(np.uint8)).filter(
+        ImageFilter.GaussianBlur(0.4 + 0.2 * s)
+    )
+    layer = Image.new("L", (w, h), 0)
+    draw = ImageDraw.Draw(layer)
+    n = int(350 * s * h * w / 1e6)
+    length = 12 + 4 * s
+    dx, dy = length * np.sin(np.radians(15)), length * np.cos(np.radians(15))
+    xs = rng.uniform(-dx, w, n)
+    ys = rng.uniform(-dy, h, n)
+    for x0, y0 in zip(xs, ys, strict=True):
+        draw.line([(x0, y0), (x0 + dx, y0 + dy)], fill=int(rng.integers(150, 230)), width=1)
+    streaks = np.asarray(layer.filter(ImageFilter.GaussianBlur(0.7)), dtype=np.float64)[..., None] / 255.0
+    out = np.asarray(base, dtype=np.float64) * (1 - 0.6 * streaks) + 220.0 * 0.6 * streaks
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def image_seed(seed: int, name: str) -> int:
+    """A per-image seed from the run's seed and the image's name (stable across runs and machines)."""
+    return (zlib.crc32(name.encode()) ^ (seed * 0x9E3779B1)) & 0x7FFFFFFF
+
+
+def apply_condition(
+    img: NDArray[np.uint8], condition: str, severity: int = 3, seed: int = 0, name: str = ""
+) -> NDArray[np.uint8]:
+    """The image as seen in ``condition`` at ``severity`` (1..5); the same inputs give the same bytes."""
+    if condition not in CONDITIONS:
+        raise ConditionError(f"unknown condition {condition!r}; choose one of {', '.join(CONDITIONS)}")
+    if severity not in SEVERITIES:
+        raise ConditionError(f"severity must be 1..5, got {severity}")
+    if condition == "none":
+        return img
+    s = image_seed(seed, name)
+    if condition == "night":
+        return _night(img, severity, np.random.default_rng(s))
+    if condition == "rain":
+        return _rain(img, severity, np.random.default_rng(s))
+    corrupt = _imagecorruptions()
+    state = np.random.get_state()
+    np.random.seed(s)  # the library draws from NumPy's global generator
+    try:
+        out = corrupt(np.ascontiguousarray(img), corruption_name=condition, severity=severity)
+    finally:
+        np.random.set_state(state)
+    out = np.asarray(out)
+    if out.shape != img.shape:  # the library may return a resized copy for some sizes
+        out = np.asarray(Image.fromarray(np.uint8(out)).resize((img.shape[1], img.shape[0])))
+    return np.clip(out, 0, 255).astype(np.uint8)

@@ -1,0 +1,281 @@
+"""The index builder, the store format and the engine, on real frames (assets) and synthetic scenes (always)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from app import imaging
+from app.engine import Engine, EngineError
+from app.models.descriptors import ThumbnailDescriptor, get_descriptor
+from app.models.registry import get_segmenter
+from app.store.index import ReferenceIndex, StoreError, verify_files
+from index_builder.build import BuildError, build_index
+from tests.conftest import REPO, needs_assets
+from tests.helpers import link_frames, synthetic_segmenter, write_scenes
+
+SEG = "espnetv2-s0.5-cityscapes"
+
+
+@pytest.fixture(scope="session")
+def real_refs(tmp_path_factory: pytest.TempPathFactory, camvid: Path) -> Path:
+    root = tmp_path_factory.mktemp("refs20")
+    link_frames(camvid, root, "0006R0_*.png", 12)
+    link_frames(camvid, root, "0016E5_*.png", 8)
+    return root
+
+
+@pytest.fixture(scope="session")
+def real_index(tmp_path_factory: pytest.TempPathFactory, real_refs: Path, weights_dir: Path) -> Path:
+    out = tmp_path_factory.mktemp("idx") / "index"
+    build_index(real_refs, out, SEG, "thumbnail", weights_dir=weights_dir, batch_size=4, progress=False)
+    return out
+
+
+@needs_assets
+def test_real_index_contents(real_index: Path) -> None:
+    idx = ReferenceIndex(real_index)
+    m = idx.manifest
+    assert len(idx) == 20 and m["counts"]["places"] == 2
+    assert {r.place for r in idx.references} == {"0006R0", "0016E5"}
+    assert [r.name for r in idx.references] == sorted(r.name for r in idx.references)  # sorted ids
+    assert idx.logits.dtype == np.float16 and idx.logits.shape == (20, 20, 90, 120)
+    assert isinstance(idx.logits, np.memmap)  # memory-mapped, not loaded
+    np.testing.assert_allclose(idx.coverage.sum(1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(idx.descriptors, axis=1), 1.0, atol=1e-5)
+    assert m["segmenter"]["weights_sha256"].startswith("9412a86a")
+    assert m["search"]["type"] == "flat"
+    assert set(m["files"]) >= {
+        "logits.npy",
+        "coverage.npy",
+        "descriptors.npy",
+        "search.faiss",
+        "sigma_ref.npy",
+        "mean_logits.npy",
+        "references.json",
+        "thumbnails.npy",
+    }
+    assert (idx.sigma_ref > 0).all() and idx.mean_logits.shape == (20, 90, 120)
+    assert 0.2 < m["road_coverage"]["mean"] < 0.6
+    assert verify_files(real_index) == []
+
+
+@needs_assets
+def test_a_reference_never_retrieves_itself_when_its_place_is_excluded(
+    real_index: Path, real_refs: Path, weights_dir: Path
+) -> None:
+    eng = Engine.from_index(real_index, weights_dir)
+    img = imaging.decode(sorted(real_refs.iterdir())[3])  # an 0006R0 frame, id 3
+    a = eng.analyse(img, k=2, l=5)
+    assert a.neighbours[0].id == 3 and a.neighbours[0].similarity == pytest.approx(1.0, abs=1e-4)
+    sims = [n.similarity for n in a.neighbours]
+    assert sims == sorted(sims, reverse=True)
+    a = eng.analyse(img, k=2, l=5, place="0006R0")
+    assert all(n.place != "0006R0" for n in a.neighbours) and 3 not in [n.id for n in a.neighbours]
+    with pytest.raises(EngineError, match="only 8 references remain"):
+        eng.analyse(img, k=5, l=10, place="0006R0")
+
+
+@needs_assets
+def test_engine_identical_fresh_and_reopened(
+    real_index: Path, real_refs: Path, weights_dir: Path, tmp_path: Path
+) -> None:
+    img = imaging.decode(sorted(real_refs.iterdir())[15])
+    fresh = Engine.from_index(real_index, weights_dir)
+    a1, r1 = fresh.query(img, method="paper", k=2, l=5, place="0016E5")
+    moved = tmp_path / "copy"
+    shutil.copytree(real_index, moved)
+    reopened = Engine.from_index(moved, weights_dir)
+    a2, r2 = reopened.query(img, method="paper", k=2, l=5, place="0016E5")
+    assert [n.id for n in a1.neighbours] == [n.id for n in a2.neighbours]
+    np.testing.assert_array_equal(r1.labels, r2.labels)
+    np.testing.assert_array_equal(r1.omega, r2.omega)
+    assert r1.road_mask.shape == img.shape[:2]
+
+
+@needs_assets
+def test_build_resumes_after_kill_to_the_identical_index(
+    real_refs: Path, real_index: Path, weights_dir: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "killed"
+    cmd = [
+        sys.executable,
+        "-m",
+        "app.cli",
+        "index",
+        "build",
+        "--images",
+        str(real_refs),
+        "--segmenter",
+        SEG,
+        "--out",
+        str(out),
+        "--weights-dir",
+        str(weights_dir),
+        "--batch-size",
+        "4",
+        "--checkpoint-every",
+        "4",
+    ]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    progress = out.with_name("killed.partial") / "progress.json"
+    deadline = time.monotonic() + 120
+    done = 0
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            done = json.loads(progress.read_text())["done"]
+        except (OSError, ValueError, KeyError):
+            done = 0
+        if done >= 8:
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None, "the build finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not out.exists() and 8 <= done < 20  # no half index where a valid one is expected
+    rc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    assert rc.returncode == 0, rc.stderr
+    a, b = ReferenceIndex(out), ReferenceIndex(real_index)
+    assert [r.name for r in a.references] == [r.name for r in b.references]
+    np.testing.assert_array_equal(a.descriptors, b.descriptors)
+    np.testing.assert_array_equal(a.logits, b.logits)
+    np.testing.assert_array_equal(a.coverage, b.coverage)
+    np.testing.assert_array_equal(a.sigma_ref, b.sigma_ref)
+
+
+@needs_assets
+@pytest.mark.parametrize(
+    "name",
+    [
+        "logits.npy",
+        "coverage.npy",
+        "descriptors.npy",
+        "search.faiss",
+        "sigma_ref.npy",
+        "mean_logits.npy",
+        "references.json",
+        "thumbnails.npy",
+    ],
+)
+def test_verify_catches_a_flipped_byte(name: str, real_index: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad"
+    shutil.copytree(real_index, bad)
+    f = bad / name
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    f.write_bytes(bytes(data))
+    problems = verify_files(bad)
+    assert any(p.startswith(name) for p in problems)
+    rc = subprocess.run(
+        [sys.executable, "-m", "app.cli", "index", "verify", str(bad)], cwd=REPO, capture_output=True, text=True
+    )
+    assert rc.returncode == 1 and name in rc.stderr
+    with pytest.raises(StoreError, match=f"failed verification: {name}"):
+        ReferenceIndex(bad)
+
+
+# ----------------------------------------------------------------------------- synthetic (always run)
+
+
+@pytest.fixture()
+def syn_refs(tmp_path: Path) -> Path:
+    root = tmp_path / "refs"
+    write_scenes(root, 6, "placeA", 0)
+    write_scenes(root, 6, "placeB", 100)
+    return root
+
+
+def _syn_build(refs: Path, out: Path, **kw: object) -> Path:
+    seg = synthetic_segmenter()
+    return build_index(refs, out, "synthetic", seg=seg, desc=ThumbnailDescriptor(), progress=False, **kw)  # type: ignore[arg-type]
+
+
+def test_unreadable_files_are_skipped_and_listed(syn_refs: Path, tmp_path: Path) -> None:
+    (syn_refs / "placeA_9999.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    (syn_refs / "notes.txt").write_text("not an image")
+    out = _syn_build(syn_refs, tmp_path / "idx")
+    m = ReferenceIndex(out).manifest
+    assert m["counts"]["references"] == 12 and m["counts"]["skipped"] == 2
+    assert {s["name"] for s in m["skipped"]} == {"placeA_9999.png", "notes.txt"}
+
+
+def test_empty_folder_and_bad_labels_are_clear_errors(syn_refs: Path, tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(BuildError, match="holds no files"):
+        _syn_build(tmp_path / "empty", tmp_path / "idx")
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    for f in syn_refs.iterdir():
+        Image.fromarray(np.zeros((48, 64), np.uint8)).save(labels / f.name)
+    Image.fromarray(np.zeros((10, 10), np.uint8)).save(labels / "placeB_0003.png")
+    with pytest.raises(BuildError, match="is 10x10, its image is 64x48"):
+        _syn_build(syn_refs, tmp_path / "idx", labels=labels, gt_priors=True)
+    Image.fromarray(np.full((48, 64), 7, np.uint8)).save(labels / "placeB_0003.png")
+    with pytest.raises(BuildError, match=r"outside the class set 0\.\.3"):
+        _syn_build(syn_refs, tmp_path / "idx", labels=labels, gt_priors=True)
+    assert not (tmp_path / "idx").exists()
+
+
+def test_gt_priors_paint_labels_with_class_means(syn_refs: Path, tmp_path: Path) -> None:
+    seg = synthetic_segmenter()
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    for f in syn_refs.iterdir():
+        lab = seg.logits(imaging.decode(f)).argmax(0).astype(np.uint8)  # labels = the network's own argmax
+        Image.fromarray(lab).save(labels / f.name)
+    out = _syn_build(syn_refs, tmp_path / "idx", labels=labels, gt_priors=True, store_resolution=(48, 64))
+    idx = ReferenceIndex(out)
+    assert idx.gt_logits is not None and idx.gt_logits.shape == idx.logits.shape
+    lab0 = imaging.load_label(labels / idx.references[0].name)
+    agree = (np.asarray(idx.gt_logits[0], np.float32).argmax(0) == lab0).mean()
+    assert agree > 0.95
+
+
+def test_synthetic_engine_end_to_end(syn_refs: Path, tmp_path: Path) -> None:
+    out = _syn_build(syn_refs, tmp_path / "idx")
+    eng = Engine(ReferenceIndex(out), synthetic_segmenter(), ThumbnailDescriptor())
+    img = imaging.decode(sorted(syn_refs.iterdir())[0])
+    for method in ("base", "dataset-avg", "prior", "paper", "paper-literal", "prior+query"):
+        a, r = eng.query(img, method=method, k=2, l=4, place="placeA")
+        assert r.road_mask.shape == img.shape[:2]
+        assert all(n.place == "placeB" for n in a.neighbours)
+    with pytest.raises(EngineError, match="need 1 <= k < l"):
+        eng.query(img, k=4, l=4)
+    with pytest.raises(EngineError, match="unknown method"):
+        eng.query(img, method="magic", k=2, l=4)
+
+
+def test_partial_build_is_not_an_index(syn_refs: Path, tmp_path: Path) -> None:
+    (tmp_path / "idx.partial").mkdir()
+    with pytest.raises(StoreError, match="unfinished build"):
+        ReferenceIndex(tmp_path / "idx")
+
+
+def test_full_disk_is_a_clear_error(syn_refs: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+
+    from app.store import index as store
+
+    def full(fd: int, offset: int, size: int) -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(store.os, "posix_fallocate", full)
+    with pytest.raises(BuildError, match=r"disk .* is full"):
+        _syn_build(syn_refs, tmp_path / "idx")
+    assert not (tmp_path / "idx").exists()
+
+
+def test_descriptor_names_are_checked(weights_dir: Path) -> None:
+    seg = get_segmenter(SEG, weights_dir)
+    with pytest.raises(Exception, match="valid names: thumbnail, encoder-grid"):
+        get_descriptor("netvlad", seg)
