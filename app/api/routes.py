@@ -1,0 +1,423 @@
+"""HTTP routes. Thin: parse and check the request, run the engine in the bounded pool, shape the answer."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import AsyncGenerator
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi.responses import PlainTextResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.datastructures import UploadFile
+from starlette.formparsers import MultiPartParser
+
+from app import imaging
+from app.api import rle
+from app.api.errors import ApiError
+from app.api.schemas import (
+    ErrorResponse,
+    HealthResponse,
+    NeighbourOut,
+    NeighboursResponse,
+    SegmentResponse,
+    VersionResponse,
+)
+from app.api.service import Record, Service
+from app.core.fusion import argmax_labels, coverage, omega_and_gain
+from app.engine import METHODS, Analysis, Engine
+from app.settings import Settings
+from app.store.index import Neighbour
+
+PRODUCT = "simplace"
+VERSION = "0.1.0"
+IMAGE_TYPES = {"image/png": "PNG", "image/jpeg": "JPEG", "image/jpg": "JPEG", "application/octet-stream": None}
+INCLUDE_ALL = ("mask", "omega", "gain", "coverage", "neighbours")
+#: Width of the query copy kept for the debug view.
+DEBUG_IMAGE_WIDTH = 480
+
+
+def get_service(request: Request) -> Service:
+    return request.app.state.service
+
+
+ServiceDep = Annotated[Service, Depends(get_service)]
+
+
+def require_key(request: Request, service: ServiceDep) -> str:
+    header = request.headers.get("authorization", "")
+    scheme, _, token = header.partition(" ")
+    return service.key_id(token.strip() if scheme.lower() == "bearer" else None)
+
+
+KeyDep = Annotated[str, Depends(require_key)]
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    s: {"model": ErrorResponse, "description": d}
+    for s, d in {
+        400: "corrupt image",
+        401: "missing or unknown API key",
+        404: "unknown id",
+        413: "body or image too large",
+        415: "not an accepted image type",
+        422: "a parameter is out of range",
+        429: "overloaded: retry later",
+        503: "not ready or draining",
+    }.items()
+}
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    """The body, refused with 413 as soon as it is known to exceed ``limit`` (never read in full first)."""
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise ApiError(
+            413, "body_too_large", f"the body is {declared} bytes; the limit is {limit}: send a smaller image"
+        )
+    chunks: list[bytes] = []
+    size = 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise ApiError(413, "body_too_large", f"the body exceeds the limit of {limit} bytes: send a smaller image")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+async def image_bytes(request: Request, settings: Settings) -> bytes:
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype not in IMAGE_TYPES and ctype != "multipart/form-data":
+        raise ApiError(
+            415,
+            "unsupported_media_type",
+            f"Content-Type {ctype or 'missing'} is not accepted; send the image "
+            "as image/png or image/jpeg, or as the multipart/form-data field 'image'",
+        )
+    body = await read_body(request, settings.max_body_bytes)
+    if ctype != "multipart/form-data":
+        return body
+
+    async def once() -> AsyncGenerator[bytes, None]:
+        yield body
+
+    try:
+        form = await MultiPartParser(request.headers, once(), max_files=1, max_fields=10).parse()
+    except Exception as e:
+        raise ApiError(400, "bad_multipart", f"the multipart body could not be parsed: {e}") from e
+    field = form.get("image")
+    if not isinstance(field, UploadFile):
+        raise ApiError(422, "missing_image", "the multipart body needs a file field named 'image'")
+    return await field.read()
+
+
+def _by_name(names: list[str], values: np.ndarray | None) -> dict[str, float] | None:
+    if values is None:
+        return None
+    return {n: round(float(v), 6) for n, v in zip(names, values, strict=True)}
+
+
+def neighbour_out(engine: Engine, ns: list[Neighbour], k: int, base_url: str) -> list[NeighbourOut]:
+    road = engine.road
+    thumbs = engine.index.thumbnails is not None
+    return [
+        NeighbourOut(
+            rank=i + 1,
+            id=n.id,
+            name=n.name,
+            place=n.place,
+            similarity=round(n.similarity, 6),
+            in_template=i < k,
+            road_coverage=round(float(engine.index.coverage[n.id, road]), 6),
+            thumbnail=f"{base_url}references/{n.id}/thumbnail" if thumbs else None,
+        )
+        for i, n in enumerate(ns)
+    ]
+
+
+def base_cov(engine: Engine, a: Analysis) -> np.ndarray:
+    return coverage(argmax_labels(a.query_logits), len(engine.index.class_names))
+
+
+def _small_jpeg(img: np.ndarray) -> bytes:
+    h, w = img.shape[:2]
+    if w > DEBUG_IMAGE_WIDTH:
+        from PIL import Image
+
+        nh = max(1, round(h * DEBUG_IMAGE_WIDTH / w))
+        img = np.asarray(Image.fromarray(img).resize((DEBUG_IMAGE_WIDTH, nh), Image.Resampling.BILINEAR))
+    return imaging.encode_jpeg(img)
+
+
+def build_router(settings: Settings) -> APIRouter:
+    router = APIRouter()
+    formats = settings.format_list
+
+    @router.post(
+        "/segment",
+        response_model=SegmentResponse,
+        responses={
+            **ERRORS,
+            200: {"content": {"image/png": {}}, "description": "the result (JSON, or the mask as PNG)"},
+        },
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {
+                    "image/png": {"schema": {"type": "string", "format": "binary"}},
+                    "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
+                    "multipart/form-data": {
+                        "schema": {
+                            "type": "object",
+                            "required": ["image"],
+                            "properties": {"image": {"type": "string", "format": "binary"}},
+                        }
+                    },
+                },
+            }
+        },
+        summary="Segment the road in one image with similar place priors",
+    )
+    async def segment(
+        request: Request,
+        service: ServiceDep,
+        key: KeyDep,
+        k: Annotated[int | None, Query(ge=1, le=settings.k_max, description="references averaged")] = None,
+        l: Annotated[int | None, Query(ge=2, le=settings.l_max, description="references retrieved")] = None,
+        method: Annotated[
+            str | None,
+            Query(description="fusion method; default the product's", json_schema_extra={"enum": list(METHODS)}),
+        ] = None,
+        place: Annotated[str | None, Query(max_length=200, description="the query's place id, excluded")] = None,
+        lat: Annotated[float | None, Query(ge=-90, le=90, description="query latitude, for GPS exclusion")] = None,
+        lon: Annotated[float | None, Query(ge=-180, le=180, description="query longitude")] = None,
+        include: Annotated[str, Query(max_length=200, description="comma list of " + ",".join(INCLUDE_ALL))] = ",".join(
+            INCLUDE_ALL
+        ),
+        format: Annotated[Literal["json", "png"], Query(description="json, or png for the mask alone")] = "json",
+    ) -> Any:
+        kk = k if k is not None else settings.k
+        ll = l if l is not None else settings.l
+        if not kk < ll:
+            raise ApiError(
+                422,
+                "invalid_parameter",
+                f"need k < l, got k={kk}, l={ll} (k in 1..{settings.k_max}, l in 2..{settings.l_max})",
+            )
+        if (lat is None) != (lon is None):
+            raise ApiError(422, "invalid_parameter", "send both lat and lon, or neither")
+        wanted = {p.strip() for p in include.split(",") if p.strip()}
+        unknown = wanted - set(INCLUDE_ALL)
+        if unknown:
+            raise ApiError(422, "invalid_parameter", f"unknown include {sorted(unknown)}; choose from {INCLUDE_ALL}")
+        meth = method or settings.method
+        if meth not in METHODS:
+            raise ApiError(422, "invalid_parameter", f"unknown method {meth!r}; valid: {', '.join(METHODS)}")
+        service.admit()
+        try:
+            body = await image_bytes(request, settings)
+            engine = service.engine
+            rid = request.state.request_id
+            t_start = time.perf_counter()
+            gps = (lat, lon) if lat is not None and lon is not None else None
+
+            def work() -> tuple[dict[str, Any], Record, dict[str, float]]:
+                t: dict[str, float] = {}
+                t0 = time.perf_counter()
+                img = imaging.decode(body, settings.max_pixels, settings.min_side, formats)
+                t["decode"] = (time.perf_counter() - t0) * 1e3
+                a = engine.analyse(img, kk, min(ll, len(engine.index)), place, gps)
+                r = engine.apply(a, meth)
+                base = r if meth == "base" else engine.apply(a, "base")
+                t.update(a.timings_ms)
+                t1 = time.perf_counter()
+                png = imaging.mask_png(r.road_mask)
+                mask = rle.encode(r.road_mask)
+                t["encode"] = (time.perf_counter() - t1) * 1e3
+                names = engine.index.class_names
+                cov = None
+                if r.coverage_k is not None:
+                    cov = {
+                        "query": _by_name(
+                            names, r.coverage_query if r.coverage_query is not None else base_cov(engine, a)
+                        ),
+                        "top_k": _by_name(names, r.coverage_k),
+                        "top_l": _by_name(names, r.coverage_l),
+                    }
+                payload: dict[str, Any] = {
+                    "request_id": rid,
+                    "image": {"width": img.shape[1], "height": img.shape[0]},
+                    "method": meth,
+                    "k": kk,
+                    "l": a.l,
+                    "mask": {"encoding": "coco_rle", **mask, "road_fraction": round(float(r.road_mask.mean()), 6)},
+                    "omega": _by_name(names, r.omega),
+                    "gain": _by_name(names, r.gain),
+                    "coverage": cov,
+                    "neighbours": [
+                        n.model_dump() for n in neighbour_out(engine, a.neighbours, kk, str(request.base_url))
+                    ],
+                    "model": {
+                        "segmenter": engine.segmenter.name,
+                        "weights_sha256": engine.segmenter.weights_sha256,
+                        "descriptor": engine.descriptor.name,
+                    },
+                    "index": {
+                        "manifest_sha256": engine.index.identity["manifest_sha256"],
+                        "references": len(engine.index),
+                        "created": engine.index.manifest["created"],
+                    },
+                    "debug_url": f"{request.base_url}debug/{rid}",
+                }
+                images = {"query.jpg": _small_jpeg(img), "fused.png": png, "base.png": imaging.mask_png(base.road_mask)}
+                if r.template_road is not None:
+                    images["template.png"] = imaging.mask_png(r.template_road)
+                return payload, Record(rid, key, time.time(), payload, images), t
+
+            payload, record, stage_ms = await service.run(work)
+        finally:
+            service.release()
+        stage_ms["total"] = (time.perf_counter() - t_start) * 1e3
+        for st, ms in stage_ms.items():
+            if st != "total":
+                service.metrics.stage.labels(st).observe(ms / 1e3)
+        payload["timings_ms"] = {kk_: round(v, 2) for kk_, v in stage_ms.items()}
+        request.state.timings = payload["timings_ms"]
+        service.remember(record)
+        if format == "png":
+            headers = {
+                "X-Request-Id": payload["request_id"],
+                "X-Method": meth,
+                "X-Timing-Total-Ms": f"{stage_ms['total']:.1f}",
+            }
+            road_name = engine.index.class_names[engine.road]
+            if payload["omega"]:
+                headers["X-Omega-Road"] = f"{payload['omega'][road_name]:.6g}"
+                headers["X-Gain-Road"] = f"{payload['gain'][road_name]:.6g}"
+            return Response(record.images["fused.png"], media_type="image/png", headers=headers)
+        for part in INCLUDE_ALL:
+            if part not in wanted:
+                payload[part] = None
+        return payload
+
+    @router.get(
+        "/neighbours",
+        response_model=NeighboursResponse,
+        responses=ERRORS,
+        summary="The neighbours of a recent request or of an indexed reference",
+    )
+    async def neighbours(
+        request: Request,
+        service: ServiceDep,
+        key: KeyDep,
+        request_id: Annotated[str | None, Query(max_length=64)] = None,
+        reference_id: Annotated[int | None, Query(ge=0)] = None,
+        k: Annotated[int | None, Query(ge=1, le=settings.k_max)] = None,
+        l: Annotated[int | None, Query(ge=2, le=settings.l_max)] = None,
+    ) -> Any:
+        if (request_id is None) == (reference_id is None):
+            raise ApiError(422, "invalid_parameter", "give exactly one of request_id or reference_id")
+        if request_id is not None:
+            rec = service.recall(request_id, key)
+            p = rec.payload
+            return {
+                "source": "request",
+                "request_id": request_id,
+                "k": p["k"],
+                "l": p["l"],
+                "neighbours": p["neighbours"],
+                "omega": p["omega"],
+                "coverage": p["coverage"],
+                "debug_url": p["debug_url"],
+            }
+        engine = service.engine
+        assert reference_id is not None
+        if reference_id >= len(engine.index):
+            raise ApiError(404, "not_found", f"no reference {reference_id}; ids run 0..{len(engine.index) - 1}")
+        kk, ll = k or settings.k, l or settings.l
+        if not kk < ll:
+            raise ApiError(422, "invalid_parameter", f"need k < l, got k={kk}, l={ll}")
+        ref = engine.index.references[reference_id]
+
+        def work() -> dict[str, Any]:
+            ns = engine.index.search(engine.index.descriptors[reference_id], ll, exclude_place=ref.place)
+            cov = engine.index.coverage
+            ck = cov[[n.id for n in ns[:kk]]].mean(0)
+            cl = cov[[n.id for n in ns]].mean(0)
+            cq = cov[reference_id].astype(np.float64)
+            h, w = engine.index.manifest["store_resolution"]
+            ones = np.ones(len(cq))
+            omega, _ = omega_and_gain(cq, ck, cl, ones, ones, h * w)
+            names = engine.index.class_names
+            return {
+                "source": "reference",
+                "reference_id": reference_id,
+                "k": kk,
+                "l": ll,
+                "neighbours": [n.model_dump() for n in neighbour_out(engine, ns, kk, str(request.base_url))],
+                "omega": _by_name(names, omega),
+                "coverage": {"query": _by_name(names, cq), "top_k": _by_name(names, ck), "top_l": _by_name(names, cl)},
+            }
+
+        service.admit()
+        try:
+            return await service.run(work)
+        finally:
+            service.release()
+
+    @router.get(
+        "/references/{reference_id}/thumbnail",
+        responses={**ERRORS, 200: {"content": {"image/jpeg": {}}}},
+        response_class=Response,
+        summary="A small JPEG of an indexed reference image",
+    )
+    async def thumbnail(reference_id: int, service: ServiceDep, key: KeyDep) -> Response:
+        engine = service.engine
+        if engine.index.thumbnails is None:
+            raise ApiError(404, "not_found", "this index keeps no thumbnails (built with --no-thumbnails)")
+        if not 0 <= reference_id < len(engine.index):
+            raise ApiError(404, "not_found", f"no reference {reference_id}; ids run 0..{len(engine.index) - 1}")
+        data = imaging.encode_jpeg(engine.index.thumbnail(reference_id))
+        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=3600"})
+
+    @router.get("/healthz", response_model=HealthResponse, summary="Liveness: the process answers")
+    async def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @router.get(
+        "/readyz",
+        response_model=HealthResponse,
+        responses={503: {"model": HealthResponse}},
+        summary="Readiness: index loaded, verified and probed; 503 before that and while draining",
+    )
+    async def readyz(service: ServiceDep, response: Response) -> dict[str, str]:
+        if service.draining:
+            response.status_code = 503
+            return {"status": "draining", "detail": "shutting down: finishing in-flight requests"}
+        if not service.ready:
+            response.status_code = 503
+            return {"status": "not_ready", "detail": service.ready_reason}
+        return {"status": "ready"}
+
+    @router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics")
+    async def metrics(service: ServiceDep) -> Response:
+        return Response(generate_latest(service.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    @router.get("/version", response_model=VersionResponse, responses=ERRORS, summary="Product, model and index")
+    async def version(service: ServiceDep, key: KeyDep) -> dict[str, Any]:
+        engine = service.engine
+        ident = engine.identity()
+        return {
+            "product": PRODUCT,
+            "version": VERSION,
+            "segmenter": ident["segmenter"],
+            "descriptor": ident["descriptor"],
+            "index": ident["index"] | {"manifest": _manifest_summary(engine)},
+        }
+
+    return router
+
+
+def _manifest_summary(engine: Engine) -> dict[str, Any]:
+    m = engine.index.manifest
+    return {k: m.get(k) for k in ("format_version", "created", "counts", "search", "store_resolution", "gt_priors")}

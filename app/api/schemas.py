@@ -1,0 +1,80 @@
+"""Response shapes of the API (they make the OpenAPI document that clients and the fuzzer read)."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, Field
+
+
+class ErrorDetail(BaseModel):
+    code: str = Field(description="stable machine name, e.g. unsupported_format, overloaded")
+    message: str = Field(description="what was wrong and what to send instead")
+    request_id: str | None = None
+
+
+class ErrorResponse(BaseModel):
+    error: ErrorDetail
+
+
+class ImageSize(BaseModel):
+    width: int
+    height: int
+
+
+class MaskRLE(BaseModel):
+    encoding: str = Field("coco_rle", description="COCO compressed RLE, column-major, runs start with zeros")
+    size: list[int] = Field(description="[height, width]")
+    counts: str
+    road_fraction: float = Field(description="share of the image's pixels that are road")
+
+
+class NeighbourOut(BaseModel):
+    rank: int
+    id: int
+    name: str
+    place: str
+    similarity: float
+    in_template: bool = Field(description="among the top-k references averaged into the template")
+    road_coverage: float
+    thumbnail: str | None = Field(None, description="URL of the reference's thumbnail, where the index keeps one")
+
+
+class SegmentResponse(BaseModel):
+    request_id: str
+    image: ImageSize
+    method: str
+    k: int
+    l: int
+    mask: MaskRLE | None = None
+    omega: dict[str, float] | None = Field(None, description="tempering factor per class: large = trust the query")
+    gain: dict[str, float] | None = Field(None, description="weight of the template per class, in [0, 1]")
+    coverage: dict[str, dict[str, float]] | None = Field(None, description="query / top-k / top-l class coverages")
+    neighbours: list[NeighbourOut] | None = None
+    timings_ms: dict[str, float]
+    model: dict[str, str | None]
+    index: dict[str, str | int | None]
+    debug_url: str
+
+
+class NeighboursResponse(BaseModel):
+    source: str = Field(description="request or reference")
+    request_id: str | None = None
+    reference_id: int | None = None
+    k: int
+    l: int
+    neighbours: list[NeighbourOut]
+    omega: dict[str, float] | None = None
+    coverage: dict[str, dict[str, float]] | None = None
+    debug_url: str | None = None
+
+
+class VersionResponse(BaseModel):
+    product: str
+    version: str
+    segmenter: dict[str, object]
+    descriptor: dict[str, object]
+    index: dict[str, object]
+
+
+class HealthResponse(BaseModel):
+    status: str
+    detail: str | None = None

@@ -1,0 +1,256 @@
+"""What the service holds while it runs: the engine (swappable), the bounded pool, the recent-results cache.
+
+Built once in the lifespan and reached through typed dependencies; no globals.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import hmac
+import logging
+import os
+import secrets
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+from app.api.errors import ApiError
+from app.engine import Engine
+from app.settings import Settings
+
+log = logging.getLogger("simplace.service")
+T = TypeVar("T")
+
+STAGE_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+EngineFactory = Callable[[Path], Engine]
+
+
+class Metrics:
+    """Prometheus series of one service instance (its own registry, so several apps can coexist)."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        self.requests = Counter(
+            "simplace_requests", "Requests by endpoint and status", ["endpoint", "status"], registry=self.registry
+        )
+        self.latency = Histogram(
+            "simplace_request_seconds",
+            "Request latency by endpoint",
+            ["endpoint"],
+            buckets=STAGE_BUCKETS,
+            registry=self.registry,
+        )
+        self.stage = Histogram(
+            "simplace_stage_seconds",
+            "Time per /segment stage",
+            ["stage"],
+            buckets=STAGE_BUCKETS,
+            registry=self.registry,
+        )
+        self.in_flight = Gauge("simplace_in_flight", "Requests admitted and not yet answered", registry=self.registry)
+        self.rejections = Counter(
+            "simplace_rejections", "Requests refused before any work", ["reason"], registry=self.registry
+        )
+        self.reloads = Counter("simplace_index_reloads", "Index reload attempts", ["outcome"], registry=self.registry)
+
+
+@dataclass
+class Record:
+    """A recent /segment result, kept for /neighbours and /debug; readable only with the same key."""
+
+    request_id: str
+    key_id: str
+    created: float
+    payload: dict[str, Any]
+    images: dict[str, bytes] = field(default_factory=dict)  # query JPEG, mask PNGs
+
+
+class Service:
+    def __init__(self, settings: Settings, engine_factory: EngineFactory) -> None:
+        self.settings = settings
+        self.engine_factory = engine_factory
+        self.metrics = Metrics()
+        self._engine: Engine | None = None
+        self._engine_lock = threading.Lock()
+        self.index_path: Path | None = settings.index
+        self.index_real: str | None = None
+        self.pool = ThreadPoolExecutor(max_workers=settings.max_concurrency, thread_name_prefix="simplace-work")
+        self._pending = 0
+        self._pending_lock = threading.Lock()
+        self.cache: OrderedDict[str, Record] = OrderedDict()
+        self._cache_lock = threading.Lock()
+        self.draining = False
+        self.ready = False
+        self.ready_reason = "starting: the index is not loaded yet"
+        self._key_digests = [hashlib.sha256(k.encode()).digest() for k in settings.api_key_list()]
+
+    # ------------------------------------------------------------------ engine
+    @property
+    def engine(self) -> Engine:
+        eng = self._engine
+        if eng is None:
+            raise ApiError(503, "not_ready", self.ready_reason, {"Retry-After": str(self.settings.retry_after_s)})
+        return eng
+
+    def load(self, path: Path) -> Engine:
+        """Load, verify and probe an engine for ``path`` (does not swap it in)."""
+        eng = self.engine_factory(path)
+        probe = np.zeros((64, 96, 3), np.uint8)
+        probe[32:] = 100
+        eng.query(
+            probe,
+            method=self.settings.method,
+            k=min(self.settings.k, len(eng.index) - 1),
+            l=min(self.settings.l, len(eng.index)),
+        )  # a warm-up that also proves the index answers
+        return eng
+
+    def start(self) -> None:
+        if self.index_path is None:
+            self.ready_reason = "no index configured: start with --index DIR or SIMPLACE_INDEX"
+            return
+        eng = self.load(self.index_path)
+        with self._engine_lock:
+            self._engine = eng
+            self.index_real = os.path.realpath(self.index_path)
+        self.ready = True
+        self.ready_reason = "ready"
+        log.info("index loaded", extra={"index": str(self.index_path), "references": len(eng.index)})
+
+    def reload(self) -> bool:
+        """Load the configured index path anew beside the old engine; swap only if it verifies and answers."""
+        if self.index_path is None:
+            return False
+        try:
+            eng = self.load(self.index_path)
+        except Exception as e:  # a bad new index must never take the service down
+            self.metrics.reloads.labels("refused").inc()
+            log.error(
+                "new index refused; the old one keeps serving",
+                extra={"index": str(self.index_path), "reason": str(e)[:500]},
+            )
+            return False
+        with self._engine_lock:
+            self._engine = eng
+            self.index_real = os.path.realpath(self.index_path)
+        self.ready = True
+        self.ready_reason = "ready"
+        self.metrics.reloads.labels("swapped").inc()
+        log.info("index swapped", extra={"index": str(self.index_path), "references": len(eng.index)})
+        return True
+
+    def index_changed(self) -> bool:
+        if self.index_path is None or self.index_real is None:
+            return False
+        return os.path.realpath(self.index_path) != self.index_real
+
+    # ------------------------------------------------------------------ auth
+    def key_id(self, token: str | None) -> str:
+        """The caller's key id (a short hash) if the token is a configured key; compared in constant time."""
+        if self.settings.auth == "off":
+            return "anonymous"
+        if not token:
+            raise ApiError(
+                401,
+                "unauthorized",
+                "send `Authorization: Bearer <API key>`",
+                {"WWW-Authenticate": 'Bearer realm="simplace"'},
+            )
+        digest = hashlib.sha256(token.encode()).digest()
+        ok = False
+        for d in self._key_digests:  # no early exit: the time does not depend on which key matched
+            ok |= hmac.compare_digest(d, digest)
+        if not ok:
+            raise ApiError(
+                401,
+                "unauthorized",
+                "the API key is not valid",
+                {"WWW-Authenticate": 'Bearer realm="simplace", error="invalid_token"'},
+            )
+        return digest.hex()[:16]
+
+    # ------------------------------------------------------------------ admission and the pool
+    def admit(self) -> None:
+        cap = self.settings.max_concurrency + self.settings.max_queue
+        with self._pending_lock:
+            if self.draining:
+                self.metrics.rejections.labels("draining").inc()
+                raise ApiError(
+                    503,
+                    "draining",
+                    "the server is shutting down; retry on another replica",
+                    {"Retry-After": str(self.settings.retry_after_s)},
+                )
+            if self._pending >= cap:
+                self.metrics.rejections.labels("overloaded").inc()
+                raise ApiError(
+                    429,
+                    "overloaded",
+                    f"{cap} requests are already in progress; retry after {self.settings.retry_after_s} s",
+                    {"Retry-After": str(self.settings.retry_after_s)},
+                )
+            self._pending += 1
+        self.metrics.in_flight.inc()
+
+    def release(self) -> None:
+        with self._pending_lock:
+            self._pending -= 1
+        self.metrics.in_flight.dec()
+
+    @property
+    def pending(self) -> int:
+        return self._pending
+
+    async def run(self, fn: Callable[..., T], *args: Any) -> T:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self.pool, fn, *args)
+
+    # ------------------------------------------------------------------ recent results
+    @staticmethod
+    def new_request_id() -> str:
+        return secrets.token_urlsafe(16)  # 128 random bits: ids cannot be guessed
+
+    def remember(self, rec: Record) -> None:
+        with self._cache_lock:
+            self.cache[rec.request_id] = rec
+            while len(self.cache) > self.settings.request_cache:
+                self.cache.popitem(last=False)
+
+    def recall(self, request_id: str, key_id: str) -> Record:
+        with self._cache_lock:
+            rec = self.cache.get(request_id)
+        if rec is None or not hmac.compare_digest(rec.key_id, key_id):
+            # another key's request is indistinguishable from an unknown one
+            raise ApiError(
+                404,
+                "not_found",
+                f"no recent request {request_id!r} for this API key (only the last "
+                f"{self.settings.request_cache} are kept)",
+            )
+        return rec
+
+    def shutdown(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=False)
+
+
+def timed(stage: str, timings: dict[str, float]) -> Callable[[Callable[..., T]], Callable[..., T]]:
+    def wrap(fn: Callable[..., T]) -> Callable[..., T]:
+        def inner(*a: Any, **kw: Any) -> T:
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                timings[stage] = timings.get(stage, 0.0) + (time.perf_counter() - t0) * 1e3
+
+        return inner
+
+    return wrap

@@ -1,0 +1,212 @@
+"""The app factory, its lifespan (the engine into app.state), signals, logging, and ``simplace serve``."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+import faiss
+import torch
+from fastapi import FastAPI, Request, Response
+from pydantic import ValidationError
+
+from app.api import errors
+from app.api.routes import PRODUCT, VERSION, build_router
+from app.api.service import EngineFactory, Service
+from app.engine import Engine
+from app.settings import Settings
+
+log = logging.getLogger("simplace")
+
+_RESERVED = set(logging.LogRecord("", 0, "", 0, "", (), None).__dict__) | {"message", "asctime"}
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per line: time, level, logger, message and any structured extras."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        out: dict[str, Any] = {
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created)),
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
+        out.update({k: v for k, v in record.__dict__.items() if k not in _RESERVED})
+        if record.exc_info:
+            out["exception"] = self.formatException(record.exc_info)
+        return json.dumps(out, default=str)
+
+
+def configure_logging(level: str) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonFormatter())
+    root = logging.getLogger("simplace")
+    root.handlers[:] = [handler]
+    root.setLevel(level.upper())
+    root.propagate = False
+
+
+def default_engine_factory(settings: Settings) -> EngineFactory:
+    def make(path: Path) -> Engine:
+        return Engine.from_index(
+            path,
+            settings.weights_dir,
+            settings.torch_threads,
+            verify=settings.verify_index,
+            exclusion_radius_m=settings.exclusion_radius_m,
+        )
+
+    return make
+
+
+def _chain_signal(sig: signal.Signals, fn: Callable[[], None]) -> None:
+    """Run ``fn`` on ``sig``, then whatever handler was there (uvicorn's own shutdown, for SIGTERM)."""
+    if threading.current_thread() is not threading.main_thread():
+        return  # only the main thread may install handlers (not the case under a test client)
+    prev = signal.getsignal(sig)
+
+    def handler(signum: int, frame: Any) -> None:
+        fn()
+        if callable(prev):
+            prev(signum, frame)
+
+    signal.signal(sig, handler)
+
+
+def create_app(settings: Settings | None = None, engine_factory: EngineFactory | None = None) -> FastAPI:
+    """Build the service. Settings come from the environment unless given."""
+    s = settings or Settings()
+    configure_logging(s.log_level)
+    torch.set_num_threads(s.torch_threads)
+    faiss.omp_set_num_threads(s.faiss_threads)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        service = Service(s, engine_factory or default_engine_factory(s))
+        app.state.service = service
+        loop = asyncio.get_running_loop()
+
+        def on_term() -> None:
+            service.draining = True
+            log.info("SIGTERM: draining, readiness is now 503", extra={"in_flight": service.pending})
+
+        def on_hup() -> None:
+            log.info("SIGHUP: loading the index again beside the current one")
+            loop.call_soon_threadsafe(lambda: loop.run_in_executor(None, service.reload))
+
+        _chain_signal(signal.SIGTERM, on_term)
+        _chain_signal(signal.SIGHUP, on_hup)
+        await loop.run_in_executor(None, service.start)
+        watcher = asyncio.create_task(_watch(service)) if s.index_watch_s > 0 else None
+        try:
+            yield
+        finally:
+            if watcher:
+                watcher.cancel()
+            service.draining = True
+            await loop.run_in_executor(None, service.shutdown)
+
+    app = FastAPI(
+        title="simplace",
+        version=VERSION,
+        lifespan=lifespan,
+        description="Road segmentation in challenging conditions with similar place priors.",
+    )
+    errors.install(app)
+    app.include_router(build_router(s))
+
+    @app.middleware("http")
+    async def request_context(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
+        service: Service | None = getattr(request.app.state, "service", None)
+        request.state.request_id = service.new_request_id() if service else Service.new_request_id()
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        dt = time.perf_counter() - t0
+        route = request.scope.get("route")
+        endpoint = getattr(route, "path", "unmatched")
+        response.headers["X-Request-Id"] = request.state.request_id
+        if service is not None:
+            service.metrics.requests.labels(endpoint, str(response.status_code)).inc()
+            service.metrics.latency.labels(endpoint).observe(dt)
+        if endpoint not in ("/healthz", "/readyz", "/metrics"):
+            log.info(
+                "request",
+                extra={
+                    "request_id": request.state.request_id,
+                    "method": request.method,
+                    "endpoint": endpoint,
+                    "status": response.status_code,
+                    "duration_ms": round(dt * 1e3, 2),
+                    "timings_ms": getattr(request.state, "timings", None),
+                },
+            )
+        return response
+
+    return app
+
+
+async def _watch(service: Service) -> None:
+    loop = asyncio.get_running_loop()
+    while True:
+        await asyncio.sleep(service.settings.index_watch_s)
+        if service.index_changed():
+            log.info("index path now points elsewhere: reloading")
+            await loop.run_in_executor(None, service.reload)
+
+
+def serve(args: argparse.Namespace) -> int:
+    """``simplace serve``: validate the settings, then run uvicorn (workers share the mapped index)."""
+    import uvicorn
+
+    for name, value in (("INDEX", args.index), ("HOST", args.host), ("PORT", args.port), ("WORKERS", args.workers)):
+        if value is not None:
+            os.environ[f"SIMPLACE_{name}"] = str(value)
+    try:
+        s = Settings()
+    except ValidationError as e:
+        for err in e.errors():
+            where = ".".join(str(x) for x in err["loc"]) or "settings"
+            print(
+                f"simplace: invalid setting {('SIMPLACE_' + where.upper()) if where != 'settings' else where}: "
+                f"{err['msg']}",
+                file=sys.stderr,
+            )
+        return 2
+    if s.index is None:
+        print(
+            "simplace: no index to serve: pass --index DIR or set SIMPLACE_INDEX (build one with "
+            "`simplace index build`)",
+            file=sys.stderr,
+        )
+        return 2
+    if not (s.index / "manifest.json").is_file():
+        print(
+            f"simplace: {s.index} is not an index (no manifest.json); build it with `simplace index build`",
+            file=sys.stderr,
+        )
+        return 2
+    uvicorn.run(
+        "app.main:create_app",
+        factory=True,
+        host=s.host,
+        port=s.port,
+        workers=s.workers,
+        timeout_graceful_shutdown=int(s.drain_timeout_s) or None,
+        log_level=s.log_level,
+        access_log=False,
+    )
+    return 0
+
+
+__all__ = ["PRODUCT", "create_app", "serve"]

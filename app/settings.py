@@ -1,0 +1,102 @@
+"""Every limit and default of the service, named, documented, read from ``SIMPLACE_*`` and validated at start-up."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from app.engine import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, DEFAULT_METHOD, METHODS
+
+
+class Settings(BaseSettings):
+    """Service settings. Each field is also the environment variable ``SIMPLACE_<NAME>``."""
+
+    model_config = SettingsConfigDict(env_prefix="SIMPLACE_", extra="ignore", frozen=True)
+
+    # what is served
+    index: Path | None = Field(None, description="index folder to serve (built by `simplace index build`)")
+    weights_dir: Path | None = Field(None, description="local folder of weight files, checked before any download")
+    verify_index: bool = Field(True, description="recompute every index checksum before serving it")
+
+    # network
+    host: str = Field("127.0.0.1", description="address to listen on (0.0.0.0 inside a container)")
+    port: int = Field(8000, ge=1, le=65535, description="port to listen on")
+    workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes (they share the memory-mapped index)")
+
+    # security
+    auth: Literal["on", "off"] = Field("on", description="require `Authorization: Bearer KEY`; off only explicitly")
+    api_keys: str = Field("", description="comma-separated API keys", repr=False)
+    api_keys_file: Path | None = Field(None, description="file with one API key per line")
+
+    # request limits
+    max_body_bytes: int = Field(20_000_000, ge=1024, description="largest accepted upload (413 beyond)")
+    max_pixels: int = Field(40_000_000, ge=1, description="largest decoded image (decompression bombs are refused)")
+    min_side: int = Field(16, ge=1, description="smallest accepted image side in pixels")
+    formats: str = Field("PNG,JPEG", description="accepted image formats (415 otherwise)")
+    k: int = Field(DEFAULT_K, ge=1, description="default number of references averaged into the template")
+    l: int = Field(DEFAULT_L, ge=2, description="default number of references retrieved for coverage statistics")
+    k_max: int = Field(50, ge=1, description="largest k a request may ask for")
+    l_max: int = Field(200, ge=2, description="largest l a request may ask for")
+    method: str = Field(DEFAULT_METHOD, description="default fusion method")
+    exclusion_radius_m: float = Field(DEFAULT_EXCLUSION_RADIUS_M, ge=0, description="GPS exclusion radius")
+
+    # capacity
+    max_concurrency: int = Field(2, ge=1, description="requests computed at once (a bounded thread pool)")
+    max_queue: int = Field(4, ge=0, description="requests waiting for the pool; beyond it 429 with Retry-After")
+    retry_after_s: int = Field(1, ge=1, description="Retry-After sent with 429")
+    torch_threads: int = Field(1, ge=1, description="intra-op threads per computation (x max_concurrency = cores)")
+    faiss_threads: int = Field(1, ge=1, description="FAISS OpenMP threads")
+    request_cache: int = Field(256, ge=1, description="recent /segment results kept for /neighbours and /debug")
+    index_watch_s: float = Field(
+        0.0, ge=0, description="poll the index path for a new index every N s (0: SIGHUP only)"
+    )
+
+    # logging
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
+    drain_timeout_s: float = Field(25.0, ge=0, description="longest wait for in-flight requests on SIGTERM")
+
+    @field_validator("method")
+    @classmethod
+    def _method_known(cls, v: str) -> str:
+        if v not in METHODS:
+            raise ValueError(f"unknown method {v!r}; valid: {', '.join(METHODS)}")
+        return v
+
+    @field_validator("formats")
+    @classmethod
+    def _formats(cls, v: str) -> str:
+        items = [f.strip().upper() for f in v.split(",") if f.strip()]
+        if not items:
+            raise ValueError("at least one image format must be accepted, e.g. PNG,JPEG")
+        return ",".join("JPEG" if f == "JPG" else f for f in items)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Settings:
+        if not 1 <= self.k < self.l:
+            raise ValueError(f"need 1 <= k < l, got k={self.k}, l={self.l}")
+        if self.k > self.k_max or self.l > self.l_max:
+            raise ValueError(f"defaults k={self.k}, l={self.l} exceed k_max={self.k_max}, l_max={self.l_max}")
+        if self.auth == "on" and not self.api_key_list():
+            raise ValueError(
+                "authentication is on but no API key is configured: set SIMPLACE_API_KEYS or SIMPLACE_API_KEYS_FILE, "
+                "or SIMPLACE_AUTH=off to serve without keys"
+            )
+        return self
+
+    @property
+    def format_list(self) -> tuple[str, ...]:
+        return tuple(self.formats.split(","))
+
+    def api_key_list(self) -> list[str]:
+        """The configured API keys (file and variable together); never logged."""
+        keys = [k.strip() for k in self.api_keys.split(",") if k.strip()]
+        if self.api_keys_file is not None:
+            try:
+                text = self.api_keys_file.read_text()
+            except OSError as e:
+                raise ValueError(f"SIMPLACE_API_KEYS_FILE {self.api_keys_file} is unreadable: {e.strerror}") from e
+            keys += [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+        return keys

@@ -1,0 +1,27 @@
+"""COCO RLE mask encoding: hand-checked strings and round trips."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from app.api import rle
+
+
+def test_hand_encoded_examples() -> None:
+    # column [0, 1, 1, 0] -> runs 1, 2, 1 -> "1", "2", "1"
+    assert rle.encode(np.array([[0], [1], [1], [0]], bool)) == {"size": [4, 1], "counts": "121"}
+    # a mask starting with ones gets a leading zero-length run
+    assert rle.encode(np.array([[1, 1]], bool))["counts"] == "02"
+    # a count of 40 needs two 5-bit groups: 40 = 0b01000 + (1 << 5) -> chr(8|32 + 48) chr(1 + 48) = "X1"
+    assert rle.encode(np.zeros((40, 1), bool))["counts"] == "X1"
+
+
+@settings(max_examples=200, deadline=None)
+@given(hnp.arrays(np.bool_, st.tuples(st.integers(1, 40), st.integers(1, 40))))
+def test_round_trip(mask: np.ndarray) -> None:
+    enc = rle.encode(mask)
+    assert enc["size"] == list(mask.shape)
+    np.testing.assert_array_equal(rle.decode(enc), mask)
