@@ -198,6 +198,8 @@ class Engine:
             lab = dataset_average_labels(self.index.mean_logits, a.image_size)
             return MethodResult(method, lab, lab == self.road)
         gt = method.startswith("gt-")
+        if gt and self.index.gt_logits is None:
+            raise EngineError(f"method {method} needs an index built with --labels and --gt-priors")
         s = self._template(a, gt)
         ck, cl = self._coverages(a, gt)
         if method in ("prior", "gt-prior"):

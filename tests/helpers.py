@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 from PIL import Image
 
-from app.models.segmenter import Preprocessing, Segmenter
+from app.models.segmenter import Segmenter
 
 SYN_CLASSES = ("road", "building", "sky", "void")
 
@@ -52,25 +54,51 @@ def write_scenes(folder: Path, n: int, prefix: str, seed0: int = 0, h: int = 48,
     return folder
 
 
-def synthetic_segmenter() -> Segmenter:
-    """Logits from colour distances to prototype colours: deterministic, fast, no weights."""
-    protos = torch.tensor([[90, 90, 90], [150, 60, 40], [110, 150, 230], [0, 0, 0]], dtype=torch.float32)
+class _ColourNet(torch.nn.Module):
+    """Logits from distances to prototype colours (road grey, building brick, sky blue, void black)."""
 
-    def forward(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        rgb = x * 255.0  # the preprocessing below leaves 0..1 values
-        d = ((rgb[:, None] - protos[None, :, :, None, None]) ** 2).sum(2).sqrt()  # (N, 4, H, W)
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer(
+            "protos",
+            torch.tensor([[90, 90, 90], [150, 60, 40], [110, 150, 230], [0, 0, 0]], dtype=torch.float32).view(
+                1, 4, 3, 1, 1
+            ),
+        )
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        rgb = x * 255.0  # the sidecar's preprocessing leaves 0..1 values
+        d = ((rgb[:, None] - self.protos) ** 2).sum(2).sqrt()  # (N, 4, H, W)
         logits = -d / 20.0
-        feats = torch.nn.functional.avg_pool2d(logits, 4)
-        return logits, feats
+        return logits, torch.nn.functional.avg_pool2d(logits, 4)
 
-    return Segmenter(
-        name="synthetic",
-        class_names=SYN_CLASSES,
-        road_class=0,
-        void_class=3,
-        preprocessing=Preprocessing(mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0), stride=4),
-        weights_sha256=None,
-        forward_fn=forward,
-        label_maps={"synthetic": (0, 1, 2, 3)},
-        feature_info="pooled logits",
-    )
+
+def synthetic_torchscript(folder: Path) -> Path:
+    """A bring-your-own TorchScript segmenter with its JSON sidecar: no weights, no assets needed."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "colournet.pt"
+    if not path.exists():
+        torch.jit.script(_ColourNet()).save(str(path))
+        sidecar = {
+            "name": "colournet",
+            "class_names": list(SYN_CLASSES),
+            "road_class": 0,
+            "void_class": 3,
+            "mean": [0, 0, 0],
+            "std": [1, 1, 1],
+            "channel_order": "RGB",
+            "input_scale": 1 / 255,
+            "stride": 4,
+            "input_size": None,
+            "label_maps": {"synthetic": [0, 1, 2, 3]},
+            "features": "pooled logits",
+        }
+        path.with_suffix(".json").write_text(json.dumps(sidecar))
+    return path
+
+
+def synthetic_segmenter(folder: Path | None = None) -> Segmenter:
+    """The synthetic network through the TorchScript path (a temporary folder when none is given)."""
+    from app.models.registry import load_torchscript
+
+    return load_torchscript(synthetic_torchscript(folder or Path(tempfile.mkdtemp(prefix="colournet-"))))

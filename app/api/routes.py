@@ -1,7 +1,5 @@
 """HTTP routes. Thin: parse and check the request, run the engine in the bounded pool, shape the answer."""
 
-from __future__ import annotations
-
 import time
 from collections.abc import AsyncGenerator
 from typing import Annotated, Any, Literal

@@ -1,0 +1,279 @@
+"""The service through HTTP: success paths with real content, every error status from a real bad request."""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from PIL import Image
+
+from app.api import rle
+from app.main import create_app
+from app.settings import Settings
+from index_builder.build import build_index
+from tests.conftest import REPO
+from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
+
+KEY = "test-key-1"
+OTHER = "test-key-2"
+AUTH = {"Authorization": f"Bearer {KEY}"}
+
+
+@pytest.fixture(scope="module")
+def syn_index(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("api")
+    refs = root / "refs"
+    write_scenes(refs, 8, "placeA", 0)
+    write_scenes(refs, 8, "placeB", 100)
+    write_scenes(refs, 8, "placeC", 200)
+    net = synthetic_torchscript(root / "net")
+    return build_index(refs, root / "index", str(net), "thumbnail", batch_size=4, progress=False)
+
+
+def make_client(index: Path, **overrides: Any) -> TestClient:
+    base: dict[str, Any] = {"index": index, "api_keys": f"{KEY},{OTHER}", "k": 3, "l": 6, "min_side": 8}
+    base.update(overrides)
+    return TestClient(create_app(Settings(**base)))
+
+
+@pytest.fixture(scope="module")
+def client(syn_index: Path) -> Iterator[TestClient]:
+    with make_client(syn_index) as c:
+        yield c
+
+
+def png(img: np.ndarray, fmt: str = "PNG", **kw: Any) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format=fmt, **kw)
+    return buf.getvalue()
+
+
+QUERY = synthetic_scene(999, 60, 80)
+
+
+def post(
+    client: TestClient, body: bytes, ctype: str = "image/png", headers: dict[str, str] | None = None, **params: Any
+) -> Any:
+    return client.post(
+        "/segment",
+        content=body,
+        params=params,
+        headers={"Content-Type": ctype, **(AUTH if headers is None else headers)},
+    )
+
+
+def test_segment_returns_a_mask_of_the_image_size(client: TestClient) -> None:
+    r = post(client, png(QUERY), place="placeA")
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["image"] == {"width": 80, "height": 60}
+    mask = rle.decode(body["mask"])
+    assert mask.shape == (60, 80)
+    assert body["mask"]["road_fraction"] == pytest.approx(mask.mean(), abs=1e-6)
+    assert 0.05 < mask.mean() < 0.8  # the grey trapezoid is found
+    assert set(body["omega"]) == {"road", "building", "sky", "void"}
+    assert all(np.isfinite(v) for v in body["omega"].values())
+    assert all(0 <= v <= 1 for v in body["gain"].values())
+    sims = [n["similarity"] for n in body["neighbours"]]
+    assert len(sims) == 6 and sims == sorted(sims, reverse=True)
+    assert all(n["place"] != "placeA" for n in body["neighbours"])
+    assert [n["in_template"] for n in body["neighbours"]] == [True] * 3 + [False] * 3
+    assert {"decode", "forward", "descriptor", "search", "template", "encode", "total"} <= set(body["timings_ms"])
+    assert body["model"]["segmenter"] == "colournet" and body["index"]["references"] == 24
+    assert r.headers["X-Request-Id"] == body["request_id"]
+
+
+def test_png_format_and_multipart_upload(client: TestClient) -> None:
+    r = post(client, png(QUERY), format="png", method="paper")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    m = np.asarray(Image.open(io.BytesIO(r.content)))
+    assert m.shape == (60, 80) and set(np.unique(m)) <= {0, 255}
+    assert float(r.headers["X-Gain-Road"]) >= 0 and "X-Omega-Road" in r.headers
+    r2 = client.post(
+        "/segment", files={"image": ("q.png", png(QUERY), "image/png")}, headers=AUTH, params={"method": "paper"}
+    )
+    assert r2.status_code == 200
+    assert np.array_equal(rle.decode(r2.json()["mask"]), m == 255)
+
+
+def test_every_method_answers(client: TestClient) -> None:
+    for method in ("base", "dataset-avg", "prior", "paper", "paper-literal", "prior+query"):
+        r = post(client, png(QUERY), method=method)
+        assert r.status_code == 200, (method, r.text)
+        assert r.json()["method"] == method
+    r = post(client, png(QUERY), method="gt-prior")
+    assert r.status_code == 422  # this index has no GT priors
+    assert "gt-priors" in r.json()["error"]["message"]
+
+
+def test_include_trims_the_answer(client: TestClient) -> None:
+    body = post(client, png(QUERY), include="mask").json()
+    assert body["mask"] is not None and body["omega"] is None and body["neighbours"] is None
+
+
+def test_neighbours_of_a_request_and_of_a_reference(client: TestClient) -> None:
+    rid = post(client, png(QUERY), place="placeB").json()["request_id"]
+    r = client.get("/neighbours", params={"request_id": rid}, headers=AUTH)
+    assert r.status_code == 200
+    assert all(n["place"] != "placeB" for n in r.json()["neighbours"])
+    # another client's key cannot read it: indistinguishable from an unknown id
+    r = client.get("/neighbours", params={"request_id": rid}, headers={"Authorization": f"Bearer {OTHER}"})
+    assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
+    r = client.get("/neighbours", params={"reference_id": 2}, headers=AUTH)
+    body = r.json()
+    assert r.status_code == 200 and len(body["neighbours"]) == 6
+    assert all(n["place"] != "placeA" for n in body["neighbours"])  # reference 2 is a placeA frame
+    thumb = client.get(body["neighbours"][0]["thumbnail"].replace("http://testserver", ""), headers=AUTH)
+    assert thumb.status_code == 200 and thumb.headers["content-type"] == "image/jpeg"
+    assert Image.open(io.BytesIO(thumb.content)).size[0] > 0
+
+
+@pytest.mark.parametrize(
+    ("params", "status", "code"),
+    [
+        ({"k": 0}, 422, "invalid_parameter"),
+        ({"k": 51}, 422, "invalid_parameter"),
+        ({"k": 6, "l": 6}, 422, "invalid_parameter"),
+        ({"l": 500}, 422, "invalid_parameter"),
+        ({"method": "magic"}, 422, "invalid_parameter"),
+        ({"lat": 10.0}, 422, "invalid_parameter"),
+        ({"include": "mask,secrets"}, 422, "invalid_parameter"),
+        ({"format": "gif"}, 422, "invalid_parameter"),
+    ],
+)
+def test_bad_parameters_are_422_with_the_allowed_range(
+    client: TestClient, params: dict[str, Any], status: int, code: str
+) -> None:
+    r = post(client, png(QUERY), **params)
+    assert r.status_code == status, r.text
+    err = r.json()["error"]
+    assert err["code"] == code and err["message"] and err["request_id"]
+
+
+def test_k_range_is_in_the_message(client: TestClient) -> None:
+    assert "less than or equal to 50" in post(client, png(QUERY), k=51).json()["error"]["message"]
+    assert "k in 1..50" in post(client, png(QUERY), k=6, l=6).json()["error"]["message"]
+
+
+def test_auth_errors_never_reach_the_model(client: TestClient) -> None:
+    before = client.app.state.service.metrics.stage.labels("forward")._sum.get()  # type: ignore[attr-defined]
+    r = post(client, png(QUERY), headers={})
+    assert r.status_code == 401 and r.headers["WWW-Authenticate"].startswith("Bearer")
+    r = post(client, png(QUERY), headers={"Authorization": "Bearer nope"})
+    assert r.status_code == 401 and "not valid" in r.json()["error"]["message"]
+    r = post(client, png(QUERY), headers={"Authorization": f"Basic {KEY}"})
+    assert r.status_code == 401
+    after = client.app.state.service.metrics.stage.labels("forward")._sum.get()  # type: ignore[attr-defined]
+    assert after == before
+    assert client.get("/version").status_code == 401
+
+
+def test_bad_bodies(client: TestClient) -> None:
+    r = post(client, b"hello", ctype="text/plain")
+    assert r.status_code == 415 and "image/png" in r.json()["error"]["message"]
+    r = post(client, png(QUERY)[:60])
+    assert r.status_code in (400, 415), r.text
+    r = post(client, b"")
+    assert r.status_code == 400 and r.json()["error"]["code"] == "corrupt"
+    r = post(client, png(QUERY, "GIF"))
+    assert r.status_code == 415 and "GIF" in r.json()["error"]["message"]
+    r = post(client, png(np.zeros((4, 4, 3), np.uint8)))
+    assert r.status_code == 422 and r.json()["error"]["code"] == "too_small"
+    r = client.post("/segment", files={"other": ("q.png", png(QUERY), "image/png")}, headers=AUTH)
+    assert r.status_code == 422 and "'image'" in r.json()["error"]["message"]
+
+
+def test_size_limits(syn_index: Path) -> None:
+    with make_client(syn_index, max_body_bytes=4096, max_pixels=5000) as c:
+        big = png(np.random.default_rng(0).integers(0, 255, (100, 100, 3), dtype=np.uint8))
+        r = post(c, big)
+        assert r.status_code == 413 and r.json()["error"]["code"] == "body_too_large"
+        r = post(c, png(np.full((80, 80, 3), 90, np.uint8)))  # 6400 pixels > 5000, small on the wire
+        assert r.status_code == 413 and r.json()["error"]["code"] == "too_many_pixels"
+        assert post(c, png(np.full((60, 80, 3), 90, np.uint8))).status_code == 200  # the next request works
+
+
+def test_auth_off_needs_no_key(syn_index: Path) -> None:
+    with make_client(syn_index, auth="off", api_keys="") as c:
+        assert post(c, png(QUERY), headers={}).status_code == 200
+
+
+def test_auth_on_without_keys_is_refused_at_start_up(syn_index: Path) -> None:
+    with pytest.raises(ValueError, match="no API key is configured"):
+        Settings(index=syn_index, api_keys="")
+
+
+def test_probes_metrics_version(client: TestClient) -> None:
+    assert client.get("/healthz").json() == {"status": "ok", "detail": None}
+    assert client.get("/readyz").status_code == 200
+    post(client, png(QUERY))
+    text = client.get("/metrics").text
+    assert 'simplace_requests_total{endpoint="/segment",status="200"}' in text
+    assert 'simplace_stage_seconds_bucket{le="0.001",stage="forward"}' in text
+    v = client.get("/version", headers=AUTH).json()
+    assert v["product"] == "simplace" and v["index"]["references"] == 24
+
+
+def test_unknown_ids_are_404(client: TestClient) -> None:
+    assert client.get("/neighbours", params={"request_id": "x" * 22}, headers=AUTH).status_code == 404
+    assert client.get("/neighbours", params={"reference_id": 9999}, headers=AUTH).status_code == 404
+    assert client.get("/references/9999/thumbnail", headers=AUTH).status_code == 404
+    assert client.get("/nothing-here").status_code == 404
+
+
+def test_not_ready_without_index() -> None:
+    with TestClient(create_app(Settings(auth="off"))) as c:
+        r = c.get("/readyz")
+        assert r.status_code == 503 and "no index" in r.json()["detail"]
+        assert post(c, png(QUERY), headers={}).status_code == 503
+
+
+def test_concurrency_cap_gives_429(syn_index: Path) -> None:
+    with make_client(syn_index, max_concurrency=1, max_queue=0) as c:
+        service = c.app.state.service  # type: ignore[attr-defined]
+        release = threading.Event()
+        real = service.engine.analyse
+
+        def slow(*a: Any, **kw: Any) -> Any:
+            release.wait(10)
+            return real(*a, **kw)
+
+        service.engine.analyse = slow
+        results: list[int] = []
+        threads = [threading.Thread(target=lambda: results.append(post(c, png(QUERY)).status_code)) for _ in range(4)]
+        for t in threads:
+            t.start()
+        deadline = 0
+        while service.pending < 1 and deadline < 200:
+            threading.Event().wait(0.01)
+            deadline += 1
+        threading.Event().wait(0.2)
+        release.set()
+        for t in threads:
+            t.join(20)
+        assert sorted(results).count(200) >= 1 and 429 in results, results
+        r429 = None
+        service.engine.analyse = slow
+        release.clear()
+        t = threading.Thread(target=lambda: post(c, png(QUERY)))
+        t.start()
+        while service.pending < 1:
+            threading.Event().wait(0.01)
+        r429 = post(c, png(QUERY))
+        release.set()
+        t.join(20)
+        assert r429.status_code == 429 and r429.headers["Retry-After"] == "1"
+        assert r429.json()["error"]["code"] == "overloaded"
+
+
+def test_openapi_json_is_current() -> None:
+    committed = json.loads((REPO / "openapi.json").read_text())
+    live = create_app(Settings(auth="off")).openapi()
+    assert committed == live, "openapi.json is stale: run `python -m app.openapi > openapi.json`"

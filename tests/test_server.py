@@ -1,0 +1,204 @@
+"""A real uvicorn server on 127.0.0.1: SIGTERM drains without losing requests; SIGHUP swaps the index under load."""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+from PIL import Image
+
+from index_builder.build import build_index
+from tests.conftest import REPO
+from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
+
+KEY = "server-test-key"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def indexes(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("srv")
+    net = synthetic_torchscript(root / "net")
+    refs = root / "refs"
+    write_scenes(refs, 6, "placeA", 0, 240, 320)
+    write_scenes(refs, 6, "placeB", 50, 240, 320)
+    a = build_index(refs, root / "index_a", str(net), "thumbnail", progress=False)
+    write_scenes(refs, 6, "placeC", 90, 240, 320)
+    b = build_index(refs, root / "index_b", str(net), "thumbnail", progress=False)
+    return a, b
+
+
+class Server:
+    def __init__(self, index: Path, **env: str) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        e = {
+            **os.environ,
+            "SIMPLACE_API_KEYS": KEY,
+            "SIMPLACE_MAX_CONCURRENCY": "1",
+            "SIMPLACE_MAX_QUEUE": "16",
+            "SIMPLACE_K": "3",
+            "SIMPLACE_L": "6",
+            **env,
+        }
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "app.cli",
+                "serve",
+                "--index",
+                str(index),
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+            ],
+            cwd=REPO,
+            env=e,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited: {self.proc.stdout.read() if self.proc.stdout else ''}")
+            try:
+                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        self.stop()
+        raise RuntimeError("server did not become ready in 60 s")
+
+    def stop(self) -> str:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        out, _ = self.proc.communicate(timeout=30)
+        return out or ""
+
+
+@pytest.fixture()
+def server(indexes: tuple[Path, Path], tmp_path: Path) -> Iterator[tuple[Server, Path]]:
+    link = tmp_path / "current"
+    link.symlink_to(indexes[0])
+    srv = Server(link)
+    yield srv, link
+    srv.stop()
+
+
+def body() -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(synthetic_scene(7, 480, 640)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def fire(url: str, n: int, out: list[int], data: bytes) -> list[threading.Thread]:
+    def one() -> None:
+        try:
+            r = httpx.post(
+                f"{url}/segment",
+                content=data,
+                timeout=60,
+                headers={"Content-Type": "image/png", "Authorization": f"Bearer {KEY}"},
+            )
+            out.append(r.status_code)
+        except httpx.HTTPError as e:
+            out.append(-1)
+            print("request failed:", e)
+
+    threads = [threading.Thread(target=one) for _ in range(n)]
+    for t in threads:
+        t.start()
+    return threads
+
+
+def test_sigterm_drains_in_flight_requests(server: tuple[Server, Path]) -> None:
+    srv, _ = server
+    data = body()
+    results: list[int] = []
+    threads = fire(srv.url, 8, results, data)
+    time.sleep(0.3)  # requests are queued in the pool now
+    srv.proc.send_signal(signal.SIGTERM)
+    for t in threads:
+        t.join(60)
+    assert srv.proc.wait(60) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal once drained
+    log = srv.stop()
+    assert results and all(code == 200 for code in results), (results, log[-2000:])
+    assert "SIGTERM: draining" in log
+
+
+def test_sighup_swaps_the_index_without_failing_a_request(
+    server: tuple[Server, Path], indexes: tuple[Path, Path]
+) -> None:
+    srv, link = server
+    hdr = {"Authorization": f"Bearer {KEY}"}
+    assert httpx.get(f"{srv.url}/version", headers=hdr).json()["index"]["references"] == 12
+    data = body()
+    results: list[int] = []
+    threads = fire(srv.url, 10, results, data)
+    link.unlink()
+    link.symlink_to(indexes[1])
+    srv.proc.send_signal(signal.SIGHUP)
+    for t in threads:
+        t.join(60)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        if httpx.get(f"{srv.url}/version", headers=hdr).json()["index"]["references"] == 18:
+            break
+        time.sleep(0.2)
+    assert httpx.get(f"{srv.url}/version", headers=hdr).json()["index"]["references"] == 18
+    assert all(code == 200 for code in results), results
+    # a corrupt index is refused and the current one keeps serving
+    bad = link.parent / "bad"
+    shutil.copytree(indexes[1], bad)
+    f = bad / "descriptors.npy"
+    raw = bytearray(f.read_bytes())
+    raw[-5] ^= 0xFF
+    f.write_bytes(bytes(raw))
+    link.unlink()
+    link.symlink_to(bad)
+    srv.proc.send_signal(signal.SIGHUP)
+    time.sleep(2.0)
+    r = httpx.post(f"{srv.url}/segment", content=data, headers={**hdr, "Content-Type": "image/png"}, timeout=60)
+    assert r.status_code == 200 and r.json()["index"]["references"] == 18
+    assert httpx.get(f"{srv.url}/readyz").status_code == 200
+    srv.proc.send_signal(signal.SIGTERM)
+    srv.proc.wait(60)
+    assert "new index refused" in srv.stop()
+
+
+def test_keys_never_appear_in_logs(server: tuple[Server, Path]) -> None:
+    srv, _ = server
+    data = body()
+    httpx.post(
+        f"{srv.url}/segment", content=data, headers={"Content-Type": "image/png", "Authorization": f"Bearer {KEY}"}
+    )
+    httpx.post(
+        f"{srv.url}/segment",
+        content=data,
+        headers={"Content-Type": "image/png", "Authorization": "Bearer wrong-secret-123"},
+    )
+    srv.proc.send_signal(signal.SIGTERM)
+    srv.proc.wait(60)
+    log = srv.stop()
+    assert '"status": 200' in log and '"status": 401' in log
+    assert KEY not in log and "wrong-secret-123" not in log
