@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from app.core import fusion as fu
 from app.core.baselines import dataset_average_labels
+from app.core.calibrated import DEFAULT_ALPHA, calibrated_fusion
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import ENTRIES, get_segmenter
@@ -31,7 +32,8 @@ METHODS: dict[str, str] = {
     "prior": "similar place prior: argmax of the template (mean logits of the top-k references)",
     "paper": "the paper's Prior+Query, Gaussian product corrected (METHOD.md, variant bayes)",
     "paper-literal": "the paper's Prior+Query formula as printed (for comparison only)",
-    "prior+query": "the product's fusion (see README: calibrated, confidence-aware Prior+Query)",
+    "prior+query": "the product's fusion: the prior weighted by the reference-calibrated evidence that the "
+    "network failed, fused as a product of experts in log-probability space (README)",
     "gt-prior": "template from ground-truth pseudo-logits of the top-k references (index built with --gt-priors)",
     "gt-prior+query": "the product's fusion with ground-truth pseudo-logit templates",
 }
@@ -90,6 +92,7 @@ class Engine:
         segmenter: Segmenter,
         descriptor: Descriptor,
         exclusion_radius_m: float = DEFAULT_EXCLUSION_RADIUS_M,
+        alpha: float = DEFAULT_ALPHA,
     ) -> None:
         m = index.manifest
         if list(segmenter.class_names) != index.class_names:
@@ -111,6 +114,7 @@ class Engine:
         self.segmenter = segmenter
         self.descriptor = descriptor
         self.exclusion_radius_m = exclusion_radius_m
+        self.alpha = alpha
         self.road = index.road_class
         self.n_classes = len(index.class_names)
 
@@ -122,6 +126,7 @@ class Engine:
         threads: int | None = None,
         verify: bool = True,
         exclusion_radius_m: float = DEFAULT_EXCLUSION_RADIUS_M,
+        alpha: float = DEFAULT_ALPHA,
     ) -> Engine:
         """Open an index and load the segmenter and descriptor it was built with."""
         index = ReferenceIndex(path, verify=verify)
@@ -133,7 +138,7 @@ class Engine:
             )
         seg = get_segmenter(seg_src, weights_dir, threads)
         desc = get_descriptor(str(settings.get("descriptor") or index.manifest["descriptor"]["name"]), seg)
-        return cls(index, seg, desc, exclusion_radius_m)
+        return cls(index, seg, desc, exclusion_radius_m, alpha)
 
     # ------------------------------------------------------------------ the expensive part
     def analyse(
@@ -208,8 +213,11 @@ class Engine:
                 method, lab, lab == self.road, coverage_k=ck, coverage_l=cl, template_road=lab == self.road
             )
         t0 = time.perf_counter()
-        variant: fu.Variant = "paper-literal" if method == "paper-literal" else "bayes"
-        r = fu.similar_place_fusion(q, s, ck, cl, self.road, sigma_fallback=self.index.sigma_ref, variant=variant)
+        if method in ("prior+query", "gt-prior+query"):
+            r = calibrated_fusion(q, s, ck, cl, self.road, self.index.calibration, self.alpha, self.index.sigma_ref)
+        else:
+            variant: fu.Variant = "paper-literal" if method == "paper-literal" else "bayes"
+            r = fu.similar_place_fusion(q, s, ck, cl, self.road, sigma_fallback=self.index.sigma_ref, variant=variant)
         a.timings_ms["fusion"] = a.timings_ms.get("fusion", 0.0) + (time.perf_counter() - t0) * 1e3
         return MethodResult(
             method,
@@ -221,6 +229,7 @@ class Engine:
             coverage_k=ck,
             coverage_l=cl,
             template_road=fu.argmax_labels(s) == self.road,
+            extra={} if r.p_value is None else {"p_value": r.p_value, "prior_weight": r.prior_weight},
         )
 
     def query(

@@ -65,6 +65,7 @@ def default_engine_factory(settings: Settings) -> EngineFactory:
             settings.torch_threads,
             verify=settings.verify_index,
             exclusion_radius_m=settings.exclusion_radius_m,
+            alpha=settings.alpha,
         )
 
     return make

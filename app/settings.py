@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from app.core.calibrated import DEFAULT_ALPHA
 from app.engine import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, DEFAULT_METHOD, METHODS
 
 
@@ -42,6 +43,13 @@ class Settings(BaseSettings):
     l_max: int = Field(200, ge=2, description="largest l a request may ask for")
     method: str = Field(DEFAULT_METHOD, description="default fusion method")
     exclusion_radius_m: float = Field(DEFAULT_EXCLUSION_RADIUS_M, ge=0, description="GPS exclusion radius")
+    alpha: float = Field(
+        DEFAULT_ALPHA,
+        gt=0,
+        lt=1,
+        description="significance level below which prior+query uses "
+        "the prior at all (a query deviating less than this share of references is left as is)",
+    )
 
     # capacity
     max_concurrency: int = Field(2, ge=1, description="requests computed at once (a bounded thread pool)")

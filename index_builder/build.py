@@ -27,12 +27,22 @@ from tqdm import tqdm
 
 from app import imaging
 from app.core.baselines import class_mean_logits, gt_pseudo_logits
+from app.core.calibrated import coverage_deviation
 from app.core.fusion import argmax_labels, coverage, resize_logits
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import get_segmenter
 from app.models.segmenter import Segmenter
-from app.store.index import BuildPlan, IndexWriter, Reference, StoreError, read_manifest, verify_files
+from app.store.index import (
+    BuildPlan,
+    IndexWriter,
+    Reference,
+    StoreError,
+    build_search_index,
+    choose_search,
+    read_manifest,
+    verify_files,
+)
 
 #: Default place id: the file name up to its first underscore (CamVid's sequence prefix).
 DEFAULT_PLACE_PATTERN = r"^(.+?)_"
@@ -40,6 +50,10 @@ DEFAULT_PLACE_PATTERN = r"^(.+?)_"
 DEFAULT_STORE_DIVISOR = 4
 #: Width of the stored reference thumbnails (height follows the first image's aspect).
 THUMBNAIL_WIDTH = 96
+#: Neighbours per reference when calibrating the product's fusion (the service's default l).
+CALIBRATION_L = 20
+#: At most this many references are calibrated (evenly spaced over the set).
+CALIBRATION_SAMPLE = 10_000
 
 
 class BuildError(UserError):
@@ -278,6 +292,11 @@ def _run(
     manifest = {
         "segmenter": seg.describe(),
         "descriptor": desc.info(),
+        "calibration": {
+            "l": CALIBRATION_L,
+            "references": int(extra["calibration"].size),
+            "excludes": "the reference's own place",
+        },
         "label_map": map_name,
         "build": {"seconds_last_run": round(forward_s, 2), "images_last_run": n - done},
     }
@@ -337,10 +356,46 @@ def _derive(
     extra: dict[str, NDArray[Any]] = {
         "sigma_ref": sigma_ref.astype(np.float64),
         "mean_logits": (total / n).astype(np.float32),
+        "calibration": calibration_deviations(
+            writer.read("descriptors"), writer.read("coverage"), [r.place for r in plan.references], CALIBRATION_L
+        ),
     }
     if plan.gt_priors:
         extra["gt_logits"] = _gt_priors(logits, sources, table, n_label, _void_label(plan, table))
     return extra
+
+
+def calibration_deviations(
+    descriptors: NDArray[np.float32],
+    cov: NDArray[np.float32],
+    places: list[str],
+    l: int,
+    sample: int = CALIBRATION_SAMPLE,
+) -> NDArray[np.float64]:
+    """Each reference's coverage deviation from its own top-l neighbours (other places where possible).
+
+    The null distribution of the calibrated Prior+Query: how far a correctly segmented image's class
+    coverage lies from its look-alikes'. At most ``sample`` references (evenly spaced) are used.
+    """
+    n = len(places)
+    if n < 2:
+        return np.zeros(0, dtype=np.float64)
+    ll = min(l, n - 1)
+    desc = np.ascontiguousarray(descriptors, dtype=np.float32)
+    index = build_search_index(desc, choose_search(n))
+    pl = np.asarray(places)
+    counts = {p: int((pl == p).sum()) for p in set(places)}
+    rows = np.unique(np.linspace(0, n - 1, min(n, sample)).astype(np.int64))
+    out = []
+    c64 = np.asarray(cov, dtype=np.float64)
+    for i in rows:
+        own = counts[str(pl[i])] if n - counts[str(pl[i])] >= ll else 1  # too few other places: skip itself only
+        _, ids = index.search(desc[i : i + 1], min(n, ll + own))
+        ids = ids[0][ids[0] >= 0]
+        keep = ids[(pl[ids] != pl[i]) if own > 1 else (ids != i)][:ll]
+        if len(keep):
+            out.append(coverage_deviation(c64[i], c64[keep].mean(0)))
+    return np.sort(np.asarray(out, dtype=np.float64))
 
 
 def _gt_priors(

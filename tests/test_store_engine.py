@@ -145,12 +145,17 @@ def test_build_resumes_after_kill_to_the_identical_index(
     assert not out.exists() and 8 <= done < 20  # no half index where a valid one is expected
     rc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     assert rc.returncode == 0, rc.stderr
-    a, b = ReferenceIndex(out), ReferenceIndex(real_index)
+    # the reference: the same command uninterrupted (same process settings, so the same float rounding)
+    whole = tmp_path / "whole"
+    cmd[cmd.index(str(out))] = str(whole)
+    assert subprocess.run(cmd, cwd=REPO, capture_output=True).returncode == 0
+    a, b = ReferenceIndex(out), ReferenceIndex(whole)
     assert [r.name for r in a.references] == [r.name for r in b.references]
     np.testing.assert_array_equal(a.descriptors, b.descriptors)
     np.testing.assert_array_equal(a.logits, b.logits)
     np.testing.assert_array_equal(a.coverage, b.coverage)
     np.testing.assert_array_equal(a.sigma_ref, b.sigma_ref)
+    np.testing.assert_array_equal(a.calibration, b.calibration)
 
 
 @needs_assets

@@ -39,6 +39,7 @@ class FusionResult:
         gain: (C,) float64 in [0, 1], weight of the template inside the union.
         sigma_query, sigma_template: (C,) float64, class-wise spreads used.
         coverage_query: (C,) float64, fraction of query pixels per argmax class.
+        p_value, prior_weight: the calibrated method's evidence (None for the paper's variants).
     """
 
     logits: NDArray[np.float32]
@@ -50,6 +51,8 @@ class FusionResult:
     sigma_query: NDArray[np.float64]
     sigma_template: NDArray[np.float64]
     coverage_query: NDArray[np.float64]
+    p_value: float | None = None
+    prior_weight: float | None = None
 
 
 # ----------------------------------------------------------------------------- resizing and template

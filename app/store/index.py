@@ -10,6 +10,7 @@ Layout of an index folder (format version 1)::
     search.faiss       FAISS inner-product index over the descriptors
     sigma_ref.npy      (C,) float64 per-class logit spread over the whole set (the sigma fallback)
     mean_logits.npy    (C, h, w) float32 mean logits over all references (the Dataset-Avg prior)
+    calibration.npy    (m,) float64 sorted coverage deviations of references from their own neighbours
     gt_logits.npy      optional (N, C, h, w) float16 ground-truth pseudo-logits
     thumbnails.npy     optional (N, th, tw, 3) uint8 small copies of the reference images
 
@@ -379,6 +380,7 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
         "descriptors.npy": (n, m["counts"]["descriptor_dim"]),
         "sigma_ref.npy": (c,),
         "mean_logits.npy": (c, h, w),
+        "calibration.npy": (m.get("calibration", {}).get("references", 0),),
     }
     if m.get("gt_priors"):
         expect["gt_logits.npy"] = (n, c, h, w)
@@ -423,6 +425,7 @@ class ReferenceIndex:
         self.descriptors = np.load(root / "descriptors.npy", mmap_mode="r", allow_pickle=False)
         self.sigma_ref = np.load(root / "sigma_ref.npy", allow_pickle=False)
         self.mean_logits = np.load(root / "mean_logits.npy", allow_pickle=False)
+        self.calibration = np.load(root / "calibration.npy", allow_pickle=False)
         self.gt_logits = (
             np.load(root / "gt_logits.npy", mmap_mode="r", allow_pickle=False)
             if self.manifest.get("gt_priors")

@@ -1,0 +1,141 @@
+"""The product's Prior+Query: trust the prior only as far as the query looks like a failed segmentation.
+
+The paper weighs query against prior by ``omega = |C_l - C_k| / |C_q - C_l|``, comparing a deviation of
+*means* (tiny) with a deviation of *one image* (large), so it hands nearly every pixel to the template,
+even where the network is competent. Here the query's deviation is compared with the deviations the
+*references themselves* show against their own neighbours, where the same network is known to work:
+
+1. ``t = 1/2 * ||C_q - C_l||_1``: how far the query's class coverage is from its top-l neighbours'.
+2. ``p = (1 + #{t_ref >= t}) / (n_ref + 1)``: the share of references (each against its top-l from
+   other places) deviating at least as much; a conservative empirical p-value of "the network works".
+3. ``beta = clip(ln(alpha / p) / ln(alpha (n_ref + 1)), 0, 1)``: zero unless the query is unusual at
+   level ``alpha``; one when it deviates more than every reference.
+4. Inside the union of road pixels, a product of experts in log-probability space:
+   ``log softmax(Q) + beta * log softmax(S)``; the query's logits elsewhere. A confident query pixel
+   keeps its class; where the network's confidence has collapsed, the prior decides.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.core import checks
+from app.core.checks import CoreInputError
+from app.core.fusion import (
+    FusionResult,
+    argmax_labels,
+    class_sigma,
+    coverage,
+    omega_and_gain,
+    union_mask,
+)
+
+#: Significance level above which a query is taken as segmented normally (the prior is not used).
+DEFAULT_ALPHA = 0.05
+
+
+def coverage_deviation(coverage_query: NDArray[np.floating], coverage_l: NDArray[np.floating]) -> float:
+    """Total-variation distance between two coverage vectors, in [0, 1]."""
+    return 0.5 * float(np.abs(np.asarray(coverage_query, np.float64) - np.asarray(coverage_l, np.float64)).sum())
+
+
+def p_value(deviation: float, reference_deviations: NDArray[np.floating]) -> float:
+    """``(1 + #{ref >= deviation}) / (n + 1)``: in (0, 1], never 0 (conservative)."""
+    ref = np.asarray(reference_deviations, dtype=np.float64)
+    if ref.ndim != 1 or ref.size == 0:
+        raise CoreInputError("reference_deviations must be a non-empty 1-D array (the index's calibration)")
+    return (1.0 + float(np.count_nonzero(ref >= deviation))) / (ref.size + 1.0)
+
+
+def prior_weight(p: float, n_reference: int, alpha: float = DEFAULT_ALPHA) -> float:
+    """``clip(ln(alpha/p) / ln(alpha (n+1)), 0, 1)``: 0 for p >= alpha, 1 at the smallest possible p."""
+    if not 0 < alpha < 1:
+        raise CoreInputError(f"alpha must lie in (0, 1), got {alpha}")
+    if n_reference < 1:
+        raise CoreInputError("need at least one calibration reference")
+    floor = alpha * (n_reference + 1)
+    if floor <= 1.0:  # too few references to reach significance at this alpha: never trust the prior
+        return 0.0
+    return float(np.clip(math.log(alpha / p) / math.log(floor), 0.0, 1.0))
+
+
+def log_softmax(x: NDArray[np.floating]) -> NDArray[np.float32]:
+    """Numerically stable log-softmax over the class axis of (C, H, W)."""
+    a = np.asarray(x, dtype=np.float32)
+    m = a.max(axis=0, keepdims=True)
+    z = a - m
+    return (z - np.log(np.exp(z).sum(axis=0, keepdims=True))).astype(np.float32)
+
+
+def log_prob_update(
+    query_logits: NDArray[np.floating], template_logits: NDArray[np.floating], beta: float, mask: NDArray[np.bool_]
+) -> NDArray[np.float32]:
+    """``log softmax(Q) + beta log softmax(S)`` inside ``mask``; ``Q`` elsewhere (everywhere if beta=0)."""
+    q = np.asarray(query_logits, dtype=np.float32)
+    out = q.copy()
+    if beta <= 0.0 or not mask.any():
+        return out
+    fused = log_softmax(q) + np.float32(beta) * log_softmax(template_logits)
+    np.copyto(out, fused, where=mask[None, :, :])
+    return out
+
+
+def calibrated_fusion(
+    query_logits: NDArray[np.floating],
+    template_logits: NDArray[np.floating],
+    coverage_k: NDArray[np.floating] | Sequence[float],
+    coverage_l: NDArray[np.floating] | Sequence[float],
+    road_class: int | Sequence[int],
+    reference_deviations: NDArray[np.floating],
+    alpha: float = DEFAULT_ALPHA,
+    sigma_fallback: NDArray[np.floating] | Sequence[float] | None = None,
+) -> FusionResult:
+    """The product's Prior+Query (module docstring). Shapes as in ``similar_place_fusion``.
+
+    Args:
+        reference_deviations: (n,) coverage deviations of the references against their own top-l
+            neighbours from other places (stored in the index at build time).
+        alpha: significance level below which the prior is used at all.
+
+    Returns:
+        FusionResult whose ``gain`` holds ``beta`` for every class (the prior's weight), ``omega`` the
+        paper's tempering factor (for comparison), and ``p_value``/``prior_weight`` set.
+    """
+    q = checks.logits_chw(query_logits, "query_logits")
+    s = checks.logits_chw(template_logits, "template_logits")
+    checks.same_shape(q, s, "query_logits", "template_logits")
+    n_classes, h, w = q.shape
+    ck = checks.coverage_vector(coverage_k, n_classes, "coverage_k")
+    cl = checks.coverage_vector(coverage_l, n_classes, "coverage_l")
+    targets = checks.target_classes(road_class, n_classes)
+    ref = np.asarray(reference_deviations, dtype=np.float64)
+    fallback = None if sigma_fallback is None else checks.class_vector(sigma_fallback, n_classes, "sigma_fallback")
+
+    a_q = argmax_labels(q)
+    a_s = argmax_labels(s)
+    cov_q = coverage(a_q, n_classes)
+    p = p_value(coverage_deviation(cov_q, cl), ref)
+    beta = prior_weight(p, ref.size, alpha)
+    union = union_mask(a_q, a_s, targets)
+    fused = log_prob_update(q, s, beta, union)
+    labels = argmax_labels(fused) if beta > 0 else a_q
+    sigma_q = class_sigma(q, a_q, fallback)
+    sigma_s = class_sigma(s, a_s, fallback)
+    omega, _ = omega_and_gain(cov_q, ck, cl, sigma_q, sigma_s, h * w)
+    return FusionResult(
+        logits=fused,
+        labels=labels,
+        road_mask=labels == targets[0],
+        union=union,
+        omega=omega,
+        gain=np.full(n_classes, beta, dtype=np.float64),
+        sigma_query=sigma_q,
+        sigma_template=sigma_s,
+        coverage_query=cov_q,
+        p_value=p,
+        prior_weight=beta,
+    )

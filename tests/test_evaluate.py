@@ -1,0 +1,111 @@
+"""The evaluation: scoring with known answers, deterministic conditions, and a real 5-frame run."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from app.engine import Engine
+from index_builder.build import build_index
+from index_builder.conditions import CONDITIONS, ConditionError, apply_condition
+from index_builder.evaluate import Scores, evaluate
+from tests.conftest import needs_assets
+from tests.helpers import link_frames, synthetic_scene, synthetic_torchscript, write_scenes
+
+
+def test_scores_pool_road_iou_and_ignore_void() -> None:
+    s = Scores(n_classes=3, void=3, road=1)
+    truth = np.array([[1, 1, 0, 3]])
+    f1 = s.add(np.array([[1, 0, 0, 1]]), truth)  # road: I=1, U=2 (the void pixel is ignored)
+    f2 = s.add(np.array([[1, 1, 1, 0]]), truth)  # road: I=2, U=3
+    assert f1 == pytest.approx(0.5) and f2 == pytest.approx(2 / 3)
+    assert s.road_iou == pytest.approx(100 * 3 / 5)
+    assert s.per_frame == [f1, f2]
+
+
+@pytest.mark.parametrize("condition", [c for c in CONDITIONS if c != "none"])
+def test_conditions_are_deterministic_for_a_seed(condition: str) -> None:
+    img = synthetic_scene(3, 96, 128)
+    a = apply_condition(img, condition, 3, seed=1, name="f.png")
+    b = apply_condition(img, condition, 3, seed=1, name="f.png")
+    c = apply_condition(img, condition, 3, seed=2, name="f.png")
+    assert a.shape == img.shape and a.dtype == np.uint8
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, img)
+    if condition != "fog":  # fog's plasma is seeded too, but all conditions must differ by seed
+        assert not np.array_equal(a, c)
+
+
+def test_night_is_dark_and_noisy_and_severity_matters() -> None:
+    img = np.full((64, 64, 3), 128, np.uint8)
+    mild = apply_condition(img, "night", 1, 0, "x")
+    harsh = apply_condition(img, "night", 5, 0, "x")
+    assert harsh.mean() < mild.mean() < img.mean()
+    assert harsh.std() > 0  # sensor noise
+    assert mild[..., 2].mean() > mild[..., 0].mean()  # the cool cast
+
+
+def test_bad_condition_names() -> None:
+    with pytest.raises(ConditionError, match="unknown condition"):
+        apply_condition(synthetic_scene(0), "hail")
+    with pytest.raises(ConditionError, match=r"severity must be 1\.\.5"):
+        apply_condition(synthetic_scene(0), "fog", 9)
+
+
+def test_synthetic_evaluation_known_answers(tmp_path: Path) -> None:
+    refs = write_scenes(tmp_path / "refs", 6, "placeA", 0)
+    write_scenes(refs, 6, "placeB", 100)
+    net = synthetic_torchscript(tmp_path / "net")
+    index = build_index(refs, tmp_path / "idx", str(net), "thumbnail", progress=False)
+    eng = Engine.from_index(index)
+    q, lab = tmp_path / "q", tmp_path / "lab"
+    q.mkdir()
+    lab.mkdir()
+    for i in range(3):
+        img = synthetic_scene(500 + i)
+        Image.fromarray(img).save(q / f"placeQ_{i}.png")
+        truth = (eng.segmenter.logits(img).argmax(0)).astype(np.uint8)  # the network is right by construction
+        Image.fromarray(truth).save(lab / f"placeQ_{i}.png")
+    res = evaluate(
+        eng,
+        q,
+        lab,
+        tmp_path / "out",
+        ["base", "prior", "paper", "prior+query"],
+        k=2,
+        l=4,
+        label_map="synthetic",
+        figures=False,
+        progress=False,
+    )
+    assert res["methods"]["base"]["road_iou"] == 100.0
+    assert res["methods"]["base"]["frames_worse_by_5"] == 0.0
+    assert all(math.isfinite(v["road_iou"]) for v in res["methods"].values())
+    saved = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert saved["methods"].keys() == res["methods"].keys() and len(saved["per_frame"]) == 3
+
+
+@needs_assets
+def test_evaluate_five_real_frames_writes_every_file(tmp_path: Path, camvid: Path, weights_dir: Path) -> None:
+    refs = tmp_path / "refs"
+    link_frames(camvid, refs, "0006R0_*.png", 6)
+    link_frames(camvid, refs, "0016E5_*.png", 6)
+    index = build_index(refs, tmp_path / "idx", "espnetv2-s0.5-cityscapes", weights_dir=weights_dir, progress=False)
+    q = link_frames(camvid, tmp_path / "q", "Seq05VD_*.png", 5, split="test")
+    lab = link_frames(camvid, tmp_path / "lab", "Seq05VD_*.png", 5, split="test", labels=True)
+    eng = Engine.from_index(index, weights_dir)
+    out = tmp_path / "out"
+    res = evaluate(eng, q, lab, out, condition="night", k=3, l=8, progress=False)
+    for name in ("results.json", "results.md", "scatter.png", "examples.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert Image.open(out / "scatter.png").size[0] > 100
+    for m in ("base", "dataset-avg", "prior", "paper", "paper-literal", "prior+query"):
+        assert math.isfinite(res["methods"][m]["road_iou"]), m
+    assert res["settings"]["condition"] == "night" and res["settings"]["n_queries"] == 5
+    assert res["model"]["segmenter"]["weights_sha256"].startswith("9412a86a")
+    assert "| prior+query |" in (out / "results.md").read_text()
