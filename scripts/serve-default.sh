@@ -1,9 +1,30 @@
 #!/usr/bin/env bash
-# Sets up the environment, builds the default reference index from the asset folder, and serves it.
+# Fresh machine -> a running service on the default model and index.
+#   1. a virtual environment with the product installed
+#   2. the default index (ESPNetv2 s2.0 Cityscapes, thumbnail descriptor, 406 CamVid day references),
+#      built once into .cache/ from the asset folder ($SIMPLACE_ASSETS_DIR, default ../shared/assets)
+#   3. an API key in .cache/api-key unless SIMPLACE_API_KEYS(_FILE) is set, then `simplace serve`
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
+ASSETS=${SIMPLACE_ASSETS_DIR:-../shared/assets}
+INDEX=${SIMPLACE_INDEX:-.cache/default-index}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --disable-pip-version-check -e .
-echo "The service (simplace serve) is not available in this build yet; use 'simplace segment' and 'simplace index'." >&2
-exit 1
+mkdir -p .cache
+if [ ! -f "$INDEX/manifest.json" ]; then
+  if [ ! -d "$ASSETS/camvid" ]; then
+    echo "No reference images: set SIMPLACE_ASSETS_DIR to a folder with camvid/ and weights/ (see README)." >&2
+    exit 2
+  fi
+  .venv/bin/python benchmarks/accuracy/prepare.py "$ASSETS" .cache/data
+  .venv/bin/simplace index build --images .cache/data/refs --segmenter espnetv2-s2.0-cityscapes \
+    --descriptor thumbnail --weights-dir "$ASSETS/weights" --out "$INDEX"
+fi
+export SIMPLACE_WEIGHTS_DIR=${SIMPLACE_WEIGHTS_DIR:-$ASSETS/weights}
+if [ -z "${SIMPLACE_API_KEYS:-}${SIMPLACE_API_KEYS_FILE:-}" ] && [ "${SIMPLACE_AUTH:-on}" != "off" ]; then
+  [ -s .cache/api-key ] || .venv/bin/python -c "import secrets; print(secrets.token_urlsafe(24))" > .cache/api-key
+  export SIMPLACE_API_KEYS_FILE=.cache/api-key
+  echo "API key (in .cache/api-key): $(cat .cache/api-key)" >&2
+fi
+exec .venv/bin/simplace serve --index "$INDEX" --host "${SIMPLACE_HOST:-127.0.0.1}" --port "${SIMPLACE_PORT:-8000}"

@@ -1,0 +1,121 @@
+"""The product's Table I on the real CamVid data (protocol: the end of docs/METHOD.md).
+
+    python benchmarks/accuracy/run_table.py --assets ../shared/assets --work /tmp/simplace-eval
+
+Builds one index per network from the 406 day references (0006R0 + 0016E5, with GT priors), runs
+`simplace evaluate`'s engine on every query set and condition, and writes TABLE.md and summary.json
+beside this script. Query sequences never retrieve from themselves (0001TP and Seq05VD are not
+indexed at all). Figures and per-frame files stay in --work: they show the licensed images.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+from app.engine import Engine  # noqa: E402
+from index_builder.build import build_index  # noqa: E402
+from index_builder.evaluate import evaluate  # noqa: E402
+
+sys.path.insert(0, str(HERE))
+import prepare  # noqa: E402
+
+NETWORKS = ("espnetv2-s2.0-cityscapes", "espnet-cityscapes", "espnet-camvid")
+#: (column, query folder, condition)
+COLUMNS = (
+    ("real dusk", "dusk", "none"),
+    ("clean day", "day", "none"),
+    ("night", "day", "night"),
+    ("fog", "day", "fog"),
+    ("snow", "day", "snow"),
+    ("rain", "day", "rain"),
+)
+ROWS = (
+    ("base", "Base network"),
+    ("dataset-avg", "Dataset-Avg Prior"),
+    ("prior", "Similar Place Prior"),
+    ("paper", "Prior+Query (paper, Gaussian product corrected)"),
+    ("paper-literal", "Prior+Query (paper, formula as printed)"),
+    ("prior+query", "**Prior+Query (product default)**"),
+    ("gt-prior", "GT Similar Place Prior"),
+    ("gt-prior+query", "GT Prior+Query (product)"),
+)
+
+
+def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity: int, columns: list[str],
+        descriptor: str, tag: str) -> dict[str, Any]:  # fmt: skip
+    prepare.main(assets, work / "data")
+    data = work / "data"
+    summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor, "networks": {}}
+    for net in networks:
+        idx = work / f"index-{net}-{descriptor}"
+        if not (idx / "manifest.json").is_file():
+            t0 = time.perf_counter()
+            build_index(data / "refs", idx, net, descriptor, labels=data / "refs_labels", gt_priors=True,
+                        weights_dir=assets / "weights", label_map="camvid")  # fmt: skip
+            print(f"built {idx} in {time.perf_counter() - t0:.0f} s", flush=True)
+        eng = Engine.from_index(idx, assets / "weights", verify=False)
+        net_res: dict[str, Any] = {}
+        for col, folder, cond in COLUMNS:
+            if col not in columns:
+                continue
+            out = work / f"eval-{tag}" / net / col.replace(" ", "_")
+            res = evaluate(eng, data / folder, data / f"{folder}_labels", out, condition=cond, severity=severity,
+                           seed=0, k=k, l=l, label_map="camvid", figures=True)  # fmt: skip
+            net_res[col] = {m: v for m, v in res["methods"].items()}
+            net_res[col]["_timing_ms"] = res["timing_ms_per_query"]
+            print(net, col, {m: v["road_iou"] for m, v in res["methods"].items()}, flush=True)
+        summary["networks"][net] = net_res
+    return summary
+
+
+def table(summary: dict[str, Any], columns: list[str]) -> str:
+    lines = []
+    for net, res in summary["networks"].items():
+        cols = [c for c in columns if c in res]
+        lines += [f"### {net}", "", "| method | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+        for key, label in ROWS:
+            if key not in res[cols[0]]:
+                continue
+            cells = []
+            for c in cols:
+                v = res[c][key]
+                cells.append(f"{v['road_iou']:.1f}" if key == "base" else f"{v['road_iou']:.1f} ({v['delta_road_iou']:+.1f})")
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        worse = [f"{100 * res[c]['prior+query']['frames_worse_by_5']:.0f}%" for c in cols]
+        lines.append("| frames made worse by >5 IoU (product) | " + " | ".join(worse) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--assets", type=Path, required=True)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
+    ap.add_argument("--networks", default=",".join(NETWORKS))
+    ap.add_argument("--columns", default=",".join(c for c, _, _ in COLUMNS))
+    ap.add_argument("--k", type=int, default=5)
+    ap.add_argument("--l", type=int, default=20)
+    ap.add_argument("--severity", type=int, default=3)
+    ap.add_argument("--descriptor", default="thumbnail")
+    ap.add_argument("--tag", default="main", help="name of this run (results go to <work>/eval-<tag>, summary-<tag>.json)")
+    args = ap.parse_args()
+    columns = args.columns.split(",")
+    summary = run(args.assets, args.work, args.networks.split(","), args.k, args.l, args.severity, columns,
+                  args.descriptor, args.tag)  # fmt: skip
+    summary["command"] = " ".join(sys.argv)
+    (HERE / f"summary-{args.tag}.json").write_text(json.dumps(summary, indent=2))
+    md = table(summary, columns)
+    (HERE / f"table-{args.tag}.md").write_text(md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
