@@ -87,7 +87,9 @@ def table(summary: dict[str, Any], columns: list[str]) -> str:
             cells = []
             for c in cols:
                 v = res[c][key]
-                cells.append(f"{v['road_iou']:.1f}" if key == "base" else f"{v['road_iou']:.1f} ({v['delta_road_iou']:+.1f})")
+                cells.append(
+                    f"{v['road_iou']:.1f}" if key == "base" else f"{v['road_iou']:.1f} ({v['delta_road_iou']:+.1f})"
+                )
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
         worse = [f"{100 * res[c]['prior+query']['frames_worse_by_5']:.0f}%" for c in cols]
         lines.append("| frames made worse by >5 IoU (product) | " + " | ".join(worse) + " |")
@@ -105,7 +107,9 @@ def main() -> None:
     ap.add_argument("--l", type=int, default=20)
     ap.add_argument("--severity", type=int, default=3)
     ap.add_argument("--descriptor", default="thumbnail")
-    ap.add_argument("--tag", default="main", help="name of this run (results go to <work>/eval-<tag>, summary-<tag>.json)")
+    ap.add_argument(
+        "--tag", default="main", help="name of this run (results go to <work>/eval-<tag>, summary-<tag>.json)"
+    )
     args = ap.parse_args()
     columns = args.columns.split(",")
     summary = run(args.assets, args.work, args.networks.split(","), args.k, args.l, args.severity, columns,
