@@ -114,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--weights-dir", type=Path, default=None)
     b.add_argument("--threads", type=int, default=None)
     b.add_argument("--checkpoint-every", type=int, default=32, help="images between resumable checkpoints")
+    b.add_argument("--if-missing", action="store_true", help="do nothing when a verified index is already at --out")
     b.set_defaults(func=_cmd_index)
     inf = isub.add_parser("info", help="summarise an index")
     inf.add_argument("index", type=Path)

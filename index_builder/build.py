@@ -467,6 +467,9 @@ def info(path: Path) -> dict[str, Any]:
 def main(args: argparse.Namespace) -> int:
     cmd = args.index_command
     if cmd == "build":
+        if args.if_missing and (args.out / "manifest.json").is_file() and not verify_files(args.out):
+            print(f"an index is already at {args.out} and verifies; nothing to do")
+            return 0
         out = build_index(
             images=args.images,
             out=args.out,

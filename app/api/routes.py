@@ -2,11 +2,12 @@
 
 import time
 from collections.abc import AsyncGenerator
+from importlib import resources
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, Query, Request, Response
-from fastapi.responses import PlainTextResponse
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi.responses import HTMLResponse, PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartParser
@@ -32,6 +33,8 @@ PRODUCT = "simplace"
 VERSION = "0.1.0"
 IMAGE_TYPES = {"image/png": "PNG", "image/jpeg": "JPEG", "image/jpg": "JPEG", "application/octet-stream": None}
 INCLUDE_ALL = ("mask", "omega", "gain", "coverage", "neighbours")
+#: The debug view: one self-contained page (no CDN, no build step); its data needs the API key.
+DEBUG_PAGE = (resources.files("app.api") / "static" / "debug.html").read_text(encoding="utf-8")
 #: Width of the query copy kept for the debug view.
 DEBUG_IMAGE_WIDTH = 480
 
@@ -244,6 +247,7 @@ def build_router(settings: Settings) -> APIRouter:
                     }
                 payload: dict[str, Any] = {
                     "request_id": rid,
+                    "road_class": names[engine.road],
                     "image": {"width": img.shape[1], "height": img.shape[0]},
                     "method": meth,
                     "k": kk,
@@ -266,6 +270,7 @@ def build_router(settings: Settings) -> APIRouter:
                         "created": engine.index.manifest["created"],
                     },
                     "debug_url": f"{request.base_url}debug/{rid}",
+                    "evidence": {k_: round(float(v), 6) for k_, v in r.extra.items()} or None,
                 }
                 images = {"query.jpg": _small_jpeg(img), "fused.png": png, "base.png": imaging.mask_png(base.road_mask)}
                 if r.template_road is not None:
@@ -377,6 +382,41 @@ def build_router(settings: Settings) -> APIRouter:
             raise ApiError(404, "not_found", f"no reference {reference_id}; ids run 0..{len(engine.index) - 1}")
         data = imaging.encode_jpeg(engine.index.thumbnail(reference_id))
         return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=3600"})
+
+    @router.get(
+        "/requests/{request_id}",
+        response_model=SegmentResponse,
+        responses=ERRORS,
+        summary="A recent /segment answer (for the debug view; only with the same key)",
+    )
+    async def request_result(request_id: Annotated[str, Path(max_length=64)], service: ServiceDep, key: KeyDep) -> Any:
+        return service.recall(request_id, key).payload
+
+    @router.get(
+        "/requests/{request_id}/images/{name}",
+        responses={**ERRORS, 200: {"content": {"image/png": {}, "image/jpeg": {}}}},
+        response_class=Response,
+        summary="Pictures of a recent request: query.jpg, fused.png, base.png, template.png",
+    )
+    async def request_image(
+        request_id: Annotated[str, Path(max_length=64)],
+        name: Literal["query.jpg", "fused.png", "base.png", "template.png"],
+        service: ServiceDep,
+        key: KeyDep,
+    ) -> Response:
+        rec = service.recall(request_id, key)
+        if name not in rec.images:
+            raise ApiError(404, "not_found", f"request {request_id} has no {name} (the method used no template)")
+        media = "image/jpeg" if name.endswith(".jpg") else "image/png"
+        return Response(rec.images[name], media_type=media, headers={"Cache-Control": "private, max-age=600"})
+
+    @router.get("/debug", response_class=HTMLResponse, summary="The debug view (upload an image, see why)")
+    async def debug_page() -> HTMLResponse:
+        return HTMLResponse(DEBUG_PAGE)
+
+    @router.get("/debug/{request_id}", response_class=HTMLResponse, summary="The debug view of a recent request")
+    async def debug_request(request_id: Annotated[str, Path(max_length=64)]) -> HTMLResponse:
+        return HTMLResponse(DEBUG_PAGE)
 
     @router.get("/healthz", response_model=HealthResponse, summary="Liveness: the process answers")
     async def healthz() -> dict[str, str]:

@@ -40,6 +40,7 @@ class NeighbourOut(BaseModel):
 
 class SegmentResponse(BaseModel):
     request_id: str
+    road_class: str = Field(description="name of the class the mask shows")
     image: ImageSize
     method: str
     k: int
@@ -53,6 +54,11 @@ class SegmentResponse(BaseModel):
     model: dict[str, str | None]
     index: dict[str, str | int | None]
     debug_url: str
+    evidence: dict[str, float] | None = Field(
+        None,
+        description="prior+query only: p_value of the query's coverage deviation among the references, "
+        "and prior_weight (beta), the weight given to the template",
+    )
 
 
 class NeighboursResponse(BaseModel):

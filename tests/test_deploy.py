@@ -1,0 +1,70 @@
+"""Deployment files: Kubernetes manifests against the Kubernetes schemas, and what the image and compose promise."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import kubernetes_validate
+import pytest
+import yaml
+
+from tests.conftest import REPO
+
+DOCKER = REPO / "docker"
+
+
+def manifests() -> list[dict[str, Any]]:
+    docs = []
+    for f in sorted((DOCKER / "kubernetes").glob("*.yaml")):
+        docs += [d for d in yaml.safe_load_all(f.read_text()) if d]
+    return docs
+
+
+@pytest.mark.parametrize("doc", manifests(), ids=lambda d: f"{d['kind']}/{d['metadata']['name']}")
+def test_manifest_is_valid_kubernetes(doc: dict[str, Any]) -> None:
+    kubernetes_validate.validate(doc, kubernetes_validate.latest_version(), strict=True)
+
+
+def _by_kind(kind: str) -> dict[str, Any]:
+    return next(d for d in manifests() if d["kind"] == kind)
+
+
+def test_deployment_probes_drain_and_volumes() -> None:
+    dep = _by_kind("Deployment")["spec"]["template"]["spec"]
+    c = dep["containers"][0]
+    assert c["startupProbe"]["httpGet"]["path"] == "/readyz"
+    assert c["readinessProbe"]["httpGet"]["path"] == "/readyz"
+    assert c["livenessProbe"]["httpGet"]["path"] == "/healthz"
+    env = {e["name"]: e["value"] for e in c["env"]}
+    drain = float(env["SIMPLACE_DRAIN_TIMEOUT_S"])
+    pre_stop = float(re.search(r"sleep\((\d+)\)", " ".join(c["lifecycle"]["preStop"]["exec"]["command"])).group(1))
+    assert dep["terminationGracePeriodSeconds"] > drain + pre_stop
+    mounts = {m["name"]: m for m in c["volumeMounts"]}
+    assert mounts["index"]["readOnly"] is True and mounts["index"]["mountPath"] == "/index"
+    assert c["resources"]["requests"]["cpu"] and c["resources"]["limits"]["memory"]
+    assert dep["securityContext"]["runAsNonRoot"] is True
+    hpa = _by_kind("HorizontalPodAutoscaler")["spec"]
+    assert hpa["scaleTargetRef"]["name"] == _by_kind("Deployment")["metadata"]["name"]
+    svc = _by_kind("Service")["spec"]
+    assert svc["selector"] == _by_kind("Deployment")["spec"]["selector"]["matchLabels"]
+
+
+def test_dockerfile_promises() -> None:
+    text = (DOCKER / "Dockerfile").read_text()
+    assert len(re.findall(r"^FROM ", text, re.M)) == 2  # multi-stage
+    final = text.split("\nFROM ")[-1]
+    assert re.search(r"^USER simplace$", final, re.M)
+    assert "HEALTHCHECK" in final and "/healthz" in final
+    assert re.search(r"^EXPOSE 8000$", final, re.M) and re.search(r"^STOPSIGNAL SIGTERM$", final, re.M)
+    assert "torch==2.13.0" in text and "gcc" not in final and "pip install" not in final
+    assert 'VOLUME ["/index"]' in final
+
+
+def test_compose_builds_then_serves() -> None:
+    doc = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    api, index = doc["services"]["api"], doc["services"]["index"]
+    assert api["depends_on"]["index"]["condition"] == "service_completed_successfully"
+    assert index["command"][:2] == ["index", "build"] and "--if-missing" in index["command"]
+    assert api["restart"] == "unless-stopped" and "readyz" in " ".join(api["healthcheck"]["test"])
+    assert any(v.endswith(":/index:ro") for v in api["volumes"])
