@@ -20,6 +20,10 @@ ROAD_COLOUR = (255, 0, 180)
 OVERLAY_ALPHA = 0.45
 
 
+#: Leading bytes of the formats a client is likely to send: data that starts so but fails is corrupt.
+_SIGNATURES = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"GIF8", b"RIFF", b"BM", b"II*\x00", b"MM\x00*")
+
+
 class ImageError(UserError, ValueError):
     """An image could not be used. ``code`` names the kind for callers that map it to a status."""
 
@@ -50,6 +54,9 @@ def decode(
     except Image.DecompressionBombError as e:
         raise ImageError("too_many_pixels", f"image declares too many pixels: {e}") from e
     except (UnidentifiedImageError, OSError) as e:
+        head = data[:8] if isinstance(data, bytes) else Path(data).open("rb").read(8)
+        if any(head.startswith(sig) for sig in _SIGNATURES):
+            raise ImageError("corrupt", "the image data is truncated or corrupt: send the whole file") from e
         raise ImageError("unsupported_format", "the data is not an image Pillow can read (send PNG or JPEG)") from e
     with img:
         fmt = (img.format or "").upper()

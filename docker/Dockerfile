@@ -23,8 +23,8 @@ RUN python -m venv /opt/simplace \
     else \
       /opt/simplace/bin/pip install --index-url "$TORCH_INDEX_URL" torch==2.13.0; \
     fi \
- && /opt/simplace/bin/pip wheel --no-deps -w /wheels . \
- && /opt/simplace/bin/pip install /wheels/simplace-*.whl \
+ && /opt/simplace/bin/pip wheel --no-deps -w /tmp/dist . \
+ && /opt/simplace/bin/pip install /tmp/dist/simplace-*.whl \
  && /opt/simplace/bin/pip uninstall -y pip wheel setuptools \
  && find /opt/simplace -name '__pycache__' -prune -exec rm -rf {} +
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import shutil
@@ -75,6 +76,7 @@ class Server:
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
+            start_new_session=True,  # its own process group: the workers go down with it
         )
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
@@ -90,8 +92,8 @@ class Server:
         raise RuntimeError("server did not become ready in 60 s")
 
     def stop(self) -> str:
-        if self.proc.poll() is None:
-            self.proc.kill()
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
         out, _ = self.proc.communicate(timeout=30)
         return out or ""
 

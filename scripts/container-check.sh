@@ -1,0 +1,99 @@
+#!/usr/bin/env bash
+# Builds docker/Dockerfile with Podman, runs the container against a small index built here, checks
+# /readyz and a real POST /segment from outside the container, then removes everything it made.
+# Fails loudly where it cannot run (no Podman, no root): a container check never passes silently.
+#   ASSETS=../shared/assets bash scripts/container-check.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ASSETS=${SIMPLACE_ASSETS_DIR:-$(cd .. && pwd)/shared/assets}
+fail() { echo "CONTAINER CHECK FAILED: $*" >&2; exit 1; }
+[ -d "$ASSETS/weights" ] || fail "no weights at $ASSETS/weights (set SIMPLACE_ASSETS_DIR)"
+[ "$(id -u)" = 0 ] || fail "needs root to install and run podman"
+
+W=$(mktemp -d); export DEBIAN_FRONTEND=noninteractive
+P=""
+cleanup() {
+  if [ -n "$P" ]; then $P rm -f simplace-check >/dev/null 2>&1 || true; $P rmi -a -f >/dev/null 2>&1 || true; fi
+  rm -rf "$W"
+}
+trap cleanup EXIT
+if ! command -v podman >/dev/null || ! command -v debootstrap >/dev/null; then
+  apt-get update -qq && apt-get install -y -qq podman runc debootstrap >/dev/null || fail "could not install podman"
+fi
+# runc, not crun (this kernel mixes cgroup v1 and v2); ulimits within the hard limits
+cat > "$W/containers.conf" <<CONF
+[containers]
+default_ulimits = ["nofile=$(ulimit -Hn):$(ulimit -Hn)", "nproc=32768:32768"]
+[engine]
+runtime = "runc"
+CONF
+export CONTAINERS_CONF=$W/containers.conf
+P="podman --root $W/storage --runroot $W/run"
+R=$W/rootfs
+# A local stand-in for the official python:3.11-slim (no registry is reachable here)
+MIRROR=$(awk '/^URIs:/ {print $2; exit}' /etc/apt/sources.list.d/debian.sources)
+debootstrap --variant=minbase --include=python3,python3-pip,python3-venv,ca-certificates bookworm "$R" "$MIRROR" \
+  >"$W/debootstrap.log" 2>&1 || { tail -20 "$W/debootstrap.log"; fail "debootstrap failed"; }
+cp /usr/local/share/ca-certificates/*.crt "$R/usr/local/share/ca-certificates/" 2>/dev/null || true
+chroot "$R" update-ca-certificates >/dev/null
+rm -f "$R"/usr/lib/python3*/EXTERNALLY-MANAGED; ln -sf /usr/bin/python3 "$R/usr/local/bin/python"
+tar -C "$R" -c . | $P import --change 'CMD ["python3"]' - docker.io/library/python:3.11-slim >/dev/null
+rm -rf "$R"
+
+# The CPU torch wheel lies in pip's find-links folder on these machines
+WHEELS=$(pip config list 2>/dev/null | awk -F"'" '/find-links/ {print $2; exit}')
+BUILD_ARGS=()
+VOLS=()
+if [ -n "$WHEELS" ] && ls "$WHEELS"/torch-2.13.0* >/dev/null 2>&1; then
+  BUILD_ARGS+=(--build-arg TORCH_FIND_LINKS=/wheels); VOLS+=(-v "$WHEELS:/wheels:ro")
+fi
+t0=$(date +%s)
+$P build --pull=never --network=host "${VOLS[@]}" "${BUILD_ARGS[@]}" -f docker/Dockerfile -t localhost/simplace:check . \
+  >"$W/build.log" 2>&1 || { tail -40 "$W/build.log"; fail "image build failed"; }
+echo "image built in $(( $(date +%s) - t0 )) s; size: $($P image inspect localhost/simplace:check --format '{{.Size}}') bytes"
+
+# A small index built on the host, mounted read-only
+.venv/bin/python - "$ASSETS" "$W" <<'PY'
+import sys
+from pathlib import Path
+from index_builder.build import build_index
+assets, w = Path(sys.argv[1]), Path(sys.argv[2])
+refs = w / "refs"; refs.mkdir()
+for pat in ("0006R0_*.png", "0016E5_*.png"):
+    for f in sorted((assets / "camvid" / "train").glob(pat))[:6]:
+        (refs / f.name).symlink_to(f.resolve())
+build_index(refs, w / "index", "espnetv2-s0.5-cityscapes", weights_dir=assets / "weights", progress=False)
+PY
+chmod -R a+rX "$W/index"
+PORT=$(.venv/bin/python -c "import socket; s=socket.socket(); s.bind(('127.0.0.1', 0)); print(s.getsockname()[1])")
+KEY=container-check-$RANDOM$RANDOM
+$P run -d --name simplace-check --network=host -v "$W/index:/index:ro" -v "$ASSETS/weights:/weights:ro" \
+  -e SIMPLACE_PORT="$PORT" -e SIMPLACE_API_KEYS="$KEY" -e SIMPLACE_K=3 -e SIMPLACE_L=6 \
+  localhost/simplace:check >/dev/null
+ok=""
+for _ in $(seq 1 120); do
+  if curl -fsS "http://127.0.0.1:$PORT/readyz" >/dev/null 2>&1; then ok=1; break; fi
+  sleep 1
+done
+[ -n "$ok" ] || { $P logs simplace-check | tail -40; fail "/readyz never answered 200"; }
+echo "readyz: $(curl -fsS "http://127.0.0.1:$PORT/readyz")"
+QUERY=$(ls "$ASSETS"/camvid/test/Seq05VD_*.png | head -1)
+code=$(curl -sS -o "$W/answer.json" -w '%{http_code}' -H "Authorization: Bearer $KEY" -H "Content-Type: image/png" \
+  --data-binary @"$QUERY" "http://127.0.0.1:$PORT/segment?place=Seq05VD")
+[ "$code" = 200 ] || { cat "$W/answer.json"; fail "POST /segment answered $code"; }
+.venv/bin/python - "$W/answer.json" <<'PY'
+import json, sys
+from app.api import rle
+a = json.load(open(sys.argv[1]))
+m = rle.decode(a["mask"])
+assert m.shape == (360, 480), m.shape
+assert 0.1 < m.mean() < 0.7, m.mean()
+assert all(n["place"] != "Seq05VD" for n in a["neighbours"])
+print(f"segment: 200, mask {m.shape[1]}x{m.shape[0]}, road {100 * m.mean():.1f} %, {a['timings_ms']['total']:.0f} ms")
+PY
+code=$(curl -sS -o /dev/null -w '%{http_code}' -H "Content-Type: image/png" --data-binary @"$QUERY" \
+  "http://127.0.0.1:$PORT/segment")
+[ "$code" = 401 ] || fail "a request without a key answered $code, not 401"
+[ "$($P inspect simplace-check --format '{{.Config.User}}')" = simplace ] || fail "the container does not run as simplace"
+$P stop -t 30 simplace-check >/dev/null
+echo "CONTAINER CHECK PASSED"
