@@ -54,7 +54,11 @@ def decode(
     except Image.DecompressionBombError as e:
         raise ImageError("too_many_pixels", f"image declares too many pixels: {e}") from e
     except (UnidentifiedImageError, OSError) as e:
-        head = data[:8] if isinstance(data, bytes) else Path(data).open("rb").read(8)
+        if isinstance(data, bytes):
+            head = data[:8]
+        else:
+            with Path(data).open("rb") as f:
+                head = f.read(8)
         if any(head.startswith(sig) for sig in _SIGNATURES):
             raise ImageError("corrupt", "the image data is truncated or corrupt: send the whole file") from e
         raise ImageError("unsupported_format", "the data is not an image Pillow can read (send PNG or JPEG)") from e

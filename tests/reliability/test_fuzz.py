@@ -1,4 +1,6 @@
-"""API fuzzing: schemathesis over the committed openapi.json against the app (ASGI): no 5xx, answers match the schema."""
+"""API fuzzing: schemathesis over the committed openapi.json against the app (ASGI).
+
+No 5xx, and every answer matches the schema."""
 
 from __future__ import annotations
 
