@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from app.core import fusion as fu
 from app.core.baselines import dataset_average_labels
-from app.core.calibrated import DEFAULT_ALPHA, calibrated_fusion
+from app.core.calibrated import DEFAULT_ALPHA, calibrated_evidence, calibrated_fusion
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import ENTRIES, get_segmenter
@@ -34,10 +34,12 @@ METHODS: dict[str, str] = {
     "paper-literal": "the paper's Prior+Query formula as printed (for comparison only)",
     "prior+query": "the product's fusion: the prior weighted by the reference-calibrated evidence that the "
     "network failed, fused as a product of experts in log-probability space (README)",
+    "prior+query-product": "the product's fusion with the query at full weight (a product of experts; ablation)",
     "gt-prior": "template from ground-truth pseudo-logits of the top-k references (index built with --gt-priors)",
     "gt-prior+query": "the product's fusion with ground-truth pseudo-logit templates",
 }
 DEFAULT_METHOD = "prior+query"
+CALIBRATED = ("prior+query", "gt-prior+query", "prior+query-product")
 DEFAULT_K = 5
 DEFAULT_L = 20
 #: GPS exclusion radius around the query's position, in metres.
@@ -205,16 +207,23 @@ class Engine:
         gt = method.startswith("gt-")
         if gt and self.index.gt_logits is None:
             raise EngineError(f"method {method} needs an index built with --labels and --gt-priors")
-        s = self._template(a, gt)
         ck, cl = self._coverages(a, gt)
+        if method in CALIBRATED:
+            quick = self._unchanged_if_normal(a, method, ck, cl, gt)
+            if quick is not None:
+                return quick
+        s = self._template(a, gt)
         if method in ("prior", "gt-prior"):
             lab = fu.argmax_labels(s)
             return MethodResult(
                 method, lab, lab == self.road, coverage_k=ck, coverage_l=cl, template_road=lab == self.road
             )
         t0 = time.perf_counter()
-        if method in ("prior+query", "gt-prior+query"):
-            r = calibrated_fusion(q, s, ck, cl, self.road, self.index.calibration, self.alpha, self.index.sigma_ref)
+        if method in CALIBRATED:
+            pooling = "product" if method == "prior+query-product" else "log-linear"
+            r = calibrated_fusion(
+                q, s, ck, cl, self.road, self.index.calibration, self.alpha, self.index.sigma_ref, pooling
+            )
         else:
             variant: fu.Variant = "paper-literal" if method == "paper-literal" else "bayes"
             r = fu.similar_place_fusion(q, s, ck, cl, self.road, sigma_fallback=self.index.sigma_ref, variant=variant)
@@ -231,6 +240,32 @@ class Engine:
             template_road=fu.argmax_labels(s) == self.road,
             extra={} if r.p_value is None else {"p_value": r.p_value, "prior_weight": r.prior_weight},
         )
+
+    def _unchanged_if_normal(self, a: Analysis, method: str, ck: NDArray[np.float64], cl: NDArray[np.float64],
+                             gt: bool) -> MethodResult | None:  # fmt: skip
+        """The calibrated methods leave a normal-looking query as it is: answer without building the template."""
+        t0 = time.perf_counter()
+        a_q = fu.argmax_labels(a.query_logits)
+        cov_q = fu.coverage(a_q, self.n_classes)
+        p, beta = calibrated_evidence(cov_q, cl, self.index.calibration, self.alpha)
+        if beta > 0:
+            return None
+        n_pix = a_q.size
+        omega = (np.abs(cl - ck) + 1.0 / n_pix) / (np.abs(cov_q - cl) + 1.0 / n_pix)
+        a.timings_ms["fusion"] = a.timings_ms.get("fusion", 0.0) + (time.perf_counter() - t0) * 1e3
+        return MethodResult(method, a_q, a_q == self.road, omega=omega, gain=np.zeros(self.n_classes),
+                            coverage_query=cov_q, coverage_k=ck, coverage_l=cl,
+                            template_road=self._coarse_template_road(a, gt),
+                            extra={"p_value": p, "prior_weight": beta})  # fmt: skip
+
+    def _coarse_template_road(self, a: Analysis, gt: bool) -> NDArray[np.bool_]:
+        """The template's road at the stored resolution, enlarged (for pictures; the fusion never uses it)."""
+        rows = self.index.stored_logits([n.id for n in a.top_k], gt=gt)
+        lab = rows.astype(np.float32).mean(0).argmax(0)
+        h, w = a.image_size
+        yi = np.minimum((np.arange(h) * lab.shape[0]) // h, lab.shape[0] - 1)
+        xi = np.minimum((np.arange(w) * lab.shape[1]) // w, lab.shape[1] - 1)
+        return np.asarray(lab[yi][:, xi] == self.road)
 
     def query(
         self,

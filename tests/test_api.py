@@ -85,7 +85,11 @@ def test_segment_returns_a_mask_of_the_image_size(client: TestClient) -> None:
     assert len(sims) == 6 and sims == sorted(sims, reverse=True)
     assert all(n["place"] != "placeA" for n in body["neighbours"])
     assert [n["in_template"] for n in body["neighbours"]] == [True] * 3 + [False] * 3
-    assert {"decode", "forward", "descriptor", "search", "template", "encode", "total"} <= set(body["timings_ms"])
+    # a normal-looking query needs no template: the product leaves it as it is and says why
+    assert {"decode", "forward", "descriptor", "search", "fusion", "encode", "total"} <= set(body["timings_ms"])
+    assert body["evidence"]["prior_weight"] == 0.0 or "template" in body["timings_ms"]
+    paper = post(client, png(QUERY), place="placeA", method="paper").json()
+    assert "template" in paper["timings_ms"] and paper["evidence"] is None
     assert body["model"]["segmenter"] == "colournet" and body["index"]["references"] == 24
     assert r.headers["X-Request-Id"] == body["request_id"]
 

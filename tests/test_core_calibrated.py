@@ -42,16 +42,26 @@ def test_hand_computed_fusion() -> None:
     # 2 classes, 1x2 pixels; road = 1. Query: pixel 0 unsure (0.1 vs 0), pixel 1 confident class 0.
     q = np.array([[[0.1, 5.0]], [[0.0, 0.0]]], np.float32)
     s = np.array([[[0.0, 0.0]], [[3.0, 3.0]]], np.float32)  # the template says road everywhere
-    r = calibrated_fusion(q, s, [0.0, 1.0], [0.0, 1.0], 1, REF)
-    # C_q = (1, 0), C_l = (0, 1): deviation 1.0 > every reference -> p = 0.01, beta = 1
-    assert r.p_value == pytest.approx(0.01) and r.prior_weight == pytest.approx(1.0)
     lq, ls = log_softmax(q), log_softmax(s)
-    expected = lq + ls
-    np.testing.assert_allclose(r.logits, expected, rtol=1e-6)
-    # pixel 0 flips to road (the query was unsure), pixel 1 keeps the query's confident class 0:
+    # C_q = (1, 0), C_l = (0, 1): deviation 1.0 > every reference -> p = 0.01, beta = 1
+    prod = calibrated_fusion(q, s, [0.0, 1.0], [0.0, 1.0], 1, REF, pooling="product")
+    assert prod.p_value == pytest.approx(0.01) and prod.prior_weight == pytest.approx(1.0)
+    np.testing.assert_allclose(prod.logits, lq + ls, rtol=1e-6)
+    # product: pixel 0 flips to road (the query was unsure), pixel 1 keeps the query's confident class 0:
     # 5 + log(1/(1+e^3)) = 1.951 > log(1/(1+e^5)) + log(e^3/(1+e^3)) = -5.05
-    assert r.labels.tolist() == [[1, 0]]
-    np.testing.assert_allclose(r.gain, [1.0, 1.0])
+    assert prod.labels.tolist() == [[1, 0]]
+    np.testing.assert_allclose(prod.gain, [1.0, 1.0])
+    # log-linear at beta = 1: the prior alone inside the union -> road on both pixels
+    lin = calibrated_fusion(q, s, [0.0, 1.0], [0.0, 1.0], 1, REF)
+    np.testing.assert_allclose(lin.logits, ls, rtol=1e-6, atol=1e-6)
+    assert lin.labels.tolist() == [[1, 1]]
+    # one of 99 references deviates more than 1.0: p = (1 + 1) / 100, beta = ln(0.05/0.02) / ln(5) = 0.569
+    ref = np.concatenate([REF[:98], [2.0]])
+    half = calibrated_fusion(q, s, [0.0, 1.0], [0.0, 1.0], 1, ref)
+    assert half.p_value == pytest.approx(0.02)
+    assert half.prior_weight == pytest.approx(math.log(2.5) / math.log(5))
+    beta = half.prior_weight
+    np.testing.assert_allclose(half.logits, (1 - beta) * lq + beta * ls, rtol=1e-5, atol=1e-6)
 
 
 def test_normal_query_is_returned_unchanged() -> None:
@@ -102,12 +112,15 @@ def test_more_deviation_never_means_less_prior(ref: list[float], t1: float, t2: 
     assert prior_weight(p_value(hi, r), len(r)) >= prior_weight(p_value(lo, r), len(r))
 
 
-def test_beta_limits_of_the_update() -> None:
+@pytest.mark.parametrize("pooling", ["log-linear", "product"])
+def test_beta_limits_of_the_update(pooling: str) -> None:
     rng = np.random.default_rng(1)
     q = rng.normal(size=(4, 3, 3)).astype(np.float32)
     s = rng.normal(size=(4, 3, 3)).astype(np.float32) * 10
     mask = np.ones((3, 3), bool)
-    assert np.array_equal(log_prob_update(q, s, 0.0, mask), q)
+    assert np.array_equal(log_prob_update(q, s, 0.0, mask, pooling), q)
     # with beta = 1 a very confident template outvotes a diffuse query
     flat = np.zeros_like(q)
-    np.testing.assert_array_equal(log_prob_update(flat, s, 1.0, mask).argmax(0), s.argmax(0))
+    np.testing.assert_array_equal(log_prob_update(flat, s, 1.0, mask, pooling).argmax(0), s.argmax(0))
+    with pytest.raises(CoreInputError, match="pooling"):
+        log_prob_update(q, s, 0.5, mask, "mean")

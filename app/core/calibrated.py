@@ -63,6 +63,18 @@ def prior_weight(p: float, n_reference: int, alpha: float = DEFAULT_ALPHA) -> fl
     return float(np.clip(math.log(alpha / p) / math.log(floor), 0.0, 1.0))
 
 
+def calibrated_evidence(
+    coverage_query: NDArray[np.floating],
+    coverage_l: NDArray[np.floating],
+    reference_deviations: NDArray[np.floating],
+    alpha: float = DEFAULT_ALPHA,
+) -> tuple[float, float]:
+    """(p, beta) for a query: steps 1-3 of the module docstring, from coverages alone (no template needed)."""
+    ref = np.asarray(reference_deviations, dtype=np.float64)
+    p = p_value(coverage_deviation(coverage_query, coverage_l), ref)
+    return p, prior_weight(p, ref.size, alpha)
+
+
 def log_softmax(x: NDArray[np.floating]) -> NDArray[np.float32]:
     """Numerically stable log-softmax over the class axis of (C, H, W)."""
     a = np.asarray(x, dtype=np.float32)
@@ -71,15 +83,30 @@ def log_softmax(x: NDArray[np.floating]) -> NDArray[np.float32]:
     return (z - np.log(np.exp(z).sum(axis=0, keepdims=True))).astype(np.float32)
 
 
+POOLINGS = ("log-linear", "product")
+
+
 def log_prob_update(
-    query_logits: NDArray[np.floating], template_logits: NDArray[np.floating], beta: float, mask: NDArray[np.bool_]
+    query_logits: NDArray[np.floating],
+    template_logits: NDArray[np.floating],
+    beta: float,
+    mask: NDArray[np.bool_],
+    pooling: str = "log-linear",
 ) -> NDArray[np.float32]:
-    """``log softmax(Q) + beta log softmax(S)`` inside ``mask``; ``Q`` elsewhere (everywhere if beta=0)."""
+    """Fuse in log-probability space inside ``mask``; ``Q`` elsewhere (and everywhere if beta=0).
+
+    ``log-linear``: ``(1 - beta) log softmax(Q) + beta log softmax(S)`` (the evidence moves weight from
+    the query to the prior; beta = 1 is the prior alone). ``product``: ``log softmax(Q) + beta log softmax(S)``
+    (the query keeps its full weight).
+    """
+    if pooling not in POOLINGS:
+        raise CoreInputError(f"pooling must be one of {POOLINGS}, got {pooling!r}")
     q = np.asarray(query_logits, dtype=np.float32)
     out = q.copy()
     if beta <= 0.0 or not mask.any():
         return out
-    fused = log_softmax(q) + np.float32(beta) * log_softmax(template_logits)
+    w_q = np.float32(1.0 - beta) if pooling == "log-linear" else np.float32(1.0)
+    fused = w_q * log_softmax(q) + np.float32(beta) * log_softmax(template_logits)
     np.copyto(out, fused, where=mask[None, :, :])
     return out
 
@@ -93,6 +120,7 @@ def calibrated_fusion(
     reference_deviations: NDArray[np.floating],
     alpha: float = DEFAULT_ALPHA,
     sigma_fallback: NDArray[np.floating] | Sequence[float] | None = None,
+    pooling: str = "log-linear",
 ) -> FusionResult:
     """The product's Prior+Query (module docstring). Shapes as in ``similar_place_fusion``.
 
@@ -118,10 +146,9 @@ def calibrated_fusion(
     a_q = argmax_labels(q)
     a_s = argmax_labels(s)
     cov_q = coverage(a_q, n_classes)
-    p = p_value(coverage_deviation(cov_q, cl), ref)
-    beta = prior_weight(p, ref.size, alpha)
+    p, beta = calibrated_evidence(cov_q, cl, ref, alpha)
     union = union_mask(a_q, a_s, targets)
-    fused = log_prob_update(q, s, beta, union)
+    fused = log_prob_update(q, s, beta, union, pooling)
     labels = argmax_labels(fused) if beta > 0 else a_q
     sigma_q = class_sigma(q, a_q, fallback)
     sigma_s = class_sigma(s, a_s, fallback)

@@ -50,7 +50,7 @@ ROWS = (
 
 
 def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity: int, columns: list[str],
-        descriptor: str, tag: str) -> dict[str, Any]:  # fmt: skip
+        descriptor: str, tag: str, methods: list[str] | None = None) -> dict[str, Any]:  # fmt: skip
     prepare.main(assets, work / "data")
     data = work / "data"
     summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor, "networks": {}}
@@ -68,7 +68,8 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
                 continue
             out = work / f"eval-{tag}" / net / col.replace(" ", "_")
             res = evaluate(eng, data / folder, data / f"{folder}_labels", out, condition=cond, severity=severity,
-                           seed=0, k=k, l=l, label_map="camvid", figures=True)  # fmt: skip
+                           seed=0, k=k, l=l, label_map="camvid", methods=methods,
+                           figures=True)  # fmt: skip
             net_res[col] = {m: v for m, v in res["methods"].items()}
             net_res[col]["_timing_ms"] = res["timing_ms_per_query"]
             print(net, col, {m: v["road_iou"] for m, v in res["methods"].items()}, flush=True)
@@ -107,13 +108,14 @@ def main() -> None:
     ap.add_argument("--l", type=int, default=20)
     ap.add_argument("--severity", type=int, default=3)
     ap.add_argument("--descriptor", default="thumbnail")
+    ap.add_argument("--methods", default=None, help="comma-separated methods (default: all)")
     ap.add_argument(
         "--tag", default="main", help="name of this run (results go to <work>/eval-<tag>, summary-<tag>.json)"
     )
     args = ap.parse_args()
     columns = args.columns.split(",")
     summary = run(args.assets, args.work, args.networks.split(","), args.k, args.l, args.severity, columns,
-                  args.descriptor, args.tag)  # fmt: skip
+                  args.descriptor, args.tag, args.methods.split(",") if args.methods else None)  # fmt: skip
     summary["command"] = " ".join(sys.argv)
     (HERE / f"summary-{args.tag}.json").write_text(json.dumps(summary, indent=2))
     md = table(summary, columns)

@@ -1,0 +1,161 @@
+"""What the priors cost on top of the bare network, per stage, in one run on one machine.
+
+    python benchmarks/performance/overhead.py --index INDEX --images DIR [--n 40] [--condition none]
+
+Measures on the same images: the bare segmenter forward (``Segmenter.run``), the engine's stages
+(forward, descriptor, search, template, fusion), and the service end to end through a real uvicorn on
+127.0.0.1 (decode and encode included). Prints the figures and writes overhead.json beside this file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import platform
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+sys.path.insert(0, str(REPO))
+
+import httpx  # noqa: E402
+import numpy as np  # noqa: E402
+from PIL import Image  # noqa: E402
+
+from app import imaging  # noqa: E402
+from app.engine import Engine  # noqa: E402
+from index_builder.conditions import apply_condition  # noqa: E402
+
+
+def _p(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q))
+
+
+def measure(index: Path, images: list[Path], weights: Path | None, condition: str, method: str) -> dict[str, Any]:
+    eng = Engine.from_index(index, weights, threads=1, verify=False)
+    imgs = [apply_condition(imaging.decode(f), condition, 3, 0, f.name) for f in images]
+    for im in imgs[:3]:  # warm-up
+        eng.segmenter.run([im])
+        eng.apply(eng.analyse(im, 5, 20), method)
+    bare = []
+    for im in imgs:
+        t0 = time.perf_counter()
+        eng.segmenter.run([im])
+        bare.append((time.perf_counter() - t0) * 1e3)
+    stages: dict[str, list[float]] = {}
+    total = []
+    for im in imgs:
+        t0 = time.perf_counter()
+        a = eng.analyse(im, 5, 20)
+        eng.apply(a, method)
+        total.append((time.perf_counter() - t0) * 1e3)
+        for k, v in a.timings_ms.items():
+            stages.setdefault(k, []).append(v)
+    for k in ("template", "fusion"):
+        stages.setdefault(k, [0.0])
+    med = {k: round(statistics.median(v), 2) for k, v in stages.items()}
+    extra = sum(statistics.mean(stages[k]) for k in ("descriptor", "search", "template", "fusion") if k in stages)
+    return {
+        "bare_forward_ms": {
+            "p50": round(_p(bare, 50), 1),
+            "p95": round(_p(bare, 95), 1),
+            "mean": round(statistics.mean(bare), 1),
+        },
+        "engine_ms": {"p50": round(_p(total, 50), 1), "p95": round(_p(total, 95), 1)},
+        "stage_median_ms": med,
+        "stage_mean_ms": {k: round(statistics.mean(v), 2) for k, v in stages.items()},
+        "priors_share_of_forward": round(extra / statistics.mean(bare), 4),
+        "engine_over_bare_p50": round(_p(total, 50) / _p(bare, 50), 3),
+    }
+
+
+def service(index: Path, images: list[Path], weights: Path | None, condition: str) -> dict[str, Any]:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {
+        **os.environ,
+        "SIMPLACE_AUTH": "off",
+        "SIMPLACE_TORCH_THREADS": "1",
+        "SIMPLACE_MAX_CONCURRENCY": "1",
+        "SIMPLACE_VERIFY_INDEX": "false",
+        "SIMPLACE_LOG_LEVEL": "warning",
+    }
+    if weights:
+        env["SIMPLACE_WEIGHTS_DIR"] = str(weights)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve", "--index", str(index), "--port", str(port)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        url = f"http://127.0.0.1:{port}"
+        for _ in range(600):
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        bodies = []
+        for f in images:
+            buf = io.BytesIO()
+            Image.fromarray(apply_condition(imaging.decode(f), condition, 3, 0, f.name)).save(buf, format="PNG")
+            bodies.append(buf.getvalue())
+        lat = []
+        with httpx.Client(timeout=60) as c:
+            for b in bodies[:3]:
+                c.post(f"{url}/segment", content=b, headers={"Content-Type": "image/png"})
+            for b in bodies:
+                t0 = time.perf_counter()
+                r = c.post(f"{url}/segment", content=b, headers={"Content-Type": "image/png"})
+                lat.append((time.perf_counter() - t0) * 1e3)
+                assert r.status_code == 200, r.text
+        return {"p50_ms": round(_p(lat, 50), 1), "p95_ms": round(_p(lat, 95), 1)}
+    finally:
+        os.killpg(proc.pid, 9)
+        proc.wait()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--index", type=Path, required=True)
+    ap.add_argument("--images", type=Path, required=True)
+    ap.add_argument("--weights-dir", type=Path, default=None)
+    ap.add_argument("--n", type=int, default=40)
+    ap.add_argument("--method", default="prior+query")
+    ap.add_argument("--out", type=Path, default=HERE / "overhead.json")
+    args = ap.parse_args()
+    images = imaging.list_images(args.images)[: args.n]
+    result: dict[str, Any] = {
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(),
+            "python": platform.python_version(),
+        },
+        "command": " ".join(sys.argv),
+        "images": len(images),
+        "method": args.method,
+    }
+    for condition in ("none", "night"):
+        r = measure(args.index, images, args.weights_dir, condition, args.method)
+        r["service"] = service(args.index, images, args.weights_dir, condition)
+        r["service_over_bare_p50"] = round(r["service"]["p50_ms"] / r["bare_forward_ms"]["p50"], 3)
+        result[condition] = r
+        print(condition, json.dumps(r, indent=2), flush=True)
+    args.out.write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,116 @@
+"""Search at fleet scale: latency and recall@l of the store's FAISS index types on synthetic descriptors,
+and resident memory of the memory-mapped logits store against its size on disk.
+
+    python benchmarks/performance/scale.py [--sizes 1000,10000,100000,1000000] [--dim 256]
+
+Synthetic descriptors are clustered unit vectors (places with look-alikes), queries are perturbed
+members. Recall@l is the share of the exact top-l (IndexFlatIP) that the index returns. Writes scale.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+import faiss  # noqa: E402
+import numpy as np  # noqa: E402
+
+from app.store.index import build_search_index, choose_search  # noqa: E402
+
+L = 20
+QUERIES = 200
+
+
+def rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def data(n: int, d: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    centres = rng.normal(size=(max(1, n // 50), d)).astype(np.float32)
+    x = centres[rng.integers(0, len(centres), n)] + 0.6 * rng.normal(size=(n, d)).astype(np.float32)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    q = x[rng.integers(0, n, QUERIES)] + 0.2 * rng.normal(size=(QUERIES, d)).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return x, q
+
+
+def search_ms(index: Any, q: np.ndarray) -> tuple[float, np.ndarray]:
+    ids = np.zeros((len(q), L), dtype=np.int64)
+    t0 = time.perf_counter()
+    for i in range(len(q)):  # one query at a time, as the service searches
+        ids[i] = index.search(q[i : i + 1], L)[1][0]
+    return (time.perf_counter() - t0) * 1e3 / len(q), ids
+
+
+def logits_memory(n: int, shape: tuple[int, int, int]) -> dict[str, float]:
+    """RSS before and after reading 5 random rows of an n-row float16 memory map (sparse on disk)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "logits.npy"
+        arr = np.lib.format.open_memmap(path, mode="w+", dtype=np.float16, shape=(n, *shape))
+        del arr
+        before = rss_mb()
+        m = np.load(path, mmap_mode="r", allow_pickle=False)
+        rows = np.asarray(m[np.sort(np.random.default_rng(0).integers(0, n, 5))], dtype=np.float32)
+        after = rss_mb()
+        return {
+            "store_gb": round(n * int(np.prod(shape)) * 2 / 1e9, 2),
+            "rss_before_mb": round(before, 1),
+            "rss_after_reading_k_rows_mb": round(after, 1),
+            "rows_sum": float(rows.sum()),
+        }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="1000,10000,100000,1000000")
+    ap.add_argument("--dim", type=int, default=256)
+    ap.add_argument("--kinds", default="flat,hnsw,ivf,ivfpq")
+    ap.add_argument("--hnsw-max", type=int, default=200_000, help="skip HNSW above this size (its build is slow)")
+    ap.add_argument("--out", type=Path, default=HERE / "scale.json")
+    args = ap.parse_args()
+    faiss.omp_set_num_threads(os.cpu_count() or 1)
+    rng = np.random.default_rng(0)
+    results: dict[str, Any] = {
+        "machine": {"cpu": platform.machine(), "cores": os.cpu_count()},
+        "dim": args.dim,
+        "l": L,
+        "queries": QUERIES,
+        "command": " ".join(sys.argv),
+        "sizes": {},
+    }
+    for n in (int(s) for s in args.sizes.split(",")):
+        x, q = data(n, args.dim, rng)
+        exact = build_search_index(x, "flat")
+        flat_ms, truth = search_ms(exact, q)
+        row: dict[str, Any] = {"auto_choice": choose_search(n), "flat": {"ms": round(flat_ms, 3), "recall": 1.0}}
+        for kind in args.kinds.split(","):
+            if kind == "flat" or (kind == "hnsw" and n > args.hnsw_max):
+                continue
+            t0 = time.perf_counter()
+            index = build_search_index(x, kind)
+            build_s = time.perf_counter() - t0
+            ms, ids = search_ms(index, q)
+            recall = float(np.mean([len(set(a) & set(b)) / L for a, b in zip(ids, truth, strict=True)]))
+            row[kind] = {"ms": round(ms, 3), "recall": round(recall, 3), "build_s": round(build_s, 1)}
+        row["logits_store"] = logits_memory(n, (20, 45, 60))
+        results["sizes"][str(n)] = row
+        print(n, json.dumps(row), flush=True)
+        del x, exact
+    args.out.write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
