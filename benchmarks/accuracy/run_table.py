@@ -44,6 +44,7 @@ ROWS = (
     ("paper", "Prior+Query (paper, Gaussian product corrected)"),
     ("paper-literal", "Prior+Query (paper, formula as printed)"),
     ("prior+query", "**Prior+Query (product default)**"),
+    ("prior+query-product", "Prior+Query (product, query at full weight: first design)"),
     ("gt-prior", "GT Similar Place Prior"),
     ("gt-prior+query", "GT Prior+Query (product)"),
 )
