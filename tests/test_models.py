@@ -206,3 +206,33 @@ def test_thumbnail_ignores_global_brightness() -> None:
     d = ThumbnailDescriptor()
     darker = (img * 0.5).astype(np.uint8)
     assert float(d.describe(img) @ d.describe(darker)) > 0.95
+
+
+def test_onnx_export_gives_the_same_logits(weights_dir: Path, camvid: Path, tmp_path: Path) -> None:
+    pytest.importorskip("onnxruntime", reason="the onnx extra is not installed (pip install 'simplace[onnx]')")
+    pytest.importorskip("onnx", reason="exporting needs the onnx package")
+    seg = registry.get_segmenter("espnet-camvid", weights_dir)
+    net = registry.ENTRIES["espnet-camvid"].build()
+    sd = torch.load(weights_dir / "espnet_p2q8_camvid12.pth", map_location="cpu", weights_only=True)
+    net.load_state_dict(sd)
+    net.eval()
+
+    class LogitsOnly(torch.nn.Module):
+        def __init__(self, m: torch.nn.Module) -> None:
+            super().__init__()
+            self.m = m
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.m(x)  # type: ignore[no-any-return]
+
+    path = tmp_path / "espnet.onnx"
+    torch.onnx.export(LogitsOnly(net), torch.zeros(1, 3, 360, 480), str(path), dynamo=False, opset_version=17,
+                      input_names=["x"], output_names=["logits"])  # fmt: skip
+    pre = seg.preprocessing
+    path.with_suffix(".json").write_text(json.dumps({
+        "name": "espnet-onnx", "class_names": list(seg.class_names), "road_class": 3, "void_class": 11,
+        "mean": list(pre.mean), "std": list(pre.std), "channel_order": "BGR", "input_scale": 1.0,
+        "output_scale": 1 / 255, "stride": 8, "input_size": [360, 480]}))  # fmt: skip
+    mine = registry.get_segmenter(str(path))
+    img = decode(_seq05(camvid)[5])
+    np.testing.assert_allclose(mine.logits(img), seg.logits(img), atol=1e-3)

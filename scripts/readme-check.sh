@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# Runs the README's commands as a user would (CI calls this after the test suite), so it cannot rot:
+# the first fresh-machine command (serve the default), the index commands, and the curl calls.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ASSETS=${SIMPLACE_ASSETS_DIR:-$(cd .. && pwd)/shared/assets}
+fail() { echo "README CHECK FAILED: $*" >&2; exit 1; }
+W=$(mktemp -d)
+PORT=$(python3 -c "import socket; s=socket.socket(); s.bind(('127.0.0.1', 0)); print(s.getsockname()[1])")
+cleanup() { [ -n "${PID:-}" ] && kill -- -"$PID" 2>/dev/null; rm -rf "$W"; }
+trap cleanup EXIT
+
+# 1. bash scripts/serve-default.sh (its own session, so that it and its children stop together)
+SIMPLACE_PORT=$PORT setsid bash scripts/serve-default.sh >"$W/serve.log" 2>&1 &
+PID=$!
+for _ in $(seq 1 600); do
+  curl -fsS "http://127.0.0.1:$PORT/readyz" >/dev/null 2>&1 && break
+  kill -0 "$PID" 2>/dev/null || { tail -30 "$W/serve.log"; fail "serve-default.sh exited"; }
+  sleep 1
+done
+curl -fsS "http://127.0.0.1:$PORT/readyz" >/dev/null || { tail -30 "$W/serve.log"; fail "the default service is not ready"; }
+KEY=$(cat .cache/api-key)
+FRAME=$(ls "$ASSETS"/camvid/test/Seq05VD_*.png | head -1)
+# 2. the README's curl calls
+curl -fsS -H "Authorization: Bearer $KEY" -H "Content-Type: image/png" --data-binary @"$FRAME" \
+  "http://127.0.0.1:$PORT/segment?place=Seq05VD" > "$W/answer.json" || fail "POST /segment"
+RID=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['request_id'])" "$W/answer.json")
+curl -fsS -H "Authorization: Bearer $KEY" -H "Content-Type: image/png" --data-binary @"$FRAME" \
+  "http://127.0.0.1:$PORT/segment?format=png" -o "$W/road.png" || fail "POST /segment?format=png"
+curl -fsS -H "Authorization: Bearer $KEY" "http://127.0.0.1:$PORT/neighbours?request_id=$RID" >/dev/null \
+  || fail "GET /neighbours"
+.venv/bin/python - "$W/answer.json" "$W/road.png" <<'PY'
+import json, sys
+from PIL import Image
+from app.api import rle
+a = json.load(open(sys.argv[1]))
+road = rle.decode(a["mask"])
+assert road.shape == (360, 480) and Image.open(sys.argv[2]).size == (480, 360)
+print("README /segment:", a["omega"]["road"], a["gain"]["road"], a["timings_ms"]["total"])
+PY
+# 3. the index commands on a few of your own images
+mkdir -p "$W/refs"
+for f in $(ls "$ASSETS"/camvid/train/0006R0_*.png | head -4) $(ls "$ASSETS"/camvid/train/0016E5_*.png | head -4); do
+  ln -s "$f" "$W/refs/"
+done
+.venv/bin/simplace index build --images "$W/refs" --segmenter espnetv2-s0.5-cityscapes --descriptor thumbnail \
+  --out "$W/my-index" --weights-dir "$ASSETS/weights" || fail "simplace index build"
+.venv/bin/simplace index info "$W/my-index" >/dev/null || fail "simplace index info"
+.venv/bin/simplace index verify "$W/my-index" || fail "simplace index verify"
+.venv/bin/simplace models >/dev/null || fail "simplace models"
+echo "README CHECK PASSED"
