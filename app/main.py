@@ -12,14 +12,16 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
 
 import faiss
 import torch
-from fastapi import FastAPI, Request, Response
+from fastapi import FastAPI
 from pydantic import ValidationError
+from starlette.datastructures import MutableHeaders
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api import errors
 from app.api.routes import PRODUCT, VERSION, build_router
@@ -127,34 +129,59 @@ def create_app(settings: Settings | None = None, engine_factory: EngineFactory |
     errors.install(app)
     app.include_router(build_router(s))
 
-    @app.middleware("http")
-    async def request_context(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
-        service: Service | None = getattr(request.app.state, "service", None)
-        request.state.request_id = service.new_request_id() if service else Service.new_request_id()
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        dt = time.perf_counter() - t0
-        route = request.scope.get("route")
-        endpoint = getattr(route, "path", "unmatched")
-        response.headers["X-Request-Id"] = request.state.request_id
-        if service is not None:
-            service.metrics.requests.labels(endpoint, str(response.status_code)).inc()
-            service.metrics.latency.labels(endpoint).observe(dt)
-        if endpoint not in ("/healthz", "/readyz", "/metrics"):
-            log.info(
-                "request",
-                extra={
-                    "request_id": request.state.request_id,
-                    "method": request.method,
-                    "endpoint": endpoint,
-                    "status": response.status_code,
-                    "duration_ms": round(dt * 1e3, 2),
-                    "timings_ms": getattr(request.state, "timings", None),
-                },
-            )
-        return response
-
+    app.add_middleware(RequestContext)
     return app
+
+
+class RequestContext:
+    """Pure ASGI middleware: a request id on every request and answer, metrics, one JSON log line.
+
+    (Not BaseHTTPMiddleware: that wraps the body stream, and an answer given before an upload is read
+    in full could leave the client waiting.)
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        rid = Service.new_request_id()
+        state = scope.setdefault("state", {})
+        state["request_id"] = rid
+        status = 500
+        t0 = time.perf_counter()
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+                MutableHeaders(scope=message)["X-Request-Id"] = rid
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_with_id)
+        finally:
+            dt = time.perf_counter() - t0
+            endpoint = getattr(scope.get("route"), "path", "unmatched")
+            app_state = getattr(scope.get("app"), "state", None)
+            service: Service | None = getattr(app_state, "service", None)
+            if service is not None:
+                service.metrics.requests.labels(endpoint, str(status)).inc()
+                service.metrics.latency.labels(endpoint).observe(dt)
+            if endpoint not in ("/healthz", "/readyz", "/metrics"):
+                log.info(
+                    "request",
+                    extra={
+                        "request_id": rid,
+                        "method": scope.get("method"),
+                        "endpoint": endpoint,
+                        "status": status,
+                        "duration_ms": round(dt * 1e3, 2),
+                        "timings_ms": state.get("timings"),
+                    },
+                )
 
 
 async def _watch(service: Service) -> None:

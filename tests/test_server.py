@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -49,6 +50,7 @@ class Server:
     def __init__(self, index: Path, **env: str) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
+        self.log = tempfile.NamedTemporaryFile(prefix="simplace-server-", suffix=".log", delete=False)  # noqa: SIM115
         e = {
             **os.environ,
             "SIMPLACE_API_KEYS": KEY,
@@ -73,15 +75,14 @@ class Server:
             ],
             cwd=REPO,
             env=e,
-            stdout=subprocess.PIPE,
+            stdout=self.log,  # a file, never a pipe: an unread pipe fills up and blocks the server's logging
             stderr=subprocess.STDOUT,
-            text=True,
             start_new_session=True,  # its own process group: the workers go down with it
         )
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited: {self.proc.stdout.read() if self.proc.stdout else ''}")
+                raise RuntimeError(f"server exited: {Path(self.log.name).read_text()}")
             try:
                 if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
                     return
@@ -94,8 +95,9 @@ class Server:
     def stop(self) -> str:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(self.proc.pid, signal.SIGKILL)
-        out, _ = self.proc.communicate(timeout=30)
-        return out or ""
+        self.proc.wait(timeout=30)
+        self.log.close()
+        return Path(self.log.name).read_text(errors="replace")
 
 
 @pytest.fixture()

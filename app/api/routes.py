@@ -1,5 +1,6 @@
 """HTTP routes. Thin: parse and check the request, run the engine in the bounded pool, shape the answer."""
 
+import contextlib
 import time
 from collections.abc import AsyncGenerator
 from importlib import resources
@@ -214,7 +215,14 @@ def build_router(settings: Settings) -> APIRouter:
         meth = method or settings.method
         if meth not in METHODS:
             raise ApiError(422, "invalid_parameter", f"unknown method {meth!r}; valid: {', '.join(METHODS)}")
-        service.admit()
+        try:
+            service.admit()
+        except ApiError:
+            # read (and drop) the upload first: answering while the client still sends would reset the
+            # connection, and the client would see an error instead of the 429 and its Retry-After
+            with contextlib.suppress(ApiError):
+                await read_body(request, settings.max_body_bytes)
+            raise
         try:
             body = await image_bytes(request, settings)
             engine = service.engine

@@ -1,0 +1,127 @@
+"""Requests per second of the service for 1 and 2 uvicorn workers and several client concurrencies.
+
+    python benchmarks/performance/throughput.py --index INDEX --images DIR [--seconds 15]
+
+Each worker computes one request at a time with one torch thread (the settings of the Kubernetes
+manifest), so a machine with C cores runs C workers. Writes throughput.json beside this file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+sys.path.insert(0, str(REPO))
+
+import httpx  # noqa: E402
+import numpy as np  # noqa: E402
+from PIL import Image  # noqa: E402
+
+from app import imaging  # noqa: E402
+
+
+def serve(index: Path, workers: int, weights: Path | None) -> tuple[subprocess.Popen[bytes], str]:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {
+        **os.environ,
+        "SIMPLACE_AUTH": "off",
+        "SIMPLACE_TORCH_THREADS": "1",
+        "SIMPLACE_MAX_CONCURRENCY": "1",
+        "SIMPLACE_MAX_QUEUE": "64",
+        "SIMPLACE_VERIFY_INDEX": "false",
+        "SIMPLACE_LOG_LEVEL": "warning",
+        "SIMPLACE_WORKERS": str(workers),
+    }
+    if weights:
+        env["SIMPLACE_WEIGHTS_DIR"] = str(weights)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve", "--index", str(index), "--port", str(port)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(900):
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    raise RuntimeError("server not ready")
+
+
+async def drive(url: str, bodies: list[bytes], concurrency: int, seconds: float) -> dict[str, Any]:
+    lat: list[float] = []
+    codes: dict[int, int] = {}
+    stop = time.monotonic() + seconds
+
+    async def worker(i: int, client: httpx.AsyncClient) -> None:
+        j = i
+        while time.monotonic() < stop:
+            t0 = time.perf_counter()
+            r = await client.post(
+                f"{url}/segment", content=bodies[j % len(bodies)], headers={"Content-Type": "image/png"}
+            )
+            codes[r.status_code] = codes.get(r.status_code, 0) + 1
+            if r.status_code == 200:
+                lat.append(time.perf_counter() - t0)
+            j += concurrency
+
+    t0 = time.monotonic()
+    async with httpx.AsyncClient(timeout=120) as client:
+        await asyncio.gather(*(worker(i, client) for i in range(concurrency)))
+    elapsed = time.monotonic() - t0
+    return {
+        "rps": round(codes.get(200, 0) / elapsed, 2),
+        "p50_ms": round(1e3 * float(np.median(lat)), 1),
+        "p95_ms": round(1e3 * float(np.percentile(lat, 95)), 1),
+        "statuses": codes,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--index", type=Path, required=True)
+    ap.add_argument("--images", type=Path, required=True)
+    ap.add_argument("--weights-dir", type=Path, default=None)
+    ap.add_argument("--seconds", type=float, default=15.0)
+    ap.add_argument("--out", type=Path, default=HERE / "throughput.json")
+    args = ap.parse_args()
+    bodies = []
+    for f in imaging.list_images(args.images)[:20]:
+        buf = io.BytesIO()
+        Image.fromarray(imaging.decode(f)).save(buf, format="PNG")
+        bodies.append(buf.getvalue())
+    result: dict[str, Any] = {"cores": os.cpu_count(), "command": " ".join(sys.argv), "runs": {}}
+    for workers in (1, 2):
+        proc, url = serve(args.index, workers, args.weights_dir)
+        try:
+            asyncio.run(drive(url, bodies, 2, 3.0))  # warm-up of every worker
+            for conc in (1, 2, 4):
+                r = asyncio.run(drive(url, bodies, conc, args.seconds))
+                result["runs"][f"workers={workers} clients={conc}"] = r
+                print(workers, conc, r, flush=True)
+        finally:
+            os.killpg(proc.pid, 9)
+            proc.wait()
+    args.out.write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
