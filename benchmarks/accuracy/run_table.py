@@ -43,10 +43,10 @@ ROWS = (
     ("prior", "Similar Place Prior"),
     ("paper", "Prior+Query (paper, Gaussian product corrected)"),
     ("paper-literal", "Prior+Query (paper, formula as printed)"),
-    ("prior+query", "**Prior+Query (product default)**"),
-    ("prior+query-product", "Prior+Query (product, query at full weight: first design)"),
+    ("prior+query", "**Prior+Query (this product's default)**"),
+    ("prior+query-product", "Prior+Query, query at full weight (first design)"),
     ("gt-prior", "GT Similar Place Prior"),
-    ("gt-prior+query", "GT Prior+Query (product)"),
+    ("gt-prior+query", "GT Prior+Query (this product's fusion)"),
 )
 
 
@@ -94,7 +94,7 @@ def table(summary: dict[str, Any], columns: list[str]) -> str:
                 )
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
         worse = [f"{100 * res[c]['prior+query']['frames_worse_by_5']:.0f}%" for c in cols]
-        lines.append("| frames made worse by >5 IoU (product) | " + " | ".join(worse) + " |")
+        lines.append("| frames made worse by >5 IoU (default) | " + " | ".join(worse) + " |")
         lines.append("")
     return "\n".join(lines)
 
