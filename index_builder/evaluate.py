@@ -28,8 +28,6 @@ from index_builder.conditions import apply_condition
 
 #: A frame counts as "made worse" when its road IoU drops by more than this many points.
 WORSE_BY = 5.0
-#: Examples shown in the grid figure: this many best and this many worst frames.
-GRID_EXAMPLES = 3
 #: Methods that read ground-truth priors (only with an index built with --gt-priors).
 GT_METHODS = ("gt-prior", "gt-prior+query")
 

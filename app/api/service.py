@@ -12,7 +12,6 @@ import logging
 import os
 import secrets
 import threading
-import time
 from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -240,17 +239,3 @@ class Service:
 
     def shutdown(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=False)
-
-
-def timed(stage: str, timings: dict[str, float]) -> Callable[[Callable[..., T]], Callable[..., T]]:
-    def wrap(fn: Callable[..., T]) -> Callable[..., T]:
-        def inner(*a: Any, **kw: Any) -> T:
-            t0 = time.perf_counter()
-            try:
-                return fn(*a, **kw)
-            finally:
-                timings[stage] = timings.get(stage, 0.0) + (time.perf_counter() - t0) * 1e3
-
-        return inner
-
-    return wrap

@@ -133,15 +133,11 @@ def calibrated_fusion(
         FusionResult whose ``gain`` holds ``beta`` for every class (the prior's weight), ``omega`` the
         paper's tempering factor (for comparison), and ``p_value``/``prior_weight`` set.
     """
-    q = checks.logits_chw(query_logits, "query_logits")
-    s = checks.logits_chw(template_logits, "template_logits")
-    checks.same_shape(q, s, "query_logits", "template_logits")
+    q, s, ck, cl, targets, fallback = checks.fusion_inputs(
+        query_logits, template_logits, coverage_k, coverage_l, road_class, sigma_fallback
+    )
     n_classes, h, w = q.shape
-    ck = checks.coverage_vector(coverage_k, n_classes, "coverage_k")
-    cl = checks.coverage_vector(coverage_l, n_classes, "coverage_l")
-    targets = checks.target_classes(road_class, n_classes)
     ref = np.asarray(reference_deviations, dtype=np.float64)
-    fallback = None if sigma_fallback is None else checks.class_vector(sigma_fallback, n_classes, "sigma_fallback")
 
     a_q = argmax_labels(q)
     a_s = argmax_labels(s)

@@ -75,3 +75,28 @@ def same_shape(a: NDArray[np.generic], b: NDArray[np.generic], name_a: str, name
 def k_and_l(k: int, l: int) -> None:
     if not 1 <= k < l:
         raise CoreInputError(f"need 1 <= k < l, got k={k}, l={l}")
+
+
+def fusion_inputs(
+    query_logits: NDArray[np.floating],
+    template_logits: NDArray[np.floating],
+    coverage_k: NDArray[np.floating] | Sequence[float],
+    coverage_l: NDArray[np.floating] | Sequence[float],
+    road_class: int | Sequence[int],
+    sigma_fallback: NDArray[np.floating] | Sequence[float] | None,
+) -> tuple[
+    NDArray[np.floating],
+    NDArray[np.floating],
+    NDArray[np.float64],
+    NDArray[np.float64],
+    tuple[int, ...],
+    NDArray[np.float64] | None,
+]:
+    """The checks every fusion entry point makes: (Q, S, C_k, C_l, targets, sigma fallback)."""
+    q = logits_chw(query_logits, "query_logits")
+    s = logits_chw(template_logits, "template_logits")
+    same_shape(q, s, "query_logits", "template_logits")
+    n = q.shape[0]
+    fb = None if sigma_fallback is None else class_vector(sigma_fallback, n, "sigma_fallback")
+    return (q, s, coverage_vector(coverage_k, n, "coverage_k"), coverage_vector(coverage_l, n, "coverage_l"),
+            target_classes(road_class, n), fb)  # fmt: skip

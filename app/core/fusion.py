@@ -300,16 +300,12 @@ def similar_place_fusion(
         >>> bool(r.road_mask.all()), bool(np.array_equal(r.logits, q))
         (True, True)
     """
-    q = checks.logits_chw(query_logits, "query_logits")
-    s = checks.logits_chw(template_logits, "template_logits")
-    checks.same_shape(q, s, "query_logits", "template_logits")
+    q, s, ck, cl, targets, fallback = checks.fusion_inputs(
+        query_logits, template_logits, coverage_k, coverage_l, road_class, sigma_fallback
+    )
     n_classes, h, w = q.shape
-    ck = checks.coverage_vector(coverage_k, n_classes, "coverage_k")
-    cl = checks.coverage_vector(coverage_l, n_classes, "coverage_l")
-    targets = checks.target_classes(road_class, n_classes)
     if variant not in VARIANTS:
         raise CoreInputError(f"variant must be one of {VARIANTS}, got {variant!r}")
-    fallback = None if sigma_fallback is None else checks.class_vector(sigma_fallback, n_classes, "sigma_fallback")
 
     a_q = argmax_labels(q)
     a_s = argmax_labels(s)
