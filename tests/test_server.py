@@ -23,6 +23,7 @@ from PIL import Image
 from index_builder.build import build_index
 from tests.conftest import REPO
 from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
+from tests.reliability.report import record
 
 KEY = "server-test-key"
 
@@ -148,6 +149,14 @@ def test_sigterm_drains_in_flight_requests(server: tuple[Server, Path]) -> None:
     log = srv.stop()
     assert results and all(code == 200 for code in results), (results, log[-2000:])
     assert "SIGTERM: draining" in log
+    record(
+        "faults: SIGTERM during requests",
+        {
+            "requests in flight or queued": len(results),
+            "answered 200": results.count(200),
+            "exit": "drained, then stopped",
+        },
+    )
 
 
 def test_sighup_swaps_the_index_without_failing_a_request(
@@ -188,6 +197,14 @@ def test_sighup_swaps_the_index_without_failing_a_request(
     srv.proc.send_signal(signal.SIGTERM)
     srv.proc.wait(60)
     assert "new index refused" in srv.stop()
+    record(
+        "faults: index swapped under load (SIGHUP)",
+        {
+            "requests during the swap": len(results),
+            "answered 200": results.count(200),
+            "corrupt index": "refused; the old one kept serving",
+        },
+    )
 
 
 def test_keys_never_appear_in_logs(server: tuple[Server, Path]) -> None:

@@ -23,6 +23,7 @@ from app.store.index import ReferenceIndex, StoreError, verify_files
 from index_builder.build import BuildError, build_index
 from tests.conftest import REPO, needs_assets
 from tests.helpers import link_frames, synthetic_segmenter, write_scenes
+from tests.reliability.report import record
 
 SEG = "espnetv2-s0.5-cityscapes"
 
@@ -275,9 +276,10 @@ def test_full_disk_is_a_clear_error(syn_refs: Path, tmp_path: Path, monkeypatch:
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     monkeypatch.setattr(store.os, "posix_fallocate", full)
-    with pytest.raises(BuildError, match=r"disk .* is full"):
+    with pytest.raises(BuildError, match=r"disk .* is full") as err:
         _syn_build(syn_refs, tmp_path / "idx")
     assert not (tmp_path / "idx").exists()
+    record("faults: full disk during the build", {"outcome": str(err.value)[:160], "index left at --out": "none"})
 
 
 def test_descriptor_names_are_checked(weights_dir: Path) -> None:
