@@ -14,9 +14,7 @@ import io
 import json
 import os
 import platform
-import socket
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -33,6 +31,9 @@ from PIL import Image  # noqa: E402
 from app import imaging  # noqa: E402
 from app.engine import Engine  # noqa: E402
 from index_builder.conditions import apply_condition  # noqa: E402
+
+sys.path.insert(0, str(HERE))
+import local_server  # noqa: E402
 
 
 def _p(values: list[float], q: float) -> float:
@@ -78,36 +79,8 @@ def measure(index: Path, images: list[Path], weights: Path | None, condition: st
 
 
 def service(index: Path, images: list[Path], weights: Path | None, condition: str) -> dict[str, Any]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {
-        **os.environ,
-        "SIMPLACE_AUTH": "off",
-        "SIMPLACE_TORCH_THREADS": "1",
-        "SIMPLACE_MAX_CONCURRENCY": "1",
-        "SIMPLACE_VERIFY_INDEX": "false",
-        "SIMPLACE_LOG_LEVEL": "warning",
-    }
-    if weights:
-        env["SIMPLACE_WEIGHTS_DIR"] = str(weights)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "serve", "--index", str(index), "--port", str(port)],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
+    proc, url = local_server.start(index, weights)
     try:
-        url = f"http://127.0.0.1:{port}"
-        for _ in range(600):
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
         bodies = []
         for f in images:
             buf = io.BytesIO()
@@ -124,8 +97,7 @@ def service(index: Path, images: list[Path], weights: Path | None, condition: st
                 assert r.status_code == 200, r.text
         return {"p50_ms": round(_p(lat, 50), 1), "p95_ms": round(_p(lat, 95), 1)}
     finally:
-        os.killpg(proc.pid, 9)
-        proc.wait()
+        local_server.stop(proc)
 
 
 def main() -> None:

@@ -13,8 +13,6 @@ import asyncio
 import io
 import json
 import os
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,40 +28,8 @@ from PIL import Image  # noqa: E402
 
 from app import imaging  # noqa: E402
 
-
-def serve(index: Path, workers: int, weights: Path | None) -> tuple[subprocess.Popen[bytes], str]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {
-        **os.environ,
-        "SIMPLACE_AUTH": "off",
-        "SIMPLACE_TORCH_THREADS": "1",
-        "SIMPLACE_MAX_CONCURRENCY": "1",
-        "SIMPLACE_MAX_QUEUE": "64",
-        "SIMPLACE_VERIFY_INDEX": "false",
-        "SIMPLACE_LOG_LEVEL": "warning",
-        "SIMPLACE_WORKERS": str(workers),
-    }
-    if weights:
-        env["SIMPLACE_WEIGHTS_DIR"] = str(weights)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "serve", "--index", str(index), "--port", str(port)],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(900):
-        try:
-            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    raise RuntimeError("server not ready")
+sys.path.insert(0, str(HERE))
+import local_server  # noqa: E402
 
 
 async def drive(url: str, bodies: list[bytes], concurrency: int, seconds: float) -> dict[str, Any]:
@@ -110,7 +76,7 @@ def main() -> None:
         bodies.append(buf.getvalue())
     result: dict[str, Any] = {"cores": os.cpu_count(), "command": " ".join(sys.argv), "runs": {}}
     for workers in (1, 2):
-        proc, url = serve(args.index, workers, args.weights_dir)
+        proc, url = local_server.start(args.index, args.weights_dir, workers)
         try:
             asyncio.run(drive(url, bodies, 2, 3.0))  # warm-up of every worker
             for conc in (1, 2, 4):
@@ -118,8 +84,7 @@ def main() -> None:
                 result["runs"][f"workers={workers} clients={conc}"] = r
                 print(workers, conc, r, flush=True)
         finally:
-            os.killpg(proc.pid, 9)
-            proc.wait()
+            local_server.stop(proc)
     args.out.write_text(json.dumps(result, indent=2))
 
 
