@@ -1,0 +1,56 @@
+"""The command line as a user runs it: `simplace segment` and `simplace models`."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from index_builder.build import build_index
+from tests.conftest import REPO
+from tests.helpers import synthetic_torchscript, write_scenes
+
+
+def run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=REPO, capture_output=True, text=True)
+
+
+def test_segment_writes_masks_and_overlays(tmp_path: Path) -> None:
+    net = synthetic_torchscript(tmp_path / "net")
+    imgs = write_scenes(tmp_path / "in", 3, "q", 0, 60, 80)
+    (imgs / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    out = tmp_path / "out"
+    r = run("segment", str(imgs), "--segmenter", str(net), "-o", str(out), "--overlay")
+    assert r.returncode == 0, r.stderr
+    assert "skipped" in r.stderr and "broken.png" in r.stderr
+    for i in range(3):
+        mask = np.asarray(Image.open(out / f"q_{i:04d}.png"))
+        assert mask.shape == (60, 80) and set(np.unique(mask)) <= {0, 255} and (mask == 255).mean() > 0.05
+        assert Image.open(out / f"q_{i:04d}_overlay.png").size == (80, 60)
+    # with the priors from an index
+    refs = write_scenes(tmp_path / "refs", 4, "placeA", 10)
+    write_scenes(refs, 4, "placeB", 50)
+    index = build_index(refs, tmp_path / "idx", str(net), progress=False)
+    r = run(
+        "segment", str(imgs / "q_0000.png"), "--index", str(index), "-o", str(tmp_path / "out2"), "--k", "2", "--l", "4"
+    )
+    assert r.returncode == 0, r.stderr
+    assert np.asarray(Image.open(tmp_path / "out2" / "q_0000.png")).shape == (60, 80)
+
+
+def test_user_errors_are_one_line_not_a_traceback(tmp_path: Path) -> None:
+    r = run("segment", str(tmp_path / "missing.png"), "--segmenter", "espnet-camvid", "-o", str(tmp_path))
+    assert r.returncode == 2 and r.stderr.startswith("simplace: error:") and "Traceback" not in r.stderr
+    r = run("index", "info", str(tmp_path))
+    assert r.returncode == 2 and "is not an index" in r.stderr
+
+
+def test_models_lists_every_builtin() -> None:
+    r = run("models")
+    assert r.returncode == 0
+    for name in ("espnet-camvid", "espnet-cityscapes", "espnetv2-s0.5-cityscapes", "espnetv2-s2.0-cityscapes"):
+        assert name in r.stdout
+    assert "road = road" in r.stdout and "thumbnail, encoder-grid" in r.stdout
