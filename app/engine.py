@@ -250,8 +250,8 @@ class Engine:
         p, beta = calibrated_evidence(cov_q, cl, self.index.calibration, self.alpha)
         if beta > 0:
             return None
-        n_pix = a_q.size
-        omega = (np.abs(cl - ck) + 1.0 / n_pix) / (np.abs(cov_q - cl) + 1.0 / n_pix)
+        ones = np.ones(self.n_classes)
+        omega, _ = fu.omega_and_gain(cov_q, ck, cl, ones, ones, a_q.size)  # the paper's omega, for reporting
         a.timings_ms["fusion"] = a.timings_ms.get("fusion", 0.0) + (time.perf_counter() - t0) * 1e3
         return MethodResult(method, a_q, a_q == self.road, omega=omega, gain=np.zeros(self.n_classes),
                             coverage_query=cov_q, coverage_k=ck, coverage_l=cl,

@@ -263,7 +263,6 @@ def test_concurrency_cap_gives_429(syn_index: Path) -> None:
         for t in threads:
             t.join(20)
         assert sorted(results).count(200) >= 1 and 429 in results, results
-        r429 = None
         service.engine.analyse = slow
         release.clear()
         t = threading.Thread(target=lambda: post(c, png(QUERY)))

@@ -37,8 +37,7 @@ def test_conditions_are_deterministic_for_a_seed(condition: str) -> None:
     assert a.shape == img.shape and a.dtype == np.uint8
     assert np.array_equal(a, b)
     assert not np.array_equal(a, img)
-    if condition != "fog":  # fog's plasma is seeded too, but all conditions must differ by seed
-        assert not np.array_equal(a, c)
+    assert not np.array_equal(a, c)
 
 
 def test_night_is_dark_and_noisy_and_severity_matters() -> None:
