@@ -41,7 +41,7 @@ tar -C "$R" -c . | $P import --change 'CMD ["python3"]' - docker.io/library/pyth
 rm -rf "$R"
 
 # The CPU torch wheel lies in pip's find-links folder on these machines
-WHEELS=$(pip config list 2>/dev/null | awk -F"'" '/find-links/ {print $2; exit}')
+WHEELS=$(pip config list 2>/dev/null | awk -F"'" '/find-links/ && !seen {print $2; seen=1}')
 BUILD_ARGS=()
 VOLS=()
 if [ -n "$WHEELS" ] && ls "$WHEELS"/torch-2.13.0* >/dev/null 2>&1; then
@@ -77,7 +77,8 @@ for _ in $(seq 1 120); do
 done
 [ -n "$ok" ] || { $P logs simplace-check | tail -40; fail "/readyz never answered 200"; }
 echo "readyz: $(curl -fsS "http://127.0.0.1:$PORT/readyz")"
-QUERY=$(ls "$ASSETS"/camvid/test/Seq05VD_*.png | head -1)
+# a glob, not `ls | head`: under pipefail a reader that stops early kills the script with SIGPIPE (141)
+QUERIES=("$ASSETS"/camvid/test/Seq05VD_*.png); QUERY=${QUERIES[0]}
 code=$(curl -sS -o "$W/answer.json" -w '%{http_code}' -H "Authorization: Bearer $KEY" -H "Content-Type: image/png" \
   --data-binary @"$QUERY" "http://127.0.0.1:$PORT/segment?place=Seq05VD")
 [ "$code" = 200 ] || { cat "$W/answer.json"; fail "POST /segment answered $code"; }

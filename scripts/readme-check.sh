@@ -20,7 +20,8 @@ for _ in $(seq 1 600); do
 done
 curl -fsS "http://127.0.0.1:$PORT/readyz" >/dev/null || { tail -30 "$W/serve.log"; fail "the default service is not ready"; }
 KEY=$(cat .cache/api-key)
-FRAME=$(ls "$ASSETS"/camvid/test/Seq05VD_*.png | head -1)
+# globs, not `ls | head`: under pipefail a reader that stops early kills the script with SIGPIPE (141)
+FRAMES=("$ASSETS"/camvid/test/Seq05VD_*.png); FRAME=${FRAMES[0]}
 # 2. the README's curl calls
 curl -fsS -H "Authorization: Bearer $KEY" -H "Content-Type: image/png" --data-binary @"$FRAME" \
   "http://127.0.0.1:$PORT/segment?place=Seq05VD" > "$W/answer.json" || fail "POST /segment"
@@ -40,7 +41,8 @@ print("README /segment:", a["omega"]["road"], a["gain"]["road"], a["timings_ms"]
 PY
 # 3. the index commands on a few of your own images
 mkdir -p "$W/refs"
-for f in $(ls "$ASSETS"/camvid/train/0006R0_*.png | head -4) $(ls "$ASSETS"/camvid/train/0016E5_*.png | head -4); do
+A=("$ASSETS"/camvid/train/0006R0_*.png); B=("$ASSETS"/camvid/train/0016E5_*.png)
+for f in "${A[@]:0:4}" "${B[@]:0:4}"; do
   ln -s "$f" "$W/refs/"
 done
 .venv/bin/simplace index build --images "$W/refs" --segmenter espnetv2-s0.5-cityscapes --descriptor thumbnail \
