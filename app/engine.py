@@ -63,6 +63,7 @@ class Analysis:
     timings_ms: dict[str, float] = field(default_factory=dict)
     _templates: dict[bool, NDArray[np.float32]] = field(default_factory=dict)
     _coverages: dict[bool, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
+    _labels: dict[str, NDArray[np.int64]] = field(default_factory=dict)  # argmaxes, computed once per query
 
     @property
     def top_k(self) -> list[Neighbour]:
@@ -182,6 +183,17 @@ class Engine:
             a.timings_ms["template"] = a.timings_ms.get("template", 0.0) + (time.perf_counter() - t0) * 1e3
         return a._templates[gt]
 
+    def _query_labels(self, a: Analysis) -> NDArray[np.int64]:
+        if "query" not in a._labels:
+            a._labels["query"] = fu.argmax_labels(a.query_logits)
+        return a._labels["query"]
+
+    def _template_labels(self, a: Analysis, gt: bool) -> NDArray[np.int64]:
+        key = "gt-template" if gt else "template"
+        if key not in a._labels:
+            a._labels[key] = fu.argmax_labels(self._template(a, gt))
+        return a._labels[key]
+
     def _coverages(self, a: Analysis, gt: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         if gt not in a._coverages:
             ids = [n.id for n in a.neighbours]
@@ -199,7 +211,7 @@ class Engine:
             raise EngineError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
         q = a.query_logits
         if method == "base":
-            lab = fu.argmax_labels(q)
+            lab = self._query_labels(a)
             return MethodResult(method, lab, lab == self.road)
         if method == "dataset-avg":
             lab = dataset_average_labels(self.index.mean_logits, a.image_size)
@@ -214,7 +226,7 @@ class Engine:
                 return quick
         s = self._template(a, gt)
         if method in ("prior", "gt-prior"):
-            lab = fu.argmax_labels(s)
+            lab = self._template_labels(a, gt)
             return MethodResult(
                 method, lab, lab == self.road, coverage_k=ck, coverage_l=cl, template_road=lab == self.road
             )
@@ -222,7 +234,18 @@ class Engine:
         if method in CALIBRATED:
             pooling = "product" if method == "prior+query-product" else "log-linear"
             r = calibrated_fusion(
-                q, s, ck, cl, self.road, self.index.calibration, self.alpha, self.index.sigma_ref, pooling
+                q,
+                s,
+                ck,
+                cl,
+                self.road,
+                self.index.calibration,
+                self.alpha,
+                self.index.sigma_ref,
+                pooling,
+                query_labels=self._query_labels(a),
+                template_labels=self._template_labels(a, gt),
+                with_logits=False,
             )
         else:
             variant: fu.Variant = "paper-literal" if method == "paper-literal" else "bayes"
@@ -237,7 +260,7 @@ class Engine:
             coverage_query=r.coverage_query,
             coverage_k=ck,
             coverage_l=cl,
-            template_road=fu.argmax_labels(s) == self.road,
+            template_road=self._template_labels(a, gt) == self.road,
             extra={} if r.p_value is None else {"p_value": r.p_value, "prior_weight": r.prior_weight},
         )
 
@@ -245,7 +268,7 @@ class Engine:
                              gt: bool) -> MethodResult | None:  # fmt: skip
         """The calibrated methods leave a normal-looking query as it is: answer without building the template."""
         t0 = time.perf_counter()
-        a_q = fu.argmax_labels(a.query_logits)
+        a_q = self._query_labels(a)
         cov_q = fu.coverage(a_q, self.n_classes)
         p, beta = calibrated_evidence(cov_q, cl, self.index.calibration, self.alpha)
         if beta > 0:

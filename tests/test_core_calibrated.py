@@ -13,6 +13,7 @@ from hypothesis.extra import numpy as hnp
 from app.core.calibrated import (
     calibrated_fusion,
     coverage_deviation,
+    fused_labels,
     log_prob_update,
     log_softmax,
     p_value,
@@ -124,3 +125,32 @@ def test_beta_limits_of_the_update(pooling: str) -> None:
     np.testing.assert_array_equal(log_prob_update(flat, s, 1.0, mask, pooling).argmax(0), s.argmax(0))
     with pytest.raises(CoreInputError, match="pooling"):
         log_prob_update(q, s, 0.5, mask, "mean")
+
+
+@settings(max_examples=200, deadline=None)
+@given(inputs(), st.floats(0, 1), st.sampled_from(["log-linear", "product"]))
+def test_labels_without_softmax_equal_the_argmax_of_the_fused_logits(x: dict[str, np.ndarray], beta: float,
+                                                                     pooling: str) -> None:  # fmt: skip
+    q, s = x["q"], x["s"]
+    mask = (q.argmax(0) + s.argmax(0)) % 2 == 0
+    full = log_prob_update(q, s, beta, mask, pooling)
+    fast = fused_labels(q, s, beta, mask, pooling)
+    top2 = np.sort(full, axis=0)[-2:]
+    clear = (top2[1] - top2[0]) > 1e-3 * (1 + np.abs(top2[1]))  # away from float-rounding ties
+    assert np.array_equal(fast[clear], full.argmax(0)[clear])
+    assert np.array_equal(fast[~mask], q.argmax(0)[~mask])  # the query's own labels outside the mask
+
+
+def test_labels_only_fusion_matches_the_full_one() -> None:
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(5, 16, 20)).astype(np.float32) * 3
+    s = rng.normal(size=(5, 16, 20)).astype(np.float32) * 3
+    cl = np.full(5, 0.2)
+    ref = np.full(99, 0.01)  # every query deviates more than the references: beta = 1
+    full = calibrated_fusion(q, s, cl, cl, 2, ref)
+    fast = calibrated_fusion(q, s, cl, cl, 2, ref, query_labels=q.argmax(0), template_labels=s.argmax(0),
+                             with_logits=False)  # fmt: skip
+    assert fast.logits is None and full.logits is not None and full.prior_weight == pytest.approx(1.0)
+    assert np.array_equal(fast.labels, full.labels) and np.array_equal(fast.union, full.union)
+    assert np.array_equal(full.labels, full.logits.argmax(0))
+    np.testing.assert_allclose(fast.omega, full.omega)

@@ -111,6 +111,39 @@ def log_prob_update(
     return out
 
 
+def fused_labels(
+    query_logits: NDArray[np.floating],
+    template_logits: NDArray[np.floating],
+    beta: float,
+    mask: NDArray[np.bool_],
+    pooling: str = "log-linear",
+    query_labels: NDArray[np.integer] | None = None,
+) -> NDArray[np.int64]:
+    """The labels of ``log_prob_update`` without forming it: ``argmax_c w_q Q_c + beta S_c`` inside ``mask``.
+
+    ``log softmax(x)_c = x_c - logsumexp(x)`` and the logsumexp is one number per pixel, the same for
+    every class, so it never moves an argmax: the labels need no softmax, and no work outside ``mask``
+    (where they are the query's own). Equal to ``argmax(log_prob_update(...))`` up to float rounding
+    at exact ties.
+    """
+    if pooling not in POOLINGS:
+        raise CoreInputError(f"pooling must be one of {POOLINGS}, got {pooling!r}")
+    q = np.asarray(query_logits, dtype=np.float32)
+    n_classes = q.shape[0]
+    base = argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
+    labels = base.copy()
+    if beta <= 0.0:
+        return labels
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return labels
+    w_q = np.float32(1.0 - beta) if pooling == "log-linear" else np.float32(1.0)
+    qm = q.reshape(n_classes, -1)[:, idx]
+    sm = np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1)[:, idx]
+    labels.reshape(-1)[idx] = (w_q * qm + np.float32(beta) * sm).argmax(axis=0)
+    return labels
+
+
 def calibrated_fusion(
     query_logits: NDArray[np.floating],
     template_logits: NDArray[np.floating],
@@ -121,6 +154,9 @@ def calibrated_fusion(
     alpha: float = DEFAULT_ALPHA,
     sigma_fallback: NDArray[np.floating] | Sequence[float] | None = None,
     pooling: str = "log-linear",
+    query_labels: NDArray[np.integer] | None = None,
+    template_labels: NDArray[np.integer] | None = None,
+    with_logits: bool = True,
 ) -> FusionResult:
     """The product's Prior+Query (module docstring). Shapes as in ``similar_place_fusion``.
 
@@ -128,10 +164,13 @@ def calibrated_fusion(
         reference_deviations: (n,) coverage deviations of the references against their own top-l
             neighbours from other places (stored in the index at build time).
         alpha: significance level below which the prior is used at all.
+        query_labels, template_labels: the argmax of each, where the caller has it already.
+        with_logits: form the fused logits (two full log-softmaxes); the labels never need them.
 
     Returns:
         FusionResult whose ``gain`` holds ``beta`` for every class (the prior's weight), ``omega`` the
-        paper's tempering factor (for comparison), and ``p_value``/``prior_weight`` set.
+        paper's tempering factor (for comparison), ``p_value``/``prior_weight`` set, and ``logits``
+        None unless ``with_logits``.
     """
     q, s, ck, cl, targets, fallback = checks.fusion_inputs(
         query_logits, template_logits, coverage_k, coverage_l, road_class, sigma_fallback
@@ -139,13 +178,13 @@ def calibrated_fusion(
     n_classes, h, w = q.shape
     ref = np.asarray(reference_deviations, dtype=np.float64)
 
-    a_q = argmax_labels(q)
-    a_s = argmax_labels(s)
+    a_q = argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
+    a_s = argmax_labels(s) if template_labels is None else np.asarray(template_labels, dtype=np.int64)
     cov_q = coverage(a_q, n_classes)
     p, beta = calibrated_evidence(cov_q, cl, ref, alpha)
     union = union_mask(a_q, a_s, targets)
-    fused = log_prob_update(q, s, beta, union, pooling)
-    labels = argmax_labels(fused) if beta > 0 else a_q
+    fused = log_prob_update(q, s, beta, union, pooling) if with_logits else None
+    labels = fused_labels(q, s, beta, union, pooling, a_q)
     sigma_q = class_sigma(q, a_q, fallback)
     sigma_s = class_sigma(s, a_s, fallback)
     omega, _ = omega_and_gain(cov_q, ck, cl, sigma_q, sigma_s, h * w)
