@@ -54,6 +54,10 @@ THUMBNAIL_WIDTH = 96
 CALIBRATION_L = 20
 #: At most this many references are calibrated (evenly spaced over the set).
 CALIBRATION_SAMPLE = 10_000
+#: Build engines: the in-process loop, or a Ray Data actor pool (``index_builder.distributed``).
+ENGINES = ("local", "ray")
+#: Ray actors (each loads the network once) when ``--engine ray`` is given without ``--workers``.
+DEFAULT_RAY_WORKERS = 2
 
 
 class BuildError(UserError):
@@ -205,10 +209,19 @@ def build_index(
     progress: bool = True,
     seg: Segmenter | None = None,
     desc: Descriptor | None = None,
+    engine: str = "local",
+    workers: int = DEFAULT_RAY_WORKERS,
+    ray_address: str | None = None,
 ) -> Path:
-    """Build (or resume building) an index at ``out``; returns its path."""
+    """Build (or resume building) an index at ``out``; returns its path.
+
+    ``engine="ray"`` runs the network batches on a Ray Data actor pool of ``workers`` (``index_builder.distributed``);
+    the index is identical to the local engine's.
+    """
     if batch_size < 1:
         raise BuildError("--batch-size must be at least 1")
+    if engine not in ENGINES:
+        raise BuildError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if gt_priors and labels is None:
         raise BuildError("--gt-priors needs --labels (the reference label folder)")
     seg = seg or get_segmenter(segmenter, weights_dir, threads)
@@ -242,9 +255,24 @@ def build_index(
         settings=settings,
     )
     writer = IndexWriter(out, plan)
+    ray_opts = {"engine": engine, "workers": workers, "address": ray_address, "weights_dir": weights_dir,
+                "threads": threads}  # fmt: skip
     try:
         return _run(
-            writer, plan, sources, seg, desc, batch_size, every, progress, skipped, table, n_label, map_name, search
+            writer,
+            plan,
+            sources,
+            seg,
+            desc,
+            batch_size,
+            every,
+            progress,
+            skipped,
+            table,
+            n_label,
+            map_name,
+            search,
+            ray_opts,
         )
     except OSError as e:
         if e.errno in (errno.ENOSPC, errno.EDQUOT):
@@ -269,16 +297,31 @@ def _run(
     n_label: int,
     map_name: str | None,
     search: str,
+    ray_opts: dict[str, Any],
 ) -> Path:
     done = writer.open()
-    n = len(sources)
     started = time.perf_counter()
+    if ray_opts["engine"] == "ray":
+        from index_builder.distributed import run_ray
+
+        run_ray(writer, plan, [s.path for s in sources], str(plan.settings["segmenter"]),
+                str(plan.settings["descriptor"]), ray_opts["weights_dir"], ray_opts["threads"], batch_size,
+                ray_opts["workers"], ray_opts["address"], progress=progress)  # fmt: skip
+    else:
+        _run_local(writer, plan, sources, seg, desc, batch_size, every, progress, done)
+    return _finish(writer, plan, sources, seg, desc, skipped, table, n_label, map_name, search,
+                   time.perf_counter() - started, done, ray_opts)  # fmt: skip
+
+
+def _run_local(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg: Segmenter, desc: Descriptor,
+               batch_size: int, every: int, progress: bool, done: int) -> None:  # fmt: skip
+    n = len(sources)
     bar = tqdm(total=n, initial=done, desc="indexing", unit="img", disable=not progress or None, file=sys.stderr)
     since_ckpt = 0
     for start in range(done, n, batch_size):
         batch = sources[start : start + batch_size]
         imgs = [imaging.decode(s.path) for s in batch]
-        rows = _process(imgs, seg, desc, plan)
+        rows = process_batch(imgs, seg, desc, plan)
         writer.write(start, rows)
         since_ckpt += len(batch)
         end = start + len(batch)
@@ -287,7 +330,12 @@ def _run(
             since_ckpt = 0
         bar.update(len(batch))
     bar.close()
-    forward_s = time.perf_counter() - started
+
+
+def _finish(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg: Segmenter, desc: Descriptor,
+            skipped: list[dict[str, str]], table: NDArray[np.int64] | None, n_label: int, map_name: str | None,
+            search: str, forward_s: float, done: int, ray_opts: dict[str, Any]) -> Path:  # fmt: skip
+    n = len(sources)
     extra = _derive(writer, plan, sources, table, n_label)
     manifest = {
         "segmenter": seg.describe(),
@@ -298,12 +346,17 @@ def _run(
             "excludes": "the reference's own place",
         },
         "label_map": map_name,
-        "build": {"seconds_last_run": round(forward_s, 2), "images_last_run": n - done},
+        "build": {
+            "seconds_last_run": round(forward_s, 2),
+            "images_last_run": n - done,
+            "engine": ray_opts["engine"],
+            **({"workers": ray_opts["workers"]} if ray_opts["engine"] == "ray" else {}),
+        },
     }
     return writer.finish(extra, manifest, search, skipped)
 
 
-def _process(imgs: list[NDArray[np.uint8]], seg: Segmenter, desc: Descriptor, plan: BuildPlan) -> dict[str, Any]:
+def process_batch(imgs: list[NDArray[np.uint8]], seg: Segmenter, desc: Descriptor, plan: BuildPlan) -> dict[str, Any]:
     """One batch through the network and the descriptor -> the rows the store keeps."""
     n_classes = len(plan.class_names)
     logits_rows, cov_rows, desc_rows, thumb_rows = [], [], [], []
@@ -487,6 +540,9 @@ def main(args: argparse.Namespace) -> int:
             weights_dir=args.weights_dir,
             threads=args.threads,
             checkpoint_every=args.checkpoint_every,
+            engine=args.engine,
+            workers=args.workers or DEFAULT_RAY_WORKERS,
+            ray_address=args.ray_address,
         )
         summary = info(out)
         print(

@@ -43,6 +43,9 @@ MANIFEST = "manifest.json"
 REFERENCES = "references.json"
 PROGRESS = "progress.json"
 PARTIAL_SUFFIX = ".partial"
+#: Inside ``<out>.partial``: row shards written by a distributed build, merged by ``IndexWriter.merge_shards``.
+SHARDS = "shards"
+SHARD_IDS = "ids.npy"
 #: Below this many references the search is exact (IndexFlatIP); above, HNSW (see choose_search).
 AUTO_EXACT_MAX = 100_000
 #: Above this many references "auto" compresses with IVF-PQ to keep the descriptors in RAM.
@@ -243,6 +246,38 @@ class IndexWriter:
     def read(self, name: str) -> NDArray[Any]:
         return self._arrays[name]
 
+    # -- shards: rows written elsewhere (a distributed build's workers), merged here
+    @property
+    def shard_dir(self) -> Path:
+        return self.partial / SHARDS
+
+    def finished_shards(self) -> list[Path]:
+        """Shards already written completely (a resumed build skips their rows)."""
+        if not self.shard_dir.is_dir():
+            return []
+        return sorted(d for d in self.shard_dir.iterdir() if d.is_dir() and (d / SHARD_IDS).is_file())
+
+    def merge_shards(self, shards: Sequence[Path]) -> None:
+        """Copy every shard's rows to their ids; every reference must be covered exactly once. Then durable."""
+        n = len(self.plan.references)
+        seen = np.zeros(n, dtype=bool)
+        for shard in shards:
+            ids, rows = read_shard(shard, self._names())
+            if ids.size and (ids.min() < 0 or ids.max() >= n):
+                raise StoreError(f"shard {shard} holds ids outside 0..{n - 1}")
+            if seen[ids].any():
+                raise StoreError(f"shard {shard} repeats rows another shard wrote")
+            seen[ids] = True
+            for name, values in rows.items():
+                want = self._arrays[name].shape[1:]
+                if values.shape != (ids.size, *want):
+                    raise StoreError(f"shard {shard}: {name} is {values.shape}, expected {(ids.size, *want)}")
+                self._arrays[name][ids] = values
+        if not seen.all():
+            raise StoreError(f"the shards cover {int(seen.sum())} of {n} references")
+        self.checkpoint(n, {})
+        shutil.rmtree(self.shard_dir, ignore_errors=True)
+
     def finish(
         self,
         extra_arrays: dict[str, NDArray[Any]],
@@ -265,6 +300,7 @@ class IndexWriter:
         _write_json_atomic(self.partial / REFERENCES, [asdict(r) for r in p.references])
         self._arrays.clear()
         (self.partial / PROGRESS).unlink(missing_ok=True)
+        shutil.rmtree(self.shard_dir, ignore_errors=True)  # an interrupted distributed run's leftovers
         files = {f.name: sha256_file(f) for f in sorted(self.partial.iterdir()) if f.is_file()}
         cov = np.load(self.partial / "coverage.npy", allow_pickle=False)
         manifest = {
@@ -305,6 +341,33 @@ class IndexWriter:
         else:
             self.partial.replace(self.out)
         return self.out
+
+
+def write_shard(shard_dir: Path, ids: NDArray[np.integer], rows: dict[str, NDArray[Any]]) -> Path:
+    """Write rows for reference ``ids`` as one shard folder (atomically: a half-written shard never counts)."""
+    ids = np.asarray(ids, dtype=np.int64)
+    final = Path(shard_dir) / f"shard-{int(ids.min()):09d}-{ids.size}"
+    tmp = final.with_name(final.name + PARTIAL_SUFFIX)
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for name, values in rows.items():
+        if len(values) != ids.size:
+            raise StoreError(f"shard rows of {name} number {len(values)}, ids {ids.size}")
+        np.save(tmp / f"{name}.npy", np.ascontiguousarray(values), allow_pickle=False)
+    np.save(tmp / SHARD_IDS, ids, allow_pickle=False)  # written last: its presence marks the shard complete
+    shutil.rmtree(final, ignore_errors=True)
+    tmp.replace(final)
+    return final
+
+
+def read_shard(shard: Path, names: Sequence[str]) -> tuple[NDArray[np.int64], dict[str, NDArray[Any]]]:
+    """(ids, rows) of one shard; every array in ``names`` must be there."""
+    try:
+        ids = np.load(Path(shard) / SHARD_IDS, allow_pickle=False).astype(np.int64)
+        rows = {name: np.load(Path(shard) / f"{name}.npy", allow_pickle=False) for name in names}
+    except (OSError, ValueError) as e:
+        raise StoreError(f"shard {shard} is incomplete or unreadable: {e}") from e
+    return ids, rows
 
 
 def _reserve(path: Path) -> None:
