@@ -11,9 +11,10 @@ records the statistics the evidence could use, each with its reference-calibrate
 - ``agree``: share of store-resolution pixels whose argmax equals the top-k template's;
 
 and, for log-linear pooling with beta in 0, 0.1, ..., 1 (full resolution, inside the road union), the
-road intersection and union counts, so that any rule mapping statistics to beta is scored offline
-(``npz`` per network and condition). The references' statistics come from their own top-k / top-l
-neighbours from other places, as the calibration does.
+road intersection and union counts and the fused labels' coverage deviation and confidence, so that
+any rule mapping statistics to beta is scored offline (``npz`` per network and condition). The
+references' statistics come from their own top-k / top-l neighbours from other places, as the
+calibration does.
 """
 
 from __future__ import annotations
@@ -69,7 +70,9 @@ def run(eng: Engine, data: Path, out: Path, k: int, l: int, severity: int) -> No
     np.savez(out / "references.npz", **reference_stats(eng, k, l), calibration=eng.index.calibration)
     for col, folder, cond in COLUMNS:
         pairs = _queries(data / folder, data / f"{folder}_labels", None)
-        rows: dict[str, list] = {s: [] for s in ("cov_dev", "conf", "agree", "inter", "union", "top1")}
+        rows: dict[str, list] = {
+            s: [] for s in ("cov_dev", "conf", "agree", "inter", "union", "top1", "cov_dev_beta", "conf_beta")
+        }
         for f, lab in tqdm(pairs, desc=f"{seg.name} {col}", file=sys.stderr):
             name = f.relative_to(data / folder).as_posix()
             img = apply_condition(imaging.decode(f), cond, severity, 0, name)
@@ -78,7 +81,7 @@ def run(eng: Engine, data: Path, out: Path, k: int, l: int, severity: int) -> No
             t_road = (truth == road_lab) & valid
             a = eng.analyse(img, k, l, place=_place_of(eng, name))
             q = a.query_logits
-            ck, cl = eng._coverages(a, False)
+            _, cl = eng._coverages(a, False)
             a_q = fu.argmax_labels(q)
             q_small = downsample_logits(q[None], store_hw)[0].astype(np.float32)
             t_small = eng.index.stored_logits([m.id for m in a.top_k]).astype(np.float32).mean(0)
@@ -89,7 +92,8 @@ def run(eng: Engine, data: Path, out: Path, k: int, l: int, severity: int) -> No
             s = eng._template(a, False)
             union = fu.union_mask(a_q, fu.argmax_labels(s), np.asarray([eng.road]))
             lq, ls = log_softmax(q), log_softmax(s)
-            inter, uni = [], []
+            lq_small, ls_small = log_softmax(q_small), log_softmax(t_small)
+            inter, uni, dev_b, conf_b = [], [], [], []
             for b in BETAS:
                 lab_b = a_q.copy()
                 if b > 0:
@@ -97,8 +101,12 @@ def run(eng: Engine, data: Path, out: Path, k: int, l: int, severity: int) -> No
                 p_road = (lab_b == eng.road) & valid
                 inter.append(int((p_road & t_road).sum()))
                 uni.append(int((p_road | t_road).sum()))
+                dev_b.append(coverage_deviation(fu.coverage(lab_b, eng.n_classes), cl))
+                conf_b.append(softmax_conf((1 - b) * lq_small + b * ls_small))  # everywhere, at the store size
             rows["inter"].append(inter)
             rows["union"].append(uni)
+            rows["cov_dev_beta"].append(dev_b)
+            rows["conf_beta"].append(conf_b)
         np.savez(out / f"{col}.npz", betas=BETAS, **{key: np.asarray(v) for key, v in rows.items()})
 
 

@@ -1,8 +1,10 @@
 """Index build throughput against the bare segmenter forward on the same images, in one run.
 
-    python benchmarks/performance/build_throughput.py --images DIR --segmenter NAME [--weights-dir W] [--n 40]
+    python benchmarks/performance/build_throughput.py --images DIR --segmenter NAME [--weights-dir W] [--n 40] \
+        [--ray-workers 2]
 
-Writes build_throughput.json beside this file.
+With ``--ray-workers N`` also builds with ``--engine ray`` (N actors of one torch thread each, on a local Ray
+instance started before the clock: its start-up is reported apart). Writes build_throughput.json beside this file.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ def main() -> None:
     ap.add_argument("--weights-dir", type=Path, default=None)
     ap.add_argument("--n", type=int, default=40)
     ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--ray-workers", type=int, default=0, help="also time --engine ray with this many actors")
     ap.add_argument("--out", type=Path, default=HERE / "build_throughput.json")
     args = ap.parse_args()
     files = imaging.list_images(args.images)[: args.n]
@@ -53,10 +56,25 @@ def main() -> None:
         build_index(folder, Path(tmp) / "index", args.segmenter, args.descriptor, batch_size=args.batch_size,
                     progress=False, seg=seg, desc=desc)  # fmt: skip
         build = time.perf_counter() - t0
+        ray_fig: dict[str, float] = {}
+        if args.ray_workers:
+            import ray
+
+            t0 = time.perf_counter()
+            ray.init(num_cpus=args.ray_workers, include_dashboard=False, log_to_driver=False)
+            ray_fig["ray_start_s"] = round(time.perf_counter() - t0, 1)
+            t0 = time.perf_counter()
+            build_index(folder, Path(tmp) / "index-ray", args.segmenter, args.descriptor, batch_size=args.batch_size,
+                        progress=False, weights_dir=args.weights_dir, threads=1, engine="ray",
+                        workers=args.ray_workers)  # fmt: skip
+            ray_s = time.perf_counter() - t0
+            ray.shutdown()
+            ray_fig.update(ray_workers=args.ray_workers, ray_build_img_s=round(len(files) / ray_s, 2),
+                           ray_build_over_forward=round(bare / ray_s, 3))  # fmt: skip
     result = {"images": len(files), "segmenter": args.segmenter, "descriptor": args.descriptor,
               "batch_size": args.batch_size, "cores": os.cpu_count(),
               "bare_forward_img_s": round(len(files) / bare, 2), "build_img_s": round(len(files) / build, 2),
-              "build_over_forward": round(bare / build, 3), "command": " ".join(sys.argv)}  # fmt: skip
+              "build_over_forward": round(bare / build, 3), **ray_fig, "command": " ".join(sys.argv)}  # fmt: skip
     print(json.dumps(result, indent=2))
     args.out.write_text(json.dumps(result, indent=2))
 
