@@ -4,7 +4,9 @@ and resident memory of the memory-mapped logits store against its size on disk.
     python benchmarks/performance/scale.py [--sizes 1000,10000,100000,1000000] [--dim 256]
 
 Synthetic descriptors are clustered unit vectors (places with look-alikes), queries are perturbed
-members. Recall@l is the share of the exact top-l (IndexFlatIP) that the index returns. Writes scale.json.
+members. Recall@l is the share of the exact top-l (IndexFlatIP) that the index returns. ``--sweep`` also
+measures each approximate type over its recall knob (HNSW efSearch, IVF nprobe): the store's defaults come
+from that trade-off. Writes scale.json.
 """
 
 from __future__ import annotations
@@ -29,6 +31,20 @@ from app.store.index import build_search_index, choose_search  # noqa: E402
 
 L = 20
 QUERIES = 200
+#: The recall knob of each approximate type, and the values ``--sweep`` tries.
+KNOBS = {"hnsw": ("efSearch", (32, 64, 128, 256, 512)), "ivf": ("nprobe", (4, 8, 16, 32, 64, 128)),
+         "ivfpq": ("nprobe", (4, 8, 16, 32, 64, 128))}  # fmt: skip
+
+
+def set_knob(index: Any, kind: str, value: int) -> None:
+    if kind == "hnsw":
+        index.hnsw.efSearch = value
+    else:
+        index.nprobe = min(value, index.nlist)
+
+
+def recall_at_l(ids: np.ndarray, truth: np.ndarray) -> float:
+    return float(np.mean([len(set(a) & set(b)) / L for a, b in zip(ids, truth, strict=True)]))
 
 
 def rss_mb() -> float:
@@ -79,6 +95,7 @@ def main() -> None:
     ap.add_argument("--dim", type=int, default=256)
     ap.add_argument("--kinds", default="flat,hnsw,ivf,ivfpq")
     ap.add_argument("--hnsw-max", type=int, default=200_000, help="skip HNSW above this size (its build is slow)")
+    ap.add_argument("--sweep", action="store_true", help="also sweep efSearch / nprobe")
     ap.add_argument("--out", type=Path, default=HERE / "scale.json")
     args = ap.parse_args()
     faiss.omp_set_num_threads(os.cpu_count() or 1)
@@ -103,8 +120,16 @@ def main() -> None:
             index = build_search_index(x, kind)
             build_s = time.perf_counter() - t0
             ms, ids = search_ms(index, q)
-            recall = float(np.mean([len(set(a) & set(b)) / L for a, b in zip(ids, truth, strict=True)]))
-            row[kind] = {"ms": round(ms, 3), "recall": round(recall, 3), "build_s": round(build_s, 1)}
+            row[kind] = {"ms": round(ms, 3), "recall": round(recall_at_l(ids, truth), 3), "build_s": round(build_s, 1)}
+            if args.sweep:
+                knob, values = KNOBS[kind]
+                sweep = {}
+                for v in values:
+                    set_knob(index, kind, v)
+                    ms_v, ids_v = search_ms(index, q)
+                    sweep[str(v)] = {"ms": round(ms_v, 3), "recall": round(recall_at_l(ids_v, truth), 3)}
+                row[kind]["sweep"] = {knob: sweep}
+            del index
         row["logits_store"] = logits_memory(n, (20, 45, 60))
         results["sizes"][str(n)] = row
         print(n, json.dumps(row), flush=True)
