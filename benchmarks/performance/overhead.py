@@ -46,14 +46,13 @@ def measure(index: Path, images: list[Path], weights: Path | None, condition: st
     for im in imgs[:3]:  # warm-up
         eng.segmenter.run([im])
         eng.apply(eng.analyse(im, 5, 20), method)
-    bare = []
-    for im in imgs:
+    bare: list[float] = []
+    stages: dict[str, list[float]] = {}
+    total = []
+    for im in imgs:  # interleaved, image by image: drift on a shared machine hits both sides alike
         t0 = time.perf_counter()
         eng.segmenter.run([im])
         bare.append((time.perf_counter() - t0) * 1e3)
-    stages: dict[str, list[float]] = {}
-    total = []
-    for im in imgs:
         t0 = time.perf_counter()
         a = eng.analyse(im, 5, 20)
         eng.apply(a, method)
@@ -79,6 +78,8 @@ def measure(index: Path, images: list[Path], weights: Path | None, condition: st
 
 
 def service(index: Path, images: list[Path], weights: Path | None, condition: str) -> dict[str, Any]:
+    """The service end to end, each request right after a bare forward of the same frame here (interleaved)."""
+    seg = Engine.from_index(index, weights, threads=1, verify=False).segmenter
     proc, url = local_server.start(index, weights)
     try:
         bodies = []
@@ -86,16 +87,22 @@ def service(index: Path, images: list[Path], weights: Path | None, condition: st
             buf = io.BytesIO()
             Image.fromarray(apply_condition(imaging.decode(f), condition, 3, 0, f.name)).save(buf, format="PNG")
             bodies.append(buf.getvalue())
-        lat = []
+        lat, bare = [], []
+        frames = [imaging.decode(b) for b in bodies]
         with httpx.Client(timeout=60) as c:
             for b in bodies[:3]:
                 c.post(f"{url}/segment", content=b, headers={"Content-Type": "image/png"})
-            for b in bodies:
+            for b, im in zip(bodies, frames, strict=True):
+                t0 = time.perf_counter()
+                seg.run([im])
+                bare.append((time.perf_counter() - t0) * 1e3)
                 t0 = time.perf_counter()
                 r = c.post(f"{url}/segment", content=b, headers={"Content-Type": "image/png"})
                 lat.append((time.perf_counter() - t0) * 1e3)
                 assert r.status_code == 200, r.text
-        return {"p50_ms": round(_p(lat, 50), 1), "p95_ms": round(_p(lat, 95), 1)}
+        return {"p50_ms": round(_p(lat, 50), 1), "p95_ms": round(_p(lat, 95), 1),
+                "bare_p50_ms_interleaved": round(_p(bare, 50), 1),
+                "over_bare_p50": round(_p(lat, 50) / _p(bare, 50), 3)}  # fmt: skip
     finally:
         local_server.stop(proc)
 
@@ -123,7 +130,7 @@ def main() -> None:
     for condition in ("none", "night"):
         r = measure(args.index, images, args.weights_dir, condition, args.method)
         r["service"] = service(args.index, images, args.weights_dir, condition)
-        r["service_over_bare_p50"] = round(r["service"]["p50_ms"] / r["bare_forward_ms"]["p50"], 3)
+        r["service_over_bare_p50"] = r["service"]["over_bare_p50"]
         result[condition] = r
         print(condition, json.dumps(r, indent=2), flush=True)
     args.out.write_text(json.dumps(result, indent=2))
