@@ -32,14 +32,16 @@ METHODS: dict[str, str] = {
     "prior": "similar place prior: argmax of the template (mean logits of the top-k references)",
     "paper": "the paper's Prior+Query, Gaussian product corrected (METHOD.md, variant bayes)",
     "paper-literal": "the paper's Prior+Query formula as printed (for comparison only)",
-    "prior+query": "the product's fusion: the prior weighted by the reference-calibrated evidence that the "
-    "network failed, fused as a product of experts in log-probability space (README)",
-    "prior+query-product": "the product's fusion with the query at full weight (a product of experts; ablation)",
+    "prior+query": "the product's fusion: where the reference-calibrated coverage test says the network failed, "
+    "the least prior weight whose fused answer passes the test, log-linear pooling (README)",
+    "prior+query-evidence": "the product's fusion with the prior weight taken straight from the query's p-value "
+    "(the previous default; ablation)",
+    "prior+query-product": "the evidence weight with the query at full weight (a product of experts; ablation)",
     "gt-prior": "template from ground-truth pseudo-logits of the top-k references (index built with --gt-priors)",
     "gt-prior+query": "the product's fusion with ground-truth pseudo-logit templates",
 }
 DEFAULT_METHOD = "prior+query"
-CALIBRATED = ("prior+query", "gt-prior+query", "prior+query-product")
+CALIBRATED = ("prior+query", "gt-prior+query", "prior+query-evidence", "prior+query-product")
 DEFAULT_K = 5
 DEFAULT_L = 20
 #: GPS exclusion radius around the query's position, in metres.
@@ -233,6 +235,7 @@ class Engine:
         t0 = time.perf_counter()
         if method in CALIBRATED:
             pooling = "product" if method == "prior+query-product" else "log-linear"
+            rule = "evidence" if method in ("prior+query-evidence", "prior+query-product") else "least"
             r = calibrated_fusion(
                 q,
                 s,
@@ -246,6 +249,7 @@ class Engine:
                 query_labels=self._query_labels(a),
                 template_labels=self._template_labels(a, gt),
                 with_logits=False,
+                rule=rule,
             )
         else:
             variant: fu.Variant = "paper-literal" if method == "paper-literal" else "bayes"

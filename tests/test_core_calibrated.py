@@ -14,12 +14,14 @@ from app.core.calibrated import (
     calibrated_fusion,
     coverage_deviation,
     fused_labels,
+    least_sufficient_weight,
     log_prob_update,
     log_softmax,
     p_value,
     prior_weight,
 )
 from app.core.checks import CoreInputError
+from app.core.fusion import coverage, union_mask
 
 REF = np.linspace(0.1, 0.4, 99)  # 99 calibration deviations
 
@@ -45,7 +47,7 @@ def test_hand_computed_fusion() -> None:
     s = np.array([[[0.0, 0.0]], [[3.0, 3.0]]], np.float32)  # the template says road everywhere
     lq, ls = log_softmax(q), log_softmax(s)
     # C_q = (1, 0), C_l = (0, 1): deviation 1.0 > every reference -> p = 0.01, beta = 1
-    prod = calibrated_fusion(q, s, [0.0, 1.0], [0.0, 1.0], 1, REF, pooling="product")
+    prod = calibrated_fusion(q, s, [0.0, 1.0], [0.0, 1.0], 1, REF, pooling="product", rule="evidence")
     assert prod.p_value == pytest.approx(0.01) and prod.prior_weight == pytest.approx(1.0)
     np.testing.assert_allclose(prod.logits, lq + ls, rtol=1e-6)
     # product: pixel 0 flips to road (the query was unsure), pixel 1 keeps the query's confident class 0:
@@ -53,12 +55,12 @@ def test_hand_computed_fusion() -> None:
     assert prod.labels.tolist() == [[1, 0]]
     np.testing.assert_allclose(prod.gain, [1.0, 1.0])
     # log-linear at beta = 1: the prior alone inside the union -> road on both pixels
-    lin = calibrated_fusion(q, s, [0.0, 1.0], [0.0, 1.0], 1, REF)
+    lin = calibrated_fusion(q, s, [0.0, 1.0], [0.0, 1.0], 1, REF, rule="evidence")
     np.testing.assert_allclose(lin.logits, ls, rtol=1e-6, atol=1e-6)
     assert lin.labels.tolist() == [[1, 1]]
     # one of 99 references deviates more than 1.0: p = (1 + 1) / 100, beta = ln(0.05/0.02) / ln(5) = 0.569
     ref = np.concatenate([REF[:98], [2.0]])
-    half = calibrated_fusion(q, s, [0.0, 1.0], [0.0, 1.0], 1, ref)
+    half = calibrated_fusion(q, s, [0.0, 1.0], [0.0, 1.0], 1, ref, rule="evidence")
     assert half.p_value == pytest.approx(0.02)
     assert half.prior_weight == pytest.approx(math.log(2.5) / math.log(5))
     beta = half.prior_weight
@@ -147,10 +149,84 @@ def test_labels_only_fusion_matches_the_full_one() -> None:
     s = rng.normal(size=(5, 16, 20)).astype(np.float32) * 3
     cl = np.full(5, 0.2)
     ref = np.full(99, 0.01)  # every query deviates more than the references: beta = 1
-    full = calibrated_fusion(q, s, cl, cl, 2, ref)
+    full = calibrated_fusion(q, s, cl, cl, 2, ref, rule="evidence")
     fast = calibrated_fusion(q, s, cl, cl, 2, ref, query_labels=q.argmax(0), template_labels=s.argmax(0),
-                             with_logits=False)  # fmt: skip
+                             with_logits=False, rule="evidence")  # fmt: skip
     assert fast.logits is None and full.logits is not None and full.prior_weight == pytest.approx(1.0)
     assert np.array_equal(fast.labels, full.labels) and np.array_equal(fast.union, full.union)
     assert np.array_equal(full.labels, full.logits.argmax(0))
     np.testing.assert_allclose(fast.omega, full.omega)
+
+
+def test_least_weight_by_hand() -> None:
+    # 2 classes, 1x4 pixels, road = 1. The query sees no road; its neighbours' coverage is half road.
+    q = np.array([[[2.0, 1.0, 0.5, 3.0]], [[0.0, 0.0, 0.0, 0.0]]], np.float32)
+    s = np.array([[[0.0, 0.0, 0.0, 0.0]], [[2.0, 2.0, 2.0, 2.0]]], np.float32)
+    cl = np.array([0.5, 0.5])
+    ref = np.linspace(0.0, 0.3, 99)  # references deviate at most 0.3 from their neighbours
+    mask = union_mask(q.argmax(0), s.argmax(0), [1])  # every pixel (the template says road)
+    beta, labels = least_sufficient_weight(q, s, mask, cl, ref)
+    # the query alone deviates 0.5 (p = 0.01); pixels flip to road in the order of their margins
+    # (0.5, 1.0, 2.0, 3.0 against 2.0): one flip gives deviation 0.25 (p = 0.18 >= 0.05: passes).
+    # Pixel 2 flips once 0.5 (1 - b) < 2 b, b > 0.2; the prior alone (all road, deviation 0.5) would fail
+    # again: the search walks up the grid (0.125 fails, 0.25 passes) and bisects to 0.203.
+    assert labels.tolist() == [[0, 0, 1, 0]]
+    assert 0.2 < beta <= 0.21
+    # a query that passes on its own is left as it is
+    b0, l0 = least_sufficient_weight(q, s, mask, np.array([1.0, 0.0]), ref)
+    assert b0 == 0.0 and np.array_equal(l0, q.argmax(0))
+    # references that never deviate: only all-road passes, first when 3 (1 - b) < 2 b, b > 0.6
+    b1, l1 = least_sufficient_weight(q, s, mask, np.array([0.0, 1.0]), np.zeros(99))
+    assert 0.6 < b1 <= 0.61 and l1.tolist() == [[1, 1, 1, 1]]
+    # the template leaves pixel 3 outside the road union, so no weight passes: the evidence weight
+    # (p = 0.01, the least possible: beta 1, the prior alone inside the union)
+    s3 = s.copy()
+    s3[0, 0, 3] = 5.0
+    m3 = union_mask(q.argmax(0), s3.argmax(0), [1])
+    b2, l2 = least_sufficient_weight(q, s3, m3, np.array([0.0, 1.0]), np.zeros(99))
+    assert b2 == 1.0 and l2.tolist() == [[1, 1, 1, 0]]
+
+
+@settings(max_examples=300, deadline=None)
+@given(inputs(), st.sampled_from(["log-linear", "product"]))
+def test_least_weight_properties(x: dict[str, np.ndarray], pooling: str) -> None:
+    q, s, cl, ref = x["q"], x["s"], x["cl"], x["ref"]
+    road = int(x["road"])
+    a_q = q.argmax(0)
+    mask = union_mask(a_q, s.argmax(0), [road])
+    beta, labels = least_sufficient_weight(q, s, mask, cl, ref, pooling=pooling)
+    assert 0.0 <= beta <= 1.0
+    assert np.array_equal(labels[~mask], a_q[~mask])  # the query's own labels outside the union
+    n = len(ref)
+
+    def p_of(lab: np.ndarray) -> float:
+        return p_value(coverage_deviation(coverage(lab, len(cl)), cl), ref)
+
+    if prior_weight(p_of(a_q), n) == 0.0 or not mask.any():
+        assert beta == 0.0 and np.array_equal(labels, a_q)  # untouched when the query passes
+        return
+    assert beta > 0.0
+    assert np.array_equal(labels, fused_labels(q, s, beta, mask, pooling, a_q))
+    grid = [p_of(fused_labels(q, s, j / 8, mask, pooling, a_q)) for j in range(1, 9)]
+    if any(g >= 0.05 for g in grid):  # the answer passes the test the query failed...
+        assert p_of(labels) >= 0.05
+        first = next(j for j, g in enumerate(grid, 1) if g >= 0.05)
+        assert (first - 1) / 8 < beta <= first / 8  # ...at a weight within the first grid cell that passes
+    else:  # or no weight passes, and the evidence weight is used
+        assert beta == prior_weight(p_of(a_q), n)
+
+
+def test_calibrated_fusion_rules() -> None:
+    rng = np.random.default_rng(5)
+    q = rng.normal(size=(3, 10, 12)).astype(np.float32)
+    s = rng.normal(size=(3, 10, 12)).astype(np.float32) * 4
+    s[1] += 3.0  # the template favours class 1 (road)
+    cl = np.array([0.2, 0.6, 0.2])
+    ref = np.linspace(0.0, 0.1, 99)
+    least = calibrated_fusion(q, s, cl, cl, 1, ref)
+    evid = calibrated_fusion(q, s, cl, cl, 1, ref, rule="evidence")
+    assert least.p_value == evid.p_value and least.p_value < 0.05
+    assert 0.0 < least.prior_weight < evid.prior_weight == 1.0  # the least sufficient weight is smaller
+    assert least.logits is not None and np.array_equal(least.labels, least.logits.argmax(0))
+    with pytest.raises(CoreInputError, match="rule"):
+        calibrated_fusion(q, s, cl, cl, 1, ref, rule="most")

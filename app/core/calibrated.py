@@ -8,11 +8,17 @@ even where the network is competent. Here the query's deviation is compared with
 1. ``t = 1/2 * ||C_q - C_l||_1``: how far the query's class coverage is from its top-l neighbours'.
 2. ``p = (1 + #{t_ref >= t}) / (n_ref + 1)``: the share of references (each against its top-l from
    other places) deviating at least as much; a conservative empirical p-value of "the network works".
-3. ``beta = clip(ln(alpha / p) / ln(alpha (n_ref + 1)), 0, 1)``: zero unless the query is unusual at
-   level ``alpha``; one when it deviates more than every reference.
-4. Inside the union of road pixels, a product of experts in log-probability space:
-   ``log softmax(Q) + beta * log softmax(S)``; the query's logits elsewhere. A confident query pixel
-   keeps its class; where the network's confidence has collapsed, the prior decides.
+3. Evidence weight ``beta_p = clip(ln(alpha / p) / ln(alpha (n_ref + 1)), 0, 1)``: zero unless the query
+   is unusual at level ``alpha``; one when it deviates more than every reference.
+4. Log-linear pooling inside the union of road pixels: ``(1 - beta) log softmax(Q) + beta log softmax(S)``
+   (the evidence moves weight from the query to the prior; beta = 1 is the prior alone); the query's
+   logits elsewhere.
+5. The weight (rule ``"least"``, the default): a query that passes the test (p >= alpha) is left as it is.
+   Otherwise ``beta`` is the *least* weight whose fused labels pass the same test, found by bisection:
+   the prior is used just as far as needed to make the answer look like a working network's segmentation
+   of such a place, and no further. Pixels the query is sure of keep their class at a small weight; a
+   collapsed query needs a larger one, which the test finds, whatever the scale of this network's logits.
+   Rule ``"evidence"`` uses ``beta_p`` directly (the earlier design, kept for comparison).
 """
 
 from __future__ import annotations
@@ -144,6 +150,75 @@ def fused_labels(
     return labels
 
 
+#: The least sufficient weight is searched on a grid of this many steps in (0, 1], then refined by
+#: bisection within the first grid cell that passes: beta to within 1 / (GRID * 2**REFINE).
+WEIGHT_GRID = 8
+WEIGHT_REFINE = 3
+WEIGHT_RULES = ("least", "evidence")
+
+
+def least_sufficient_weight(
+    query_logits: NDArray[np.floating],
+    template_logits: NDArray[np.floating],
+    mask: NDArray[np.bool_],
+    coverage_l: NDArray[np.floating],
+    reference_deviations: NDArray[np.floating],
+    alpha: float = DEFAULT_ALPHA,
+    pooling: str = "log-linear",
+    query_labels: NDArray[np.integer] | None = None,
+) -> tuple[float, NDArray[np.int64]]:
+    """The least prior weight whose fused labels pass the coverage test at ``alpha``, and those labels.
+
+    Zero when the query passes on its own. Otherwise the first weight on a grid ``j / WEIGHT_GRID`` that
+    passes, refined by bisection inside its cell (the test need not be monotone in beta: the prior alone
+    can overshoot the neighbours' coverage, so the search walks up from zero). Where no weight passes,
+    the evidence weight ``beta_p`` (one for a query that deviates more than every reference). The union
+    pixels are gathered once: each try costs one argmax over them and a bincount.
+    """
+    if pooling not in POOLINGS:
+        raise CoreInputError(f"pooling must be one of {POOLINGS}, got {pooling!r}")
+    q = np.asarray(query_logits, dtype=np.float32)
+    n_classes = q.shape[0]
+    a_q = argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
+    ref = np.asarray(reference_deviations, dtype=np.float64)
+    cl = np.asarray(coverage_l, dtype=np.float64)
+    n_pix = a_q.size
+    idx = np.flatnonzero(mask)
+    qm = q.reshape(n_classes, -1)[:, idx]
+    sm = np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1)[:, idx]
+    outside = np.bincount(np.delete(a_q.reshape(-1), idx), minlength=n_classes)[:n_classes]
+
+    def trial(beta: float) -> tuple[float, NDArray[np.int64]]:
+        """The p-value of the answer at weight ``beta``, and its labels inside the union."""
+        w_q = np.float32(1.0 - beta) if pooling == "log-linear" else np.float32(1.0)
+        inside = (w_q * qm + np.float32(beta) * sm).argmax(axis=0)
+        cov = (outside + np.bincount(inside, minlength=n_classes)[:n_classes]) / n_pix
+        return p_value(coverage_deviation(cov, cl), ref), inside
+
+    def labels_for(inside: NDArray[np.int64]) -> NDArray[np.int64]:
+        out = a_q.copy()
+        out.reshape(-1)[idx] = inside
+        return out
+
+    beta_p = prior_weight(p_value(coverage_deviation(coverage(a_q, n_classes), cl), ref), ref.size, alpha)
+    if beta_p == 0.0 or idx.size == 0:  # the query passes, or there is nothing for the prior to act on
+        return 0.0, a_q.copy()
+    for j in range(1, WEIGHT_GRID + 1):
+        hi = j / WEIGHT_GRID
+        p_hi, inside_hi = trial(hi)
+        if p_hi >= alpha:
+            lo = (j - 1) / WEIGHT_GRID
+            for _ in range(WEIGHT_REFINE):
+                mid = 0.5 * (lo + hi)
+                p_mid, inside = trial(mid)
+                if p_mid >= alpha:
+                    hi, inside_hi = mid, inside
+                else:
+                    lo = mid
+            return hi, labels_for(inside_hi)
+    return beta_p, labels_for(trial(beta_p)[1])
+
+
 def calibrated_fusion(
     query_logits: NDArray[np.floating],
     template_logits: NDArray[np.floating],
@@ -157,6 +232,7 @@ def calibrated_fusion(
     query_labels: NDArray[np.integer] | None = None,
     template_labels: NDArray[np.integer] | None = None,
     with_logits: bool = True,
+    rule: str = "least",
 ) -> FusionResult:
     """The product's Prior+Query (module docstring). Shapes as in ``similar_place_fusion``.
 
@@ -166,6 +242,8 @@ def calibrated_fusion(
         alpha: significance level below which the prior is used at all.
         query_labels, template_labels: the argmax of each, where the caller has it already.
         with_logits: form the fused logits (two full log-softmaxes); the labels never need them.
+        rule: ``"least"`` (the least weight whose answer passes the coverage test, the default) or
+            ``"evidence"`` (beta straight from the query's p-value, step 3).
 
     Returns:
         FusionResult whose ``gain`` holds ``beta`` for every class (the prior's weight), ``omega`` the
@@ -178,13 +256,18 @@ def calibrated_fusion(
     n_classes, h, w = q.shape
     ref = np.asarray(reference_deviations, dtype=np.float64)
 
+    if rule not in WEIGHT_RULES:
+        raise CoreInputError(f"rule must be one of {WEIGHT_RULES}, got {rule!r}")
     a_q = argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
     a_s = argmax_labels(s) if template_labels is None else np.asarray(template_labels, dtype=np.int64)
     cov_q = coverage(a_q, n_classes)
     p, beta = calibrated_evidence(cov_q, cl, ref, alpha)
     union = union_mask(a_q, a_s, targets)
+    if rule == "least":
+        beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q)
+    else:
+        labels = fused_labels(q, s, beta, union, pooling, a_q)
     fused = log_prob_update(q, s, beta, union, pooling) if with_logits else None
-    labels = fused_labels(q, s, beta, union, pooling, a_q)
     sigma_q = class_sigma(q, a_q, fallback)
     sigma_s = class_sigma(s, a_s, fallback)
     omega, _ = omega_and_gain(cov_q, ck, cl, sigma_q, sigma_s, h * w)

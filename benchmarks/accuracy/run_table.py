@@ -44,6 +44,7 @@ ROWS = (
     ("paper", "Prior+Query (paper, Gaussian product corrected)"),
     ("paper-literal", "Prior+Query (paper, formula as printed)"),
     ("prior+query", "**Prior+Query (this product's default)**"),
+    ("prior+query-evidence", "Prior+Query, weight from the p-value (previous default)"),
     ("prior+query-product", "Prior+Query, query at full weight (first design)"),
     ("gt-prior", "GT Similar Place Prior"),
     ("gt-prior+query", "GT Prior+Query (this product's fusion)"),
