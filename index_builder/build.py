@@ -435,7 +435,7 @@ def calibration_deviations(
         return np.zeros(0, dtype=np.float64)
     ll = min(l, n - 1)
     desc = np.ascontiguousarray(descriptors, dtype=np.float32)
-    index = build_search_index(desc, choose_search(n))
+    index = build_search_index(desc, choose_search(n, dim=desc.shape[1]))
     pl = np.asarray(places)
     counts = {p: int((pl == p).sum()) for p in set(places)}
     rows = np.unique(np.linspace(0, n - 1, min(n, sample)).astype(np.int64))

@@ -286,3 +286,15 @@ def test_descriptor_names_are_checked(weights_dir: Path) -> None:
     seg = get_segmenter(SEG, weights_dir)
     with pytest.raises(Exception, match="valid names: thumbnail, encoder-grid"):
         get_descriptor("netvlad", seg)
+
+
+def test_auto_search_type_follows_size_and_replica_memory() -> None:
+    from app.store.index import choose_search
+
+    assert choose_search(100_000, dim=3072) == "flat"  # 1.2 GB of raw thumbnail descriptors: exact
+    assert choose_search(200_000, dim=256) == "hnsw"
+    assert choose_search(400_000, dim=3072) == "ivfpq"  # 4.9 GB of raw vectors per replica: compressed
+    assert choose_search(3_000_000, dim=64) == "ivfpq"
+    assert choose_search(10, "hnsw", dim=3072) == "hnsw"  # an explicit request wins
+    with pytest.raises(StoreError, match="search type"):
+        choose_search(10, "annoy")

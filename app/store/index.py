@@ -50,6 +50,9 @@ SHARD_IDS = "ids.npy"
 AUTO_EXACT_MAX = 100_000
 #: Above this many references "auto" compresses with IVF-PQ to keep the descriptors in RAM.
 AUTO_HNSW_MAX = 2_000_000
+#: ... and above this many bytes of raw float32 descriptors (every replica holds them in RAM: 1e5 thumbnail
+#: descriptors of 3072 values are 1.2 GB, see benchmarks/performance/replica_memory.py).
+AUTO_RAW_VECTOR_MAX_BYTES = 4 * 2**30
 SEARCH_TYPES = ("auto", "flat", "hnsw", "ivf", "ivfpq")
 HNSW_M = 32
 HNSW_EF_SEARCH = 128
@@ -99,15 +102,20 @@ def _write_json_atomic(path: Path, obj: Any) -> None:
     tmp.replace(path)
 
 
-def choose_search(n: int, requested: str = "auto") -> str:
-    """The FAISS index type for ``n`` references (recorded in the manifest)."""
+def choose_search(n: int, requested: str = "auto", dim: int | None = None) -> str:
+    """The FAISS index type for ``n`` references of ``dim`` values (recorded in the manifest).
+
+    Exact search up to ``AUTO_EXACT_MAX``, then HNSW, then IVF-PQ once the raw vectors would outgrow a
+    replica's memory (``AUTO_HNSW_MAX`` references or ``AUTO_RAW_VECTOR_MAX_BYTES``).
+    """
     if requested not in SEARCH_TYPES:
         raise StoreError(f"search type must be one of {', '.join(SEARCH_TYPES)}, got {requested!r}")
     if requested != "auto":
         return requested
-    if n <= AUTO_EXACT_MAX:
-        return "flat"
-    return "hnsw" if n <= AUTO_HNSW_MAX else "ivfpq"
+    raw_bytes = n * (dim or 0) * 4
+    if raw_bytes > AUTO_RAW_VECTOR_MAX_BYTES or n > AUTO_HNSW_MAX:
+        return "ivfpq"
+    return "flat" if n <= AUTO_EXACT_MAX else "hnsw"
 
 
 def build_search_index(descriptors: NDArray[np.float32], kind: str) -> faiss.Index:
@@ -294,7 +302,7 @@ class IndexWriter:
             arr.flush()
         for name, values in extra_arrays.items():
             np.save(self.partial / f"{name}.npy", np.ascontiguousarray(values), allow_pickle=False)
-        kind = choose_search(n, search)
+        kind = choose_search(n, search, p.descriptor_dim)
         desc = np.asarray(self._arrays["descriptors"])
         faiss.write_index(build_search_index(desc, kind), str(self.partial / "search.faiss"))
         _write_json_atomic(self.partial / REFERENCES, [asdict(r) for r in p.references])

@@ -112,7 +112,10 @@ def main() -> None:
         x, q = data(n, args.dim, rng)
         exact = build_search_index(x, "flat")
         flat_ms, truth = search_ms(exact, q)
-        row: dict[str, Any] = {"auto_choice": choose_search(n), "flat": {"ms": round(flat_ms, 3), "recall": 1.0}}
+        row: dict[str, Any] = {
+            "auto_choice": choose_search(n, dim=args.dim),
+            "flat": {"ms": round(flat_ms, 3), "recall": 1.0},
+        }
         for kind in args.kinds.split(","):
             if kind == "flat" or (kind == "hnsw" and n > args.hnsw_max):
                 continue

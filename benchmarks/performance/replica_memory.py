@@ -1,0 +1,101 @@
+"""Resident memory of one serving replica's index against the number of references.
+
+    python benchmarks/performance/replica_memory.py [--sizes 1000,10000,50000] [--dim 3072] [--search flat]
+
+Writes real index folders through the store (synthetic rows; logits at a tiny store resolution, since
+they stay memory-mapped and never count towards resident memory, see scale.py), then opens each in a
+fresh process as the service does (``ReferenceIndex``, no verification) and reports the growth of its
+resident set over the bare imports, per index and per reference. The default dimension is the thumbnail
+descriptor's (48 x 64). Writes replica_memory.json beside this file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+
+from app.store.index import BuildPlan, IndexWriter, Reference  # noqa: E402
+
+CLASSES = 20
+PROBE = """
+import json, sys
+from pathlib import Path
+def rss():
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+import numpy, faiss
+from app.store.index import ReferenceIndex
+before = rss()
+idx = ReferenceIndex(sys.argv[1], verify=False)
+idx.search(idx.descriptors[0], 20)
+print(json.dumps({"rss_imports_mb": before, "rss_open_mb": rss()}))
+"""
+
+
+def write_index(out: Path, n: int, dim: int, search: str) -> None:
+    rng = np.random.default_rng(0)
+    plan = BuildPlan(
+        references=[Reference(i, f"place{i // 50:06d}_{i:07d}.png", f"place{i // 50:06d}") for i in range(n)],
+        class_names=[f"c{i}" for i in range(CLASSES)],
+        road_class=0,
+        void_class=None,
+        store_resolution=(2, 2),
+        descriptor_dim=dim,
+        gt_priors=False,
+        thumbnail_size=None,
+        settings={"synthetic": True},
+    )
+    w = IndexWriter(out, plan)
+    w.open()
+    step = 10_000
+    for s in range(0, n, step):
+        k = min(step, n - s)
+        d = rng.normal(size=(k, dim)).astype(np.float32)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        cov = rng.dirichlet(np.ones(CLASSES), size=k).astype(np.float32)
+        w.write(s, {"logits": np.zeros((k, CLASSES, 2, 2), np.float16), "coverage": cov, "descriptors": d})
+    w.checkpoint(n, {})
+    extra = {"sigma_ref": np.ones(CLASSES), "mean_logits": np.zeros((CLASSES, 2, 2), np.float32),
+             "calibration": np.linspace(0.1, 0.4, 99)}  # fmt: skip
+    w.finish(extra, {"segmenter": {"name": "synthetic"}, "descriptor": {"name": "synthetic", "dim": dim}}, search, [])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="1000,10000,50000")
+    ap.add_argument("--dim", type=int, default=3072)
+    ap.add_argument("--search", default="flat")
+    ap.add_argument("--out", type=Path, default=HERE / "replica_memory.json")
+    args = ap.parse_args()
+    rows: dict[str, Any] = {}
+    for n in (int(s) for s in args.sizes.split(",")):
+        with tempfile.TemporaryDirectory() as tmp:
+            idx = Path(tmp) / "index"
+            write_index(idx, n, args.dim, args.search)
+            disk = sum(f.stat().st_size for f in idx.iterdir())
+            out = subprocess.run([sys.executable, "-c", PROBE, str(idx)], cwd=REPO, capture_output=True, text=True,
+                                 check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+            r = json.loads(out.stdout)
+        grow = r["rss_open_mb"] - r["rss_imports_mb"]
+        rows[str(n)] = {"index_on_disk_mb": round(disk / 1e6, 1), "rss_growth_mb": round(grow, 1),
+                        "bytes_per_reference": round(grow * 2**20 / n), "descriptor_bytes": args.dim * 4}  # fmt: skip
+        print(n, json.dumps(rows[str(n)]), flush=True)
+    result = {"dim": args.dim, "search": args.search, "sizes": rows, "command": " ".join(sys.argv)}
+    args.out.write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
