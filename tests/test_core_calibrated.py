@@ -169,15 +169,15 @@ def test_least_weight_by_hand() -> None:
     # the query alone deviates 0.5 (p = 0.01); pixels flip to road in the order of their margins
     # (0.5, 1.0, 2.0, 3.0 against 2.0): one flip gives deviation 0.25 (p = 0.18 >= 0.05: passes).
     # Pixel 2 flips once 0.5 (1 - b) < 2 b, b > 0.2; the prior alone (all road, deviation 0.5) would fail
-    # again: the search walks up the grid (0.125 fails, 0.25 passes) and bisects to 0.203.
+    # again: the search walks up the grid of eighths (0.125 fails, 0.25 passes).
     assert labels.tolist() == [[0, 0, 1, 0]]
-    assert 0.2 < beta <= 0.21
+    assert beta == 0.25
     # a query that passes on its own is left as it is
     b0, l0 = least_sufficient_weight(q, s, mask, np.array([1.0, 0.0]), ref)
     assert b0 == 0.0 and np.array_equal(l0, q.argmax(0))
     # references that never deviate: only all-road passes, first when 3 (1 - b) < 2 b, b > 0.6
     b1, l1 = least_sufficient_weight(q, s, mask, np.array([0.0, 1.0]), np.zeros(99))
-    assert 0.6 < b1 <= 0.61 and l1.tolist() == [[1, 1, 1, 1]]
+    assert b1 == 0.625 and l1.tolist() == [[1, 1, 1, 1]]
     # the template leaves pixel 3 outside the road union, so no weight passes: the evidence weight
     # (p = 0.01, the least possible: beta 1, the prior alone inside the union)
     s3 = s.copy()
@@ -206,12 +206,15 @@ def test_least_weight_properties(x: dict[str, np.ndarray], pooling: str) -> None
         assert beta == 0.0 and np.array_equal(labels, a_q)  # untouched when the query passes
         return
     assert beta > 0.0
-    assert np.array_equal(labels, fused_labels(q, s, beta, mask, pooling, a_q))
+    w_q = 1.0 - beta if pooling == "log-linear" else 1.0
+    top2 = np.sort(w_q * q.astype(np.float64) + beta * s, axis=0)[-2:]
+    clear = (top2[1] - top2[0]) > 1e-3 * (1 + np.abs(top2[1]))  # away from float-rounding ties
+    assert np.array_equal(labels[clear], fused_labels(q, s, beta, mask, pooling, a_q)[clear])
     grid = [p_of(fused_labels(q, s, j / 8, mask, pooling, a_q)) for j in range(1, 9)]
     if any(g >= 0.05 for g in grid):  # the answer passes the test the query failed...
         assert p_of(labels) >= 0.05
         first = next(j for j, g in enumerate(grid, 1) if g >= 0.05)
-        assert (first - 1) / 8 < beta <= first / 8  # ...at a weight within the first grid cell that passes
+        assert beta == first / 8  # ...at the first weight of the grid that passes
     else:  # or no weight passes, and the evidence weight is used
         assert beta == prior_weight(p_of(a_q), n)
 

@@ -14,7 +14,7 @@ even where the network is competent. Here the query's deviation is compared with
    (the evidence moves weight from the query to the prior; beta = 1 is the prior alone); the query's
    logits elsewhere.
 5. The weight (rule ``"least"``, the default): a query that passes the test (p >= alpha) is left as it is.
-   Otherwise ``beta`` is the *least* weight whose fused labels pass the same test, found by bisection:
+   Otherwise ``beta`` is the *least* weight (in eighths) whose fused labels pass the same test:
    the prior is used just as far as needed to make the answer look like a working network's segmentation
    of such a place, and no further. Pixels the query is sure of keep their class at a small weight; a
    collapsed query needs a larger one, which the test finds, whatever the scale of this network's logits.
@@ -150,10 +150,10 @@ def fused_labels(
     return labels
 
 
-#: The least sufficient weight is searched on a grid of this many steps in (0, 1], then refined by
-#: bisection within the first grid cell that passes: beta to within 1 / (GRID * 2**REFINE).
+#: The least sufficient weight is the first of ``j / WEIGHT_GRID`` (j = 1 .. WEIGHT_GRID) that passes. It is
+#: not refined further: the exact crossing is where the answer only just passes, with the road still
+#: mostly the failed query's (NOTES.md, section 4), and one step of the grid leaves a margin.
 WEIGHT_GRID = 8
-WEIGHT_REFINE = 3
 WEIGHT_RULES = ("least", "evidence")
 
 
@@ -169,9 +169,9 @@ def least_sufficient_weight(
 ) -> tuple[float, NDArray[np.int64]]:
     """The least prior weight whose fused labels pass the coverage test at ``alpha``, and those labels.
 
-    Zero when the query passes on its own. Otherwise the first weight on a grid ``j / WEIGHT_GRID`` that
-    passes, refined by bisection inside its cell (the test need not be monotone in beta: the prior alone
-    can overshoot the neighbours' coverage, so the search walks up from zero). Where no weight passes,
+    Zero when the query passes on its own. Otherwise the first weight of the grid ``j / WEIGHT_GRID`` that
+    passes (the test need not be monotone in beta: the prior alone can overshoot the neighbours'
+    coverage, so the search walks up from zero). Where no weight passes,
     the evidence weight ``beta_p`` (one for a query that deviates more than every reference). The union
     pixels are gathered once: each try costs one argmax over them and a bincount.
     """
@@ -187,11 +187,19 @@ def least_sufficient_weight(
     qm = q.reshape(n_classes, -1)[:, idx]
     sm = np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1)[:, idx]
     outside = np.bincount(np.delete(a_q.reshape(-1), idx), minlength=n_classes)[:n_classes]
+    # Each class's fused score is linear in beta, so a pixel with the same label at beta = 0 and at
+    # beta = 1 keeps it for every weight in between: only the others are recomputed per try.
+    inside_0 = a_q.reshape(-1)[idx]
+    inside_1 = ((np.float32(0.0) if pooling == "log-linear" else np.float32(1.0)) * qm + sm).argmax(axis=0)
+    hot = np.flatnonzero(inside_0 != inside_1)
+    qh, sh = qm[:, hot], sm[:, hot]
 
     def trial(beta: float) -> tuple[float, NDArray[np.int64]]:
         """The p-value of the answer at weight ``beta``, and its labels inside the union."""
         w_q = np.float32(1.0 - beta) if pooling == "log-linear" else np.float32(1.0)
-        inside = (w_q * qm + np.float32(beta) * sm).argmax(axis=0)
+        inside = inside_0.copy()
+        if hot.size:
+            inside[hot] = (w_q * qh + np.float32(beta) * sh).argmax(axis=0)
         cov = (outside + np.bincount(inside, minlength=n_classes)[:n_classes]) / n_pix
         return p_value(coverage_deviation(cov, cl), ref), inside
 
@@ -204,18 +212,9 @@ def least_sufficient_weight(
     if beta_p == 0.0 or idx.size == 0:  # the query passes, or there is nothing for the prior to act on
         return 0.0, a_q.copy()
     for j in range(1, WEIGHT_GRID + 1):
-        hi = j / WEIGHT_GRID
-        p_hi, inside_hi = trial(hi)
-        if p_hi >= alpha:
-            lo = (j - 1) / WEIGHT_GRID
-            for _ in range(WEIGHT_REFINE):
-                mid = 0.5 * (lo + hi)
-                p_mid, inside = trial(mid)
-                if p_mid >= alpha:
-                    hi, inside_hi = mid, inside
-                else:
-                    lo = mid
-            return hi, labels_for(inside_hi)
+        p_j, inside = trial(j / WEIGHT_GRID)
+        if p_j >= alpha:
+            return j / WEIGHT_GRID, labels_for(inside)
     return beta_p, labels_for(trial(beta_p)[1])
 
 
