@@ -92,6 +92,13 @@ def log_softmax(x: NDArray[np.floating]) -> NDArray[np.float32]:
 POOLINGS = ("log-linear", "product")
 
 
+def query_weight(beta: float, pooling: str) -> np.float32:
+    """The query's weight beside the prior's ``beta``: ``1 - beta`` (log-linear) or 1 (product)."""
+    if pooling not in POOLINGS:
+        raise CoreInputError(f"pooling must be one of {POOLINGS}, got {pooling!r}")
+    return np.float32(1.0 - beta) if pooling == "log-linear" else np.float32(1.0)
+
+
 def log_prob_update(
     query_logits: NDArray[np.floating],
     template_logits: NDArray[np.floating],
@@ -105,13 +112,11 @@ def log_prob_update(
     the query to the prior; beta = 1 is the prior alone). ``product``: ``log softmax(Q) + beta log softmax(S)``
     (the query keeps its full weight).
     """
-    if pooling not in POOLINGS:
-        raise CoreInputError(f"pooling must be one of {POOLINGS}, got {pooling!r}")
+    w_q = query_weight(beta, pooling)
     q = np.asarray(query_logits, dtype=np.float32)
     out = q.copy()
     if beta <= 0.0 or not mask.any():
         return out
-    w_q = np.float32(1.0 - beta) if pooling == "log-linear" else np.float32(1.0)
     fused = w_q * log_softmax(q) + np.float32(beta) * log_softmax(template_logits)
     np.copyto(out, fused, where=mask[None, :, :])
     return out
@@ -132,8 +137,7 @@ def fused_labels(
     (where they are the query's own). Equal to ``argmax(log_prob_update(...))`` up to float rounding
     at exact ties.
     """
-    if pooling not in POOLINGS:
-        raise CoreInputError(f"pooling must be one of {POOLINGS}, got {pooling!r}")
+    w_q = query_weight(beta, pooling)
     q = np.asarray(query_logits, dtype=np.float32)
     n_classes = q.shape[0]
     base = argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
@@ -143,7 +147,6 @@ def fused_labels(
     idx = np.flatnonzero(mask)
     if idx.size == 0:
         return labels
-    w_q = np.float32(1.0 - beta) if pooling == "log-linear" else np.float32(1.0)
     qm = q.reshape(n_classes, -1)[:, idx]
     sm = np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1)[:, idx]
     labels.reshape(-1)[idx] = (w_q * qm + np.float32(beta) * sm).argmax(axis=0)
@@ -175,8 +178,7 @@ def least_sufficient_weight(
     the evidence weight ``beta_p`` (one for a query that deviates more than every reference). The union
     pixels are gathered once: each try costs one argmax over them and a bincount.
     """
-    if pooling not in POOLINGS:
-        raise CoreInputError(f"pooling must be one of {POOLINGS}, got {pooling!r}")
+    query_weight(0.0, pooling)  # validates the pooling
     q = np.asarray(query_logits, dtype=np.float32)
     n_classes = q.shape[0]
     a_q = argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
@@ -190,13 +192,13 @@ def least_sufficient_weight(
     # Each class's fused score is linear in beta, so a pixel with the same label at beta = 0 and at
     # beta = 1 keeps it for every weight in between: only the others are recomputed per try.
     inside_0 = a_q.reshape(-1)[idx]
-    inside_1 = ((np.float32(0.0) if pooling == "log-linear" else np.float32(1.0)) * qm + sm).argmax(axis=0)
+    inside_1 = (query_weight(1.0, pooling) * qm + sm).argmax(axis=0)
     hot = np.flatnonzero(inside_0 != inside_1)
     qh, sh = qm[:, hot], sm[:, hot]
 
     def trial(beta: float) -> tuple[float, NDArray[np.int64]]:
         """The p-value of the answer at weight ``beta``, and its labels inside the union."""
-        w_q = np.float32(1.0 - beta) if pooling == "log-linear" else np.float32(1.0)
+        w_q = query_weight(beta, pooling)
         inside = inside_0.copy()
         if hot.size:
             inside[hot] = (w_q * qh + np.float32(beta) * sh).argmax(axis=0)
