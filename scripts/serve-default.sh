@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Fresh machine -> a running service on the default model and index.
 #   1. a virtual environment with the product installed
-#   2. the default index (ESPNetv2 s2.0 Cityscapes, thumbnail descriptor, 406 CamVid day references),
+#   2. the default index (ESPNetv2 s2.0 Cityscapes, encoder-grid descriptor, 406 CamVid day references),
 #      built once into .cache/ from the asset folder ($SIMPLACE_ASSETS_DIR, default ../shared/assets)
 #   3. an API key in .cache/api-key unless SIMPLACE_API_KEYS(_FILE) is set, then `simplace serve`
 set -euo pipefail
@@ -19,7 +19,7 @@ if [ ! -f "$INDEX/manifest.json" ]; then
   fi
   .venv/bin/python benchmarks/accuracy/prepare.py "$ASSETS" .cache/data
   .venv/bin/simplace index build --images .cache/data/refs --segmenter espnetv2-s2.0-cityscapes \
-    --descriptor thumbnail --weights-dir "$ASSETS/weights" --out "$INDEX"
+    --descriptor encoder-grid --weights-dir "$ASSETS/weights" --out "$INDEX"
 fi
 export SIMPLACE_WEIGHTS_DIR=${SIMPLACE_WEIGHTS_DIR:-$ASSETS/weights}
 if [ -z "${SIMPLACE_API_KEYS:-}${SIMPLACE_API_KEYS_FILE:-}" ] && [ "${SIMPLACE_AUTH:-on}" != "off" ]; then
