@@ -123,7 +123,7 @@ def run_ray(
                 "shard_dir": str(writer.shard_dir),
             },
             batch_size=per_shard,
-            concurrency=workers,
+            compute=ray.data.ActorPoolStrategy(size=workers),
             num_cpus=threads or 1,
             batch_format="numpy",
         )

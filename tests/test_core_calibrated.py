@@ -152,7 +152,8 @@ def test_labels_only_fusion_matches_the_full_one() -> None:
     full = calibrated_fusion(q, s, cl, cl, 2, ref, rule="evidence")
     fast = calibrated_fusion(q, s, cl, cl, 2, ref, query_labels=q.argmax(0), template_labels=s.argmax(0),
                              with_logits=False, rule="evidence")  # fmt: skip
-    assert fast.logits is None and full.logits is not None and full.prior_weight == pytest.approx(1.0)
+    assert fast.logits is None and fast.sigma_query is None and full.logits is not None
+    assert full.sigma_query is not None and full.prior_weight == pytest.approx(1.0)
     assert np.array_equal(fast.labels, full.labels) and np.array_equal(fast.union, full.union)
     assert np.array_equal(full.labels, full.logits.argmax(0))
     np.testing.assert_allclose(fast.omega, full.omega)

@@ -242,14 +242,15 @@ def calibrated_fusion(
             neighbours from other places (stored in the index at build time).
         alpha: significance level below which the prior is used at all.
         query_labels, template_labels: the argmax of each, where the caller has it already.
-        with_logits: form the fused logits (two full log-softmaxes); the labels never need them.
+        with_logits: form the fused logits (two full log-softmaxes) and the class spreads (the paper's
+            diagnostics); the labels and omega need neither.
         rule: ``"least"`` (the least weight whose answer passes the coverage test, the default) or
             ``"evidence"`` (beta straight from the query's p-value, step 3).
 
     Returns:
         FusionResult whose ``gain`` holds ``beta`` for every class (the prior's weight), ``omega`` the
-        paper's tempering factor (for comparison), ``p_value``/``prior_weight`` set, and ``logits``
-        None unless ``with_logits``.
+        paper's tempering factor (for comparison), ``p_value``/``prior_weight`` set, and ``logits`` and
+        the spreads None unless ``with_logits``.
     """
     q, s, ck, cl, targets, fallback = checks.fusion_inputs(
         query_logits, template_logits, coverage_k, coverage_l, road_class, sigma_fallback
@@ -269,9 +270,10 @@ def calibrated_fusion(
     else:
         labels = fused_labels(q, s, beta, union, pooling, a_q)
     fused = log_prob_update(q, s, beta, union, pooling) if with_logits else None
-    sigma_q = class_sigma(q, a_q, fallback)
-    sigma_s = class_sigma(s, a_s, fallback)
-    omega, _ = omega_and_gain(cov_q, ck, cl, sigma_q, sigma_s, h * w)
+    sigma_q = class_sigma(q, a_q, fallback) if with_logits else None
+    sigma_s = class_sigma(s, a_s, fallback) if with_logits else None
+    ones = np.ones(n_classes)
+    omega, _ = omega_and_gain(cov_q, ck, cl, ones, ones, h * w)  # omega does not depend on the spreads
     return FusionResult(
         logits=fused,
         labels=labels,

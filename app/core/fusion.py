@@ -38,7 +38,8 @@ class FusionResult:
         union: (H, W) bool, the pixels the update touched.
         omega: (C,) float64, tempering factor; large = trust the query.
         gain: (C,) float64 in [0, 1], weight of the template inside the union.
-        sigma_query, sigma_template: (C,) float64, class-wise spreads used.
+        sigma_query, sigma_template: (C,) float64, class-wise spreads used (None where the caller asked
+            for labels only).
         coverage_query: (C,) float64, fraction of query pixels per argmax class.
         p_value, prior_weight: the calibrated method's evidence (None for the paper's variants).
     """
@@ -49,8 +50,8 @@ class FusionResult:
     union: NDArray[np.bool_]
     omega: NDArray[np.float64]
     gain: NDArray[np.float64]
-    sigma_query: NDArray[np.float64]
-    sigma_template: NDArray[np.float64]
+    sigma_query: NDArray[np.float64] | None
+    sigma_template: NDArray[np.float64] | None
     coverage_query: NDArray[np.float64]
     p_value: float | None = None
     prior_weight: float | None = None

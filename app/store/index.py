@@ -55,8 +55,10 @@ AUTO_HNSW_MAX = 2_000_000
 AUTO_RAW_VECTOR_MAX_BYTES = 4 * 2**30
 SEARCH_TYPES = ("auto", "flat", "hnsw", "ivf", "ivfpq")
 HNSW_M = 32
-HNSW_EF_SEARCH = 128
-IVF_NPROBE = 16
+#: Search-time recall knobs, from benchmarks/performance/scale.py --sweep: at 1e5 clustered references efSearch 512
+#: reaches recall@20 0.96 in 0.95 ms and nprobe 128 0.97 in 0.54 ms (128 / 16 gave 0.69 / 0.84).
+HNSW_EF_SEARCH = 512
+IVF_NPROBE = 128
 EARTH_RADIUS_M = 6_371_000.0
 
 _ARRAYS = ("logits", "coverage", "descriptors", "gt_logits", "thumbnails")
