@@ -221,6 +221,8 @@ def test_probes_metrics_version(client: TestClient) -> None:
     text = client.get("/metrics").text
     assert 'simplace_requests_total{endpoint="/segment",status="200"}' in text
     assert 'simplace_stage_seconds_bucket{le="0.001",stage="forward"}' in text
+    rss = next(float(x.split()[1]) for x in text.splitlines() if x.startswith("process_resident_memory_bytes"))
+    assert 50e6 < rss < 8e9  # this worker's resident memory, for the replica sizing in RESULTS.md
     v = client.get("/version", headers=AUTH).json()
     assert v["product"] == "simplace" and v["index"]["references"] == 24
 

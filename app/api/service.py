@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector
 
 from app.api.errors import ApiError
 from app.engine import Engine
@@ -38,6 +38,7 @@ class Metrics:
 
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
+        ProcessCollector(registry=self.registry)  # resident memory, CPU time, open files of this worker
         self.requests = Counter(
             "simplace_requests", "Requests by endpoint and status", ["endpoint", "status"], registry=self.registry
         )

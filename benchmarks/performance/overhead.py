@@ -100,7 +100,10 @@ def service(index: Path, images: list[Path], weights: Path | None, condition: st
                 r = c.post(f"{url}/segment", content=b, headers={"Content-Type": "image/png"})
                 lat.append((time.perf_counter() - t0) * 1e3)
                 assert r.status_code == 200, r.text
-        return {"p50_ms": round(_p(lat, 50), 1), "p95_ms": round(_p(lat, 95), 1),
+            metrics = c.get(f"{url}/metrics").text
+        rss = next((float(line.split()[1]) for line in metrics.splitlines()
+                    if line.startswith("process_resident_memory_bytes")), float("nan"))  # fmt: skip
+        return {"p50_ms": round(_p(lat, 50), 1), "p95_ms": round(_p(lat, 95), 1), "rss_mb": round(rss / 2**20, 1),
                 "bare_p50_ms_interleaved": round(_p(bare, 50), 1),
                 "over_bare_p50": round(_p(lat, 50) / _p(bare, 50), 3)}  # fmt: skip
     finally:
