@@ -60,19 +60,28 @@ class FusionResult:
 # ----------------------------------------------------------------------------- resizing and template
 
 
-def _lerp_taps(n_out: int, n_in: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32]]:
-    """For each output: the two source taps and the upper one's weight (edges clamp to the border)."""
-    src = np.clip((np.arange(n_out, dtype=np.float64) + 0.5) * (n_in / n_out) - 0.5, 0.0, n_in - 1)
+def _interp_matrix(n_out: int, n_in: int) -> NDArray[np.float32]:
+    """(n_out, n_in) bilinear weights, half-pixel centres (``align_corners=False``, as torch's default)."""
+    if n_out == n_in:
+        return np.eye(n_out, dtype=np.float32)
+    scale = n_in / n_out
+    src = (np.arange(n_out, dtype=np.float64) + 0.5) * scale - 0.5
+    src = np.clip(src, 0.0, n_in - 1)
     lo = np.floor(src).astype(np.int64)
-    return lo, np.minimum(lo + 1, n_in - 1), (src - lo).astype(np.float32)
+    hi = np.minimum(lo + 1, n_in - 1)
+    frac = src - lo
+    m = np.zeros((n_out, n_in), dtype=np.float64)
+    rows = np.arange(n_out)
+    np.add.at(m, (rows, lo), 1.0 - frac)
+    np.add.at(m, (rows, hi), frac)
+    return m.astype(np.float32)
 
 
 def resize_logits(logits: NDArray[np.floating], size: tuple[int, int]) -> NDArray[np.float32]:
-    """Bilinearly resize (C, h, w) logits to (C, H, W), half-pixel centres (torch's ``align_corners=False``).
+    """Bilinearly resize (C, h, w) logits to (C, H, W) as two small matrix products.
 
-    Logits are resized as logits, never as labels (METHOD.md). Separable and linear, so resizing a mean
-    equals the mean of the resized maps. Each output mixes two taps per axis, so two gathers and lerps
-    do what dense interpolation matrices would at a fraction of the cost.
+    Logits are resized as logits, never as labels (METHOD.md). Separable weights make it linear,
+    so resizing a mean equals the mean of the resized maps.
     """
     arr = np.asarray(logits)
     if arr.ndim != 3:
@@ -84,13 +93,9 @@ def resize_logits(logits: NDArray[np.floating], size: tuple[int, int]) -> NDArra
     _, h, w = x.shape
     if (h, w) == (h_out, w_out):
         return np.ascontiguousarray(x)
-    if w != w_out:
-        lo, hi, f = _lerp_taps(w_out, w)
-        x = x[:, :, lo] * (1.0 - f) + x[:, :, hi] * f
-    if h != h_out:
-        lo, hi, f = _lerp_taps(h_out, h)
-        x = x[:, lo, :] * (1.0 - f)[:, None] + x[:, hi, :] * f[:, None]
-    return np.ascontiguousarray(x, dtype=np.float32)
+    ry = _interp_matrix(h_out, h)  # (H, h)
+    rx = _interp_matrix(w_out, w)  # (W, w)
+    return np.ascontiguousarray(ry @ (x @ rx.T))  # (C, H, W)
 
 
 def make_template(reference_logits: NDArray[np.floating], size: tuple[int, int]) -> NDArray[np.float32]:
