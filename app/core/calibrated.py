@@ -169,6 +169,7 @@ def least_sufficient_weight(
     alpha: float = DEFAULT_ALPHA,
     pooling: str = "log-linear",
     query_labels: NDArray[np.integer] | None = None,
+    template_labels: NDArray[np.integer] | None = None,
 ) -> tuple[float, NDArray[np.int64]]:
     """The least prior weight whose fused labels pass the coverage test at ``alpha``, and those labels.
 
@@ -192,7 +193,10 @@ def least_sufficient_weight(
     # Each class's fused score is linear in beta, so a pixel with the same label at beta = 0 and at
     # beta = 1 keeps it for every weight in between: only the others are recomputed per try.
     inside_0 = a_q.reshape(-1)[idx]
-    inside_1 = (query_weight(1.0, pooling) * qm + sm).argmax(axis=0)
+    if pooling == "log-linear" and template_labels is not None:  # at beta = 1 the answer is the template's
+        inside_1 = np.asarray(template_labels, dtype=np.int64).reshape(-1)[idx]
+    else:
+        inside_1 = (query_weight(1.0, pooling) * qm + sm).argmax(axis=0)
     hot = np.flatnonzero(inside_0 != inside_1)
     qh, sh = qm[:, hot], sm[:, hot]
 
@@ -266,7 +270,7 @@ def calibrated_fusion(
     p, beta = calibrated_evidence(cov_q, cl, ref, alpha)
     union = union_mask(a_q, a_s, targets)
     if rule == "least":
-        beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q)
+        beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s)
     else:
         labels = fused_labels(q, s, beta, union, pooling, a_q)
     fused = log_prob_update(q, s, beta, union, pooling) if with_logits else None
