@@ -1,0 +1,90 @@
+"""Score prior-weight rules offline from ``explore_evidence.py``'s per-frame records (NOTES.md section 4).
+
+    python benchmarks/accuracy/score_rules.py --explore /tmp/simplace-eval/explore
+
+Prints, per network and condition, the pooled road IoU at a constant weight for every frame (0, 0.1, ...,
+1: a diagnosis, not a rule), then the IoU of each rule on the same grid of tenths:
+
+- ``previous``: beta from the query's p-value (``prior+query-evidence``);
+- ``least@a``: 0 where the query passes at alpha = 0.05, else the first tenth whose answer reaches p >= a;
+- ``least+conf@0.05``: the same where the coverage *and* the confidence test must pass (either failing
+  at the query counts as failing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+from app.core.calibrated import DEFAULT_ALPHA, prior_weight  # noqa: E402
+
+CONDITIONS = ("real_dusk", "clean_day", "night", "fog", "snow", "rain")
+
+
+def p_high(t: NDArray[np.floating], ref: NDArray[np.floating]) -> NDArray[np.float64]:
+    """Share of references at least as high (the coverage test's p-value), elementwise."""
+    r = np.sort(ref)
+    return (1 + r.size - np.searchsorted(r, t, side="left")) / (r.size + 1)
+
+
+def p_low(t: NDArray[np.floating], ref: NDArray[np.floating]) -> NDArray[np.float64]:
+    """Share of references at least as low (a confidence test's p-value), elementwise."""
+    r = np.sort(ref)
+    return (1 + np.searchsorted(r, t, side="right")) / (r.size + 1)
+
+
+def first_passing(ok: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """Per frame, the first grid index that passes; the last (beta = 1) where none does."""
+    return np.where(ok.any(1), ok.argmax(1), ok.shape[1] - 1)
+
+
+def pooled(z: dict[str, NDArray], i: NDArray[np.int64]) -> tuple[float, float]:
+    """(pooled road IoU, % of frames worse than base by more than 5) when frame f uses grid index i[f]."""
+    r = np.arange(len(i))
+    inter, union = z["inter"][r, i], z["union"][r, i]
+    frame = 100 * inter / np.maximum(union, 1)
+    base = 100 * z["inter"][:, 0] / np.maximum(z["union"][:, 0], 1)
+    return 100 * inter.sum() / union.sum(), 100 * float(np.mean(frame < base - 5))
+
+
+def rules(z: dict[str, NDArray], ref: dict[str, NDArray]) -> dict[str, NDArray[np.int64]]:
+    cal = ref["calibration"]
+    p = p_high(z["cov_dev_beta"], cal)  # (frames, 11): the answer's p-value at each tenth
+    pc = p_low(z["conf_beta"], ref["conf"])
+    fails = p[:, 0] < DEFAULT_ALPHA
+    betas = np.array([prior_weight(float(x), cal.size) for x in p[:, 0]])
+    out = {"previous": np.rint(betas * 10).astype(np.int64)}
+    for a in (0.05, 0.25):
+        out[f"least@{a}"] = np.where(fails, first_passing(p >= a), 0)
+    either = fails | (pc[:, 0] < DEFAULT_ALPHA)
+    out["least+conf@0.05"] = np.where(either, first_passing((p >= DEFAULT_ALPHA) & (pc >= DEFAULT_ALPHA)), 0)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--explore", type=Path, required=True, help="explore_evidence.py's --out folder")
+    args = ap.parse_args()
+    for net in sorted(d for d in args.explore.iterdir() if d.is_dir()):
+        ref = dict(np.load(net / "references.npz"))
+        cols = [c for c in CONDITIONS if (net / f"{c}.npz").is_file()]
+        data = {c: dict(np.load(net / f"{c}.npz")) for c in cols}
+        print(f"\n== {net.name}: pooled road IoU at a constant weight 0, 0.1, ..., 1")
+        for c, z in data.items():
+            print(f"{c:10s} " + " ".join(f"{v:5.1f}" for v in 100 * z["inter"].sum(0) / z["union"].sum(0)))
+        print(f"== {net.name}: rules (IoU, % of frames worse by > 5)")
+        scored = {c: {k: pooled(z, i) for k, i in rules(z, ref).items()} for c, z in data.items()}
+        for name in scored[cols[0]]:
+            cells = (f"{c}: {scored[c][name][0]:5.1f} ({scored[c][name][1]:.0f}%)" for c in cols)
+            print(f"{name:16s} " + " ".join(cells))
+
+
+if __name__ == "__main__":
+    main()
