@@ -60,6 +60,20 @@ ENGINES = ("local", "ray")
 DEFAULT_RAY_WORKERS = 2
 
 
+@dataclass(frozen=True)
+class EngineOptions:
+    """Where the network batches run: in this process, or on a Ray Data actor pool."""
+
+    name: str = "local"
+    workers: int = DEFAULT_RAY_WORKERS
+    address: str | None = None
+    weights_dir: Path | None = None  # where Ray actors load the network from
+    threads: int | None = None
+
+    def manifest(self) -> dict[str, Any]:
+        return {"engine": self.name, **({"workers": self.workers} if self.name == "ray" else {})}
+
+
 class BuildError(UserError):
     code = "build_error"
 
@@ -255,8 +269,7 @@ def build_index(
         settings=settings,
     )
     writer = IndexWriter(out, plan)
-    ray_opts = {"engine": engine, "workers": workers, "address": ray_address, "weights_dir": weights_dir,
-                "threads": threads}  # fmt: skip
+    engine_opts = EngineOptions(engine, workers, ray_address, weights_dir, threads)
     try:
         return _run(
             writer,
@@ -272,7 +285,7 @@ def build_index(
             n_label,
             map_name,
             search,
-            ray_opts,
+            engine_opts,
         )
     except OSError as e:
         if e.errno in (errno.ENOSPC, errno.EDQUOT):
@@ -297,20 +310,20 @@ def _run(
     n_label: int,
     map_name: str | None,
     search: str,
-    ray_opts: dict[str, Any],
+    engine: EngineOptions,
 ) -> Path:
     done = writer.open()
     started = time.perf_counter()
-    if ray_opts["engine"] == "ray":
+    if engine.name == "ray":
         from index_builder.distributed import run_ray
 
         run_ray(writer, plan, [s.path for s in sources], str(plan.settings["segmenter"]),
-                str(plan.settings["descriptor"]), ray_opts["weights_dir"], ray_opts["threads"], batch_size,
-                ray_opts["workers"], ray_opts["address"], progress=progress)  # fmt: skip
+                str(plan.settings["descriptor"]), engine.weights_dir, engine.threads, batch_size,
+                engine.workers, engine.address, progress=progress)  # fmt: skip
     else:
         _run_local(writer, plan, sources, seg, desc, batch_size, every, progress, done)
     return _finish(writer, plan, sources, seg, desc, skipped, table, n_label, map_name, search,
-                   time.perf_counter() - started, done, ray_opts)  # fmt: skip
+                   time.perf_counter() - started, done, engine)  # fmt: skip
 
 
 def _run_local(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg: Segmenter, desc: Descriptor,
@@ -334,7 +347,7 @@ def _run_local(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg:
 
 def _finish(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg: Segmenter, desc: Descriptor,
             skipped: list[dict[str, str]], table: NDArray[np.int64] | None, n_label: int, map_name: str | None,
-            search: str, forward_s: float, done: int, ray_opts: dict[str, Any]) -> Path:  # fmt: skip
+            search: str, forward_s: float, done: int, engine: EngineOptions) -> Path:  # fmt: skip
     n = len(sources)
     extra = _derive(writer, plan, sources, table, n_label)
     manifest = {
@@ -349,8 +362,7 @@ def _finish(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg: Se
         "build": {
             "seconds_last_run": round(forward_s, 2),
             "images_last_run": n - done,
-            "engine": ray_opts["engine"],
-            **({"workers": ray_opts["workers"]} if ray_opts["engine"] == "ray" else {}),
+            **engine.manifest(),
         },
     }
     return writer.finish(extra, manifest, search, skipped)

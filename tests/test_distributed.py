@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -29,8 +30,6 @@ def test_ray_engine_builds_the_local_engines_index(tmp_path: Path) -> None:
         assert a.shape == b.shape and a.tobytes() == b.tobytes(), name
     assert (local / "references.json").read_text() == (ray_idx / "references.json").read_text()
     assert not (ray_idx / "shards").exists()  # merged and removed
-    import json
-
     build = json.loads((ray_idx / "manifest.json").read_text())["build"]
     assert build["engine"] == "ray" and build["workers"] == 2
 
