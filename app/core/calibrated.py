@@ -186,10 +186,13 @@ def least_sufficient_weight(
     ref = np.asarray(reference_deviations, dtype=np.float64)
     cl = np.asarray(coverage_l, dtype=np.float64)
     n_pix = a_q.size
+    counts_q = np.bincount(a_q.reshape(-1), minlength=n_classes)[:n_classes]
+    beta_p = prior_weight(p_value(coverage_deviation(counts_q / n_pix, cl), ref), ref.size, alpha)
     idx = np.flatnonzero(mask)
+    if beta_p == 0.0 or idx.size == 0:  # the query passes, or there is nothing for the prior to act on
+        return 0.0, a_q.copy()
     qm = q.reshape(n_classes, -1)[:, idx]
     sm = np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1)[:, idx]
-    outside = np.bincount(np.delete(a_q.reshape(-1), idx), minlength=n_classes)[:n_classes]
     # Each class's fused score is linear in beta, so a pixel with the same label at beta = 0 and at
     # beta = 1 keeps it for every weight in between: only the others are recomputed per try.
     inside_0 = a_q.reshape(-1)[idx]
@@ -197,6 +200,7 @@ def least_sufficient_weight(
         inside_1 = np.asarray(template_labels, dtype=np.int64).reshape(-1)[idx]
     else:
         inside_1 = (query_weight(1.0, pooling) * qm + sm).argmax(axis=0)
+    outside = counts_q - np.bincount(inside_0, minlength=n_classes)[:n_classes]
     hot = np.flatnonzero(inside_0 != inside_1)
     qh, sh = qm[:, hot], sm[:, hot]
 
@@ -214,9 +218,6 @@ def least_sufficient_weight(
         out.reshape(-1)[idx] = inside
         return out
 
-    beta_p = prior_weight(p_value(coverage_deviation(coverage(a_q, n_classes), cl), ref), ref.size, alpha)
-    if beta_p == 0.0 or idx.size == 0:  # the query passes, or there is nothing for the prior to act on
-        return 0.0, a_q.copy()
     for j in range(1, WEIGHT_GRID + 1):
         p_j, inside = trial(j / WEIGHT_GRID)
         if p_j >= alpha:
