@@ -63,7 +63,8 @@ class Analysis:
     k: int
     l: int
     timings_ms: dict[str, float] = field(default_factory=dict)
-    _templates: dict[bool, NDArray[np.float32]] = field(default_factory=dict)
+    # gt -> (template at the stored resolution, template at the image's): the labels use both
+    _templates: dict[bool, tuple[NDArray[np.float32], NDArray[np.float32]]] = field(default_factory=dict)
     _coverages: dict[bool, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
     _labels: dict[str, NDArray[np.int64]] = field(default_factory=dict)  # argmaxes, computed once per query
 
@@ -180,10 +181,10 @@ class Engine:
     def _template(self, a: Analysis, gt: bool) -> NDArray[np.float32]:
         if gt not in a._templates:
             t0 = time.perf_counter()
-            rows = self.index.stored_logits([n.id for n in a.top_k], gt=gt)
-            a._templates[gt] = fu.make_template(rows, a.image_size)
+            small = fu.template_mean(self.index.stored_logits([n.id for n in a.top_k], gt=gt))
+            a._templates[gt] = (small, fu.resize_logits(small, a.image_size))
             a.timings_ms["template"] = a.timings_ms.get("template", 0.0) + (time.perf_counter() - t0) * 1e3
-        return a._templates[gt]
+        return a._templates[gt][1]
 
     def _query_labels(self, a: Analysis) -> NDArray[np.int64]:
         if "query" not in a._labels:
@@ -193,7 +194,8 @@ class Engine:
     def _template_labels(self, a: Analysis, gt: bool) -> NDArray[np.int64]:
         key = "gt-template" if gt else "template"
         if key not in a._labels:
-            a._labels[key] = fu.argmax_labels(self._template(a, gt))
+            big = self._template(a, gt)
+            a._labels[key] = fu.resized_labels(a._templates[gt][0], big)
         return a._labels[key]
 
     def _coverages(self, a: Analysis, gt: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -288,7 +290,7 @@ class Engine:
     def _coarse_template_road(self, a: Analysis, gt: bool) -> NDArray[np.bool_]:
         """The template's road at the stored resolution, enlarged (for pictures; the fusion never uses it)."""
         rows = self.index.stored_logits([n.id for n in a.top_k], gt=gt)
-        lab = rows.astype(np.float32).mean(0).argmax(0)
+        lab = fu.argmax_labels(fu.template_mean(rows))
         h, w = a.image_size
         yi = np.minimum((np.arange(h) * lab.shape[0]) // h, lab.shape[0] - 1)
         xi = np.minimum((np.arange(w) * lab.shape[1]) // w, lab.shape[1] - 1)

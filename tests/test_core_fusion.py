@@ -12,6 +12,7 @@ from hypothesis.extra import numpy as hnp
 
 from app.core.checks import CoreInputError
 from app.core.fusion import (
+    argmax_labels,
     bayes_update,
     class_sigma,
     coverage,
@@ -19,6 +20,7 @@ from app.core.fusion import (
     make_template,
     omega_and_gain,
     resize_logits,
+    resized_labels,
     similar_place_fusion,
 )
 
@@ -210,6 +212,17 @@ def test_class_sigma_fallback_and_floor() -> None:
     assert class_sigma(y, fallback=np.array([0.25, 9.0]))[1] == pytest.approx(9.0)
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    hnp.arrays(np.float32, st.tuples(st.integers(1, 6), st.integers(1, 5), st.integers(1, 7)),
+               elements=st.sampled_from([-1.0, 0.0, 0.5, 2.0]))  # few values: many exact ties
+)  # fmt: skip
+def test_argmax_labels_equal_numpy_ties_to_the_lower_class(x: np.ndarray) -> None:
+    got = argmax_labels(x)
+    np.testing.assert_array_equal(got, x.argmax(axis=0))
+    assert got.dtype == np.int64
+
+
 def test_coverage_counts_pixels() -> None:
     lab = np.array([[0, 1, 1], [2, 2, 2]])
     np.testing.assert_allclose(coverage(lab, 4), [1 / 6, 2 / 6, 3 / 6, 0.0])
@@ -224,6 +237,35 @@ def test_template_is_mean_then_resize() -> None:
     assert t.dtype == np.float32 and t.shape == (3, 12, 16)
     with pytest.raises(CoreInputError, match=r"\(k, C, h, w\)"):
         make_template(refs[0], (12, 16))
+
+
+@pytest.mark.parametrize("size", [(24, 32), (36, 48), (7, 9), (6, 8), (6, 20), (30, 8), (5, 3)])
+def test_resized_labels_equal_the_full_argmax(size: tuple[int, int]) -> None:
+    # Smooth class fields (as logits are) with real boundaries, enlarged, shrunk, and resized on one axis.
+    rng = np.random.default_rng(size[0] * 100 + size[1])
+    yy, xx = np.mgrid[0:6, 0:8]
+    small = np.stack([np.sin(0.7 * yy + c) + np.cos(0.5 * xx * (c % 3 + 1)) for c in range(5)]).astype(np.float32)
+    small += rng.normal(scale=0.3, size=small.shape).astype(np.float32)
+    big = resize_logits(small, size)
+    got = resized_labels(small, big)
+    np.testing.assert_array_equal(got, big.argmax(0))
+    assert got.dtype == np.int64 and got.shape == size
+
+
+def test_resized_labels_read_the_full_map_only_at_mixed_blocks() -> None:
+    # A map whose stored labels agree everywhere: the answer never looks at the enlarged logits.
+    small = np.zeros((3, 4, 4), dtype=np.float32)
+    small[2] = 1.0
+    fake_big = np.zeros((3, 8, 8), dtype=np.float32)  # would give class 0 if it were read
+    np.testing.assert_array_equal(resized_labels(small, fake_big), np.full((8, 8), 2))
+    # Stored pixel (1, 1) of another class: it is in the source blocks of output rows and columns 0-4
+    # (sources 0.5 i - 0.25, clamped), and only those 25 pixels are read from the enlarged map.
+    small[1, 1, 1] = 5.0
+    expected = np.full((8, 8), 2)
+    expected[:5, :5] = 0
+    np.testing.assert_array_equal(resized_labels(small, fake_big), expected)
+    with pytest.raises(CoreInputError, match="one C"):
+        resized_labels(small, fake_big[:2])
 
 
 def test_resize_matches_torch_bilinear() -> None:

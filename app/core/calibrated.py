@@ -149,7 +149,7 @@ def fused_labels(
         return labels
     qm = q.reshape(n_classes, -1)[:, idx]
     sm = np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1)[:, idx]
-    labels.reshape(-1)[idx] = (w_q * qm + np.float32(beta) * sm).argmax(axis=0)
+    labels.reshape(-1)[idx] = argmax_labels(w_q * qm + np.float32(beta) * sm)
     return labels
 
 
@@ -177,7 +177,7 @@ def least_sufficient_weight(
     passes (the test need not be monotone in beta: the prior alone can overshoot the neighbours'
     coverage, so the search walks up from zero). Where no weight passes,
     the evidence weight ``beta_p`` (one for a query that deviates more than every reference). The union
-    pixels are gathered once: each try costs one argmax over them and a bincount.
+    pixels whose label can change are gathered once: each try costs one argmax over them and a bincount.
     """
     query_weight(0.0, pooling)  # validates the pooling
     q = np.asarray(query_logits, dtype=np.float32)
@@ -188,34 +188,34 @@ def least_sufficient_weight(
     n_pix = a_q.size
     counts_q = np.bincount(a_q.reshape(-1), minlength=n_classes)[:n_classes]
     beta_p = prior_weight(p_value(coverage_deviation(counts_q / n_pix, cl), ref), ref.size, alpha)
-    idx = np.flatnonzero(mask)
-    if beta_p == 0.0 or idx.size == 0:  # the query passes, or there is nothing for the prior to act on
+    if beta_p == 0.0 or not mask.any():  # the query passes, or there is nothing for the prior to act on
         return 0.0, a_q.copy()
-    qm = q.reshape(n_classes, -1)[:, idx]
-    sm = np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1)[:, idx]
+    flat_q = q.reshape(n_classes, -1)
+    flat_s = np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1)
     # Each class's fused score is linear in beta, so a pixel with the same label at beta = 0 and at
-    # beta = 1 keeps it for every weight in between: only the others are recomputed per try.
-    inside_0 = a_q.reshape(-1)[idx]
+    # beta = 1 keeps it for every weight in between: only the others ("hot") are recomputed per try.
     if pooling == "log-linear" and template_labels is not None:  # at beta = 1 the answer is the template's
-        inside_1 = np.asarray(template_labels, dtype=np.int64).reshape(-1)[idx]
+        hot = np.flatnonzero(mask & (a_q != np.asarray(template_labels)))
     else:
-        inside_1 = (query_weight(1.0, pooling) * qm + sm).argmax(axis=0)
-    outside = counts_q - np.bincount(inside_0, minlength=n_classes)[:n_classes]
-    hot = np.flatnonzero(inside_0 != inside_1)
-    qh, sh = qm[:, hot], sm[:, hot]
+        idx = np.flatnonzero(mask)
+        at_1 = argmax_labels(query_weight(1.0, pooling) * flat_q[:, idx] + flat_s[:, idx])
+        hot = idx[a_q.reshape(-1)[idx] != at_1]
+    qh = flat_q[:, hot]
+    # w_q Q + beta S as Q + beta D: one product and one sum per try
+    step = flat_s[:, hot] - qh if pooling == "log-linear" else flat_s[:, hot]
+    rest = counts_q - np.bincount(a_q.reshape(-1)[hot], minlength=n_classes)[:n_classes]
 
     def trial(beta: float) -> tuple[float, NDArray[np.int64]]:
-        """The p-value of the answer at weight ``beta``, and its labels inside the union."""
-        w_q = query_weight(beta, pooling)
-        inside = inside_0.copy()
-        if hot.size:
-            inside[hot] = (w_q * qh + np.float32(beta) * sh).argmax(axis=0)
-        cov = (outside + np.bincount(inside, minlength=n_classes)[:n_classes]) / n_pix
+        """The p-value of the answer at weight ``beta``, and its labels at the hot pixels."""
+        scores = np.float32(beta) * step
+        scores += qh
+        inside = argmax_labels(scores)
+        cov = (rest + np.bincount(inside, minlength=n_classes)[:n_classes]) / n_pix
         return p_value(coverage_deviation(cov, cl), ref), inside
 
     def labels_for(inside: NDArray[np.int64]) -> NDArray[np.int64]:
         out = a_q.copy()
-        out.reshape(-1)[idx] = inside
+        out.reshape(-1)[hot] = inside
         return out
 
     for j in range(1, WEIGHT_GRID + 1):

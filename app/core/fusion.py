@@ -60,16 +60,23 @@ class FusionResult:
 # ----------------------------------------------------------------------------- resizing and template
 
 
+def _taps(n_out: int, n_in: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """Bilinear taps along one axis, half-pixel centres (``align_corners=False``, as torch's default).
+
+    Output ``i`` is ``(1 - frac[i]) * x[lo[i]] + frac[i] * x[hi[i]]``, with ``hi = lo + 1`` except at the
+    clamped last edge (``hi = lo``).
+    """
+    scale = n_in / n_out
+    src = np.clip((np.arange(n_out, dtype=np.float64) + 0.5) * scale - 0.5, 0.0, n_in - 1)
+    lo = np.floor(src).astype(np.int64)
+    return lo, np.minimum(lo + 1, n_in - 1), src - lo
+
+
 def _interp_matrix(n_out: int, n_in: int) -> NDArray[np.float32]:
-    """(n_out, n_in) bilinear weights, half-pixel centres (``align_corners=False``, as torch's default)."""
+    """(n_out, n_in) bilinear weights of ``_taps``."""
     if n_out == n_in:
         return np.eye(n_out, dtype=np.float32)
-    scale = n_in / n_out
-    src = (np.arange(n_out, dtype=np.float64) + 0.5) * scale - 0.5
-    src = np.clip(src, 0.0, n_in - 1)
-    lo = np.floor(src).astype(np.int64)
-    hi = np.minimum(lo + 1, n_in - 1)
-    frac = src - lo
+    lo, hi, frac = _taps(n_out, n_in)
     m = np.zeros((n_out, n_in), dtype=np.float64)
     rows = np.arange(n_out)
     np.add.at(m, (rows, lo), 1.0 - frac)
@@ -98,6 +105,14 @@ def resize_logits(logits: NDArray[np.floating], size: tuple[int, int]) -> NDArra
     return np.ascontiguousarray(ry @ (x @ rx.T))  # (C, H, W)
 
 
+def template_mean(reference_logits: NDArray[np.floating]) -> NDArray[np.float32]:
+    """(k, C, h, w) stored logits of the top-k references (any float dtype) -> (C, h, w) float32 mean."""
+    refs = np.asarray(reference_logits)
+    if refs.ndim != 4 or refs.shape[0] < 1:
+        raise CoreInputError(f"reference_logits must be (k, C, h, w) with k >= 1, got shape {refs.shape}")
+    return refs.mean(axis=0, dtype=np.float32)
+
+
 def make_template(reference_logits: NDArray[np.floating], size: tuple[int, int]) -> NDArray[np.float32]:
     """Similar place template ``S``: mean of the top-k reference logits, resized to ``size``.
 
@@ -108,19 +123,67 @@ def make_template(reference_logits: NDArray[np.floating], size: tuple[int, int])
     Returns:
         (C, H, W) float32.
     """
-    refs = np.asarray(reference_logits)
-    if refs.ndim != 4 or refs.shape[0] < 1:
-        raise CoreInputError(f"reference_logits must be (k, C, h, w) with k >= 1, got shape {refs.shape}")
-    mean = refs.astype(np.float32).mean(axis=0)  # averaging first: the resize is linear
-    return resize_logits(mean, size)
+    return resize_logits(template_mean(reference_logits), size)  # averaging first: the resize is linear
 
 
 # ----------------------------------------------------------------------------- statistics
 
 
 def argmax_labels(logits: NDArray[np.floating]) -> NDArray[np.int64]:
-    """(C, H, W) -> (H, W) int64 argmax over classes (ties go to the lower class index)."""
-    return np.asarray(logits).argmax(axis=0).astype(np.int64)
+    """(C, ...) finite logits -> (...) int64 argmax over classes, axis 0 (ties go to the lower class index).
+
+    The same answer as ``logits.argmax(axis=0)``. For class planes laid one after another (C order, as
+    the network's maps are) at under half its cost: NumPy's argmax over a leading axis first copies the
+    array into class-last order, while the maximum over the planes and one comparison per class stream
+    through them as they lie. Arrays whose classes are already adjacent in memory (a column gather such
+    as ``x[:, idx]`` hands back that layout) go to NumPy's argmax, which is fast for them.
+    """
+    x = np.asarray(logits)
+    if x.ndim < 2 or x.shape[0] == 0 or not x.flags.c_contiguous:
+        return x.argmax(axis=0).astype(np.int64)
+    top = x.max(axis=0)
+    labels = np.full(x.shape[1:], x.shape[0] - 1, dtype=np.int64)
+    for c in range(x.shape[0] - 2, -1, -1):  # downwards, so that a tie ends on the lower class
+        np.copyto(labels, c, where=x[c] == top)
+    return labels
+
+
+def resized_labels(small: NDArray[np.floating], resized: NDArray[np.floating]) -> NDArray[np.int64]:
+    """``argmax_labels(resized)`` where ``resized = resize_logits(small, ...)``, mostly read off ``small``.
+
+    A bilinear output is a convex combination of at most 2 x 2 stored pixels, and a class that is the
+    argmax of every one of them is the argmax of any convex combination of them (ties included: a lower
+    class tying in the mix would have to tie, and so win, in every term). So wherever the 2 x 2 source
+    block agrees, the label is the stored one; the full-resolution argmax is taken only at the pixels
+    whose block does not (class boundaries, a small share of the image). Equal to the full argmax up to
+    float rounding at exact ties.
+
+    Args:
+        small: (C, h, w) logits; resized: (C, H, W) their ``resize_logits`` to (H, W).
+    """
+    x = np.asarray(small)
+    big = np.asarray(resized)
+    if x.ndim != 3 or big.ndim != 3 or x.shape[0] != big.shape[0]:
+        raise CoreInputError(f"need (C, h, w) and (C, H, W) logits with one C, got {x.shape} and {big.shape}")
+    n_classes, h, w = x.shape
+    h_out, w_out = big.shape[1:]
+    lab = argmax_labels(x)
+    # Edge-replicated so that a clamped tap (hi = lo) compares a pixel with itself.
+    pad = np.pad(lab, ((0, 1), (0, 1)), mode="edge")
+    top = pad[:-1, :-1]
+    agree = np.ones((h, w), dtype=bool)
+    if h_out != h:
+        agree &= top == pad[1:, :-1]
+    if w_out != w:
+        agree &= top == pad[:-1, 1:]
+    if h_out != h and w_out != w:
+        agree &= top == pad[1:, 1:]
+    ly, lx = _taps(h_out, h)[0], _taps(w_out, w)[0]
+    out = lab[ly][:, lx].astype(np.int64, order="C")  # fancy indexing may hand back another layout
+    mixed = np.flatnonzero(~agree[ly][:, lx])
+    if mixed.size:
+        out.reshape(-1)[mixed] = argmax_labels(big.reshape(n_classes, -1)[:, mixed])
+    return out
 
 
 def coverage(labels: NDArray[np.integer], n_classes: int) -> NDArray[np.float64]:
