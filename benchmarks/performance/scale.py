@@ -32,7 +32,7 @@ from app.store.index import build_search_index, choose_search  # noqa: E402
 L = 20
 QUERIES = 200
 #: The recall knob of each approximate type, and the values ``--sweep`` tries.
-KNOBS = {"hnsw": ("efSearch", (32, 64, 128, 256, 512)), "ivf": ("nprobe", (4, 8, 16, 32, 64, 128)),
+KNOBS = {"hnsw": ("efSearch", (32, 64, 128, 256, 512, 1024, 2048)), "ivf": ("nprobe", (4, 8, 16, 32, 64, 128)),
          "ivfpq": ("nprobe", (4, 8, 16, 32, 64, 128))}  # fmt: skip
 
 
@@ -63,12 +63,25 @@ def data(n: int, d: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
     return x, q
 
 
-def search_ms(index: Any, q: np.ndarray) -> tuple[float, np.ndarray]:
+def similarity_ratio(ids: np.ndarray, x: np.ndarray, q: np.ndarray, truth_sims: np.ndarray) -> float:
+    """Mean over queries of (sum of the returned top-l's true similarities) / (sum of the exact top-l's).
+
+    Recall counts a near-identical look-alike returned instead of the exact one as a miss; for a template
+    (a mean of look-alikes) what matters is how similar the returned neighbours are: 1 = as good as exact.
+    """
+    sims = np.einsum("qld,qd->ql", x[np.maximum(ids, 0)], q)  # exact, also where PQ returns estimates
+    return float(np.mean(sims.sum(1) / truth_sims.sum(1)))
+
+
+def search_ms(index: Any, q: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Mean ms per query, and the (queries, l) ids and similarities."""
     ids = np.zeros((len(q), L), dtype=np.int64)
+    sims = np.zeros((len(q), L), dtype=np.float32)
     t0 = time.perf_counter()
     for i in range(len(q)):  # one query at a time, as the service searches
-        ids[i] = index.search(q[i : i + 1], L)[1][0]
-    return (time.perf_counter() - t0) * 1e3 / len(q), ids
+        d, j = index.search(q[i : i + 1], L)
+        sims[i], ids[i] = d[0], j[0]
+    return (time.perf_counter() - t0) * 1e3 / len(q), ids, sims
 
 
 def logits_memory(n: int, shape: tuple[int, int, int]) -> dict[str, float]:
@@ -111,7 +124,7 @@ def main() -> None:
     for n in (int(s) for s in args.sizes.split(",")):
         x, q = data(n, args.dim, rng)
         exact = build_search_index(x, "flat")
-        flat_ms, truth = search_ms(exact, q)
+        flat_ms, truth, truth_sims = search_ms(exact, q)
         row: dict[str, Any] = {
             "auto_choice": choose_search(n, dim=args.dim),
             "flat": {"ms": round(flat_ms, 3), "recall": 1.0},
@@ -122,15 +135,19 @@ def main() -> None:
             t0 = time.perf_counter()
             index = build_search_index(x, kind)
             build_s = time.perf_counter() - t0
-            ms, ids = search_ms(index, q)
-            row[kind] = {"ms": round(ms, 3), "recall": round(recall_at_l(ids, truth), 3), "build_s": round(build_s, 1)}
+            ms, ids, _ = search_ms(index, q)
+            row[kind] = {"ms": round(ms, 3), "recall": round(recall_at_l(ids, truth), 3),
+                         "similarity_ratio": round(similarity_ratio(ids, x, q, truth_sims), 4),
+                         "build_s": round(build_s, 1)}  # fmt: skip
             if args.sweep:
                 knob, values = KNOBS[kind]
                 sweep = {}
                 for v in values:
                     set_knob(index, kind, v)
-                    ms_v, ids_v = search_ms(index, q)
-                    sweep[str(v)] = {"ms": round(ms_v, 3), "recall": round(recall_at_l(ids_v, truth), 3)}
+                    ms_v, ids_v, _ = search_ms(index, q)
+                    ratio = similarity_ratio(ids_v, x, q, truth_sims)
+                    sweep[str(v)] = {"ms": round(ms_v, 3), "recall": round(recall_at_l(ids_v, truth), 3),
+                                     "similarity_ratio": round(ratio, 4)}  # fmt: skip
                 row[kind]["sweep"] = {knob: sweep}
             del index
         row["logits_store"] = logits_memory(n, (20, 45, 60))
