@@ -133,9 +133,13 @@ class Engine:
         verify: bool = True,
         exclusion_radius_m: float = DEFAULT_EXCLUSION_RADIUS_M,
         alpha: float = DEFAULT_ALPHA,
+        search_effort: int | None = None,
     ) -> Engine:
-        """Open an index and load the segmenter and descriptor it was built with."""
-        index = ReferenceIndex(path, verify=verify)
+        """Open an index and load the segmenter and descriptor it was built with.
+
+        ``search_effort``: HNSW efSearch / IVF nprobe for an approximate index (None: as it was built).
+        """
+        index = ReferenceIndex(path, verify=verify, search_effort=search_effort)
         settings = index.manifest.get("build_settings", {})
         seg_src = str(settings.get("segmenter") or index.manifest["segmenter"]["name"])
         if seg_src not in ENTRIES and not Path(seg_src).is_file():

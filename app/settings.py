@@ -57,6 +57,12 @@ class Settings(BaseSettings):
     retry_after_s: int = Field(1, ge=1, description="Retry-After sent with 429")
     torch_threads: int = Field(1, ge=1, description="intra-op threads per computation (x max_concurrency = cores)")
     faiss_threads: int = Field(1, ge=1, description="FAISS OpenMP threads")
+    search_effort: int = Field(
+        0,
+        ge=0,
+        description="HNSW efSearch / IVF nprobe of an approximate index (0: as built, 512 / 128); "
+        "raise it for large indexes (benchmarks/performance/RESULTS.md, scale)",
+    )
     request_cache: int = Field(256, ge=1, description="recent /segment results kept for /neighbours and /debug")
     index_watch_s: float = Field(
         0.0, ge=0, description="poll the index path for a new index every N s (0: SIGHUP only)"

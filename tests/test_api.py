@@ -282,3 +282,17 @@ def test_openapi_json_is_current() -> None:
     committed = json.loads((REPO / "openapi.json").read_text())
     live = create_app(Settings(auth="off")).openapi()
     assert committed == live, "openapi.json is stale: run `python -m app.openapi > openapi.json`"
+
+
+def test_search_effort_setting_reaches_the_index(tmp_path: Path) -> None:
+    refs = tmp_path / "refs"
+    write_scenes(refs, 6, "placeA", 0)
+    write_scenes(refs, 6, "placeB", 100)
+    net = synthetic_torchscript(tmp_path / "net")
+    index = build_index(refs, tmp_path / "index", str(net), "thumbnail", search="hnsw", progress=False)
+    with make_client(index, search_effort=300) as c:
+        v = c.get("/version", headers=AUTH).json()
+        assert v["index"]["search"] == "hnsw" and v["index"]["search_effort"] == 300
+        assert post(c, png(QUERY)).status_code == 200
+    with pytest.raises(ValueError, match="search_effort"):
+        Settings(index=index, api_keys=KEY, search_effort=-1)

@@ -298,3 +298,16 @@ def test_auto_search_type_follows_size_and_replica_memory() -> None:
     assert choose_search(10, "hnsw", dim=3072) == "hnsw"  # an explicit request wins
     with pytest.raises(StoreError, match="search type"):
         choose_search(10, "annoy")
+
+
+def test_search_effort_is_set_on_opening_and_reported(syn_refs: Path, tmp_path: Path) -> None:
+    hnsw = ReferenceIndex(_syn_build(syn_refs, tmp_path / "hnsw", search="hnsw"))
+    assert hnsw.identity["search"] == "hnsw" and hnsw.identity["search_effort"] == 512  # as built
+    raised = ReferenceIndex(tmp_path / "hnsw", search_effort=2048)
+    assert raised.search_index.hnsw.efSearch == 2048 and raised.identity["search_effort"] == 2048
+    q = np.asarray(hnsw.descriptors[0])
+    assert [n.id for n in raised.search(q, 4)] == [n.id for n in hnsw.search(q, 4)]  # 12 references: exact
+    flat = ReferenceIndex(_syn_build(syn_refs, tmp_path / "flat"), search_effort=64)
+    assert flat.identity["search_effort"] is None  # exact search has no knob
+    with pytest.raises(StoreError, match="at least 1"):
+        ReferenceIndex(tmp_path / "hnsw", search_effort=0)

@@ -120,6 +120,24 @@ def choose_search(n: int, requested: str = "auto", dim: int | None = None) -> st
     return "flat" if n <= AUTO_EXACT_MAX else "hnsw"
 
 
+def search_effort(index: faiss.Index) -> int | None:
+    """The query-time recall knob of a FAISS index: HNSW efSearch or IVF nprobe; None for exact search."""
+    if hasattr(index, "hnsw"):
+        return int(index.hnsw.efSearch)
+    ivf = faiss.try_extract_index_ivf(index)
+    return None if ivf is None else int(ivf.nprobe)
+
+
+def set_search_effort(index: faiss.Index, effort: int) -> None:
+    """Set HNSW efSearch or IVF nprobe (capped at nlist); exact search has nothing to set."""
+    if effort < 1:
+        raise StoreError(f"search effort must be at least 1, got {effort}")
+    if hasattr(index, "hnsw"):
+        index.hnsw.efSearch = effort
+    elif (ivf := faiss.try_extract_index_ivf(index)) is not None:
+        ivf.nprobe = min(effort, ivf.nlist)
+
+
 def build_search_index(descriptors: NDArray[np.float32], kind: str) -> faiss.Index:
     """A FAISS inner-product index of ``kind`` over L2-normalised rows."""
     x = np.ascontiguousarray(descriptors, dtype=np.float32)
@@ -484,7 +502,8 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
 class ReferenceIndex:
     """A read-only index: search, stored logits (memory-mapped), coverages and set-wide statistics."""
 
-    def __init__(self, path: Path | str, verify: bool = True) -> None:
+    def __init__(self, path: Path | str, verify: bool = True, search_effort: int | None = None) -> None:
+        """Open an index; ``search_effort`` overrides the approximate search's efSearch / nprobe."""
         self.path = Path(path)
         self.manifest = read_manifest(self.path)
         if verify:
@@ -513,6 +532,8 @@ class ReferenceIndex:
             self.search_index = faiss.read_index(str(root / "search.faiss"))
         except RuntimeError as e:
             raise StoreError(f"{root / 'search.faiss'} is unreadable: {str(e).splitlines()[0]}") from e
+        if search_effort is not None:
+            set_search_effort(self.search_index, search_effort)
         self.places = np.array([r.place for r in self.references])
         lat = [np.nan if r.lat is None else r.lat for r in self.references]
         lon = [np.nan if r.lon is None else r.lon for r in self.references]
@@ -545,6 +566,7 @@ class ReferenceIndex:
             "segmenter": m.get("segmenter", {}).get("name"),
             "descriptor": m.get("descriptor", {}).get("name"),
             "search": m["search"]["type"],
+            "search_effort": search_effort(self.search_index),
         }
 
     def search(
