@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from app.core import fusion as fu
 from app.core.baselines import dataset_average_labels
@@ -139,6 +140,8 @@ class Engine:
 
         ``search_effort``: HNSW efSearch / IVF nprobe for an approximate index (None: as it was built).
         """
+        if threads:  # one computation = this many threads, for the network and for NumPy's BLAS alike
+            threadpool_limits(threads, user_api="blas")
         index = ReferenceIndex(path, verify=verify, search_effort=search_effort)
         settings = index.manifest.get("build_settings", {})
         seg_src = str(settings.get("segmenter") or index.manifest["segmenter"]["name"])

@@ -7,6 +7,7 @@ computed in float64; the per-pixel work stays in float32.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -72,23 +73,29 @@ def _taps(n_out: int, n_in: int) -> tuple[NDArray[np.int64], NDArray[np.int64], 
     return lo, np.minimum(lo + 1, n_in - 1), src - lo
 
 
+@functools.lru_cache(maxsize=32)
 def _interp_matrix(n_out: int, n_in: int) -> NDArray[np.float32]:
-    """(n_out, n_in) bilinear weights of ``_taps``."""
+    """(n_out, n_in) bilinear weights of ``_taps``; cached (one per image and store size), read-only."""
     if n_out == n_in:
-        return np.eye(n_out, dtype=np.float32)
-    lo, hi, frac = _taps(n_out, n_in)
-    m = np.zeros((n_out, n_in), dtype=np.float64)
-    rows = np.arange(n_out)
-    np.add.at(m, (rows, lo), 1.0 - frac)
-    np.add.at(m, (rows, hi), frac)
-    return m.astype(np.float32)
+        m = np.eye(n_out, dtype=np.float64)
+    else:
+        lo, hi, frac = _taps(n_out, n_in)
+        m = np.zeros((n_out, n_in), dtype=np.float64)
+        rows = np.arange(n_out)
+        np.add.at(m, (rows, lo), 1.0 - frac)
+        np.add.at(m, (rows, hi), frac)
+    out = m.astype(np.float32)
+    out.flags.writeable = False
+    return out
 
 
 def resize_logits(logits: NDArray[np.floating], size: tuple[int, int]) -> NDArray[np.float32]:
-    """Bilinearly resize (C, h, w) logits to (C, H, W) as two small matrix products.
+    """Bilinearly resize (C, h, w) logits to (C, H, W): a small matrix product across the width, then
+    two rows per output row down the height.
 
-    Logits are resized as logits, never as labels (METHOD.md). Separable weights make it linear,
-    so resizing a mean equals the mean of the resized maps.
+    Logits are resized as logits, never as labels (METHOD.md). The weights are separable and fixed,
+    so resizing a mean equals the mean of the resized maps. The height pass gathers whole rows instead
+    of multiplying by a (H, h) matrix that is almost all zeros: on one thread it is the cheaper half.
     """
     arr = np.asarray(logits)
     if arr.ndim != 3:
@@ -100,9 +107,16 @@ def resize_logits(logits: NDArray[np.floating], size: tuple[int, int]) -> NDArra
     _, h, w = x.shape
     if (h, w) == (h_out, w_out):
         return np.ascontiguousarray(x)
-    ry = _interp_matrix(h_out, h)  # (H, h)
-    rx = _interp_matrix(w_out, w)  # (W, w)
-    return np.ascontiguousarray(ry @ (x @ rx.T))  # (C, H, W)
+    wide = x @ _interp_matrix(w_out, w).T if w_out != w else x  # (C, h, W)
+    if h_out == h:
+        return np.ascontiguousarray(wide)
+    lo, hi, frac = _taps(h_out, h)
+    out = np.take(wide, lo, axis=1)  # (C, H, W): each output row from its two source rows
+    step = np.take(wide, hi, axis=1)
+    step -= out
+    step *= frac.astype(np.float32)[:, None]
+    out += step
+    return out
 
 
 def template_mean(reference_logits: NDArray[np.floating]) -> NDArray[np.float32]:
