@@ -60,8 +60,8 @@ class Settings(BaseSettings):
     search_effort: int = Field(
         0,
         ge=0,
-        description="HNSW efSearch / IVF nprobe of an approximate index (0: as built, 512 / 128); "
-        "raise it for large indexes (benchmarks/performance/RESULTS.md, scale)",
+        description="HNSW efSearch / IVF nprobe of an approximate index (0: as built: efSearch 512, "
+        "2048 beyond 3e5 references; nprobe 128); trades search time for fidelity (RESULTS.md, scale)",
     )
     request_cache: int = Field(256, ge=1, description="recent /segment results kept for /neighbours and /debug")
     index_watch_s: float = Field(

@@ -311,3 +311,13 @@ def test_search_effort_is_set_on_opening_and_reported(syn_refs: Path, tmp_path: 
     assert flat.identity["search_effort"] is None  # exact search has no knob
     with pytest.raises(StoreError, match="at least 1"):
         ReferenceIndex(tmp_path / "hnsw", search_effort=0)
+
+
+def test_large_hnsw_indexes_search_harder(monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.store import index as store
+
+    x = np.random.default_rng(0).normal(size=(300, 8)).astype(np.float32)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    assert store.search_effort(store.build_search_index(x, "hnsw")) == store.HNSW_EF_SEARCH
+    monkeypatch.setattr(store, "HNSW_LARGE_FROM", 299)  # 300 references now count as large
+    assert store.search_effort(store.build_search_index(x, "hnsw")) == store.HNSW_EF_SEARCH_LARGE == 2048

@@ -59,6 +59,10 @@ HNSW_M = 32
 #: reaches recall@20 0.96 in 0.95 ms and nprobe 128 0.97 in 0.54 ms (128 / 16 gave 0.69 / 0.84).
 HNSW_EF_SEARCH = 512
 IVF_NPROBE = 128
+#: Beyond this many references HNSW is built with a larger efSearch: at 1e6, 512 keeps 95.9 % of the exact
+#: top-l's similarity in 2 ms, 2048 keeps 99.3 % in 8.9 ms (5 % of a forward). SEARCH_EFFORT overrides both.
+HNSW_LARGE_FROM = 300_000
+HNSW_EF_SEARCH_LARGE = 2048
 EARTH_RADIUS_M = 6_371_000.0
 
 _ARRAYS = ("logits", "coverage", "descriptors", "gt_logits", "thumbnails")
@@ -147,7 +151,7 @@ def build_search_index(descriptors: NDArray[np.float32], kind: str) -> faiss.Ind
         index = faiss.IndexFlatIP(d)
     elif kind == "hnsw":
         index = faiss.IndexHNSWFlat(d, HNSW_M, faiss.METRIC_INNER_PRODUCT)
-        index.hnsw.efSearch = HNSW_EF_SEARCH
+        index.hnsw.efSearch = HNSW_EF_SEARCH if n <= HNSW_LARGE_FROM else HNSW_EF_SEARCH_LARGE
     elif kind in ("ivf", "ivfpq"):
         nlist = max(1, min(int(4 * math.sqrt(n)), n // 39 or 1))
         quantizer = faiss.IndexFlatIP(d)
