@@ -538,6 +538,7 @@ class ReferenceIndex:
             raise StoreError(f"{root / 'search.faiss'} is unreadable: {str(e).splitlines()[0]}") from e
         if search_effort is not None:
             set_search_effort(self.search_index, search_effort)
+        self._manifest_sha256 = sha256_file(root / MANIFEST)  # read-only: hashed once, not per request
         self.places = np.array([r.place for r in self.references])
         lat = [np.nan if r.lat is None else r.lat for r in self.references]
         lon = [np.nan if r.lon is None else r.lon for r in self.references]
@@ -565,7 +566,7 @@ class ReferenceIndex:
         return {
             "path": str(self.path),
             "created": m["created"],
-            "manifest_sha256": sha256_file(self.path / MANIFEST),
+            "manifest_sha256": self._manifest_sha256,
             "references": m["counts"]["references"],
             "segmenter": m.get("segmenter", {}).get("name"),
             "descriptor": m.get("descriptor", {}).get("name"),
