@@ -64,10 +64,11 @@ class Analysis:
     k: int
     l: int
     timings_ms: dict[str, float] = field(default_factory=dict)
-    # gt -> (template at the stored resolution, template at the image's): the labels use both
-    _templates: dict[bool, tuple[NDArray[np.float32], NDArray[np.float32]]] = field(default_factory=dict)
+    # gt -> the template at the image's size, formed only where the method asks for it
+    _templates: dict[bool, fu.ResizedLogits] = field(default_factory=dict)
     _coverages: dict[bool, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
     _labels: dict[str, NDArray[np.int64]] = field(default_factory=dict)  # argmaxes, computed once per query
+    _query_coverage: NDArray[np.float64] | None = None
 
     @property
     def top_k(self) -> list[Neighbour]:
@@ -185,13 +186,13 @@ class Engine:
         h, w = image.shape[:2]
         return Analysis((h, w), out.logits[0], desc, neigh, k, l, t)
 
-    def _template(self, a: Analysis, gt: bool) -> NDArray[np.float32]:
+    def _template(self, a: Analysis, gt: bool) -> fu.ResizedLogits:
         if gt not in a._templates:
             t0 = time.perf_counter()
-            small = fu.template_mean(self.index.stored_logits([n.id for n in a.top_k], gt=gt))
-            a._templates[gt] = (small, fu.resize_logits(small, a.image_size))
+            small = fu.template_mean(self.index.stored_logits([n.id for n in a.top_k], gt=gt, float32=True))
+            a._templates[gt] = fu.ResizedLogits(small, a.image_size)
             a.timings_ms["template"] = a.timings_ms.get("template", 0.0) + (time.perf_counter() - t0) * 1e3
-        return a._templates[gt][1]
+        return a._templates[gt]
 
     def _query_labels(self, a: Analysis) -> NDArray[np.int64]:
         if "query" not in a._labels:
@@ -201,9 +202,13 @@ class Engine:
     def _template_labels(self, a: Analysis, gt: bool) -> NDArray[np.int64]:
         key = "gt-template" if gt else "template"
         if key not in a._labels:
-            big = self._template(a, gt)
-            a._labels[key] = fu.resized_labels(a._templates[gt][0], big)
+            a._labels[key] = self._template(a, gt).labels()
         return a._labels[key]
+
+    def _query_coverage(self, a: Analysis) -> NDArray[np.float64]:
+        if a._query_coverage is None:
+            a._query_coverage = fu.coverage(self._query_labels(a), self.n_classes)
+        return a._query_coverage
 
     def _coverages(self, a: Analysis, gt: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         if gt not in a._coverages:
@@ -257,6 +262,7 @@ class Engine:
                 pooling,
                 query_labels=self._query_labels(a),
                 template_labels=self._template_labels(a, gt),
+                query_coverage=self._query_coverage(a),
                 with_logits=False,
                 rule=rule,
             )
@@ -282,7 +288,7 @@ class Engine:
         """The calibrated methods leave a normal-looking query as it is: answer without building the template."""
         t0 = time.perf_counter()
         a_q = self._query_labels(a)
-        cov_q = fu.coverage(a_q, self.n_classes)
+        cov_q = self._query_coverage(a)
         p, beta = calibrated_evidence(cov_q, cl, self.index.calibration, self.alpha)
         if beta > 0:
             return None

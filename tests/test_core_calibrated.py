@@ -21,7 +21,7 @@ from app.core.calibrated import (
     prior_weight,
 )
 from app.core.checks import CoreInputError
-from app.core.fusion import coverage, union_mask
+from app.core.fusion import ResizedLogits, coverage, resize_logits, union_mask
 
 REF = np.linspace(0.1, 0.4, 99)  # 99 calibration deviations
 
@@ -237,3 +237,32 @@ def test_calibrated_fusion_rules() -> None:
     assert least.logits is not None and np.array_equal(least.labels, least.logits.argmax(0))
     with pytest.raises(CoreInputError, match="rule"):
         calibrated_fusion(q, s, cl, cl, 1, ref, rule="most")
+
+
+@pytest.mark.parametrize("rule", ["least", "evidence"])
+@pytest.mark.parametrize("pooling", ["log-linear", "product"])
+def test_a_lazily_resized_template_gives_the_same_answer(rule: str, pooling: str) -> None:
+    # The service hands the fusion a ResizedLogits (evaluated at the pixels it needs): every output
+    # equals the fusion's with the whole resized map.
+    rng = np.random.default_rng(11)
+    q = rng.normal(size=(4, 24, 32)).astype(np.float32) * 2
+    q[1] -= 2.0  # the query sees little road...
+    small = rng.normal(size=(4, 6, 8)).astype(np.float32)
+    small[1] += 1.5  # ...its template a lot
+    cl = np.array([0.2, 0.5, 0.2, 0.1])
+    ref = np.linspace(0.0, 0.3, 99)
+    lazy = ResizedLogits(small, (24, 32))
+    dense = resize_logits(small, (24, 32))
+    for kw in ({}, {"query_labels": q.argmax(0), "template_labels": dense.argmax(0)}):
+        a = calibrated_fusion(q, lazy, cl, cl, 1, ref, pooling=pooling, rule=rule, with_logits=False, **kw)
+        b = calibrated_fusion(q, dense, cl, cl, 1, ref, pooling=pooling, rule=rule, with_logits=False, **kw)
+        assert a.prior_weight == b.prior_weight and a.prior_weight is not None and a.prior_weight > 0
+        assert np.array_equal(a.labels, b.labels) and np.array_equal(a.union, b.union)
+    full = calibrated_fusion(q, lazy, cl, cl, 1, ref, pooling=pooling, rule=rule)  # diagnostics need the map
+    assert full.logits is not None and full.sigma_template is not None
+    with pytest.raises(CoreInputError, match="same"):
+        calibrated_fusion(q, ResizedLogits(small, (24, 30)), cl, cl, 1, ref)
+    bad = small.copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(CoreInputError, match="NaN"):
+        calibrated_fusion(q, ResizedLogits(bad, (24, 32)), cl, cl, 1, ref)

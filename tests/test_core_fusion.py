@@ -12,6 +12,7 @@ from hypothesis.extra import numpy as hnp
 
 from app.core.checks import CoreInputError
 from app.core.fusion import (
+    ResizedLogits,
     argmax_labels,
     bayes_update,
     class_sigma,
@@ -20,7 +21,6 @@ from app.core.fusion import (
     make_template,
     omega_and_gain,
     resize_logits,
-    resized_labels,
     similar_place_fusion,
 )
 
@@ -239,33 +239,65 @@ def test_template_is_mean_then_resize() -> None:
         make_template(refs[0], (12, 16))
 
 
-@pytest.mark.parametrize("size", [(24, 32), (36, 48), (7, 9), (6, 8), (6, 20), (30, 8), (5, 3)])
-def test_resized_labels_equal_the_full_argmax(size: tuple[int, int]) -> None:
-    # Smooth class fields (as logits are) with real boundaries, enlarged, shrunk, and resized on one axis.
-    rng = np.random.default_rng(size[0] * 100 + size[1])
+def _smooth_fields(seed: int) -> np.ndarray:
+    """Smooth class fields (as logits are) with real class boundaries, (5, 6, 8)."""
+    rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:6, 0:8]
     small = np.stack([np.sin(0.7 * yy + c) + np.cos(0.5 * xx * (c % 3 + 1)) for c in range(5)]).astype(np.float32)
-    small += rng.normal(scale=0.3, size=small.shape).astype(np.float32)
-    big = resize_logits(small, size)
-    got = resized_labels(small, big)
-    np.testing.assert_array_equal(got, big.argmax(0))
+    return small + rng.normal(scale=0.3, size=small.shape).astype(np.float32)
+
+
+SIZES = [(24, 32), (36, 48), (7, 9), (6, 8), (6, 20), (30, 8), (5, 3)]
+
+
+@pytest.mark.parametrize("size", SIZES)
+def test_resized_labels_equal_the_full_argmax(size: tuple[int, int]) -> None:
+    # Enlarged, shrunk, unchanged, and resized on one axis.
+    small = _smooth_fields(size[0] * 100 + size[1])
+    got = ResizedLogits(small, size).labels()
+    np.testing.assert_array_equal(got, resize_logits(small, size).argmax(0))
     assert got.dtype == np.int64 and got.shape == size
 
 
-def test_resized_labels_read_the_full_map_only_at_mixed_blocks() -> None:
-    # A map whose stored labels agree everywhere: the answer never looks at the enlarged logits.
+@pytest.mark.parametrize("size", SIZES)
+def test_resized_logits_at_some_pixels_equal_the_whole_map_bit_for_bit(size: tuple[int, int]) -> None:
+    small = _smooth_fields(size[0] + size[1])
+    idx = np.random.default_rng(0).choice(size[0] * size[1], size=min(17, size[0] * size[1]), replace=False)
+    lazy = ResizedLogits(small, size)
+    cols = lazy.at(idx)  # before the whole map exists
+    whole = ResizedLogits(small, size).dense()
+    assert cols.dtype == np.float32 and cols.shape == (5, idx.size) and cols.flags.c_contiguous
+    np.testing.assert_array_equal(cols, whole.reshape(5, -1)[:, idx])
+    np.testing.assert_array_equal(lazy.dense(), whole)
+    np.testing.assert_array_equal(lazy.at(idx), cols)  # and after it does
+    assert lazy.shape == whole.shape == (5, *size)
+
+
+def test_resized_labels_read_the_full_map_only_at_mixed_blocks(monkeypatch: pytest.MonkeyPatch) -> None:
+    asked: list[np.ndarray] = []
+    real_at = ResizedLogits.at
+
+    def spy(self: ResizedLogits, idx: np.ndarray) -> np.ndarray:
+        asked.append(np.asarray(idx).copy())
+        return real_at(self, idx)
+
+    monkeypatch.setattr(ResizedLogits, "at", spy)
+    # A map whose stored labels agree everywhere: no full-resolution pixel is evaluated.
     small = np.zeros((3, 4, 4), dtype=np.float32)
     small[2] = 1.0
-    fake_big = np.zeros((3, 8, 8), dtype=np.float32)  # would give class 0 if it were read
-    np.testing.assert_array_equal(resized_labels(small, fake_big), np.full((8, 8), 2))
+    np.testing.assert_array_equal(ResizedLogits(small, (8, 8)).labels(), np.full((8, 8), 2))
+    assert asked == []
     # Stored pixel (1, 1) of another class: it is in the source blocks of output rows and columns 0-4
-    # (sources 0.5 i - 0.25, clamped), and only those 25 pixels are read from the enlarged map.
+    # (sources 0.5 i - 0.25, clamped), and only those 25 pixels are evaluated at full resolution.
     small[1, 1, 1] = 5.0
-    expected = np.full((8, 8), 2)
-    expected[:5, :5] = 0
-    np.testing.assert_array_equal(resized_labels(small, fake_big), expected)
-    with pytest.raises(CoreInputError, match="one C"):
-        resized_labels(small, fake_big[:2])
+    got = ResizedLogits(small, (8, 8)).labels()
+    assert len(asked) == 1
+    np.testing.assert_array_equal(np.sort(asked[0]), [8 * r + c for r in range(5) for c in range(5)])
+    np.testing.assert_array_equal(got, resize_logits(small, (8, 8)).argmax(0))
+    with pytest.raises(CoreInputError, match=r"\(C, h, w\)"):
+        ResizedLogits(small[0], (8, 8))
+    with pytest.raises(CoreInputError, match="positive"):
+        ResizedLogits(small, (0, 8))
 
 
 def test_resize_matches_torch_bilinear() -> None:

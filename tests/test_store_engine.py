@@ -247,6 +247,18 @@ def test_gt_priors_paint_labels_with_class_means(syn_refs: Path, tmp_path: Path)
     assert agree > 0.95
 
 
+def test_stored_logits_in_the_order_asked_as_stored_or_decoded(syn_refs: Path, tmp_path: Path) -> None:
+    idx = ReferenceIndex(_syn_build(syn_refs, tmp_path / "idx"))
+    ids = [7, 2, 11, 0]  # not sorted: the rows come back in this order
+    half = idx.stored_logits(ids)
+    full = idx.stored_logits(ids, float32=True)
+    assert half.dtype == np.float16 and full.dtype == np.float32 and full.shape == half.shape
+    np.testing.assert_array_equal(full, half.astype(np.float32))  # the same values, decoded
+    np.testing.assert_array_equal(half[1], np.asarray(idx.logits[2]))
+    with pytest.raises(StoreError, match="ground-truth priors"):
+        idx.stored_logits(ids, gt=True, float32=True)
+
+
 def test_synthetic_engine_end_to_end(syn_refs: Path, tmp_path: Path) -> None:
     out = _syn_build(syn_refs, tmp_path / "idx")
     eng = Engine(ReferenceIndex(out), synthetic_segmenter(), ThumbnailDescriptor())

@@ -33,9 +33,13 @@ from app.core import checks
 from app.core.checks import CoreInputError
 from app.core.fusion import (
     FusionResult,
+    Logits,
+    ResizedLogits,
     argmax_labels,
     class_sigma,
     coverage,
+    dense_logits,
+    logit_columns,
     omega_and_gain,
     union_mask,
 )
@@ -124,7 +128,7 @@ def log_prob_update(
 
 def fused_labels(
     query_logits: NDArray[np.floating],
-    template_logits: NDArray[np.floating],
+    template_logits: Logits,
     beta: float,
     mask: NDArray[np.bool_],
     pooling: str = "log-linear",
@@ -147,8 +151,8 @@ def fused_labels(
     idx = np.flatnonzero(mask)
     if idx.size == 0:
         return labels
-    qm = q.reshape(n_classes, -1)[:, idx]
-    sm = np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1)[:, idx]
+    qm = np.take(q.reshape(n_classes, -1), idx, axis=1)
+    sm = logit_columns(template_logits, idx)
     labels.reshape(-1)[idx] = argmax_labels(w_q * qm + np.float32(beta) * sm)
     return labels
 
@@ -162,7 +166,7 @@ WEIGHT_RULES = ("least", "evidence")
 
 def least_sufficient_weight(
     query_logits: NDArray[np.floating],
-    template_logits: NDArray[np.floating],
+    template_logits: Logits,
     mask: NDArray[np.bool_],
     coverage_l: NDArray[np.floating],
     reference_deviations: NDArray[np.floating],
@@ -170,6 +174,7 @@ def least_sufficient_weight(
     pooling: str = "log-linear",
     query_labels: NDArray[np.integer] | None = None,
     template_labels: NDArray[np.integer] | None = None,
+    query_coverage: NDArray[np.floating] | None = None,
 ) -> tuple[float, NDArray[np.int64]]:
     """The least prior weight whose fused labels pass the coverage test at ``alpha``, and those labels.
 
@@ -186,23 +191,29 @@ def least_sufficient_weight(
     ref = np.asarray(reference_deviations, dtype=np.float64)
     cl = np.asarray(coverage_l, dtype=np.float64)
     n_pix = a_q.size
-    counts_q = np.bincount(a_q.reshape(-1), minlength=n_classes)[:n_classes]
+    if query_coverage is None:  # the labels' class counts (from their coverage where the caller has it)
+        counts_q = np.bincount(a_q.reshape(-1), minlength=n_classes)[:n_classes]
+    else:
+        counts_q = np.rint(np.asarray(query_coverage, dtype=np.float64) * n_pix).astype(np.int64)
     beta_p = prior_weight(p_value(coverage_deviation(counts_q / n_pix, cl), ref), ref.size, alpha)
     if beta_p == 0.0 or not mask.any():  # the query passes, or there is nothing for the prior to act on
         return 0.0, a_q.copy()
     flat_q = q.reshape(n_classes, -1)
-    flat_s = np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1)
     # Each class's fused score is linear in beta, so a pixel with the same label at beta = 0 and at
     # beta = 1 keeps it for every weight in between: only the others ("hot") are recomputed per try.
+    # Only their template logits are needed (a ResizedLogits forms no others).
     if pooling == "log-linear" and template_labels is not None:  # at beta = 1 the answer is the template's
         hot = np.flatnonzero(mask & (a_q != np.asarray(template_labels)))
+        sh = logit_columns(template_logits, hot)
     else:
         idx = np.flatnonzero(mask)
-        at_1 = argmax_labels(query_weight(1.0, pooling) * flat_q[:, idx] + flat_s[:, idx])
-        hot = idx[a_q.reshape(-1)[idx] != at_1]
-    qh = flat_q[:, hot]
+        s_idx = logit_columns(template_logits, idx)
+        at_1 = argmax_labels(query_weight(1.0, pooling) * np.take(flat_q, idx, axis=1) + s_idx)
+        changes = a_q.reshape(-1)[idx] != at_1
+        hot, sh = idx[changes], np.take(s_idx, np.flatnonzero(changes), axis=1)
+    qh = np.take(flat_q, hot, axis=1)  # (C, N) in C order, so that each try's argmax streams by class
     # w_q Q + beta S as Q + beta D: one product and one sum per try
-    step = flat_s[:, hot] - qh if pooling == "log-linear" else flat_s[:, hot]
+    step = sh - qh if pooling == "log-linear" else sh
     rest = counts_q - np.bincount(a_q.reshape(-1)[hot], minlength=n_classes)[:n_classes]
 
     def trial(beta: float) -> tuple[float, NDArray[np.int64]]:
@@ -227,7 +238,7 @@ def least_sufficient_weight(
 
 def calibrated_fusion(
     query_logits: NDArray[np.floating],
-    template_logits: NDArray[np.floating],
+    template_logits: Logits,
     coverage_k: NDArray[np.floating] | Sequence[float],
     coverage_l: NDArray[np.floating] | Sequence[float],
     road_class: int | Sequence[int],
@@ -237,6 +248,7 @@ def calibrated_fusion(
     pooling: str = "log-linear",
     query_labels: NDArray[np.integer] | None = None,
     template_labels: NDArray[np.integer] | None = None,
+    query_coverage: NDArray[np.floating] | None = None,
     with_logits: bool = True,
     rule: str = "least",
 ) -> FusionResult:
@@ -247,6 +259,7 @@ def calibrated_fusion(
             neighbours from other places (stored in the index at build time).
         alpha: significance level below which the prior is used at all.
         query_labels, template_labels: the argmax of each, where the caller has it already.
+        query_coverage: ``coverage(query_labels)``, where the caller has it already.
         with_logits: form the fused logits (two full log-softmaxes) and the class spreads (the paper's
             diagnostics); the labels and omega need neither.
         rule: ``"least"`` (the least weight whose answer passes the coverage test, the default) or
@@ -266,17 +279,24 @@ def calibrated_fusion(
     if rule not in WEIGHT_RULES:
         raise CoreInputError(f"rule must be one of {WEIGHT_RULES}, got {rule!r}")
     a_q = argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
-    a_s = argmax_labels(s) if template_labels is None else np.asarray(template_labels, dtype=np.int64)
-    cov_q = coverage(a_q, n_classes)
+    if template_labels is not None:
+        a_s = np.asarray(template_labels, dtype=np.int64)
+    else:
+        a_s = s.labels() if isinstance(s, ResizedLogits) else argmax_labels(s)
+    cov_q = (
+        coverage(a_q, n_classes)
+        if query_coverage is None
+        else checks.coverage_vector(query_coverage, n_classes, "query_coverage")
+    )
     p, beta = calibrated_evidence(cov_q, cl, ref, alpha)
     union = union_mask(a_q, a_s, targets)
     if rule == "least":
-        beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s)
+        beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q)
     else:
         labels = fused_labels(q, s, beta, union, pooling, a_q)
-    fused = log_prob_update(q, s, beta, union, pooling) if with_logits else None
+    fused = log_prob_update(q, dense_logits(s), beta, union, pooling) if with_logits else None
     sigma_q = class_sigma(q, a_q, fallback) if with_logits else None
-    sigma_s = class_sigma(s, a_s, fallback) if with_logits else None
+    sigma_s = class_sigma(dense_logits(s), a_s, fallback) if with_logits else None
     ones = np.ones(n_classes)
     omega, _ = omega_and_gain(cov_q, ck, cl, ones, ones, h * w)  # omega does not depend on the spreads
     return FusionResult(

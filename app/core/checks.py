@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from app.errors import UserError
+
+if TYPE_CHECKING:
+    from app.core.fusion import Logits
 
 
 class CoreInputError(UserError, ValueError):
@@ -64,7 +68,7 @@ def target_classes(road_class: int | Sequence[int], n_classes: int) -> tuple[int
     return tuple(out)
 
 
-def same_shape(a: NDArray[np.generic], b: NDArray[np.generic], name_a: str, name_b: str) -> None:
+def same_shape(a: NDArray[np.generic], b: NDArray[np.generic] | Logits, name_a: str, name_b: str) -> None:
     if a.shape != b.shape:
         raise CoreInputError(
             f"{name_a} {a.shape} and {name_b} {b.shape} must have the same (C, H, W); "
@@ -79,22 +83,29 @@ def k_and_l(k: int, l: int) -> None:
 
 def fusion_inputs(
     query_logits: NDArray[np.floating],
-    template_logits: NDArray[np.floating],
+    template_logits: Logits,
     coverage_k: NDArray[np.floating] | Sequence[float],
     coverage_l: NDArray[np.floating] | Sequence[float],
     road_class: int | Sequence[int],
     sigma_fallback: NDArray[np.floating] | Sequence[float] | None,
 ) -> tuple[
     NDArray[np.floating],
-    NDArray[np.floating],
+    Logits,
     NDArray[np.float64],
     NDArray[np.float64],
     tuple[int, ...],
     NDArray[np.float64] | None,
 ]:
     """The checks every fusion entry point makes: (Q, S, C_k, C_l, targets, sigma fallback)."""
+    from app.core.fusion import ResizedLogits  # here: the fusion module imports this one
+
     q = logits_chw(query_logits, "query_logits")
-    s = logits_chw(template_logits, "template_logits")
+    s: Logits
+    if isinstance(template_logits, ResizedLogits):  # finite where stored, so finite once resized
+        logits_chw(template_logits.small, "template_logits")
+        s = template_logits
+    else:
+        s = logits_chw(template_logits, "template_logits")
     same_shape(q, s, "query_logits", "template_logits")
     n = q.shape[0]
     fb = None if sigma_fallback is None else class_vector(sigma_fallback, n, "sigma_fallback")

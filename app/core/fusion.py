@@ -7,7 +7,6 @@ computed in float64; the per-pixel work stays in float32.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -73,50 +72,131 @@ def _taps(n_out: int, n_in: int) -> tuple[NDArray[np.int64], NDArray[np.int64], 
     return lo, np.minimum(lo + 1, n_in - 1), src - lo
 
 
-@functools.lru_cache(maxsize=32)
-def _interp_matrix(n_out: int, n_in: int) -> NDArray[np.float32]:
-    """(n_out, n_in) bilinear weights of ``_taps``; cached (one per image and store size), read-only."""
-    if n_out == n_in:
-        m = np.eye(n_out, dtype=np.float64)
-    else:
-        lo, hi, frac = _taps(n_out, n_in)
-        m = np.zeros((n_out, n_in), dtype=np.float64)
-        rows = np.arange(n_out)
-        np.add.at(m, (rows, lo), 1.0 - frac)
-        np.add.at(m, (rows, hi), frac)
-    out = m.astype(np.float32)
-    out.flags.writeable = False
+def _lerp(
+    x: NDArray[np.float32],
+    lo: NDArray[np.int64],
+    hi: NDArray[np.int64],
+    frac: NDArray[np.floating],
+    axis: int,
+) -> NDArray[np.float32]:
+    """``x[lo] + frac (x[hi] - x[lo])`` along ``axis``: two gathers and three in-place passes.
+
+    Each output mixes its two taps only, where a matrix product with the (n_out, n_in) weights would
+    also multiply by all the zeros; the same order of operations everywhere, so a subset of outputs
+    equals the whole map's bit for bit.
+    """
+    out = np.take(x, lo, axis=axis)
+    step = np.take(x, hi, axis=axis)
+    step -= out
+    shape = [1] * x.ndim
+    shape[axis] = -1
+    step *= np.asarray(frac, dtype=np.float32).reshape(shape)
+    out += step
     return out
+
+
+class ResizedLogits:
+    """(C, h, w) logits bilinearly resized to (C, H, W), evaluated only where they are asked for.
+
+    Logits are resized as logits, never as labels (METHOD.md). The resize is separable: across the
+    width at the stored height (done once, on construction, where it is cheap), then each output pixel
+    mixes two of those rows down the height. ``dense()`` does the second step for every
+    pixel; ``at(idx)`` for the listed pixels only, with the same operations in the same order, so its
+    columns equal ``dense()``'s bit for bit. Where only labels and a few pixels' scores are wanted (the
+    product's fusion), most of the full-resolution map is never formed.
+    """
+
+    def __init__(self, logits: NDArray[np.floating], size: tuple[int, int]) -> None:
+        arr = np.asarray(logits)
+        if arr.ndim != 3:
+            raise CoreInputError(f"logits must be (C, h, w), got shape {arr.shape}")
+        h_out, w_out = size
+        if h_out < 1 or w_out < 1:
+            raise CoreInputError(f"target size must be positive, got {size}")
+        self.small = np.ascontiguousarray(arr, dtype=np.float32)
+        n_classes, h, w = self.small.shape
+        self.shape = (n_classes, int(h_out), int(w_out))
+        self._wide = _lerp(self.small, *_taps(w_out, w), axis=2) if w_out != w else self.small  # (C, h, W)
+        self._lo, self._hi, frac = _taps(h_out, h)
+        self._frac = frac.astype(np.float32)
+        self._dense: NDArray[np.float32] | None = None
+
+    def dense(self) -> NDArray[np.float32]:
+        """The whole (C, H, W) map (computed once)."""
+        if self._dense is None:
+            _, h, _ = self.small.shape
+            if self.shape[1] == h:
+                self._dense = np.ascontiguousarray(self._wide)
+            else:
+                self._dense = _lerp(self._wide, self._lo, self._hi, self._frac, axis=1)
+        return self._dense
+
+    def at(self, idx: NDArray[np.integer]) -> NDArray[np.float32]:
+        """(C, N) logits at the flat pixel indices ``idx`` of the (H, W) map (C-contiguous)."""
+        if self._dense is not None:
+            return np.take(self._dense.reshape(self.shape[0], -1), idx, axis=1)
+        n_classes, h, _ = self.small.shape
+        w_out = self.shape[2]
+        rows, cols = np.divmod(np.asarray(idx, dtype=np.int64), w_out)
+        flat = self._wide.reshape(n_classes, -1)
+        if self.shape[1] == h:
+            return np.take(flat, rows * w_out + cols, axis=1)
+        return _lerp(flat, self._lo[rows] * w_out + cols, self._hi[rows] * w_out + cols, self._frac[rows], axis=1)
+
+    def labels(self) -> NDArray[np.int64]:
+        """``argmax_labels(self.dense())``, mostly read off the stored resolution.
+
+        A bilinear output is a convex combination of at most 2 x 2 stored pixels, and a class that is
+        the argmax of every one of them is the argmax of any convex combination of them (ties included:
+        a lower class tying in the mix would have to tie, and so win, in every term). So wherever the
+        2 x 2 source block agrees, the label is the stored one; the full-resolution logits are evaluated
+        only at the pixels whose block does not (class boundaries, a small share of the image). Equal to
+        the full argmax up to float rounding at exact ties.
+        """
+        _, h, w = self.small.shape
+        h_out, w_out = self.shape[1:]
+        lab = argmax_labels(self.small)
+        # Edge-replicated so that a clamped tap (hi = lo) compares a pixel with itself.
+        pad = np.pad(lab, ((0, 1), (0, 1)), mode="edge")
+        top = pad[:-1, :-1]
+        agree = np.ones((h, w), dtype=bool)
+        if h_out != h:
+            agree &= top == pad[1:, :-1]
+        if w_out != w:
+            agree &= top == pad[:-1, 1:]
+        if h_out != h and w_out != w:
+            agree &= top == pad[1:, 1:]
+        ly, lx = self._lo, _taps(w_out, w)[0]
+        out = lab[ly][:, lx].astype(np.int64, order="C")  # fancy indexing may hand back another layout
+        mixed = np.flatnonzero(~agree[ly][:, lx])
+        if mixed.size:
+            out.reshape(-1)[mixed] = argmax_labels(self.at(mixed))
+        return out
+
+
+#: A template as the fusion takes it: a full (C, H, W) array, or a ``ResizedLogits`` evaluated where needed.
+Logits = NDArray[np.floating] | ResizedLogits
+
+
+def dense_logits(x: Logits) -> NDArray[np.floating]:
+    """The whole (C, H, W) map of either form."""
+    return x.dense() if isinstance(x, ResizedLogits) else np.asarray(x)
+
+
+def logit_columns(x: Logits, idx: NDArray[np.integer]) -> NDArray[np.float32]:
+    """(C, N) float32 logits of either form at flat pixel indices ``idx`` (C-contiguous)."""
+    if isinstance(x, ResizedLogits):
+        return x.at(idx)
+    arr = np.asarray(x, dtype=np.float32)
+    return np.take(arr.reshape(arr.shape[0], -1), idx, axis=1)
 
 
 def resize_logits(logits: NDArray[np.floating], size: tuple[int, int]) -> NDArray[np.float32]:
-    """Bilinearly resize (C, h, w) logits to (C, H, W): a small matrix product across the width, then
-    two rows per output row down the height.
+    """Bilinearly resize (C, h, w) logits to (C, H, W) (``ResizedLogits(logits, size).dense()``).
 
-    Logits are resized as logits, never as labels (METHOD.md). The weights are separable and fixed,
-    so resizing a mean equals the mean of the resized maps. The height pass gathers whole rows instead
-    of multiplying by a (H, h) matrix that is almost all zeros: on one thread it is the cheaper half.
+    The weights are separable and fixed, so resizing a mean equals the mean of the resized maps.
     """
-    arr = np.asarray(logits)
-    if arr.ndim != 3:
-        raise CoreInputError(f"logits must be (C, h, w), got shape {arr.shape}")
-    h_out, w_out = size
-    if h_out < 1 or w_out < 1:
-        raise CoreInputError(f"target size must be positive, got {size}")
-    x = arr.astype(np.float32, copy=False)
-    _, h, w = x.shape
-    if (h, w) == (h_out, w_out):
-        return np.ascontiguousarray(x)
-    wide = x @ _interp_matrix(w_out, w).T if w_out != w else x  # (C, h, W)
-    if h_out == h:
-        return np.ascontiguousarray(wide)
-    lo, hi, frac = _taps(h_out, h)
-    out = np.take(wide, lo, axis=1)  # (C, H, W): each output row from its two source rows
-    step = np.take(wide, hi, axis=1)
-    step -= out
-    step *= frac.astype(np.float32)[:, None]
-    out += step
-    return out
+    return ResizedLogits(logits, size).dense()
 
 
 def template_mean(reference_logits: NDArray[np.floating]) -> NDArray[np.float32]:
@@ -160,44 +240,6 @@ def argmax_labels(logits: NDArray[np.floating]) -> NDArray[np.int64]:
     for c in range(x.shape[0] - 2, -1, -1):  # downwards, so that a tie ends on the lower class
         np.copyto(labels, c, where=x[c] == top)
     return labels
-
-
-def resized_labels(small: NDArray[np.floating], resized: NDArray[np.floating]) -> NDArray[np.int64]:
-    """``argmax_labels(resized)`` where ``resized = resize_logits(small, ...)``, mostly read off ``small``.
-
-    A bilinear output is a convex combination of at most 2 x 2 stored pixels, and a class that is the
-    argmax of every one of them is the argmax of any convex combination of them (ties included: a lower
-    class tying in the mix would have to tie, and so win, in every term). So wherever the 2 x 2 source
-    block agrees, the label is the stored one; the full-resolution argmax is taken only at the pixels
-    whose block does not (class boundaries, a small share of the image). Equal to the full argmax up to
-    float rounding at exact ties.
-
-    Args:
-        small: (C, h, w) logits; resized: (C, H, W) their ``resize_logits`` to (H, W).
-    """
-    x = np.asarray(small)
-    big = np.asarray(resized)
-    if x.ndim != 3 or big.ndim != 3 or x.shape[0] != big.shape[0]:
-        raise CoreInputError(f"need (C, h, w) and (C, H, W) logits with one C, got {x.shape} and {big.shape}")
-    n_classes, h, w = x.shape
-    h_out, w_out = big.shape[1:]
-    lab = argmax_labels(x)
-    # Edge-replicated so that a clamped tap (hi = lo) compares a pixel with itself.
-    pad = np.pad(lab, ((0, 1), (0, 1)), mode="edge")
-    top = pad[:-1, :-1]
-    agree = np.ones((h, w), dtype=bool)
-    if h_out != h:
-        agree &= top == pad[1:, :-1]
-    if w_out != w:
-        agree &= top == pad[:-1, 1:]
-    if h_out != h and w_out != w:
-        agree &= top == pad[1:, 1:]
-    ly, lx = _taps(h_out, h)[0], _taps(w_out, w)[0]
-    out = lab[ly][:, lx].astype(np.int64, order="C")  # fancy indexing may hand back another layout
-    mixed = np.flatnonzero(~agree[ly][:, lx])
-    if mixed.size:
-        out.reshape(-1)[mixed] = argmax_labels(big.reshape(n_classes, -1)[:, mixed])
-    return out
 
 
 def coverage(labels: NDArray[np.integer], n_classes: int) -> NDArray[np.float64]:
@@ -291,8 +333,12 @@ def union_mask(
     query_labels: NDArray[np.integer], template_labels: NDArray[np.integer], targets: Sequence[int]
 ) -> NDArray[np.bool_]:
     """Pixels where the query or the template predicts any target class: ``(a_q in T) or (a_s in T)``."""
-    t = np.asarray(targets, dtype=np.int64)
-    return np.isin(query_labels, t) | np.isin(template_labels, t)
+    a_q, a_s = np.asarray(query_labels), np.asarray(template_labels)
+    out = np.zeros(np.broadcast_shapes(a_q.shape, a_s.shape), dtype=bool)
+    for t in np.unique(np.asarray(targets, dtype=np.int64)):  # one comparison per target: T is one or two classes
+        out |= a_q == t
+        out |= a_s == t
+    return out
 
 
 def bayes_update(
@@ -350,7 +396,7 @@ def paper_literal_update(
 
 def similar_place_fusion(
     query_logits: NDArray[np.floating],
-    template_logits: NDArray[np.floating],
+    template_logits: Logits,
     coverage_k: NDArray[np.floating] | Sequence[float],
     coverage_l: NDArray[np.floating] | Sequence[float],
     road_class: int | Sequence[int],
@@ -379,9 +425,10 @@ def similar_place_fusion(
         >>> bool(r.road_mask.all()), bool(np.array_equal(r.logits, q))
         (True, True)
     """
-    q, s, ck, cl, targets, fallback = checks.fusion_inputs(
+    q, s_in, ck, cl, targets, fallback = checks.fusion_inputs(
         query_logits, template_logits, coverage_k, coverage_l, road_class, sigma_fallback
     )
+    s = dense_logits(s_in)
     n_classes, h, w = q.shape
     if variant not in VARIANTS:
         raise CoreInputError(f"variant must be one of {VARIANTS}, got {variant!r}")

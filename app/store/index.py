@@ -626,17 +626,26 @@ class ReferenceIndex:
             for i in order
         ]
 
-    def stored_logits(self, ids: Sequence[int], gt: bool = False) -> NDArray[np.float16]:
-        """(k, C, h, w) float16 rows for ``ids`` (read from the memory map, in the given order)."""
+    def stored_logits(self, ids: Sequence[int], gt: bool = False, float32: bool = False) -> NDArray[np.floating]:
+        """(k, C, h, w) rows for ``ids`` (read from the memory map, in the given order): float16 as
+        stored, or decoded to float32 (the same values; torch's half-precision conversion is several
+        times faster than NumPy's)."""
         src = self.gt_logits if gt else self.logits
         if src is None:
             raise StoreError("this index has no ground-truth priors: build it with --labels and --gt-priors")
         idx = np.asarray(ids, dtype=np.int64)
         order = np.argsort(idx)
         rows = src[idx[order]]  # sorted reads are kinder to the page cache
-        out = np.empty_like(rows)
-        out[order] = rows
-        return out
+        if not float32:
+            out = np.empty_like(rows)
+            out[order] = rows
+            return out
+        import torch  # here, not above: only the service's read path needs it
+
+        decoded = np.empty(rows.shape, dtype=np.float32)
+        for i, row in zip(order, rows, strict=True):
+            torch.from_numpy(decoded[i]).copy_(torch.from_numpy(row))
+        return decoded
 
     def thumbnail(self, ref_id: int) -> NDArray[np.uint8]:
         if self.thumbnails is None:

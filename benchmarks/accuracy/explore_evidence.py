@@ -89,7 +89,7 @@ def run(eng: Engine, data: Path, out: Path, k: int, l: int, severity: int) -> No
             rows["conf"].append(softmax_conf(q_small))
             rows["agree"].append(float((q_small.argmax(0) == t_small.argmax(0)).mean()))
             rows["top1"].append(a.neighbours[0].similarity)
-            s = eng._template(a, False)
+            s = eng._template(a, False).dense()
             union = fu.union_mask(a_q, fu.argmax_labels(s), np.asarray([eng.road]))
             lq, ls = log_softmax(q), log_softmax(s)
             lq_small, ls_small = log_softmax(q_small), log_softmax(t_small)
