@@ -118,10 +118,19 @@ def list_images(folder: Path | str) -> list[Path]:
     )
 
 
+#: zlib level of the mask PNGs (1: fastest; the decoded mask is the same at every level).
+MASK_PNG_LEVEL = 1
+
+
 def mask_png(mask: NDArray[np.bool_]) -> bytes:
-    """(H, W) bool -> 8-bit PNG bytes, 255 = road, 0 = not road."""
+    """(H, W) bool -> 8-bit PNG bytes, 255 = road, 0 = not road.
+
+    zlib level 1: a two-valued mask compresses well at any level, and level 1 encodes about twice as fast
+    as the default 6 (one /segment encodes up to three masks).
+    """
     buf = io.BytesIO()
-    Image.fromarray(np.where(mask, 255, 0).astype(np.uint8), mode="L").save(buf, format="PNG", optimize=False)
+    pixels = np.ascontiguousarray(mask, dtype=bool).view(np.uint8) * np.uint8(255)
+    Image.fromarray(pixels).save(buf, format="PNG", optimize=False, compress_level=MASK_PNG_LEVEL)
     return buf.getvalue()
 
 

@@ -107,6 +107,30 @@ def test_png_format_and_multipart_upload(client: TestClient) -> None:
     assert np.array_equal(rle.decode(r2.json()["mask"]), m == 255)
 
 
+def test_the_pictures_of_a_request_are_its_masks(client: TestClient) -> None:
+    # encoded after the answer has gone out; asked for at once, they are waited for, not missing
+    body = post(client, png(QUERY), place="placeA", method="paper").json()
+    rid = body["request_id"]
+
+    def picture(name: str) -> Any:
+        return client.get(f"/requests/{rid}/images/{name}", headers=AUTH)
+
+    fused = picture("fused.png")
+    assert fused.status_code == 200 and fused.headers["content-type"] == "image/png"
+    np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(fused.content))) == 255, rle.decode(body["mask"]))
+    base = post(client, png(QUERY), place="placeA", method="base").json()
+    got = client.get(f"/requests/{rid}/images/base.png", headers=AUTH)
+    np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(got.content))) == 255, rle.decode(base["mask"]))
+    tmpl = np.asarray(Image.open(io.BytesIO(picture("template.png").content)))
+    assert tmpl.shape == (60, 80) and set(np.unique(tmpl)) <= {0, 255}
+    query = Image.open(io.BytesIO(picture("query.jpg").content))
+    assert query.format == "JPEG" and query.size == (80, 60)
+    none = client.get(f"/requests/{base['request_id']}/images/template.png", headers=AUTH)
+    assert none.status_code == 404 and "no template.png" in none.json()["error"]["message"]
+    other = client.get(f"/requests/{rid}/images/fused.png", headers={"Authorization": f"Bearer {OTHER}"})
+    assert other.status_code == 404  # another key's request is not found
+
+
 def test_every_method_answers(client: TestClient) -> None:
     for method in ("base", "dataset-avg", "prior", "paper", "paper-literal", "prior+query"):
         r = post(client, png(QUERY), method=method)

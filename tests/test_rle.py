@@ -17,6 +17,11 @@ def test_hand_encoded_examples() -> None:
     assert rle.encode(np.array([[1, 1]], bool))["counts"] == "02"
     # a count of 40 needs two 5-bit groups: 40 = 0b01000 + (1 << 5) -> chr(8|32 + 48) chr(1 + 48) = "X1"
     assert rle.encode(np.zeros((40, 1), bool))["counts"] == "X1"
+    # from the fourth count on, the difference to the count two back: runs 1, 10, 1, 2 -> 2 - 10 = -8,
+    # one group 0b11000 (sign bit set, the rest is all ones): chr(24 + 48) = "H"
+    m = np.zeros((14, 1), bool)
+    m[1:11] = m[12:14] = True
+    assert rle.encode(m)["counts"] == "1:1H"
 
 
 @settings(max_examples=200, deadline=None)

@@ -23,19 +23,33 @@ def encode(mask: NDArray[np.bool_]) -> dict[str, object]:
     return {"size": [int(h), int(w)], "counts": _counts_to_string(counts)}
 
 
+#: 5-bit groups an int64 can need (13 * 5 >= 64).
+_MAX_GROUPS = 13
+
+
 def _counts_to_string(counts: list[int]) -> str:
-    out = []
-    for i, c in enumerate(counts):
-        x = int(c) - (int(counts[i - 2]) if i > 2 else 0)
-        more = True
-        while more:
-            ch = x & 0x1F
-            x >>= 5
-            more = (x != -1) if (ch & 0x10) else (x != 0)
-            if more:
-                ch |= 0x20
-            out.append(chr(ch + 48))
-    return "".join(out)
+    """The COCO string: all counts at once, one 5-bit group (least significant first) per step.
+
+    A count's groups stop where the rest of its bits is the sign extension of the last group sent;
+    every group but the last carries the continuation bit 0x20, and each is offset by 48.
+    """
+    c = np.asarray(counts, dtype=np.int64)
+    x = c.copy()
+    if c.size > 3:  # the COCO API's deltas start at the fourth count
+        x[3:] -= c[1:-2]
+    chars = np.zeros((c.size, _MAX_GROUPS), dtype=np.uint8)
+    sent = np.zeros((c.size, _MAX_GROUPS), dtype=bool)
+    alive = np.ones(c.size, dtype=bool)
+    for k in range(_MAX_GROUPS):
+        if not alive.any():
+            break
+        ch = x & 0x1F
+        x >>= 5  # arithmetic: a negative count's rest runs to -1
+        more = np.where(ch & 0x10, x != -1, x != 0)
+        chars[:, k] = ch + 48 + 0x20 * more
+        sent[:, k] = alive
+        alive &= more
+    return chars[sent].tobytes().decode("ascii")  # row by row: each count's groups in order
 
 
 def decode(rle: dict[str, object]) -> NDArray[np.bool_]:

@@ -2,7 +2,7 @@
 
 import contextlib
 import time
-from collections.abc import AsyncGenerator
+from collections.abc import AsyncGenerator, Callable
 from importlib import resources
 from typing import Annotated, Any, Literal
 
@@ -230,7 +230,7 @@ def build_router(settings: Settings) -> APIRouter:
             t_start = time.perf_counter()
             gps = (lat, lon) if lat is not None and lon is not None else None
 
-            def work() -> tuple[dict[str, Any], Record, dict[str, float]]:
+            def work() -> tuple[dict[str, Any], bytes | None, Callable[[], dict[str, bytes]], dict[str, float]]:
                 t: dict[str, float] = {}
                 t0 = time.perf_counter()
                 img = imaging.decode(body, settings.max_pixels, settings.min_side, formats)
@@ -240,7 +240,7 @@ def build_router(settings: Settings) -> APIRouter:
                 base = r if meth == "base" else engine.apply(a, "base")
                 t.update(a.timings_ms)
                 t1 = time.perf_counter()
-                png = imaging.mask_png(r.road_mask)
+                png = imaging.mask_png(r.road_mask) if format == "png" else None
                 mask = rle.encode(r.road_mask)
                 t["encode"] = (time.perf_counter() - t1) * 1e3
                 names = engine.index.class_names
@@ -280,12 +280,23 @@ def build_router(settings: Settings) -> APIRouter:
                     "debug_url": f"{request.base_url}debug/{rid}",
                     "evidence": {k_: round(float(v), 6) for k_, v in r.extra.items()} or None,
                 }
-                images = {"query.jpg": _small_jpeg(img), "fused.png": png, "base.png": imaging.mask_png(base.road_mask)}
-                if r.template_road is not None:
-                    images["template.png"] = imaging.mask_png(r.template_road)
-                return payload, Record(rid, key, time.time(), payload, images), t
 
-            payload, record, stage_ms = await service.run(work)
+                def pictures() -> dict[str, bytes]:
+                    """The debug view's pictures: encoded after the answer, off its path."""
+                    t2 = time.perf_counter()
+                    images = {
+                        "query.jpg": _small_jpeg(img),
+                        "fused.png": png if png is not None else imaging.mask_png(r.road_mask),
+                        "base.png": imaging.mask_png(base.road_mask),
+                    }
+                    if r.template_road is not None:
+                        images["template.png"] = imaging.mask_png(r.template_road)
+                    service.metrics.stage.labels("pictures").observe(time.perf_counter() - t2)
+                    return images
+
+                return payload, png, pictures, t
+
+            payload, png, pictures, stage_ms = await service.run(work)
         finally:
             service.release()
         stage_ms["total"] = (time.perf_counter() - t_start) * 1e3
@@ -294,6 +305,7 @@ def build_router(settings: Settings) -> APIRouter:
                 service.metrics.stage.labels(st).observe(ms / 1e3)
         payload["timings_ms"] = {kk_: round(v, 2) for kk_, v in stage_ms.items()}
         request.state.timings = payload["timings_ms"]
+        record = Record(rid, key, time.time(), payload, service.later(pictures))
         service.remember(record)
         if format == "png":
             headers = {
@@ -305,7 +317,7 @@ def build_router(settings: Settings) -> APIRouter:
             if payload["omega"]:
                 headers["X-Omega-Road"] = f"{payload['omega'][road_name]:.6g}"
                 headers["X-Gain-Road"] = f"{payload['gain'][road_name]:.6g}"
-            return Response(record.images["fused.png"], media_type="image/png", headers=headers)
+            return Response(png, media_type="image/png", headers=headers)
         for part in INCLUDE_ALL:
             if part not in wanted:
                 payload[part] = None
@@ -412,11 +424,11 @@ def build_router(settings: Settings) -> APIRouter:
         service: ServiceDep,
         key: KeyDep,
     ) -> Response:
-        rec = service.recall(request_id, key)
-        if name not in rec.images:
+        images = await service.recall(request_id, key).images()
+        if name not in images:
             raise ApiError(404, "not_found", f"request {request_id} has no {name} (the method used no template)")
         media = "image/jpeg" if name.endswith(".jpg") else "image/png"
-        return Response(rec.images[name], media_type=media, headers={"Cache-Control": "private, max-age=600"})
+        return Response(images[name], media_type=media, headers={"Cache-Control": "private, max-age=600"})
 
     @router.get("/debug", response_class=HTMLResponse, summary="The debug view (upload an image, see why)")
     async def debug_page() -> HTMLResponse:

@@ -14,8 +14,8 @@ import secrets
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -71,7 +71,11 @@ class Record:
     key_id: str
     created: float
     payload: dict[str, Any]
-    images: dict[str, bytes] = field(default_factory=dict)  # query JPEG, mask PNGs
+    # the query JPEG and the mask PNGs, encoded in the pool once the answer has gone out
+    pictures: Future[dict[str, bytes]] | None = None
+
+    async def images(self) -> dict[str, bytes]:
+        return {} if self.pictures is None else await asyncio.wrap_future(self.pictures)
 
 
 class Service:
@@ -213,6 +217,11 @@ class Service:
     async def run(self, fn: Callable[..., T], *args: Any) -> T:
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self.pool, fn, *args)
+
+    def later(self, fn: Callable[[], T]) -> Future[T]:
+        """Work that no answer waits for (the debug pictures): queued in the same pool, behind the work
+        already admitted, so it never takes more cores than the computations may."""
+        return self.pool.submit(fn)
 
     # ------------------------------------------------------------------ recent results
     @staticmethod
