@@ -74,6 +74,10 @@ class Analysis:
     def top_k(self) -> list[Neighbour]:
         return self.neighbours[: self.k]
 
+    def spent(self, stage: str, since: float) -> None:
+        """Add the time since ``since`` (a ``perf_counter`` reading) to ``stage``."""
+        self.timings_ms[stage] = self.timings_ms.get(stage, 0.0) + (time.perf_counter() - since) * 1e3
+
 
 @dataclass
 class MethodResult:
@@ -191,7 +195,7 @@ class Engine:
             t0 = time.perf_counter()
             small = fu.template_mean(self.index.stored_logits([n.id for n in a.top_k], gt=gt, float32=True))
             a._templates[gt] = fu.ResizedLogits(small, a.image_size)
-            a.timings_ms["template"] = a.timings_ms.get("template", 0.0) + (time.perf_counter() - t0) * 1e3
+            a.spent("template", t0)
         return a._templates[gt]
 
     def _query_labels(self, a: Analysis) -> NDArray[np.int64]:
@@ -269,7 +273,7 @@ class Engine:
         else:
             variant: fu.Variant = "paper-literal" if method == "paper-literal" else "bayes"
             r = fu.similar_place_fusion(q, s, ck, cl, self.road, sigma_fallback=self.index.sigma_ref, variant=variant)
-        a.timings_ms["fusion"] = a.timings_ms.get("fusion", 0.0) + (time.perf_counter() - t0) * 1e3
+        a.spent("fusion", t0)
         return MethodResult(
             method,
             r.labels,
@@ -291,10 +295,11 @@ class Engine:
         cov_q = self._query_coverage(a)
         p, beta = calibrated_evidence(cov_q, cl, self.index.calibration, self.alpha)
         if beta > 0:
+            a.spent("fusion", t0)  # the test is part of the fusion that follows
             return None
         ones = np.ones(self.n_classes)
         omega, _ = fu.omega_and_gain(cov_q, ck, cl, ones, ones, a_q.size)  # the paper's omega, for reporting
-        a.timings_ms["fusion"] = a.timings_ms.get("fusion", 0.0) + (time.perf_counter() - t0) * 1e3
+        a.spent("fusion", t0)
         return MethodResult(method, a_q, a_q == self.road, omega=omega, gain=np.zeros(self.n_classes),
                             coverage_query=cov_q, coverage_k=ck, coverage_l=cl,
                             template_road=self._coarse_template_road(a, gt),
@@ -302,12 +307,15 @@ class Engine:
 
     def _coarse_template_road(self, a: Analysis, gt: bool) -> NDArray[np.bool_]:
         """The template's road at the stored resolution, enlarged (for pictures; the fusion never uses it)."""
-        rows = self.index.stored_logits([n.id for n in a.top_k], gt=gt)
+        t0 = time.perf_counter()
+        rows = self.index.stored_logits([n.id for n in a.top_k], gt=gt, float32=True)
         lab = fu.argmax_labels(fu.template_mean(rows))
         h, w = a.image_size
         yi = np.minimum((np.arange(h) * lab.shape[0]) // h, lab.shape[0] - 1)
         xi = np.minimum((np.arange(w) * lab.shape[1]) // w, lab.shape[1] - 1)
-        return np.asarray(lab[yi][:, xi] == self.road)
+        road = np.asarray(lab[yi][:, xi] == self.road)
+        a.spent("template", t0)
+        return road
 
     def query(
         self,
