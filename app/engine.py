@@ -8,7 +8,7 @@ answer, so an evaluation scores every method from one forward pass.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -93,6 +93,15 @@ class MethodResult:
     coverage_l: NDArray[np.float64] | None = None
     template_road: NDArray[np.bool_] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    # A template road the answer itself does not need (a normal query's, for its picture): formed on
+    # first use by ``template_road_mask``, so that it costs the answer nothing.
+    template_road_later: Callable[[], NDArray[np.bool_]] | None = field(default=None, repr=False)
+
+    def template_road_mask(self) -> NDArray[np.bool_] | None:
+        """The template's road (for pictures), or None where the method used no template."""
+        if self.template_road is None and self.template_road_later is not None:
+            self.template_road, self.template_road_later = self.template_road_later(), None
+        return self.template_road
 
 
 class Engine:
@@ -302,20 +311,17 @@ class Engine:
         a.spent("fusion", t0)
         return MethodResult(method, a_q, a_q == self.road, omega=omega, gain=np.zeros(self.n_classes),
                             coverage_query=cov_q, coverage_k=ck, coverage_l=cl,
-                            template_road=self._coarse_template_road(a, gt),
+                            template_road_later=lambda: self._coarse_template_road(a, gt),
                             extra={"p_value": p, "prior_weight": beta})  # fmt: skip
 
     def _coarse_template_road(self, a: Analysis, gt: bool) -> NDArray[np.bool_]:
         """The template's road at the stored resolution, enlarged (for pictures; the fusion never uses it)."""
-        t0 = time.perf_counter()
         rows = self.index.stored_logits([n.id for n in a.top_k], gt=gt, float32=True)
         lab = fu.argmax_labels(fu.template_mean(rows))
         h, w = a.image_size
         yi = np.minimum((np.arange(h) * lab.shape[0]) // h, lab.shape[0] - 1)
         xi = np.minimum((np.arange(w) * lab.shape[1]) // w, lab.shape[1] - 1)
-        road = np.asarray(lab[yi][:, xi] == self.road)
-        a.spent("template", t0)
-        return road
+        return np.asarray(lab[yi][:, xi] == self.road)
 
     def query(
         self,

@@ -85,7 +85,7 @@ def example_grid(
             (img, f"{Path(name).stem}"),
             (imaging.overlay(img, base.road_mask), f"base {frames[i]['base']:.1f}"),
             (
-                imaging.overlay(img, fused.template_road if fused.template_road is not None else base.road_mask),
+                imaging.overlay(img, t_road if (t_road := fused.template_road_mask()) is not None else base.road_mask),
                 f"template (top-{k})",
             ),
             (imaging.overlay(img, fused.road_mask), f"{DEFAULT_METHOD} {frames[i][DEFAULT_METHOD]:.1f}"),

@@ -273,6 +273,21 @@ def test_synthetic_engine_end_to_end(syn_refs: Path, tmp_path: Path) -> None:
         eng.query(img, method="magic", k=2, l=4)
 
 
+def test_a_normal_querys_template_road_is_formed_only_when_asked(syn_refs: Path, tmp_path: Path) -> None:
+    eng = Engine(ReferenceIndex(_syn_build(syn_refs, tmp_path / "idx")), synthetic_segmenter(), ThumbnailDescriptor())
+    img = imaging.decode(sorted(syn_refs.iterdir())[0])
+    a, r = eng.query(img, k=2, l=4, place="placeA")
+    assert r.extra["prior_weight"] == 0.0 and "template" not in a.timings_ms  # the answer built no template
+    assert r.template_road is None and r.template_road_later is not None
+    road = r.template_road_mask()
+    assert road is not None and road.shape == img.shape[:2] and road.dtype == bool
+    assert r.template_road is road and r.template_road_later is None  # formed once
+    # the stored-resolution template's road, enlarged: it agrees with the full template's almost everywhere
+    prior = eng.apply(a, "prior").template_road_mask()
+    assert prior is not None and (prior == road).mean() > 0.9
+    assert eng.apply(a, "base").template_road_mask() is None
+
+
 def test_partial_build_is_not_an_index(syn_refs: Path, tmp_path: Path) -> None:
     (tmp_path / "idx.partial").mkdir()
     with pytest.raises(StoreError, match="unfinished build"):

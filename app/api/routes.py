@@ -289,8 +289,9 @@ def build_router(settings: Settings) -> APIRouter:
                         "fused.png": png if png is not None else imaging.mask_png(r.road_mask),
                         "base.png": imaging.mask_png(base.road_mask),
                     }
-                    if r.template_road is not None:
-                        images["template.png"] = imaging.mask_png(r.template_road)
+                    template_road = r.template_road_mask()
+                    if template_road is not None:
+                        images["template.png"] = imaging.mask_png(template_road)
                     service.metrics.stage.labels("pictures").observe(time.perf_counter() - t2)
                     return images
 
