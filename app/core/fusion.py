@@ -100,10 +100,10 @@ class ResizedLogits:
 
     Logits are resized as logits, never as labels (METHOD.md). The resize is separable: across the
     width at the stored height (done once, on construction, where it is cheap), then each output pixel
-    mixes two of those rows down the height. ``dense()`` does the second step for every
-    pixel; ``at(idx)`` for the listed pixels only, with the same operations in the same order, so its
-    columns equal ``dense()``'s bit for bit. Where only labels and a few pixels' scores are wanted (the
-    product's fusion), most of the full-resolution map is never formed.
+    mixes two of those rows down the height. ``dense()`` does the second step for every pixel, ``at(idx)``
+    for the listed pixels only, with the same operations in the same order, so that its columns equal
+    ``dense()``'s bit for bit. Where only labels and some pixels' scores are wanted (the product's
+    fusion), most of the full-resolution map is never formed.
     """
 
     def __init__(self, logits: NDArray[np.floating], size: tuple[int, int]) -> None:
