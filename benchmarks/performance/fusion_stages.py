@@ -1,12 +1,14 @@
-"""The fusion's full-resolution steps at night, each against the plain NumPy way of doing it, in one run.
+"""The template's and the fusion's steps at night, each against the plain NumPy way of doing it, in one run.
 
     python benchmarks/performance/fusion_stages.py --index INDEX --images DIR [--weights-dir W] [--n 12]
 
-On synthetic-night queries (where the default builds the template and fuses), one thread: the query's
-argmax (``argmax_labels`` against ``ndarray.argmax(0)``), the template's labels (``resized_labels``
-against the argmax of the resized template), and the resize (``resize_logits`` against two dense
-matrix products). Each pair is checked equal before it is timed. Prints medians over the frames and
-writes fusion_stages.json beside this file.
+On synthetic-night queries (where the default builds the template and fuses), one thread: the mean of
+the top-k stored float16 maps (NumPy's float16 mean against the store's float32 decoding, then the
+mean), the query's argmax (``argmax_labels`` against ``ndarray.argmax(0)``), the resize (two dense
+matrix products against ``ResizedLogits``), the template's labels (the argmax of the whole resized map
+against ``ResizedLogits.labels``) and the template at the pixels the least-weight search reads (the
+whole map, then a gather, against ``ResizedLogits.at``). Each pair is checked equal before it is timed.
+Prints medians over the frames and writes fusion_stages.json beside this file.
 """
 
 from __future__ import annotations
@@ -43,24 +45,45 @@ def ms(fn: Callable[[], Any]) -> float:
     return statistics.median(times)
 
 
+def interp_matrix(n_out: int, n_in: int) -> np.ndarray:
+    """(n_out, n_in) bilinear weights (half-pixel centres), for the plain way of resizing."""
+    lo, hi, frac = fu._taps(n_out, n_in)
+    m = np.zeros((n_out, n_in), dtype=np.float64)
+    np.add.at(m, (np.arange(n_out), lo), 1.0 - frac)
+    np.add.at(m, (np.arange(n_out), hi), frac)
+    return m.astype(np.float32)
+
+
 def dense_resize(small: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """The earlier resize: a matrix product on each axis."""
-    return fu._interp_matrix(size[0], small.shape[1]) @ (small @ fu._interp_matrix(size[1], small.shape[2]).T)
+    """The plain resize: a matrix product on each axis."""
+    return interp_matrix(size[0], small.shape[1]) @ (small @ interp_matrix(size[1], small.shape[2]).T)
 
 
-def frame_times(q: np.ndarray, small: np.ndarray, big: np.ndarray) -> dict[str, float]:
+def frame_times(q: np.ndarray, rows: np.ndarray, rows32: np.ndarray, road: int) -> dict[str, float]:
     """Each step both ways for one frame, after checking that both ways agree."""
-    size = (big.shape[1], big.shape[2])
-    assert np.array_equal(fu.argmax_labels(q), q.argmax(0))
-    assert np.array_equal(fu.resized_labels(small, big), big.argmax(0))
-    assert np.allclose(dense_resize(small, size), big, atol=1e-5)
+    size = (q.shape[1], q.shape[2])
+    small = fu.template_mean(rows32)
+    assert np.array_equal(small, rows.mean(axis=0, dtype=np.float32))
+    whole = fu.resize_logits(small, size)
+    assert np.allclose(dense_resize(small, size), whole, atol=1e-5)
+    a_q, a_s = fu.argmax_labels(q), fu.ResizedLogits(small, size).labels()
+    assert np.array_equal(a_q, q.argmax(0)) and np.array_equal(a_s, whole.argmax(0))
+    hot = np.flatnonzero(fu.union_mask(a_q, a_s, [road]) & (a_q != a_s))  # what the least-weight search reads
+    assert np.array_equal(fu.ResizedLogits(small, size).at(hot), whole.reshape(len(q), -1)[:, hot])
     return {
+        "template mean: numpy float16": ms(lambda: rows.mean(axis=0, dtype=np.float32)),
+        "template mean: decoded rows": ms(lambda: fu.template_mean(rows32)),
         "query argmax: numpy": ms(lambda: q.argmax(0)),
         "query argmax: argmax_labels": ms(lambda: fu.argmax_labels(q)),
-        "template labels: argmax of the resized": ms(lambda: big.argmax(0)),
-        "template labels: resized_labels": ms(lambda: fu.resized_labels(small, big)),
         "resize: two matrix products": ms(lambda: dense_resize(small, size)),
-        "resize: resize_logits": ms(lambda: fu.resize_logits(small, size)),
+        "resize: ResizedLogits.dense": ms(lambda: fu.ResizedLogits(small, size).dense()),
+        "template labels: argmax of the resized": ms(lambda: fu.resize_logits(small, size).argmax(0)),
+        "template labels: ResizedLogits.labels": ms(lambda: fu.ResizedLogits(small, size).labels()),
+        "template at the search's pixels: whole map, gather": ms(
+            lambda: fu.resize_logits(small, size).reshape(len(q), -1)[:, hot]
+        ),
+        "template at the search's pixels: ResizedLogits.at": ms(lambda: fu.ResizedLogits(small, size).at(hot)),
+        "share of the image the search reads": 100.0 * hot.size / a_q.size,
     }
 
 
@@ -77,13 +100,13 @@ def main() -> None:
     for f in imaging.list_images(args.images)[: args.n]:
         a = eng.analyse(apply_condition(imaging.decode(f), "night", 3, 0, f.name), 5, 20)
         q = a.query_logits
-        small = fu.template_mean(eng.index.stored_logits([n.id for n in a.top_k]))
-        big = fu.resize_logits(small, a.image_size)
-        for name, t in frame_times(q, small, big).items():
+        ids = [n.id for n in a.top_k]
+        both = (eng.index.stored_logits(ids), eng.index.stored_logits(ids, float32=True))
+        for name, t in frame_times(q, *both, eng.road).items():
             rows.setdefault(name, []).append(t)
     result = {name: round(statistics.median(v), 2) for name, v in rows.items()}
     for name, v in result.items():
-        print(f"{name:<42} {v:7.2f} ms")
+        print(f"{name:<52} {v:7.2f}{' %' if name.startswith('share') else ' ms'}")
     args.out.write_text(json.dumps({"command": " ".join(sys.argv), "frames": args.n, "median_ms": result}, indent=2))
 
 

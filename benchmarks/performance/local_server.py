@@ -1,4 +1,4 @@
-"""A `simplace serve` on 127.0.0.1 for the benchmarks: auth off, one torch thread, one computation per worker."""
+"""A `simplace serve` on 127.0.0.1 for the benchmarks: auth off, one torch thread per computation."""
 
 from __future__ import annotations
 
@@ -15,14 +15,18 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def start(
-    index: Path, weights: Path | None, workers: int = 1, ready_s: float = 90.0
+    index: Path, weights: Path | None, workers: int = 1, ready_s: float = 90.0, computations: int = 1
 ) -> tuple[subprocess.Popen[bytes], str]:
-    """Start the server in its own process group and wait for /readyz; returns (process, base URL)."""
+    """Start the server in its own process group and wait for /readyz; returns (process, base URL).
+
+    ``workers`` uvicorn processes, each computing ``computations`` requests at once on one torch thread.
+    """
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = {**os.environ, "SIMPLACE_AUTH": "off", "SIMPLACE_TORCH_THREADS": "1", "SIMPLACE_MAX_CONCURRENCY": "1",
-           "SIMPLACE_MAX_QUEUE": "64", "SIMPLACE_VERIFY_INDEX": "false", "SIMPLACE_LOG_LEVEL": "warning",
+    env = {**os.environ, "SIMPLACE_AUTH": "off", "SIMPLACE_TORCH_THREADS": "1",
+           "SIMPLACE_MAX_CONCURRENCY": str(computations), "SIMPLACE_MAX_QUEUE": "64",
+           "SIMPLACE_VERIFY_INDEX": "false", "SIMPLACE_LOG_LEVEL": "warning",
            "SIMPLACE_WORKERS": str(workers)}  # fmt: skip
     if weights:
         env["SIMPLACE_WEIGHTS_DIR"] = str(weights)

@@ -88,6 +88,7 @@ def service(index: Path, images: list[Path], weights: Path | None, condition: st
             Image.fromarray(apply_condition(imaging.decode(f), condition, 3, 0, f.name)).save(buf, format="PNG")
             bodies.append(buf.getvalue())
         lat, bare = [], []
+        server: dict[str, list[float]] = {}  # the service's own account of each request's stages
         frames = [imaging.decode(b) for b in bodies]
         with httpx.Client(timeout=60) as c:
             for b in bodies[:3]:
@@ -100,12 +101,19 @@ def service(index: Path, images: list[Path], weights: Path | None, condition: st
                 r = c.post(f"{url}/segment", content=b, headers={"Content-Type": "image/png"})
                 lat.append((time.perf_counter() - t0) * 1e3)
                 assert r.status_code == 200, r.text
+                for k, v in r.json()["timings_ms"].items():
+                    server.setdefault(k, []).append(v)
             metrics = c.get(f"{url}/metrics").text
         rss = next((float(line.split()[1]) for line in metrics.splitlines()
                     if line.startswith("process_resident_memory_bytes")), float("nan"))  # fmt: skip
         return {"p50_ms": round(_p(lat, 50), 1), "p95_ms": round(_p(lat, 95), 1), "rss_mb": round(rss / 2**20, 1),
                 "bare_p50_ms_interleaved": round(_p(bare, 50), 1),
-                "over_bare_p50": round(_p(lat, 50) / _p(bare, 50), 3)}  # fmt: skip
+                "over_bare_p50": round(_p(lat, 50) / _p(bare, 50), 3),
+                # each request over the bare forward of the same frame just before it: drift cancels
+                "paired_ratio_median": round(statistics.median(x / y for x, y in zip(lat, bare, strict=True)), 3),
+                "server_stage_median_ms": {k: round(statistics.median(v), 2) for k, v in server.items()},
+                # against the forward inside the same requests (same process): no second process's drift
+                "over_server_forward_p50": round(_p(lat, 50) / _p(server["forward"], 50), 3)}  # fmt: skip
     finally:
         local_server.stop(proc)
 

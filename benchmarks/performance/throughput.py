@@ -1,9 +1,10 @@
-"""Requests per second of the service for 1 and 2 uvicorn workers and several client concurrencies.
+"""Requests per second of the service for several layouts of two cores, and several client concurrencies.
 
     python benchmarks/performance/throughput.py --index INDEX --images DIR [--seconds 15]
 
-Each worker computes one request at a time with one torch thread (the settings of the Kubernetes
-manifest), so a machine with C cores runs C workers. Writes throughput.json beside this file.
+One torch thread per computation. Layouts: one worker computing one request at a time; two uvicorn
+workers of one computation each; one worker computing two requests at once (the defaults, and the
+Kubernetes manifest's). The clients keep their connections alive. Writes throughput.json beside this file.
 """
 
 from __future__ import annotations
@@ -75,14 +76,14 @@ def main() -> None:
         Image.fromarray(imaging.decode(f)).save(buf, format="PNG")
         bodies.append(buf.getvalue())
     result: dict[str, Any] = {"cores": os.cpu_count(), "command": " ".join(sys.argv), "runs": {}}
-    for workers in (1, 2):
-        proc, url = local_server.start(args.index, args.weights_dir, workers)
+    for workers, computations in ((1, 1), (2, 1), (1, 2)):
+        proc, url = local_server.start(args.index, args.weights_dir, workers, computations=computations)
         try:
             asyncio.run(drive(url, bodies, 2, 3.0))  # warm-up of every worker
             for conc in (1, 2, 4):
                 r = asyncio.run(drive(url, bodies, conc, args.seconds))
-                result["runs"][f"workers={workers} clients={conc}"] = r
-                print(workers, conc, r, flush=True)
+                result["runs"][f"workers={workers} computations={computations} clients={conc}"] = r
+                print(workers, computations, conc, r, flush=True)
         finally:
             local_server.stop(proc)
     args.out.write_text(json.dumps(result, indent=2))
