@@ -320,3 +320,15 @@ def test_search_effort_setting_reaches_the_index(tmp_path: Path) -> None:
         assert post(c, png(QUERY)).status_code == 200
     with pytest.raises(ValueError, match="search_effort"):
         Settings(index=index, api_keys=KEY, search_effort=-1)
+
+
+def test_work_left_for_later_after_shutdown_is_a_clear_503(syn_index: Path) -> None:
+    from app.api.errors import ApiError
+    from app.api.service import Service
+
+    service = Service(Settings(index=syn_index, api_keys=KEY), lambda: None)  # type: ignore[arg-type,return-value]
+    assert service.later(lambda: {"a.png": b"x"}).result(timeout=10) == {"a.png": b"x"}
+    service.shutdown()
+    with pytest.raises(ApiError) as e:
+        service.later(lambda: {}).result(timeout=10)
+    assert e.value.status == 503 and e.value.code == "shutting_down"

@@ -221,7 +221,12 @@ class Service:
     def later(self, fn: Callable[[], T]) -> Future[T]:
         """Work that no answer waits for (the debug pictures): queued in the same pool, behind the work
         already admitted, so it never takes more cores than the computations may."""
-        return self.pool.submit(fn)
+        try:
+            return self.pool.submit(fn)
+        except RuntimeError:  # the pool has shut down under a request that was still answering
+            gone: Future[T] = Future()
+            gone.set_exception(ApiError(503, "shutting_down", "the service stopped before this work was done"))
+            return gone
 
     # ------------------------------------------------------------------ recent results
     @staticmethod
