@@ -1,0 +1,84 @@
+"""Exploration: a gentle per-pixel fusion for the frames the product leaves as they are (NOTES.md section 5).
+
+    python benchmarks/accuracy/gentle_fusion.py --work /tmp/simplace-eval --assets ../shared/assets \
+        --network espnetv2-s2.0-cityscapes --conditions real_dusk,clean_day
+
+Frames where the default fuses (the coverage test fails) keep the default's answer. Every other frame is
+fused with a per-pixel weight ``w = b (1 - conf_q)`` inside the road union, ``conf_q`` the query's own
+max-softmax there: log-linear pooling ``(1 - w) log softmax(Q) + w log softmax(S)``, so that the prior
+settles the pixels the network is unsure of and leaves the sure ones. Prints the pooled road IoU
+(severity 3, seed 0) of the default and of this rule for each ``b``. Not the product's method: it builds
+the template for every frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+from explore_evidence import COLUMNS  # noqa: E402
+
+from app import imaging  # noqa: E402
+from app.core import fusion as fu  # noqa: E402
+from app.core.calibrated import log_softmax  # noqa: E402
+from app.engine import Engine  # noqa: E402
+from index_builder.conditions import apply_condition  # noqa: E402
+from index_builder.evaluate import _place_of, _queries  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
+    ap.add_argument("--assets", type=Path, required=True)
+    ap.add_argument("--network", default="espnetv2-s2.0-cityscapes")
+    ap.add_argument("--conditions", default="real_dusk,clean_day,fog,snow,rain")
+    ap.add_argument("--b", default="0,0.1,0.2,0.3,0.5", help="comma-separated scales of the per-pixel weight")
+    args = ap.parse_args()
+    scales = [float(v) for v in args.b.split(",")]
+    eng = Engine.from_index(args.work / f"index-{args.network}-thumbnail", args.assets / "weights", verify=False)
+    seg = eng.segmenter
+    table = np.asarray(seg.label_maps["camvid"], dtype=np.int64)
+    road_label = int(table[seg.road_class])
+    void = int(table[seg.void_class]) if seg.void_class is not None else -1
+    data = args.work / "data"
+    for col, folder, cond in COLUMNS:
+        if col not in args.conditions.split(","):
+            continue
+        inter, union = np.zeros(len(scales) + 1), np.zeros(len(scales) + 1)  # [0]: the default
+        left = 0
+        pairs = _queries(data / folder, data / f"{folder}_labels", None)
+        for f, lab_path in pairs:
+            name = f.relative_to(data / folder).as_posix()
+            truth = imaging.load_label(lab_path)
+            valid = truth != void
+            t_road = (truth == road_label) & valid
+            a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
+            r = eng.apply(a, "prior+query")
+            answers = [r.road_mask] * (len(scales) + 1)
+            if r.extra["prior_weight"] == 0:  # left as it is by the default: the gentle rule applies
+                left += 1
+                lq, ls = log_softmax(a.query_logits), log_softmax(eng._template(a, False).dense())
+                unsure = 1.0 - np.exp(lq.max(0))
+                a_q = fu.argmax_labels(a.query_logits)
+                inside = fu.union_mask(a_q, eng._template_labels(a, False), [eng.road])
+                for j, b in enumerate(scales, 1):
+                    w = (b * unsure)[None]
+                    answers[j] = np.where(inside, ((1 - w) * lq + w * ls).argmax(0), a_q) == eng.road
+            for j, m in enumerate(answers):
+                p = m & valid
+                inter[j] += (p & t_road).sum()
+                union[j] += (p | t_road).sum()
+        iou = 100 * inter / np.maximum(union, 1)
+        rule = "  ".join(f"b={b:g}: {v:.2f}" for b, v in zip(scales, iou[1:], strict=True))
+        print(f"{args.network} {col}: default {iou[0]:.2f}  {rule}  (left as they are: {left}/{len(pairs)})",
+              flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
