@@ -197,8 +197,9 @@ def test_least_weight_properties(x: dict[str, np.ndarray], pooling: str) -> None
     mask = union_mask(a_q, s.argmax(0), [road])
     beta, labels = least_sufficient_weight(q, s, mask, cl, ref, pooling=pooling)
     given_labels = least_sufficient_weight(q, s, mask, cl, ref, pooling=pooling, query_labels=a_q,
-                                           template_labels=s.argmax(0))  # fmt: skip
-    assert given_labels[0] == beta and np.array_equal(given_labels[1], labels)  # the same with argmaxes handed in
+                                           template_labels=s.argmax(0),
+                                           query_coverage=coverage(a_q, len(cl)))  # fmt: skip
+    assert given_labels[0] == beta and np.array_equal(given_labels[1], labels)  # the same with them handed in
     assert 0.0 <= beta <= 1.0
     assert np.array_equal(labels[~mask], a_q[~mask])  # the query's own labels outside the union
     n = len(ref)
