@@ -218,7 +218,8 @@ class Engine:
             a._labels[key] = self._template(a, gt).labels()
         return a._labels[key]
 
-    def _query_coverage(self, a: Analysis) -> NDArray[np.float64]:
+    def query_coverage(self, a: Analysis) -> NDArray[np.float64]:
+        """(C,) class coverage of the query's own labels (computed once per query)."""
         if a._query_coverage is None:
             a._query_coverage = fu.coverage(self._query_labels(a), self.n_classes)
         return a._query_coverage
@@ -275,7 +276,7 @@ class Engine:
                 pooling,
                 query_labels=self._query_labels(a),
                 template_labels=self._template_labels(a, gt),
-                query_coverage=self._query_coverage(a),
+                query_coverage=self.query_coverage(a),
                 with_logits=False,
                 rule=rule,
             )
@@ -301,7 +302,7 @@ class Engine:
         """The calibrated methods leave a normal-looking query as it is: answer without building the template."""
         t0 = time.perf_counter()
         a_q = self._query_labels(a)
-        cov_q = self._query_coverage(a)
+        cov_q = self.query_coverage(a)
         p, beta = calibrated_evidence(cov_q, cl, self.index.calibration, self.alpha)
         if beta > 0:
             a.spent("fusion", t0)  # the test is part of the fusion that follows

@@ -25,8 +25,8 @@ from app.api.schemas import (
     VersionResponse,
 )
 from app.api.service import Record, Service
-from app.core.fusion import argmax_labels, coverage, omega_and_gain
-from app.engine import METHODS, Analysis, Engine
+from app.core.fusion import omega_and_gain
+from app.engine import METHODS, Engine
 from app.settings import Settings
 from app.store.index import Neighbour
 
@@ -137,10 +137,6 @@ def neighbour_out(engine: Engine, ns: list[Neighbour], k: int, base_url: str) ->
     ]
 
 
-def base_cov(engine: Engine, a: Analysis) -> np.ndarray:
-    return coverage(argmax_labels(a.query_logits), len(engine.index.class_names))
-
-
 def _small_jpeg(img: np.ndarray) -> bytes:
     h, w = img.shape[:2]
     if w > DEBUG_IMAGE_WIDTH:
@@ -248,7 +244,7 @@ def build_router(settings: Settings) -> APIRouter:
                 if r.coverage_k is not None:
                     cov = {
                         "query": _by_name(
-                            names, r.coverage_query if r.coverage_query is not None else base_cov(engine, a)
+                            names, r.coverage_query if r.coverage_query is not None else engine.query_coverage(a)
                         ),
                         "top_k": _by_name(names, r.coverage_k),
                         "top_l": _by_name(names, r.coverage_l),

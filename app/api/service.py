@@ -72,10 +72,10 @@ class Record:
     created: float
     payload: dict[str, Any]
     # the query JPEG and the mask PNGs, encoded in the pool once the answer has gone out
-    pictures: Future[dict[str, bytes]] | None = None
+    pictures: Future[dict[str, bytes]]
 
     async def images(self) -> dict[str, bytes]:
-        return {} if self.pictures is None else await asyncio.wrap_future(self.pictures)
+        return await asyncio.wrap_future(self.pictures)
 
 
 class Service:
