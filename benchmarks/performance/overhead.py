@@ -106,12 +106,19 @@ def service(index: Path, images: list[Path], weights: Path | None, condition: st
             metrics = c.get(f"{url}/metrics").text
         rss = next((float(line.split()[1]) for line in metrics.splitlines()
                     if line.startswith("process_resident_memory_bytes")), float("nan"))  # fmt: skip
+        pictures = {line.split("{")[0]: float(line.split()[1]) for line in metrics.splitlines()
+                    if line.startswith("simplace_stage_seconds_") and '{stage="pictures"}' in line}  # fmt: skip
         return {"p50_ms": round(_p(lat, 50), 1), "p95_ms": round(_p(lat, 95), 1), "rss_mb": round(rss / 2**20, 1),
                 "bare_p50_ms_interleaved": round(_p(bare, 50), 1),
                 "over_bare_p50": round(_p(lat, 50) / _p(bare, 50), 3),
                 # each request over the bare forward of the same frame just before it: drift cancels
                 "paired_ratio_median": round(statistics.median(x / y for x, y in zip(lat, bare, strict=True)), 3),
                 "server_stage_median_ms": {k: round(statistics.median(v), 2) for k, v in server.items()},
+                # what HTTP adds: the client's latency minus the server's own account of the request
+                "http_median_ms": round(statistics.median(x - y for x, y in zip(lat, server["total"], strict=True)), 2),
+                # the debug pictures, made in the pool after each answer has gone out
+                "pictures_mean_ms": round(1e3 * pictures["simplace_stage_seconds_sum"]
+                                          / pictures["simplace_stage_seconds_count"], 2),
                 # against the forward inside the same requests (same process): no second process's drift
                 "over_server_forward_p50": round(_p(lat, 50) / _p(server["forward"], 50), 3)}  # fmt: skip
     finally:
