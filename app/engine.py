@@ -19,7 +19,15 @@ from threadpoolctl import threadpool_limits
 
 from app.core import fusion as fu
 from app.core.baselines import dataset_average_labels
-from app.core.calibrated import DEFAULT_ALPHA, calibrated_evidence, calibrated_fusion
+from app.core.calibrated import (
+    CONFIDENCE_STRIDE,
+    DEFAULT_ALPHA,
+    calibrated_evidence,
+    calibrated_fusion,
+    confidence_fails,
+    confidence_p_value,
+    mean_confidence,
+)
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import ENTRIES, get_segmenter
@@ -34,15 +42,19 @@ METHODS: dict[str, str] = {
     "paper": "the paper's Prior+Query, Gaussian product corrected (METHOD.md, variant bayes)",
     "paper-literal": "the paper's Prior+Query formula as printed (for comparison only)",
     "prior+query": "the product's fusion: where the reference-calibrated coverage test says the network failed, "
-    "the least prior weight whose fused answer passes the test, log-linear pooling (README)",
+    "the least prior weight whose fused answer passes the test, log-linear pooling; where only the confidence "
+    "test does, a per-pixel weight from the network's own uncertainty (README)",
+    "prior+query-coverage": "the product's fusion without the confidence test (the previous default; ablation)",
     "prior+query-evidence": "the product's fusion with the prior weight taken straight from the query's p-value "
-    "(the previous default; ablation)",
+    "(an earlier default; ablation)",
     "prior+query-product": "the evidence weight with the query at full weight (a product of experts; ablation)",
     "gt-prior": "template from ground-truth pseudo-logits of the top-k references (index built with --gt-priors)",
     "gt-prior+query": "the product's fusion with ground-truth pseudo-logit templates",
 }
 DEFAULT_METHOD = "prior+query"
-CALIBRATED = ("prior+query", "gt-prior+query", "prior+query-evidence", "prior+query-product")
+CALIBRATED = ("prior+query", "gt-prior+query", "prior+query-coverage", "prior+query-evidence", "prior+query-product")
+#: The calibrated methods with the least-weight rule, which also run the confidence test.
+LEAST_RULE = ("prior+query", "gt-prior+query")
 DEFAULT_K = 5
 DEFAULT_L = 20
 #: GPS exclusion radius around the query's position, in metres.
@@ -69,6 +81,7 @@ class Analysis:
     _coverages: dict[bool, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
     _labels: dict[str, NDArray[np.int64]] = field(default_factory=dict)  # argmaxes, computed once per query
     _query_coverage: NDArray[np.float64] | None = None
+    _query_confidence: float | None = None
 
     @property
     def top_k(self) -> list[Neighbour]:
@@ -114,6 +127,7 @@ class Engine:
         descriptor: Descriptor,
         exclusion_radius_m: float = DEFAULT_EXCLUSION_RADIUS_M,
         alpha: float = DEFAULT_ALPHA,
+        confidence_test: bool = True,
     ) -> None:
         m = index.manifest
         if list(segmenter.class_names) != index.class_names:
@@ -136,6 +150,7 @@ class Engine:
         self.descriptor = descriptor
         self.exclusion_radius_m = exclusion_radius_m
         self.alpha = alpha
+        self.confidence_test = confidence_test
         self.road = index.road_class
         self.n_classes = len(index.class_names)
 
@@ -149,6 +164,7 @@ class Engine:
         exclusion_radius_m: float = DEFAULT_EXCLUSION_RADIUS_M,
         alpha: float = DEFAULT_ALPHA,
         search_effort: int | None = None,
+        confidence_test: bool = True,
     ) -> Engine:
         """Open an index and load the segmenter and descriptor it was built with.
 
@@ -165,7 +181,7 @@ class Engine:
             )
         seg = get_segmenter(seg_src, weights_dir, threads)
         desc = get_descriptor(str(settings.get("descriptor") or index.manifest["descriptor"]["name"]), seg)
-        return cls(index, seg, desc, exclusion_radius_m, alpha)
+        return cls(index, seg, desc, exclusion_radius_m, alpha, confidence_test)
 
     # ------------------------------------------------------------------ the expensive part
     def analyse(
@@ -224,6 +240,15 @@ class Engine:
             a._query_coverage = fu.coverage(self._query_labels(a), self.n_classes)
         return a._query_coverage
 
+    def query_confidence(self, a: Analysis) -> float:
+        """The query's mean max-softmax, as the references' were measured (computed once per query)."""
+        if a._query_confidence is None:
+            a._query_confidence = mean_confidence(a.query_logits, CONFIDENCE_STRIDE)
+        return a._query_confidence
+
+    def _tests_confidence(self, method: str) -> bool:
+        return self.confidence_test and method in LEAST_RULE
+
     def _coverages(self, a: Analysis, gt: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         if gt not in a._coverages:
             ids = [n.id for n in a.neighbours]
@@ -279,6 +304,8 @@ class Engine:
                 query_coverage=self.query_coverage(a),
                 with_logits=False,
                 rule=rule,
+                reference_confidences=self.index.confidence if self._tests_confidence(method) else None,
+                query_confidence=self.query_confidence(a) if self._tests_confidence(method) else None,
             )
         else:
             variant: fu.Variant = "paper-literal" if method == "paper-literal" else "bayes"
@@ -294,7 +321,7 @@ class Engine:
             coverage_k=ck,
             coverage_l=cl,
             template_road=self._template_labels(a, gt) == self.road,
-            extra={} if r.p_value is None else {"p_value": r.p_value, "prior_weight": r.prior_weight},
+            extra=_evidence(r.p_value, r.prior_weight, r.confidence_p_value),
         )
 
     def _unchanged_if_normal(self, a: Analysis, method: str, ck: NDArray[np.float64], cl: NDArray[np.float64],
@@ -304,8 +331,11 @@ class Engine:
         a_q = self._query_labels(a)
         cov_q = self.query_coverage(a)
         p, beta = calibrated_evidence(cov_q, cl, self.index.calibration, self.alpha)
-        if beta > 0:
-            a.spent("fusion", t0)  # the test is part of the fusion that follows
+        p_conf = None
+        if beta == 0 and self._tests_confidence(method):
+            p_conf = confidence_p_value(self.query_confidence(a), self.index.confidence)
+        if beta > 0 or (p_conf is not None and confidence_fails(p_conf, self.index.confidence.size)):
+            a.spent("fusion", t0)  # the tests are part of the fusion that follows
             return None
         ones = np.ones(self.n_classes)
         omega, _ = fu.omega_and_gain(cov_q, ck, cl, ones, ones, a_q.size)  # the paper's omega, for reporting
@@ -313,7 +343,7 @@ class Engine:
         return MethodResult(method, a_q, a_q == self.road, omega=omega, gain=np.zeros(self.n_classes),
                             coverage_query=cov_q, coverage_k=ck, coverage_l=cl,
                             template_road_later=lambda: self._coarse_template_road(a, gt),
-                            extra={"p_value": p, "prior_weight": beta})  # fmt: skip
+                            extra=_evidence(p, beta, p_conf))  # fmt: skip
 
     def _coarse_template_road(self, a: Analysis, gt: bool) -> NDArray[np.bool_]:
         """The template's road at the stored resolution, enlarged (for pictures; the fusion never uses it)."""
@@ -342,3 +372,13 @@ class Engine:
             "descriptor": self.descriptor.info(),
             "index": self.index.identity,
         }
+
+
+def _evidence(p: float | None, weight: float | None, p_conf: float | None) -> dict[str, float]:
+    """The calibrated methods' evidence for a response (empty for the other methods)."""
+    if p is None or weight is None:
+        return {}
+    out = {"p_value": p, "prior_weight": weight}
+    if p_conf is not None:
+        out["confidence_p_value"] = p_conf
+    return out

@@ -68,6 +68,7 @@ def default_engine_factory(settings: Settings) -> EngineFactory:
             verify=settings.verify_index,
             exclusion_radius_m=settings.exclusion_radius_m,
             alpha=settings.alpha,
+            confidence_test=settings.confidence_test,
             search_effort=settings.search_effort or None,
         )
 

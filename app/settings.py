@@ -50,6 +50,11 @@ class Settings(BaseSettings):
         description="significance level below which prior+query uses "
         "the prior at all (a query deviating less than this share of references is left as is)",
     )
+    confidence_test: bool = Field(
+        True,
+        description="prior+query also fuses, per pixel by the network's own uncertainty, a query that passes the "
+        "coverage test but is less confident than every reference",
+    )
 
     # capacity
     max_concurrency: int = Field(2, ge=1, description="requests computed at once (a bounded thread pool)")

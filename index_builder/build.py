@@ -19,15 +19,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from numpy.typing import NDArray
 from PIL import Image as PILImage
-from torch.nn import functional as F
 from tqdm import tqdm
 
 from app import imaging
 from app.core.baselines import class_mean_logits, gt_pseudo_logits
-from app.core.calibrated import coverage_deviation
+from app.core.calibrated import CONFIDENCE_STRIDE, coverage_deviation, mean_confidence
 from app.core.fusion import argmax_labels, coverage, resize_logits
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
@@ -40,6 +38,7 @@ from app.store.index import (
     StoreError,
     build_search_index,
     choose_search,
+    downsample_logits,
     read_manifest,
     verify_files,
 )
@@ -188,14 +187,6 @@ def _label_map(seg: Segmenter, name: str | None) -> tuple[str | None, NDArray[np
         raise BuildError(f"{seg.name} has no label map {name!r}; it has: {', '.join(seg.label_maps) or 'none'}")
     table = np.asarray(seg.label_maps[name], dtype=np.int64)
     return name, table, int(table.max()) + 1
-
-
-def downsample_logits(logits: NDArray[np.float32], size: tuple[int, int]) -> NDArray[np.float16]:
-    """(N, C, H, W) -> (N, C, h, w) float16 by area averaging (linear, so means are preserved)."""
-    t = torch.from_numpy(np.ascontiguousarray(logits))
-    if tuple(t.shape[2:]) != size:
-        t = F.interpolate(t, size=size, mode="area")
-    return t.numpy().astype(np.float16)
 
 
 def thumbnail(image: NDArray[np.uint8], size: tuple[int, int]) -> NDArray[np.uint8]:
@@ -371,7 +362,7 @@ def _finish(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg: Se
 def process_batch(imgs: list[NDArray[np.uint8]], seg: Segmenter, desc: Descriptor, plan: BuildPlan) -> dict[str, Any]:
     """One batch through the network and the descriptor -> the rows the store keeps."""
     n_classes = len(plan.class_names)
-    logits_rows, cov_rows, desc_rows, thumb_rows = [], [], [], []
+    logits_rows, cov_rows, desc_rows, conf_rows, thumb_rows = [], [], [], [], []
     groups: dict[tuple[int, int], list[int]] = {}
     for i, im in enumerate(imgs):
         groups.setdefault((im.shape[0], im.shape[1]), []).append(i)
@@ -382,6 +373,7 @@ def process_batch(imgs: list[NDArray[np.uint8]], seg: Segmenter, desc: Descripto
         d = desc.describe_batch(group, out.features if desc.needs_features else None)
         logits_rows.append(downsample_logits(out.logits, plan.store_resolution))
         cov_rows.append(np.stack([coverage(argmax_labels(lg), n_classes) for lg in out.logits]))
+        conf_rows.append(np.array([mean_confidence(lg, CONFIDENCE_STRIDE) for lg in out.logits], np.float32))
         desc_rows.append(d)
         if plan.thumbnail_size is not None:
             thumb_rows.append(np.stack([thumbnail(im, plan.thumbnail_size) for im in group]))
@@ -391,6 +383,7 @@ def process_batch(imgs: list[NDArray[np.uint8]], seg: Segmenter, desc: Descripto
         "logits": np.concatenate(logits_rows)[inv],
         "coverage": np.concatenate(cov_rows).astype(np.float32)[inv],
         "descriptors": np.concatenate(desc_rows)[inv],
+        "confidence": np.concatenate(conf_rows)[inv],
     }
     if plan.thumbnail_size is not None:
         rows["thumbnails"] = np.concatenate(thumb_rows)[inv]

@@ -12,13 +12,19 @@ from hypothesis.extra import numpy as hnp
 
 from app.core.calibrated import (
     calibrated_fusion,
+    confidence_fails,
+    confidence_p_value,
     coverage_deviation,
     fused_labels,
     least_sufficient_weight,
     log_prob_update,
     log_softmax,
+    mean_confidence,
+    normalised_entropy,
     p_value,
     prior_weight,
+    uncertainty_labels,
+    uncertainty_update,
 )
 from app.core.checks import CoreInputError
 from app.core.fusion import ResizedLogits, coverage, resize_logits, union_mask
@@ -267,3 +273,74 @@ def test_a_lazily_resized_template_gives_the_same_answer(rule: str, pooling: str
     bad[0, 0, 0] = np.nan
     with pytest.raises(CoreInputError, match="NaN"):
         calibrated_fusion(q, ResizedLogits(bad, (24, 32)), cl, cl, 1, ref)
+
+
+def test_confidence_statistics_by_hand() -> None:
+    # Two classes, logits (ln 3, 0): probabilities (3/4, 1/4); a uniform pixel: (1/2, 1/2).
+    x = np.array([[[math.log(3), 0.0]], [[0.0, 0.0]]], np.float32)
+    assert mean_confidence(x) == pytest.approx((0.75 + 0.5) / 2)
+    h = -(0.75 * math.log(0.75) + 0.25 * math.log(0.25)) / math.log(2)
+    np.testing.assert_allclose(normalised_entropy(x.reshape(2, -1)), [h, 1.0], rtol=1e-6)
+    assert normalised_entropy(np.array([[80.0], [0.0], [0.0]]))[0] == pytest.approx(0.0, abs=1e-6)
+    ref = np.linspace(0.6, 0.9, 99)
+    assert confidence_p_value(0.5, ref) == pytest.approx(0.01)  # below every reference: 1 / (n + 1)
+    assert confidence_p_value(0.6, ref) == pytest.approx(0.02)  # ties count as at most as confident
+    assert confidence_p_value(0.95, ref) == pytest.approx(1.0)
+    assert confidence_fails(0.01, 99) and not confidence_fails(0.02, 99)
+    with pytest.raises(CoreInputError, match="confidences"):
+        confidence_p_value(0.5, np.zeros(0))
+
+
+def test_uncertainty_labels_keep_the_sure_pixels() -> None:
+    # 3 classes, 1x3 pixels; the template says class 2 everywhere. Pixel 0: the query is sure of class 0;
+    # pixel 1: the query is uniform; pixel 2: unsure class 1, outside the mask.
+    q = np.array([[[20.0, 0.0, 0.0]], [[0.0, 0.0, 0.4]], [[0.0, 0.0, 0.0]]], np.float32)
+    s = np.array([[[0.0, 0.0, 0.0]], [[0.0, 0.0, 0.0]], [[2.0, 2.0, 2.0]]], np.float32)
+    mask = np.array([[True, True, False]])
+    labels, mean_w = uncertainty_labels(q, s, mask)
+    assert labels.tolist() == [[0, 2, 1]]
+    w = normalised_entropy(q.reshape(3, -1)[:, :2])
+    assert w[0] < 1e-6 and w[1] == pytest.approx(1.0) and mean_w == pytest.approx(float(w.mean()))
+    fused = uncertainty_update(q, s, mask)
+    assert np.array_equal(fused[:, 0, 2], q[:, 0, 2])  # outside the mask: the query's logits
+    assert np.array_equal(fused.argmax(0), labels)
+    np.testing.assert_allclose(fused[:, 0, 1], log_softmax(s)[:, 0, 1], rtol=1e-6)  # w = 1: the prior alone
+    empty, w0 = uncertainty_labels(q, s, np.zeros((1, 3), bool))
+    assert np.array_equal(empty, q.argmax(0)) and w0 == 0.0
+
+
+def test_the_confidence_test_acts_only_on_a_passing_query_less_sure_than_every_reference() -> None:
+    rng = np.random.default_rng(5)
+    q = rng.normal(size=(3, 12, 16)).astype(np.float32) * 0.3  # an unsure network
+    s = rng.normal(size=(3, 12, 16)).astype(np.float32) * 3
+    cov = np.bincount(q.argmax(0).ravel(), minlength=3) / q[0].size
+    sure = np.linspace(0.9, 0.99, 50)  # every reference far more confident than this query
+    conf = mean_confidence(q)
+    r = calibrated_fusion(q, s, cov, cov, 0, REF, reference_confidences=sure, query_confidence=conf)
+    assert r.p_value == 1.0 and r.confidence_p_value == pytest.approx(1 / 51)
+    want, mean_w = uncertainty_labels(q, s, r.union)
+    assert np.array_equal(r.labels, want) and not np.array_equal(r.labels, q.argmax(0))
+    assert r.prior_weight == pytest.approx(mean_w) and 0 < mean_w <= 1
+    assert r.logits is not None and np.array_equal(r.logits.argmax(0), r.labels)
+    # A query as confident as the least confident reference, or the rule "evidence": left as it is.
+    for kw in ({"reference_confidences": np.r_[conf, sure], "query_confidence": conf},
+               {"reference_confidences": sure, "query_confidence": conf, "rule": "evidence"}):  # fmt: skip
+        left = calibrated_fusion(q, s, cov, cov, 0, REF, **kw)  # type: ignore[arg-type]
+        assert left.prior_weight == 0.0 and np.array_equal(left.labels, q.argmax(0))
+    assert calibrated_fusion(q, s, cov, cov, 0, REF).confidence_p_value is None  # not asked for
+
+
+@settings(max_examples=200, deadline=None)
+@given(inputs())
+def test_uncertainty_path_properties(x: dict[str, np.ndarray]) -> None:
+    # References all surer than any query can be: every query that passes the coverage test is fused per
+    # pixel. Outside the union the answer is the query's; the mean weight is a weight.
+    q, s = x["q"], x["s"]
+    r = calibrated_fusion(q, s, x["cl"], x["cl"], int(x["road"]), x["ref"], reference_confidences=np.ones(20),
+                          query_confidence=mean_confidence(q))  # fmt: skip
+    assert r.prior_weight is not None and 0.0 <= r.prior_weight <= 1.0
+    assert np.array_equal(r.labels[~r.union], q.argmax(0)[~r.union])
+    assert r.logits is not None and np.isfinite(r.logits).all()
+    if r.confidence_p_value is not None:  # the coverage test passed, so the per-pixel path ran
+        want, _ = uncertainty_labels(q, s, r.union)
+        assert np.array_equal(r.labels, want)

@@ -54,6 +54,7 @@ def _rows(ids: np.ndarray) -> dict[str, np.ndarray]:
         "logits": np.full((k, 2, 2, 3), 1, np.float16) * ids[:, None, None, None],
         "coverage": np.tile([0.5, 0.5], (k, 1)).astype(np.float32),
         "descriptors": np.eye(4, dtype=np.float32)[ids % 4],
+        "confidence": (0.5 + ids / 100).astype(np.float32),
     }
 
 
@@ -72,4 +73,5 @@ def test_shards_merge_in_id_order_and_must_cover_every_reference_once(tmp_path: 
     w.merge_shards(w.finished_shards())
     assert w.done == 5
     assert w.read("logits")[:, 0, 0, 0].tolist() == [0, 1, 2, 3, 4]
+    np.testing.assert_allclose(w.read("confidence"), 0.5 + np.arange(5) / 100, rtol=1e-6)
     assert not w.shard_dir.exists()

@@ -16,6 +16,7 @@ import pytest
 from PIL import Image
 
 from app import imaging
+from app.core.calibrated import mean_confidence
 from app.engine import Engine, EngineError
 from app.models.descriptors import ThumbnailDescriptor, get_descriptor
 from app.models.registry import get_segmenter
@@ -65,7 +66,11 @@ def test_real_index_contents(real_index: Path) -> None:
         "mean_logits.npy",
         "references.json",
         "thumbnails.npy",
+        "confidence.npy",
     }
+    # the confidence test's calibration: every reference's mean max-softmax
+    assert idx.confidence.shape == (20,) and idx.confidence.dtype == np.float32
+    assert 0.5 < idx.confidence.min() <= idx.confidence.max() < 1.0
     assert (idx.sigma_ref > 0).all() and idx.mean_logits.shape == (20, 90, 120)
     assert 0.2 < m["road_coverage"]["mean"] < 0.6
     assert verify_files(real_index) == []
@@ -286,6 +291,44 @@ def test_a_normal_querys_template_road_is_formed_only_when_asked(syn_refs: Path,
     prior = eng.apply(a, "prior").template_road_mask()
     assert prior is not None and (prior == road).mean() > 0.9
     assert eng.apply(a, "base").template_road_mask() is None
+
+
+def test_the_confidence_test_fuses_a_passing_query_per_pixel(syn_refs: Path, tmp_path: Path) -> None:
+    idx = ReferenceIndex(_syn_build(syn_refs, tmp_path / "idx"))
+    eng = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor())
+    img = imaging.decode(sorted(syn_refs.iterdir())[0])
+    a, r = eng.query(img, k=2, l=4, place="placeA")
+    # the query is reference 0's own image: its confidence is the one the build stored for it
+    assert idx.references[0].name == sorted(syn_refs.iterdir())[0].name
+    assert eng.query_confidence(a) == pytest.approx(float(idx.confidence[0]), rel=1e-6)
+    assert eng.query_confidence(a) == pytest.approx(mean_confidence(a.query_logits, 4))
+    n = idx.confidence.size
+    p_conf = r.extra["confidence_p_value"]
+    assert r.extra["prior_weight"] == 0.0 and p_conf > 1.5 / (n + 1)  # a reference's own frame: ordinary
+    # references all surer than this query: the same query now fails the confidence test
+    idx.confidence = np.ones(n)
+    a2, r2 = eng.query(img, k=2, l=4, place="placeA")
+    assert r2.extra["confidence_p_value"] == pytest.approx(1 / (n + 1)) and r2.extra["p_value"] >= 0.05
+    assert 0.0 < r2.extra["prior_weight"] <= 1.0 and "template" in a2.timings_ms
+    assert r2.template_road is not None
+    # the ablations run no confidence test: the previous default leaves the query as it is
+    assert "confidence_p_value" not in eng.apply(a2, "prior+query-evidence").extra
+    prev = eng.apply(a2, "prior+query-coverage")
+    assert "confidence_p_value" not in prev.extra and prev.extra["prior_weight"] == 0.0
+    assert np.array_equal(prev.labels, r.labels)
+    off = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), confidence_test=False)  # SIMPLACE_CONFIDENCE_TEST
+    _, r3 = off.query(img, k=2, l=4, place="placeA")
+    assert "confidence_p_value" not in r3.extra and r3.extra["prior_weight"] == 0.0
+    assert np.array_equal(r3.labels, r.labels)
+
+
+def test_an_index_of_the_previous_format_asks_for_a_rebuild(syn_refs: Path, tmp_path: Path) -> None:
+    out = _syn_build(syn_refs, tmp_path / "idx")
+    m = json.loads((out / "manifest.json").read_text())
+    m["format_version"] = 1
+    (out / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(StoreError, match="format version 1; this build reads version 2: rebuild the index"):
+        ReferenceIndex(out)
 
 
 def test_partial_build_is_not_an_index(syn_refs: Path, tmp_path: Path) -> None:

@@ -19,6 +19,13 @@ even where the network is competent. Here the query's deviation is compared with
    of such a place, and no further. Pixels the query is sure of keep their class at a small weight; a
    collapsed query needs a larger one, which the test finds, whatever the scale of this network's logits.
    Rule ``"evidence"`` uses ``beta_p`` directly (the earlier design, kept for comparison).
+6. A query that passes the coverage test can still be a failure that keeps its class proportions (snow
+   on a network that puts road in the wrong places). Rule ``"least"`` also compares the query's mean
+   confidence (``mean_confidence``) with the references': where the query is less
+   confident than every reference, each union pixel gets the prior's weight ``w`` = the query's
+   normalised entropy there (``uncertainty_labels``), so the pixels the network is sure of keep their
+   class. No constant is fitted: the level is the strictest the references allow, and the weight is the
+   network's own uncertainty.
 """
 
 from __future__ import annotations
@@ -236,6 +243,95 @@ def least_sufficient_weight(
     return beta_p, labels_for(trial(beta_p)[1])
 
 
+#: The confidence statistic reads every 4th row and column: the mean of a smooth map over 1/16 of its
+#: pixels, at a small share of the cost of all of them (the query's and the references' alike).
+CONFIDENCE_STRIDE = 4
+
+
+def mean_confidence(logits: NDArray[np.floating], stride: int = 1) -> float:
+    """Mean over pixels (every ``stride``-th row and column) of the largest class probability of (C, h, w)."""
+    a = np.asarray(logits)[:, ::stride, ::stride].astype(np.float32)
+    z = a - a.max(axis=0, keepdims=True)
+    return float((1.0 / np.exp(z).sum(axis=0)).mean())  # max softmax = 1 / sum_c exp(x_c - max)
+
+
+def confidence_p_value(confidence: float, reference_confidences: NDArray[np.floating]) -> float:
+    """``(1 + #{ref <= confidence}) / (n + 1)``: the share of references at most as confident (never 0)."""
+    ref = np.asarray(reference_confidences, dtype=np.float64)
+    if ref.ndim != 1 or ref.size == 0:
+        raise CoreInputError("reference_confidences must be a non-empty 1-D array (the index's confidences)")
+    return (1.0 + float(np.count_nonzero(ref <= confidence))) / (ref.size + 1.0)
+
+
+def confidence_fails(p: float, n_reference: int) -> bool:
+    """True where the query is less confident than every reference (the smallest p-value there is).
+
+    The strictest level on purpose: a less confident network is often still right (rain, dusk), and the
+    network is over-confident on references it was trained on, so a milder level fires on ordinary
+    queries (NOTES.md, section 5). The answer for such a query is the per-pixel ``uncertainty_labels``,
+    which keeps the pixels the network is sure of.
+    """
+    return p * (n_reference + 1.0) < 1.5
+
+
+def normalised_entropy(columns: NDArray[np.floating]) -> NDArray[np.float32]:
+    """(N,) entropy of softmax over (C, N) logit columns, divided by ``ln C``: 0 = sure, 1 = uniform."""
+    x = np.asarray(columns, dtype=np.float32)
+    z = x - x.max(axis=0, keepdims=True)
+    e = np.exp(z)
+    total = e.sum(axis=0)
+    # H = ln sum exp(z) - sum p z
+    h = np.log(total) - (e * z).sum(axis=0) / total
+    return np.clip(h / np.float32(math.log(x.shape[0])), 0.0, 1.0).astype(np.float32)
+
+
+def uncertainty_update(
+    query_logits: NDArray[np.floating], template_logits: NDArray[np.floating], mask: NDArray[np.bool_]
+) -> NDArray[np.float32]:
+    """The fused log-probabilities of ``uncertainty_labels`` inside ``mask``; ``Q`` elsewhere."""
+    q = np.asarray(query_logits, dtype=np.float32)
+    out = q.copy()
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return out
+    n_classes = q.shape[0]
+    qm = np.take(q.reshape(n_classes, -1), idx, axis=1)
+    sm = np.take(np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1), idx, axis=1)
+    w = normalised_entropy(qm)
+    fused = (1 - w) * log_softmax(qm[:, :, None])[:, :, 0] + w * log_softmax(sm[:, :, None])[:, :, 0]
+    out.reshape(n_classes, -1)[:, idx] = fused
+    return out
+
+
+def uncertainty_labels(
+    query_logits: NDArray[np.floating],
+    template_logits: Logits,
+    mask: NDArray[np.bool_],
+    query_labels: NDArray[np.integer] | None = None,
+) -> tuple[NDArray[np.int64], float]:
+    """Per-pixel log-linear pooling with the prior's weight ``w`` = the query's normalised entropy there.
+
+    ``argmax_c (1 - w) log softmax(Q)_c + w log softmax(S)_c`` inside ``mask`` (the query's labels
+    elsewhere): a pixel the network is sure of keeps its class, an uncertain one leans on the template.
+    The two logsumexps are one number per pixel, so the labels need only ``(1 - w) Q + w S``. Returns the
+    labels and the mean weight over ``mask`` (0 where it is empty).
+    """
+    q = np.asarray(query_logits, dtype=np.float32)
+    n_classes = q.shape[0]
+    labels = (argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)).copy()
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return labels, 0.0
+    qm = np.take(q.reshape(n_classes, -1), idx, axis=1)
+    w = normalised_entropy(qm)
+    scores = logit_columns(template_logits, idx)
+    scores -= qm
+    scores *= w
+    scores += qm  # (1 - w) Q + w S
+    labels.reshape(-1)[idx] = argmax_labels(scores)
+    return labels, float(w.mean())
+
+
 def calibrated_fusion(
     query_logits: NDArray[np.floating],
     template_logits: Logits,
@@ -251,6 +347,8 @@ def calibrated_fusion(
     query_coverage: NDArray[np.floating] | None = None,
     with_logits: bool = True,
     rule: str = "least",
+    reference_confidences: NDArray[np.floating] | None = None,
+    query_confidence: float | None = None,
 ) -> FusionResult:
     """The product's Prior+Query (module docstring). Shapes as in ``similar_place_fusion``.
 
@@ -264,6 +362,9 @@ def calibrated_fusion(
             diagnostics); the labels and omega need neither.
         rule: ``"least"`` (the least weight whose answer passes the coverage test, the default) or
             ``"evidence"`` (beta straight from the query's p-value, step 3).
+        reference_confidences, query_confidence: the references' ``mean_confidence`` values (stored in the
+            index) and the query's, with the same stride. With both, rule ``"least"`` runs the
+            confidence test (step 6) on a query that passes the coverage test.
 
     Returns:
         FusionResult whose ``gain`` holds ``beta`` for every class (the prior's weight), ``omega`` the
@@ -290,11 +391,22 @@ def calibrated_fusion(
     )
     p, beta = calibrated_evidence(cov_q, cl, ref, alpha)
     union = union_mask(a_q, a_s, targets)
+    p_conf = None
     if rule == "least":
         beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q)
+        if beta == 0.0 and reference_confidences is not None and query_confidence is not None:
+            p_conf = confidence_p_value(query_confidence, reference_confidences)
+            if confidence_fails(p_conf, np.asarray(reference_confidences).size):
+                labels, beta = uncertainty_labels(q, s, union, a_q)
     else:
         labels = fused_labels(q, s, beta, union, pooling, a_q)
-    fused = log_prob_update(q, dense_logits(s), beta, union, pooling) if with_logits else None
+    per_pixel = p_conf is not None and beta > 0.0
+    if not with_logits:
+        fused = None
+    elif per_pixel:
+        fused = uncertainty_update(q, dense_logits(s), union)
+    else:
+        fused = log_prob_update(q, dense_logits(s), beta, union, pooling)
     sigma_q = class_sigma(q, a_q, fallback) if with_logits else None
     sigma_s = class_sigma(dense_logits(s), a_s, fallback) if with_logits else None
     ones = np.ones(n_classes)
@@ -311,4 +423,5 @@ def calibrated_fusion(
         coverage_query=cov_q,
         p_value=p,
         prior_weight=beta,
+        confidence_p_value=p_conf,
     )

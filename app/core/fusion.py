@@ -42,6 +42,7 @@ class FusionResult:
             for labels only).
         coverage_query: (C,) float64, fraction of query pixels per argmax class.
         p_value, prior_weight: the calibrated method's evidence (None for the paper's variants).
+        confidence_p_value: the confidence test's p-value, where it was run.
     """
 
     logits: NDArray[np.float32] | None
@@ -55,6 +56,7 @@ class FusionResult:
     coverage_query: NDArray[np.float64]
     p_value: float | None = None
     prior_weight: float | None = None
+    confidence_p_value: float | None = None
 
 
 # ----------------------------------------------------------------------------- resizing and template

@@ -1,6 +1,6 @@
 """The reference index on disk: the one module that writes and reads its format.
 
-Layout of an index folder (format version 1)::
+Layout of an index folder (format version 2)::
 
     manifest.json      what built it, counts, shapes, settings, and the sha256 of every other file
     references.json    per reference: id, name (relative path), place, lat, lon
@@ -11,6 +11,7 @@ Layout of an index folder (format version 1)::
     sigma_ref.npy      (C,) float64 per-class logit spread over the whole set (the sigma fallback)
     mean_logits.npy    (C, h, w) float32 mean logits over all references (the Dataset-Avg prior)
     calibration.npy    (m,) float64 sorted coverage deviations of references from their own neighbours
+    confidence.npy     (N,) float32 each reference's mean max-softmax (full resolution, the confidence test)
     gt_logits.npy      optional (N, C, h, w) float16 ground-truth pseudo-logits
     thumbnails.npy     optional (N, th, tw, 3) uint8 small copies of the reference images
 
@@ -38,7 +39,8 @@ from numpy.typing import NDArray
 
 from app.errors import UserError
 
-FORMAT_VERSION = 1
+#: 2: confidence.npy (the confidence test's calibration).
+FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
 REFERENCES = "references.json"
 PROGRESS = "progress.json"
@@ -65,7 +67,7 @@ HNSW_LARGE_FROM = 300_000
 HNSW_EF_SEARCH_LARGE = 2048
 EARTH_RADIUS_M = 6_371_000.0
 
-_ARRAYS = ("logits", "coverage", "descriptors", "gt_logits", "thumbnails")
+_ARRAYS = ("logits", "coverage", "descriptors", "confidence", "gt_logits", "thumbnails")
 
 
 class StoreError(UserError):
@@ -179,6 +181,21 @@ def haversine_m(lat1: float, lon1: float, lat2: NDArray[np.float64], lon2: NDArr
 # ----------------------------------------------------------------------------- writing
 
 
+def downsample_logits(logits: NDArray[np.floating], size: tuple[int, int]) -> NDArray[np.float16]:
+    """(N, C, H, W) -> (N, C, h, w) float16 by area averaging: how logits are kept at the store resolution.
+
+    Linear, so means are preserved. The engine applies the same to a query to compare it with the
+    references at their resolution.
+    """
+    import torch  # here, not above: as in stored_logits
+    from torch.nn import functional as F
+
+    t = torch.from_numpy(np.ascontiguousarray(logits, dtype=np.float32))
+    if tuple(t.shape[2:]) != tuple(size):
+        t = F.interpolate(t, size=tuple(size), mode="area")
+    return t.numpy().astype(np.float16)
+
+
 @dataclass
 class BuildPlan:
     """What a build will write: fixed before the first image, checked again on resume."""
@@ -244,6 +261,7 @@ class IndexWriter:
             ("logits", (n, c, h, w), np.float16),
             ("coverage", (n, c), np.float32),
             ("descriptors", (n, p.descriptor_dim), np.float32),
+            ("confidence", (n,), np.float32),
         ]
         if p.thumbnail_size is not None:
             out.append(("thumbnails", (n, *p.thumbnail_size, 3), np.uint8))
@@ -476,6 +494,7 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
         "sigma_ref.npy": (c,),
         "mean_logits.npy": (c, h, w),
         "calibration.npy": (m.get("calibration", {}).get("references", 0),),
+        "confidence.npy": (n,),
     }
     if m.get("gt_priors"):
         expect["gt_logits.npy"] = (n, c, h, w)
@@ -522,6 +541,7 @@ class ReferenceIndex:
         self.sigma_ref = np.load(root / "sigma_ref.npy", allow_pickle=False)
         self.mean_logits = np.load(root / "mean_logits.npy", allow_pickle=False)
         self.calibration = np.load(root / "calibration.npy", allow_pickle=False)
+        self.confidence = np.load(root / "confidence.npy", allow_pickle=False)
         self.gt_logits = (
             np.load(root / "gt_logits.npy", mmap_mode="r", allow_pickle=False)
             if self.manifest.get("gt_priors")
