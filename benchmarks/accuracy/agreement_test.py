@@ -1,4 +1,4 @@
-"""How often a test on the query's agreement with its template would fire (NOTES.md section 5).
+"""How often a test on the query's agreement with its template would fire (NOTES.md section 6).
 
     python benchmarks/accuracy/agreement_test.py --explore /tmp/simplace-eval/explore
 

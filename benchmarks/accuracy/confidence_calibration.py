@@ -1,4 +1,4 @@
-"""Would a confidence test work if calibrated on references the network never trained on? (NOTES.md section 5)
+"""Would a confidence test work if calibrated on references the network never trained on? (NOTES.md section 6)
 
     python benchmarks/accuracy/confidence_calibration.py --explore /tmp/simplace-eval/explore \
         --index /tmp/simplace-eval/index-espnet-camvid-thumbnail --assets ../shared/assets

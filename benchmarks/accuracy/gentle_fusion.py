@@ -1,4 +1,4 @@
-"""Exploration: a gentle per-pixel fusion for the frames the product leaves as they are (NOTES.md section 5).
+"""Exploration: a gentle per-pixel fusion for the frames the product leaves as they are (NOTES.md section 6).
 
     python benchmarks/accuracy/gentle_fusion.py --work /tmp/simplace-eval --assets ../shared/assets \
         --network espnetv2-s2.0-cityscapes --conditions real_dusk,clean_day

@@ -1,4 +1,4 @@
-"""How often a road-only coverage test would fire (NOTES.md section 5).
+"""How often a road-only coverage test would fire (NOTES.md section 6).
 
     python benchmarks/accuracy/road_coverage_test.py --work /tmp/simplace-eval --assets ../shared/assets \
         --network espnet-camvid

@@ -8,7 +8,9 @@ Prints, per network and condition, the pooled road IoU at a constant weight for 
 - ``previous``: beta from the query's p-value (``prior+query-evidence``);
 - ``least@a``: 0 where the query passes at alpha = 0.05, else the first tenth whose answer reaches p >= a;
 - ``least+conf@0.05``: the same where the coverage *and* the confidence test must pass (either failing
-  at the query counts as failing).
+  at the query counts as failing);
+- ``least+conf@min``: the same with the confidence test failing only below every reference (NOTES.md
+  section 5: one weight for the whole frame, rejected for the per-pixel weight).
 """
 
 from __future__ import annotations
@@ -65,6 +67,9 @@ def rules(z: dict[str, NDArray], ref: dict[str, NDArray]) -> dict[str, NDArray[n
         out[f"least@{a}"] = np.where(fails, first_passing(p >= a), 0)
     either = fails | (pc[:, 0] < DEFAULT_ALPHA)
     out["least+conf@0.05"] = np.where(either, first_passing((p >= DEFAULT_ALPHA) & (pc >= DEFAULT_ALPHA)), 0)
+    lowest = 1.5 / (ref["conf"].size + 1)  # below every reference
+    either = fails | (pc[:, 0] < lowest)
+    out["least+conf@min"] = np.where(either, first_passing((p >= DEFAULT_ALPHA) & (pc >= lowest)), 0)
     return out
 
 
