@@ -88,6 +88,9 @@ def test_segment_returns_a_mask_of_the_image_size(client: TestClient) -> None:
     # a normal-looking query needs no template: the product leaves it as it is and says why
     assert {"decode", "forward", "descriptor", "search", "fusion", "encode", "total"} <= set(body["timings_ms"])
     assert body["evidence"]["prior_weight"] == 0.0 or "template" in body["timings_ms"]
+    # both tests' p-values are reported: the coverage test's, and the confidence test's where it ran
+    ev = body["evidence"]
+    assert 0 < ev["p_value"] <= 1 and (ev["p_value"] < 0.05 or 0 < ev["confidence_p_value"] <= 1)
     paper = post(client, png(QUERY), place="placeA", method="paper").json()
     assert "template" in paper["timings_ms"] and paper["evidence"] is None
     assert body["model"]["segmenter"] == "colournet" and body["index"]["references"] == 24
