@@ -468,6 +468,7 @@ def build_router(settings: Settings) -> APIRouter:
             "segmenter": ident["segmenter"],
             "descriptor": ident["descriptor"],
             "index": ident["index"] | {"manifest": _manifest_summary(engine)},
+            "fusion": {"alpha": engine.alpha, "confidence_test": engine.confidence_test},
         }
 
     return router

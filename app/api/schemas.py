@@ -81,6 +81,9 @@ class VersionResponse(BaseModel):
     segmenter: dict[str, object]
     descriptor: dict[str, object]
     index: dict[str, object]
+    fusion: dict[str, object] = Field(
+        description="prior+query's settings: alpha (the coverage test's level) and whether the confidence test runs"
+    )
 
 
 class HealthResponse(BaseModel):
