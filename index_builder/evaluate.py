@@ -154,6 +154,8 @@ def evaluate(
             row[m] = _finite(100.0 * scores[m].add(pred, truth))
             if m == DEFAULT_METHOD and r.omega is not None:
                 omegas.append(r.omega[[seg.road_class]])
+            if m == DEFAULT_METHOD and r.extra:  # why the default did what it did with this frame
+                row["evidence"] = {key: round(float(v), 6) for key, v in r.extra.items()}
         for key, v in a.timings_ms.items():
             timings[key] = timings.get(key, 0.0) + v
         frames.append(row)
@@ -192,6 +194,13 @@ def _summarise(engine: Engine, chosen: list[str], scores: dict[str, Scores], fra
             "mean_frame_road_iou": _finite(float(np.nanmean(vals))) if ok.any() else None,
             "description": METHODS[m],
         }
+    ev = [fr["evidence"] for fr in frames if "evidence" in fr]
+    if ev and DEFAULT_METHOD in methods:  # how often the default used the prior at all, and after which test
+        fused = [e for e in ev if e["prior_weight"] > 0]
+        methods[DEFAULT_METHOD]["frames_fused"] = round(len(fused) / len(ev), 4)
+        methods[DEFAULT_METHOD]["frames_fused_by_confidence"] = round(
+            sum("confidence_p_value" in e for e in fused) / len(ev), 4
+        )
     n = max(len(frames), 1)
     return {
         "methods": methods,
@@ -221,9 +230,16 @@ def results_markdown(results: dict[str, Any]) -> str:
     for m, v in results["methods"].items():
         lines.append(f"| {m} | {v['road_iou']:.1f} | {v['delta_road_iou']:+.1f} | {v['miou']:.1f} | "
                      f"{100 * v['frames_worse_by_5']:.0f}% | {100 * v['frames_better_by_5']:.0f}% |")  # fmt: skip
+    default = results["methods"].get(results["default_method"], {})
+    fused = (
+        f" It used the prior on {100 * default['frames_fused']:.0f}% of the frames "
+        f"({100 * default['frames_fused_by_confidence']:.0f}% after the confidence test)."
+        if "frames_fused" in default
+        else ""
+    )
     lines += [
         "",
-        f"Default method: `{results['default_method']}`. IoU in percent, pooled over the set, void ignored.",
+        f"Default method: `{results['default_method']}`.{fused} IoU in percent, pooled over the set, void ignored.",
         "",
     ]
     return "\n".join(lines)

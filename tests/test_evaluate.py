@@ -87,6 +87,13 @@ def test_synthetic_evaluation_known_answers(tmp_path: Path) -> None:
     assert all(math.isfinite(v["road_iou"]) for v in res["methods"].values())
     saved = json.loads((tmp_path / "out" / "results.json").read_text())
     assert saved["methods"].keys() == res["methods"].keys() and len(saved["per_frame"]) == 3
+    # each frame says why the default did what it did; the set says how often it used the prior
+    ev = [fr["evidence"] for fr in saved["per_frame"]]
+    assert all(0 < e["p_value"] <= 1 and 0 <= e["prior_weight"] <= 1 for e in ev)
+    d = saved["methods"]["prior+query"]
+    assert d["frames_fused"] == pytest.approx(np.mean([e["prior_weight"] > 0 for e in ev]), abs=1e-4)
+    assert 0 <= d["frames_fused_by_confidence"] <= d["frames_fused"] <= 1
+    assert "It used the prior on" in (tmp_path / "out" / "results.md").read_text()
 
 
 @needs_assets
