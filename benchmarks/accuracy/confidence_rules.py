@@ -27,14 +27,11 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
-from explore_evidence import COLUMNS  # noqa: E402
+from explore_evidence import COLUMNS, road_frames  # noqa: E402
 
-from app import imaging  # noqa: E402
 from app.core import fusion as fu  # noqa: E402
 from app.core.calibrated import log_softmax, normalised_entropy  # noqa: E402
 from app.engine import Engine  # noqa: E402
-from index_builder.conditions import apply_condition  # noqa: E402
-from index_builder.evaluate import _place_of, _queries  # noqa: E402
 
 RULES = ("default", "min:1-conf", "min:ent", "min:Pref", "a05:1-conf", "a05:ent", "a05:Pref")
 
@@ -47,10 +44,7 @@ def main() -> None:
     ap.add_argument("--conditions", default="clean_day,real_dusk,rain,snow,fog,night")
     args = ap.parse_args()
     eng = Engine.from_index(args.work / f"index-{args.network}-thumbnail", args.assets / "weights", verify=False)
-    seg, idx = eng.segmenter, eng.index
-    table = np.asarray(seg.label_maps["camvid"], dtype=np.int64)
-    void = int(table[seg.void_class]) if seg.void_class is not None else -1
-    road_label = int(table[seg.road_class])
+    idx = eng.index
     ref_min, ref_q05 = float(idx.confidence.min()), float(np.quantile(idx.confidence, 0.05))
     pix = np.sort(np.concatenate([np.exp(log_softmax(np.asarray(idx.logits[i], np.float32)).max(0)).ravel()
                                   for i in range(0, len(idx), 4)]))  # fmt: skip
@@ -59,14 +53,9 @@ def main() -> None:
         if col not in args.conditions.split(","):
             continue
         inter, union = np.zeros(len(RULES)), np.zeros(len(RULES))
-        fired = 0
-        pairs = _queries(data / folder, data / f"{folder}_labels", None)
-        for f, lab_path in pairs:
-            name = f.relative_to(data / folder).as_posix()
-            truth = imaging.load_label(lab_path)
-            valid = truth != void
-            t_road = (truth == road_label) & valid
-            a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
+        fired = n = 0
+        for a, valid, t_road in road_frames(eng, data, folder, cond):
+            n += 1
             r = eng.apply(a, "prior+query-coverage")
             answers = [r.road_mask] * len(RULES)
             cq = eng.query_confidence(a)
@@ -89,7 +78,7 @@ def main() -> None:
                 union[j] += (p | t_road).sum()
         iou = 100 * inter / np.maximum(union, 1)
         cells = "  ".join(f"{n}: {v:.2f}" for n, v in zip(RULES, iou, strict=True))
-        print(f"{args.network} {col}: below every reference {fired}/{len(pairs)}  {cells}", flush=True)
+        print(f"{args.network} {col}: below every reference {fired}/{n}  {cells}", flush=True)
 
 
 if __name__ == "__main__":

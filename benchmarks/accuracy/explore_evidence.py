@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,7 @@ sys.path.insert(0, str(HERE.parents[1]))
 from app import imaging  # noqa: E402
 from app.core import fusion as fu  # noqa: E402
 from app.core.calibrated import coverage_deviation, log_softmax  # noqa: E402
-from app.engine import Engine  # noqa: E402
+from app.engine import Analysis, Engine  # noqa: E402
 from app.store.index import downsample_logits  # noqa: E402
 from index_builder.conditions import apply_condition  # noqa: E402
 from index_builder.evaluate import _place_of, _queries  # noqa: E402
@@ -41,6 +42,22 @@ from index_builder.evaluate import _place_of, _queries  # noqa: E402
 BETAS = np.round(np.linspace(0.0, 1.0, 11), 2)
 COLUMNS = (("real_dusk", "dusk", "none"), ("clean_day", "day", "none"), ("night", "day", "night"),
            ("fog", "day", "fog"), ("snow", "day", "snow"), ("rain", "day", "rain"))  # fmt: skip
+
+
+def road_frames(
+    eng: Engine, data: Path, folder: str, cond: str, severity: int = 3
+) -> Iterator[tuple[Analysis, np.ndarray, np.ndarray]]:
+    """Replays a query folder under a condition: per frame (analysis, valid pixels, true road pixels)."""
+    seg = eng.segmenter
+    table = np.asarray(seg.label_maps["camvid"], dtype=np.int64)
+    void = int(table[seg.void_class]) if seg.void_class is not None else -1
+    road_label = int(table[seg.road_class])
+    for f, lab_path in _queries(data / folder, data / f"{folder}_labels", None):
+        name = f.relative_to(data / folder).as_posix()
+        truth = imaging.load_label(lab_path)
+        valid = truth != void
+        img = apply_condition(imaging.decode(f), cond, severity, 0, name)
+        yield eng.analyse(img, 5, 20, place=_place_of(eng, name)), valid, (truth == road_label) & valid
 
 
 def softmax_conf(x: np.ndarray) -> float:

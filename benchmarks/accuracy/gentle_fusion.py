@@ -22,14 +22,11 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
-from explore_evidence import COLUMNS  # noqa: E402
+from explore_evidence import COLUMNS, road_frames  # noqa: E402
 
-from app import imaging  # noqa: E402
 from app.core import fusion as fu  # noqa: E402
 from app.core.calibrated import log_softmax  # noqa: E402
 from app.engine import Engine  # noqa: E402
-from index_builder.conditions import apply_condition  # noqa: E402
-from index_builder.evaluate import _place_of, _queries  # noqa: E402
 
 
 def main() -> None:
@@ -42,23 +39,14 @@ def main() -> None:
     args = ap.parse_args()
     scales = [float(v) for v in args.b.split(",")]
     eng = Engine.from_index(args.work / f"index-{args.network}-thumbnail", args.assets / "weights", verify=False)
-    seg = eng.segmenter
-    table = np.asarray(seg.label_maps["camvid"], dtype=np.int64)
-    road_label = int(table[seg.road_class])
-    void = int(table[seg.void_class]) if seg.void_class is not None else -1
     data = args.work / "data"
     for col, folder, cond in COLUMNS:
         if col not in args.conditions.split(","):
             continue
         inter, union = np.zeros(len(scales) + 1), np.zeros(len(scales) + 1)  # [0]: the default
-        left = 0
-        pairs = _queries(data / folder, data / f"{folder}_labels", None)
-        for f, lab_path in pairs:
-            name = f.relative_to(data / folder).as_posix()
-            truth = imaging.load_label(lab_path)
-            valid = truth != void
-            t_road = (truth == road_label) & valid
-            a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
+        left = n = 0
+        for a, valid, t_road in road_frames(eng, data, folder, cond):
+            n += 1
             r = eng.apply(a, "prior+query")
             answers = [r.road_mask] * (len(scales) + 1)
             if r.extra["prior_weight"] == 0:  # left as it is by the default: the gentle rule applies
@@ -76,7 +64,7 @@ def main() -> None:
                 union[j] += (p | t_road).sum()
         iou = 100 * inter / np.maximum(union, 1)
         rule = "  ".join(f"b={b:g}: {v:.2f}" for b, v in zip(scales, iou[1:], strict=True))
-        print(f"{args.network} {col}: default {iou[0]:.2f}  {rule}  (left as they are: {left}/{len(pairs)})",
+        print(f"{args.network} {col}: default {iou[0]:.2f}  {rule}  (left as they are: {left}/{n})",
               flush=True)  # fmt: skip
 
 
