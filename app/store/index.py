@@ -184,8 +184,7 @@ def haversine_m(lat1: float, lon1: float, lat2: NDArray[np.float64], lon2: NDArr
 def downsample_logits(logits: NDArray[np.floating], size: tuple[int, int]) -> NDArray[np.float16]:
     """(N, C, H, W) -> (N, C, h, w) float16 by area averaging: how logits are kept at the store resolution.
 
-    Linear, so means are preserved. The engine applies the same to a query to compare it with the
-    references at their resolution.
+    Linear, so means are preserved.
     """
     import torch  # here, not above: as in stored_logits
     from torch.nn import functional as F
