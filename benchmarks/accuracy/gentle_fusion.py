@@ -3,11 +3,12 @@
     python benchmarks/accuracy/gentle_fusion.py --work /tmp/simplace-eval --assets ../shared/assets \
         --network espnetv2-s2.0-cityscapes --conditions real_dusk,clean_day
 
-Frames where the default fuses (the coverage test fails) keep the default's answer. Every other frame is
+Measured against the coverage-only rule (``prior+query-coverage``, the default when NOTES.md section 6
+recorded it). Frames where that rule fuses (the coverage test fails) keep its answer. Every other frame is
 fused with a per-pixel weight ``w = b (1 - conf_q)`` inside the road union, ``conf_q`` the query's own
 max-softmax there: log-linear pooling ``(1 - w) log softmax(Q) + w log softmax(S)``, so that the prior
 settles the pixels the network is unsure of and leaves the sure ones. Prints the pooled road IoU
-(severity 3, seed 0) of the default and of this rule for each ``b``. Not the product's method: it builds
+(severity 3, seed 0) of that rule and of this one for each ``b``. Not the product's method: it builds
 the template for every frame.
 """
 
@@ -47,7 +48,7 @@ def main() -> None:
         left = n = 0
         for a, valid, t_road in road_frames(eng, data, folder, cond):
             n += 1
-            r = eng.apply(a, "prior+query")
+            r = eng.apply(a, "prior+query-coverage")
             answers = [r.road_mask] * (len(scales) + 1)
             if r.extra["prior_weight"] == 0:  # left as it is by the default: the gentle rule applies
                 left += 1
