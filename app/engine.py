@@ -27,6 +27,7 @@ from app.core.calibrated import (
     confidence_fails,
     confidence_p_value,
     mean_confidence,
+    uncertainty_weight_map,
 )
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
@@ -109,12 +110,18 @@ class MethodResult:
     # A template road the answer itself does not need (a normal query's, for its picture): formed on
     # first use by ``template_road_mask``, so that it costs the answer nothing.
     template_road_later: Callable[[], NDArray[np.bool_]] | None = field(default=None, repr=False)
+    # The calibrated methods' prior weight per pixel (for pictures), formed on first use.
+    weight_map_later: Callable[[], NDArray[np.float32]] | None = field(default=None, repr=False)
 
     def template_road_mask(self) -> NDArray[np.bool_] | None:
         """The template's road (for pictures), or None where the method used no template."""
         if self.template_road is None and self.template_road_later is not None:
             self.template_road, self.template_road_later = self.template_road_later(), None
         return self.template_road
+
+    def prior_weight_map(self) -> NDArray[np.float32] | None:
+        """(H, W) the template's weight at each pixel, in [0, 1]; None for the methods without one."""
+        return None if self.weight_map_later is None else self.weight_map_later()
 
 
 class Engine:
@@ -322,6 +329,7 @@ class Engine:
             coverage_l=cl,
             template_road=self._template_labels(a, gt) == self.road,
             extra=_evidence(r.p_value, r.prior_weight, r.confidence_p_value),
+            weight_map_later=None if r.prior_weight is None else _weight_map(q, r),
         )
 
     def _unchanged_if_normal(self, a: Analysis, method: str, ck: NDArray[np.float64], cl: NDArray[np.float64],
@@ -343,6 +351,7 @@ class Engine:
         return MethodResult(method, a_q, a_q == self.road, omega=omega, gain=np.zeros(self.n_classes),
                             coverage_query=cov_q, coverage_k=ck, coverage_l=cl,
                             template_road_later=lambda: self._coarse_template_road(a, gt),
+                            weight_map_later=lambda: np.zeros(a_q.shape, np.float32),
                             extra=_evidence(p, beta, p_conf))  # fmt: skip
 
     def _coarse_template_road(self, a: Analysis, gt: bool) -> NDArray[np.bool_]:
@@ -382,3 +391,11 @@ def _evidence(p: float | None, weight: float | None, p_conf: float | None) -> di
     if p_conf is not None:
         out["confidence_p_value"] = p_conf
     return out
+
+
+def _weight_map(q: NDArray[np.float32], r: fu.FusionResult) -> Callable[[], NDArray[np.float32]]:
+    """The prior's weight per pixel of a calibrated fusion: per pixel after the confidence test, else beta."""
+    union, beta = r.union, float(r.prior_weight or 0.0)
+    if r.confidence_p_value is not None and beta > 0:
+        return lambda: uncertainty_weight_map(q, union)
+    return lambda: np.where(union, np.float32(beta), np.float32(0.0))

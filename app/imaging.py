@@ -134,6 +134,14 @@ def mask_png(mask: NDArray[np.bool_]) -> bytes:
     return buf.getvalue()
 
 
+def weight_png(weight: NDArray[np.floating]) -> bytes:
+    """(H, W) weights in [0, 1] -> 8-bit grey PNG bytes, 255 = weight 1 (the prior alone)."""
+    buf = io.BytesIO()
+    pixels = np.rint(np.clip(np.asarray(weight, dtype=np.float32), 0.0, 1.0) * 255).astype(np.uint8)
+    Image.fromarray(pixels).save(buf, format="PNG", optimize=False, compress_level=MASK_PNG_LEVEL)
+    return buf.getvalue()
+
+
 def overlay(
     image: NDArray[np.uint8], mask: NDArray[np.bool_], colour: tuple[int, int, int] = ROAD_COLOUR
 ) -> NDArray[np.uint8]:

@@ -14,6 +14,7 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
+from app import imaging
 from app.api import rle
 from app.main import create_app
 from app.settings import Settings
@@ -130,6 +131,13 @@ def test_the_pictures_of_a_request_are_its_masks(client: TestClient) -> None:
     assert query.format == "JPEG" and query.size == (80, 60)
     none = client.get(f"/requests/{base['request_id']}/images/template.png", headers=AUTH)
     assert none.status_code == 404 and "no template.png" in none.json()["error"]["message"]
+    # the prior's weight per pixel, for the prior+query methods: a query left as it is is black
+    assert picture("weight.png").status_code == 404  # the paper's method weighs no prior
+    kept = post(client, png(QUERY), place="placeA").json()
+    assert kept["evidence"]["prior_weight"] == 0.0
+    w = client.get(f"/requests/{kept['request_id']}/images/weight.png", headers=AUTH)
+    grey = np.asarray(Image.open(io.BytesIO(w.content)))
+    assert w.status_code == 200 and grey.shape == (60, 80) and grey.dtype == np.uint8 and not grey.any()
     other = client.get(f"/requests/{rid}/images/fused.png", headers={"Authorization": f"Bearer {OTHER}"})
     assert other.status_code == 404  # another key's request is not found
 
@@ -337,3 +345,10 @@ def test_work_left_for_later_after_shutdown_is_a_clear_503(syn_index: Path) -> N
     with pytest.raises(ApiError) as e:
         service.later(lambda: {}).result(timeout=10)
     assert e.value.status == 503 and e.value.code == "shutting_down"
+
+
+def test_weight_picture_grey_levels() -> None:
+    # weight 0 -> black, 1 -> white, in between in proportion; out-of-range weights are clipped
+    w = np.array([[0.0, 0.5, 1.0, 1.7, -0.2]], np.float32)
+    grey = np.asarray(Image.open(io.BytesIO(imaging.weight_png(w))))
+    assert grey.tolist() == [[0, 128, 255, 255, 0]]

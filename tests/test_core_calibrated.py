@@ -25,6 +25,7 @@ from app.core.calibrated import (
     prior_weight,
     uncertainty_labels,
     uncertainty_update,
+    uncertainty_weight_map,
 )
 from app.core.checks import CoreInputError
 from app.core.fusion import ResizedLogits, coverage, resize_logits, union_mask
@@ -305,6 +306,8 @@ def test_uncertainty_labels_keep_the_sure_pixels() -> None:
     assert np.array_equal(fused[:, 0, 2], q[:, 0, 2])  # outside the mask: the query's logits
     assert np.array_equal(fused.argmax(0), labels)
     np.testing.assert_allclose(fused[:, 0, 1], log_softmax(s)[:, 0, 1], rtol=1e-6)  # w = 1: the prior alone
+    wmap = uncertainty_weight_map(q, mask)  # the picture of the weights: the same values, 0 outside the mask
+    np.testing.assert_allclose(wmap, [[w[0], w[1], 0.0]], atol=1e-6)
     empty, w0 = uncertainty_labels(q, s, np.zeros((1, 3), bool))
     assert np.array_equal(empty, q.argmax(0)) and w0 == 0.0
 

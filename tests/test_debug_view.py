@@ -79,6 +79,11 @@ def test_debug_page_upload_toggle_and_chart(server: Server, tmp_path: Path) -> N
         # one bar per class in the omega chart
         assert page.locator("#omega-chart .omega-bar").count() == 4
         assert page.locator("#verdict").inner_text().strip()
+        # the prior's weight per pixel is drawn at the image's size
+        assert page.evaluate("[document.getElementById('weight').width, document.getElementById('weight').height]") == [
+            160,
+            120,
+        ]
         ARTEFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTEFACTS / "debug-view.png"), full_page=True)
         browser.close()

@@ -16,7 +16,8 @@ import pytest
 from PIL import Image
 
 from app import imaging
-from app.core.calibrated import mean_confidence
+from app.core import fusion as fu
+from app.core.calibrated import mean_confidence, uncertainty_weight_map
 from app.engine import Engine, EngineError
 from app.models.descriptors import ThumbnailDescriptor, get_descriptor
 from app.models.registry import get_segmenter
@@ -311,6 +312,15 @@ def test_the_confidence_test_fuses_a_passing_query_per_pixel(syn_refs: Path, tmp
     assert r2.extra["confidence_p_value"] == pytest.approx(1 / (n + 1)) and r2.extra["p_value"] >= 0.05
     assert 0.0 < r2.extra["prior_weight"] <= 1.0 and "template" in a2.timings_ms
     assert r2.template_road is not None
+    # the picture of the weights: the network's normalised entropy inside the road union, 0 outside
+    union = fu.union_mask(eng._query_labels(a2), eng._template_labels(a2, False), [eng.road])
+    w = r2.prior_weight_map()
+    assert w is not None and w.shape == img.shape[:2] and not w[~union].any()
+    np.testing.assert_allclose(w, uncertainty_weight_map(a2.query_logits, union))
+    assert float(w[union].mean()) == pytest.approx(r2.extra["prior_weight"], rel=1e-5)
+    kept = r.prior_weight_map()
+    assert kept is not None and not kept.any()  # a query left as it is: weight 0 everywhere
+    assert eng.apply(a2, "paper").prior_weight_map() is None
     # the ablations run no confidence test: the previous default leaves the query as it is
     assert "confidence_p_value" not in eng.apply(a2, "prior+query-evidence").extra
     prev = eng.apply(a2, "prior+query-coverage")

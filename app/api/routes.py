@@ -288,6 +288,9 @@ def build_router(settings: Settings) -> APIRouter:
                     template_road = r.template_road_mask()
                     if template_road is not None:
                         images["template.png"] = imaging.mask_png(template_road)
+                    weight = r.prior_weight_map()
+                    if weight is not None:
+                        images["weight.png"] = imaging.weight_png(weight)
                     service.metrics.stage.labels("pictures").observe(time.perf_counter() - t2)
                     return images
 
@@ -413,17 +416,19 @@ def build_router(settings: Settings) -> APIRouter:
         "/requests/{request_id}/images/{name}",
         responses={**ERRORS, 200: {"content": {"image/png": {}, "image/jpeg": {}}}},
         response_class=Response,
-        summary="Pictures of a recent request: query.jpg, fused.png, base.png, template.png",
+        summary="Pictures of a recent request: query.jpg, fused.png, base.png, template.png, weight.png "
+        "(the prior's weight per pixel, white = the prior alone; prior+query methods only)",
     )
     async def request_image(
         request_id: Annotated[str, Path(max_length=64)],
-        name: Literal["query.jpg", "fused.png", "base.png", "template.png"],
+        name: Literal["query.jpg", "fused.png", "base.png", "template.png", "weight.png"],
         service: ServiceDep,
         key: KeyDep,
     ) -> Response:
         images = await service.recall(request_id, key).images()
         if name not in images:
-            raise ApiError(404, "not_found", f"request {request_id} has no {name} (the method used no template)")
+            why = "the method weighs no prior" if name == "weight.png" else "the method used no template"
+            raise ApiError(404, "not_found", f"request {request_id} has no {name} ({why})")
         media = "image/jpeg" if name.endswith(".jpg") else "image/png"
         return Response(images[name], media_type=media, headers={"Cache-Control": "private, max-age=600"})
 

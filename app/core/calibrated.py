@@ -303,6 +303,16 @@ def uncertainty_update(
     return out
 
 
+def uncertainty_weight_map(query_logits: NDArray[np.floating], mask: NDArray[np.bool_]) -> NDArray[np.float32]:
+    """(H, W) the prior's weight per pixel of ``uncertainty_labels``: normalised entropy in ``mask``, 0 outside."""
+    q = np.asarray(query_logits, dtype=np.float32)
+    out = np.zeros(q.shape[1:], dtype=np.float32)
+    idx = np.flatnonzero(mask)
+    if idx.size:
+        out.reshape(-1)[idx] = normalised_entropy(np.take(q.reshape(q.shape[0], -1), idx, axis=1))
+    return out
+
+
 def uncertainty_labels(
     query_logits: NDArray[np.floating],
     template_logits: Logits,
