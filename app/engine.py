@@ -27,7 +27,6 @@ from app.core.calibrated import (
     confidence_fails,
     confidence_p_value,
     mean_confidence,
-    uncertainty_weight_map,
 )
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
@@ -329,7 +328,7 @@ class Engine:
             coverage_l=cl,
             template_road=self._template_labels(a, gt) == self.road,
             extra=_evidence(r.p_value, r.prior_weight, r.confidence_p_value),
-            weight_map_later=None if r.prior_weight is None else _weight_map(q, r),
+            weight_map_later=None if r.prior_weight is None else _weight_map(r),
         )
 
     def _unchanged_if_normal(self, a: Analysis, method: str, ck: NDArray[np.float64], cl: NDArray[np.float64],
@@ -393,9 +392,10 @@ def _evidence(p: float | None, weight: float | None, p_conf: float | None) -> di
     return out
 
 
-def _weight_map(q: NDArray[np.float32], r: fu.FusionResult) -> Callable[[], NDArray[np.float32]]:
-    """The prior's weight per pixel of a calibrated fusion: per pixel after the confidence test, else beta."""
-    union, beta = r.union, float(r.prior_weight or 0.0)
-    if r.confidence_p_value is not None and beta > 0:
-        return lambda: uncertainty_weight_map(q, union)
-    return lambda: np.where(union, np.float32(beta), np.float32(0.0))
+def _weight_map(r: fu.FusionResult) -> Callable[[], NDArray[np.float32]]:
+    """The prior's weight per pixel of a calibrated fusion: as fused after the confidence test, else beta."""
+    if r.pixel_weights is not None:
+        weights = r.pixel_weights
+        return lambda: weights
+    union, beta = r.union, np.float32(r.prior_weight or 0.0)
+    return lambda: np.where(union, beta, np.float32(0.0))

@@ -19,8 +19,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from numpy.typing import NDArray
 from PIL import Image as PILImage
+from torch.nn import functional as F
 from tqdm import tqdm
 
 from app import imaging
@@ -38,7 +40,6 @@ from app.store.index import (
     StoreError,
     build_search_index,
     choose_search,
-    downsample_logits,
     read_manifest,
     verify_files,
 )
@@ -187,6 +188,14 @@ def _label_map(seg: Segmenter, name: str | None) -> tuple[str | None, NDArray[np
         raise BuildError(f"{seg.name} has no label map {name!r}; it has: {', '.join(seg.label_maps) or 'none'}")
     table = np.asarray(seg.label_maps[name], dtype=np.int64)
     return name, table, int(table.max()) + 1
+
+
+def downsample_logits(logits: NDArray[np.float32], size: tuple[int, int]) -> NDArray[np.float16]:
+    """(N, C, H, W) -> (N, C, h, w) float16 by area averaging (linear, so means are preserved)."""
+    t = torch.from_numpy(np.ascontiguousarray(logits))
+    if tuple(t.shape[2:]) != size:
+        t = F.interpolate(t, size=size, mode="area")
+    return t.numpy().astype(np.float16)
 
 
 def thumbnail(image: NDArray[np.uint8], size: tuple[int, int]) -> NDArray[np.uint8]:

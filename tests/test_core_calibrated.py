@@ -25,7 +25,6 @@ from app.core.calibrated import (
     prior_weight,
     uncertainty_labels,
     uncertainty_update,
-    uncertainty_weight_map,
 )
 from app.core.checks import CoreInputError
 from app.core.fusion import ResizedLogits, coverage, resize_logits, union_mask
@@ -298,18 +297,17 @@ def test_uncertainty_labels_keep_the_sure_pixels() -> None:
     q = np.array([[[20.0, 0.0, 0.0]], [[0.0, 0.0, 0.4]], [[0.0, 0.0, 0.0]]], np.float32)
     s = np.array([[[0.0, 0.0, 0.0]], [[0.0, 0.0, 0.0]], [[2.0, 2.0, 2.0]]], np.float32)
     mask = np.array([[True, True, False]])
-    labels, mean_w = uncertainty_labels(q, s, mask)
+    labels, wmap = uncertainty_labels(q, s, mask)
     assert labels.tolist() == [[0, 2, 1]]
     w = normalised_entropy(q.reshape(3, -1)[:, :2])
-    assert w[0] < 1e-6 and w[1] == pytest.approx(1.0) and mean_w == pytest.approx(float(w.mean()))
+    assert w[0] < 1e-6 and w[1] == pytest.approx(1.0)
+    np.testing.assert_allclose(wmap, [[w[0], w[1], 0.0]], atol=1e-6)  # the weights: 0 outside the mask
     fused = uncertainty_update(q, s, mask)
     assert np.array_equal(fused[:, 0, 2], q[:, 0, 2])  # outside the mask: the query's logits
     assert np.array_equal(fused.argmax(0), labels)
     np.testing.assert_allclose(fused[:, 0, 1], log_softmax(s)[:, 0, 1], rtol=1e-6)  # w = 1: the prior alone
-    wmap = uncertainty_weight_map(q, mask)  # the picture of the weights: the same values, 0 outside the mask
-    np.testing.assert_allclose(wmap, [[w[0], w[1], 0.0]], atol=1e-6)
     empty, w0 = uncertainty_labels(q, s, np.zeros((1, 3), bool))
-    assert np.array_equal(empty, q.argmax(0)) and w0 == 0.0
+    assert np.array_equal(empty, q.argmax(0)) and not w0.any()
 
 
 def test_the_confidence_test_acts_only_on_a_passing_query_less_sure_than_every_reference() -> None:
@@ -321,9 +319,11 @@ def test_the_confidence_test_acts_only_on_a_passing_query_less_sure_than_every_r
     conf = mean_confidence(q)
     r = calibrated_fusion(q, s, cov, cov, 0, REF, reference_confidences=sure, query_confidence=conf)
     assert r.p_value == 1.0 and r.confidence_p_value == pytest.approx(1 / 51)
-    want, mean_w = uncertainty_labels(q, s, r.union)
+    want, wmap = uncertainty_labels(q, s, r.union)
+    mean_w = float(wmap[r.union].mean())
     assert np.array_equal(r.labels, want) and not np.array_equal(r.labels, q.argmax(0))
     assert r.prior_weight == pytest.approx(mean_w) and 0 < mean_w <= 1
+    assert r.pixel_weights is not None and np.array_equal(r.pixel_weights, wmap)
     assert r.logits is not None and np.array_equal(r.logits.argmax(0), r.labels)
     # A query as confident as the least confident reference, or the rule "evidence": left as it is.
     for kw in ({"reference_confidences": np.r_[conf, sure], "query_confidence": conf},

@@ -17,7 +17,7 @@ from PIL import Image
 
 from app import imaging
 from app.core import fusion as fu
-from app.core.calibrated import mean_confidence, uncertainty_weight_map
+from app.core.calibrated import mean_confidence, normalised_entropy
 from app.engine import Engine, EngineError
 from app.models.descriptors import ThumbnailDescriptor, get_descriptor
 from app.models.registry import get_segmenter
@@ -316,7 +316,8 @@ def test_the_confidence_test_fuses_a_passing_query_per_pixel(syn_refs: Path, tmp
     union = fu.union_mask(eng._query_labels(a2), eng._template_labels(a2, False), [eng.road])
     w = r2.prior_weight_map()
     assert w is not None and w.shape == img.shape[:2] and not w[~union].any()
-    np.testing.assert_allclose(w, uncertainty_weight_map(a2.query_logits, union))
+    q2 = a2.query_logits.reshape(a2.query_logits.shape[0], -1)[:, union.reshape(-1)]
+    np.testing.assert_allclose(w[union], normalised_entropy(q2))
     assert float(w[union].mean()) == pytest.approx(r2.extra["prior_weight"], rel=1e-5)
     kept = r.prior_weight_map()
     assert kept is not None and not kept.any()  # a query left as it is: weight 0 everywhere

@@ -285,31 +285,28 @@ def normalised_entropy(columns: NDArray[np.floating]) -> NDArray[np.float32]:
     return np.clip(h / np.float32(math.log(x.shape[0])), 0.0, 1.0).astype(np.float32)
 
 
+def _entropy_at(
+    q: NDArray[np.float32], mask: NDArray[np.bool_]
+) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32]]:
+    """The flat indices of ``mask``, the query's logit columns there and their normalised entropies."""
+    idx = np.flatnonzero(mask)
+    qm = np.take(q.reshape(q.shape[0], -1), idx, axis=1)
+    return idx, qm, normalised_entropy(qm)
+
+
 def uncertainty_update(
     query_logits: NDArray[np.floating], template_logits: NDArray[np.floating], mask: NDArray[np.bool_]
 ) -> NDArray[np.float32]:
     """The fused log-probabilities of ``uncertainty_labels`` inside ``mask``; ``Q`` elsewhere."""
     q = np.asarray(query_logits, dtype=np.float32)
     out = q.copy()
-    idx = np.flatnonzero(mask)
-    if idx.size == 0:
+    if not mask.any():
         return out
     n_classes = q.shape[0]
-    qm = np.take(q.reshape(n_classes, -1), idx, axis=1)
+    idx, qm, w = _entropy_at(q, mask)
     sm = np.take(np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1), idx, axis=1)
-    w = normalised_entropy(qm)
     fused = (1 - w) * log_softmax(qm[:, :, None])[:, :, 0] + w * log_softmax(sm[:, :, None])[:, :, 0]
     out.reshape(n_classes, -1)[:, idx] = fused
-    return out
-
-
-def uncertainty_weight_map(query_logits: NDArray[np.floating], mask: NDArray[np.bool_]) -> NDArray[np.float32]:
-    """(H, W) the prior's weight per pixel of ``uncertainty_labels``: normalised entropy in ``mask``, 0 outside."""
-    q = np.asarray(query_logits, dtype=np.float32)
-    out = np.zeros(q.shape[1:], dtype=np.float32)
-    idx = np.flatnonzero(mask)
-    if idx.size:
-        out.reshape(-1)[idx] = normalised_entropy(np.take(q.reshape(q.shape[0], -1), idx, axis=1))
     return out
 
 
@@ -318,28 +315,27 @@ def uncertainty_labels(
     template_logits: Logits,
     mask: NDArray[np.bool_],
     query_labels: NDArray[np.integer] | None = None,
-) -> tuple[NDArray[np.int64], float]:
+) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
     """Per-pixel log-linear pooling with the prior's weight ``w`` = the query's normalised entropy there.
 
     ``argmax_c (1 - w) log softmax(Q)_c + w log softmax(S)_c`` inside ``mask`` (the query's labels
     elsewhere): a pixel the network is sure of keeps its class, an uncertain one leans on the template.
     The two logsumexps are one number per pixel, so the labels need only ``(1 - w) Q + w S``. Returns the
-    labels and the mean weight over ``mask`` (0 where it is empty).
+    labels and the (H, W) weights (0 outside ``mask``).
     """
     q = np.asarray(query_logits, dtype=np.float32)
-    n_classes = q.shape[0]
     labels = (argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)).copy()
-    idx = np.flatnonzero(mask)
-    if idx.size == 0:
-        return labels, 0.0
-    qm = np.take(q.reshape(n_classes, -1), idx, axis=1)
-    w = normalised_entropy(qm)
+    weights = np.zeros(q.shape[1:], dtype=np.float32)
+    if not mask.any():
+        return labels, weights
+    idx, qm, w = _entropy_at(q, mask)
     scores = logit_columns(template_logits, idx)
     scores -= qm
     scores *= w
     scores += qm  # (1 - w) Q + w S
     labels.reshape(-1)[idx] = argmax_labels(scores)
-    return labels, float(w.mean())
+    weights.reshape(-1)[idx] = w
+    return labels, weights
 
 
 def calibrated_fusion(
@@ -401,19 +397,19 @@ def calibrated_fusion(
     )
     p, beta = calibrated_evidence(cov_q, cl, ref, alpha)
     union = union_mask(a_q, a_s, targets)
-    p_conf = None
+    p_conf, pixel_weights = None, None
     if rule == "least":
         beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q)
         if beta == 0.0 and reference_confidences is not None and query_confidence is not None:
             p_conf = confidence_p_value(query_confidence, reference_confidences)
             if confidence_fails(p_conf, np.asarray(reference_confidences).size):
-                labels, beta = uncertainty_labels(q, s, union, a_q)
+                labels, pixel_weights = uncertainty_labels(q, s, union, a_q)
+                beta = float(pixel_weights[union].mean()) if union.any() else 0.0
     else:
         labels = fused_labels(q, s, beta, union, pooling, a_q)
-    per_pixel = p_conf is not None and beta > 0.0
     if not with_logits:
         fused = None
-    elif per_pixel:
+    elif pixel_weights is not None:
         fused = uncertainty_update(q, dense_logits(s), union)
     else:
         fused = log_prob_update(q, dense_logits(s), beta, union, pooling)
@@ -434,4 +430,5 @@ def calibrated_fusion(
         p_value=p,
         prior_weight=beta,
         confidence_p_value=p_conf,
+        pixel_weights=pixel_weights,
     )

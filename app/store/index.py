@@ -67,8 +67,6 @@ HNSW_LARGE_FROM = 300_000
 HNSW_EF_SEARCH_LARGE = 2048
 EARTH_RADIUS_M = 6_371_000.0
 
-_ARRAYS = ("logits", "coverage", "descriptors", "confidence", "gt_logits", "thumbnails")
-
 
 class StoreError(UserError):
     """The index is missing, incomplete, tampered with, or was asked for something it cannot give."""
@@ -179,20 +177,6 @@ def haversine_m(lat1: float, lon1: float, lat2: NDArray[np.float64], lon2: NDArr
 
 
 # ----------------------------------------------------------------------------- writing
-
-
-def downsample_logits(logits: NDArray[np.floating], size: tuple[int, int]) -> NDArray[np.float16]:
-    """(N, C, H, W) -> (N, C, h, w) float16 by area averaging: how logits are kept at the store resolution.
-
-    Linear, so means are preserved.
-    """
-    import torch  # here, not above: as in stored_logits
-    from torch.nn import functional as F
-
-    t = torch.from_numpy(np.ascontiguousarray(logits, dtype=np.float32))
-    if tuple(t.shape[2:]) != tuple(size):
-        t = F.interpolate(t, size=tuple(size), mode="area")
-    return t.numpy().astype(np.float16)
 
 
 @dataclass

@@ -35,7 +35,7 @@ from app import imaging  # noqa: E402
 from app.core import fusion as fu  # noqa: E402
 from app.core.calibrated import coverage_deviation, log_softmax  # noqa: E402
 from app.engine import Analysis, Engine  # noqa: E402
-from app.store.index import downsample_logits  # noqa: E402
+from index_builder.build import downsample_logits  # noqa: E402
 from index_builder.conditions import apply_condition  # noqa: E402
 from index_builder.evaluate import _place_of, _queries  # noqa: E402
 

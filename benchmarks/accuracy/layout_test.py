@@ -23,7 +23,7 @@ sys.path.insert(0, str(HERE.parents[1]))
 from app import imaging  # noqa: E402
 from app.core.calibrated import DEFAULT_ALPHA, p_value  # noqa: E402
 from app.engine import Engine  # noqa: E402
-from app.store.index import downsample_logits  # noqa: E402
+from index_builder.build import downsample_logits  # noqa: E402
 from index_builder.conditions import apply_condition  # noqa: E402
 from index_builder.evaluate import _place_of, _queries  # noqa: E402
 
