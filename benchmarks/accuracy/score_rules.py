@@ -11,6 +11,11 @@ Prints, per network and condition, the pooled road IoU at a constant weight for 
   at the query counts as failing);
 - ``least+conf@min``: the same with the confidence test failing only below every reference (NOTES.md
   section 5: one weight for the whole frame, rejected for the per-pixel weight).
+
+Then the share of frames less confident than every reference, and the best *fitted* frame rule on the
+confidence (a threshold and one weight for every frame below it, searched over these very frames so that
+clean day, fog and rain lose at most 0.5 and real dusk nothing): a bound on what the records allow, not
+a rule.
 """
 
 from __future__ import annotations
@@ -73,6 +78,23 @@ def rules(z: dict[str, NDArray], ref: dict[str, NDArray]) -> dict[str, NDArray[n
     return out
 
 
+def fitted_confidence_rule(data: dict[str, dict[str, NDArray]]) -> tuple[float, float, dict[str, float]] | None:
+    """(threshold, weight, change per condition) of the best snow gain under the harm limits, or None."""
+    if "snow" not in data:
+        return None
+    base = {c: 100 * z["inter"][:, 0].sum() / z["union"][:, 0].sum() for c, z in data.items()}
+    limits = {"clean_day": -0.5, "fog": -0.5, "rain": -0.5, "real_dusk": 0.0}
+    every = np.concatenate([z["conf"] for z in data.values()])
+    best: tuple[float, float, dict[str, float]] | None = None
+    for t in np.quantile(every, np.linspace(0, 1, 201)):
+        for j in range(1, 11):
+            change = {c: pooled(z, np.where(z["conf"] < t, j, 0))[0] - base[c] for c, z in data.items()}
+            ok = all(change[c] >= lim for c, lim in limits.items() if c in change)
+            if ok and (best is None or change["snow"] > best[2]["snow"]):
+                best = (float(t), j / 10, change)
+    return best
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--explore", type=Path, required=True, help="explore_evidence.py's --out folder")
@@ -89,6 +111,13 @@ def main() -> None:
         for name in scored[cols[0]]:
             cells = (f"{c}: {scored[c][name][0]:5.1f} ({scored[c][name][1]:.0f}%)" for c in cols)
             print(f"{name:16s} " + " ".join(cells))
+        below = (f"{c}: {100 * float(np.mean(z['conf'] < ref['conf'].min())):.0f}%" for c, z in data.items())
+        print(f"== {net.name}: frames less confident than every reference: " + " ".join(below))
+        fit = fitted_confidence_rule(data)
+        if fit is not None:
+            t, b, change = fit
+            cells = " ".join(f"{c}: {v:+.1f}" for c, v in change.items())
+            print(f"== {net.name}: fitted on these frames: confidence < {t:.3f} -> weight {b:.1f}: {cells}")
 
 
 if __name__ == "__main__":
