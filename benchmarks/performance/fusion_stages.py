@@ -8,6 +8,9 @@ mean), the query's argmax (``argmax_labels`` against ``ndarray.argmax(0)``), the
 matrix products against ``ResizedLogits``), the template's labels (the argmax of the whole resized map
 against ``ResizedLogits.labels``) and the template at the pixels the least-weight search reads (the
 whole map, then a gather, against ``ResizedLogits.at``). Each pair is checked equal before it is timed.
+Last, the confidence test's statistic: the query's mean max-softmax after an area resize to the store
+resolution (how the exploration measured it) against every 4th pixel at full resolution (the product's
+``mean_confidence``); these are two statistics, not one, so they are not compared.
 Prints medians over the frames and writes fusion_stages.json beside this file.
 """
 
@@ -29,7 +32,9 @@ import numpy as np  # noqa: E402
 
 from app import imaging  # noqa: E402
 from app.core import fusion as fu  # noqa: E402
+from app.core.calibrated import CONFIDENCE_STRIDE, mean_confidence  # noqa: E402
 from app.engine import Engine  # noqa: E402
+from index_builder.build import downsample_logits  # noqa: E402
 from index_builder.conditions import apply_condition  # noqa: E402
 
 REPEATS = 5
@@ -59,7 +64,9 @@ def dense_resize(small: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return interp_matrix(size[0], small.shape[1]) @ (small @ interp_matrix(size[1], small.shape[2]).T)
 
 
-def frame_times(q: np.ndarray, rows: np.ndarray, rows32: np.ndarray, road: int) -> dict[str, float]:
+def frame_times(
+    q: np.ndarray, rows: np.ndarray, rows32: np.ndarray, road: int, store: tuple[int, int]
+) -> dict[str, float]:
     """Each step both ways for one frame, after checking that both ways agree."""
     size = (q.shape[1], q.shape[2])
     small = fu.template_mean(rows32)
@@ -84,6 +91,10 @@ def frame_times(q: np.ndarray, rows: np.ndarray, rows32: np.ndarray, road: int) 
         ),
         "template at the search's pixels: ResizedLogits.at": ms(lambda: fu.ResizedLogits(small, size).at(hot)),
         "share of the image the search reads": 100.0 * hot.size / a_q.size,
+        "query confidence: area resize, then all pixels": ms(
+            lambda: mean_confidence(downsample_logits(q[None], store)[0])
+        ),
+        "query confidence: every 4th pixel": ms(lambda: mean_confidence(q, CONFIDENCE_STRIDE)),
     }
 
 
@@ -102,7 +113,8 @@ def main() -> None:
         q = a.query_logits
         ids = [n.id for n in a.top_k]
         both = (eng.index.stored_logits(ids), eng.index.stored_logits(ids, float32=True))
-        for name, t in frame_times(q, *both, eng.road).items():
+        store = tuple(eng.index.manifest["store_resolution"])
+        for name, t in frame_times(q, *both, eng.road, (store[0], store[1])).items():
             rows.setdefault(name, []).append(t)
     result = {name: round(statistics.median(v), 2) for name, v in rows.items()}
     for name, v in result.items():
