@@ -82,6 +82,7 @@ class Analysis:
     _labels: dict[str, NDArray[np.int64]] = field(default_factory=dict)  # argmaxes, computed once per query
     _query_coverage: NDArray[np.float64] | None = None
     _query_confidence: float | None = None
+    _coverage_tests: dict[bool, tuple[float, float]] = field(default_factory=dict)  # gt -> (p, beta)
 
     @property
     def top_k(self) -> list[Neighbour]:
@@ -252,8 +253,17 @@ class Engine:
             a._query_confidence = mean_confidence(a.query_logits, CONFIDENCE_STRIDE)
         return a._query_confidence
 
-    def _tests_confidence(self, method: str) -> bool:
-        return self.confidence_test and method in LEAST_RULE
+    def coverage_test(self, a: Analysis, gt: bool = False) -> tuple[float, float]:
+        """(p, beta) of the query's coverage against its top-l neighbours' (computed once per query)."""
+        if gt not in a._coverage_tests:
+            a._coverage_tests[gt] = calibrated_evidence(
+                self.query_coverage(a), self._coverages(a, gt)[1], self.index.calibration, self.alpha
+            )
+        return a._coverage_tests[gt]
+
+    def _tests_confidence(self, method: str, a: Analysis, gt: bool) -> bool:
+        """Whether the confidence test runs: the least-weight methods, on a query that passes the coverage test."""
+        return self.confidence_test and method in LEAST_RULE and self.coverage_test(a, gt)[1] == 0.0
 
     def _coverages(self, a: Analysis, gt: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         if gt not in a._coverages:
@@ -295,6 +305,7 @@ class Engine:
         if method in CALIBRATED:
             pooling = "product" if method == "prior+query-product" else "log-linear"
             rule = "evidence" if method in ("prior+query-evidence", "prior+query-product") else "least"
+            conf_test = self._tests_confidence(method, a, gt)
             r = calibrated_fusion(
                 q,
                 s,
@@ -310,8 +321,9 @@ class Engine:
                 query_coverage=self.query_coverage(a),
                 with_logits=False,
                 rule=rule,
-                reference_confidences=self.index.confidence if self._tests_confidence(method) else None,
-                query_confidence=self.query_confidence(a) if self._tests_confidence(method) else None,
+                # the query's confidence is measured only where the coverage test passed (step 6)
+                reference_confidences=self.index.confidence if conf_test else None,
+                query_confidence=self.query_confidence(a) if conf_test else None,
             )
         else:
             variant: fu.Variant = "paper-literal" if method == "paper-literal" else "bayes"
@@ -337,9 +349,9 @@ class Engine:
         t0 = time.perf_counter()
         a_q = self._query_labels(a)
         cov_q = self.query_coverage(a)
-        p, beta = calibrated_evidence(cov_q, cl, self.index.calibration, self.alpha)
+        p, beta = self.coverage_test(a, gt)
         p_conf = None
-        if beta == 0 and self._tests_confidence(method):
+        if self._tests_confidence(method, a, gt):
             p_conf = confidence_p_value(self.query_confidence(a), self.index.confidence)
         if beta > 0 or (p_conf is not None and confidence_fails(p_conf, self.index.confidence.size)):
             a.spent("fusion", t0)  # the tests are part of the fusion that follows

@@ -333,6 +333,21 @@ def test_the_confidence_test_acts_only_on_a_passing_query_less_sure_than_every_r
     assert calibrated_fusion(q, s, cov, cov, 0, REF).confidence_p_value is None  # not asked for
 
 
+def test_the_confidence_test_waits_for_the_coverage_test_to_pass() -> None:
+    # A query whose coverage fails the test but has no road for the prior to act on (an empty union):
+    # the least weight is 0, yet the confidence test does not run, so its statistic need not be measured.
+    rng = np.random.default_rng(6)
+    q = rng.normal(size=(3, 12, 16)).astype(np.float32) * 0.3
+    q[0] -= 10.0  # no road anywhere in the query
+    s = q.copy()  # nor in the template
+    cov = np.bincount(q.argmax(0).ravel(), minlength=3) / q[0].size
+    far = np.array([0.9, 0.05, 0.05])  # the neighbours are mostly road: the coverage test fails
+    r = calibrated_fusion(q, s, far, far, 0, REF, reference_confidences=np.ones(50), query_confidence=0.0)
+    assert r.p_value is not None and r.p_value < 0.05 and not r.union.any()
+    assert r.prior_weight == 0.0 and r.confidence_p_value is None and r.pixel_weights is None
+    assert np.array_equal(r.labels, q.argmax(0)) and not np.allclose(cov, far)
+
+
 @settings(max_examples=200, deadline=None)
 @given(inputs())
 def test_uncertainty_path_properties(x: dict[str, np.ndarray]) -> None:

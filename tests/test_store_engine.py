@@ -331,6 +331,12 @@ def test_the_confidence_test_fuses_a_passing_query_per_pixel(syn_refs: Path, tmp
     _, r3 = off.query(img, k=2, l=4, place="placeA")
     assert "confidence_p_value" not in r3.extra and r3.extra["prior_weight"] == 0.0
     assert np.array_equal(r3.labels, r.labels)
+    # a query that fails the coverage test takes the least weight: its confidence is never measured
+    idx.calibration = np.zeros_like(idx.calibration)  # every reference matched its neighbours exactly
+    loose = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), alpha=0.1)  # 12 references reach 1/13
+    a4, r4 = loose.query(img, k=2, l=4, place="placeA")
+    assert r4.extra["p_value"] < 0.1 and r4.extra["prior_weight"] > 0.0
+    assert "confidence_p_value" not in r4.extra and a4._query_confidence is None
 
 
 def test_an_index_of_the_previous_format_asks_for_a_rebuild(syn_refs: Path, tmp_path: Path) -> None:

@@ -370,7 +370,8 @@ def calibrated_fusion(
             ``"evidence"`` (beta straight from the query's p-value, step 3).
         reference_confidences, query_confidence: the references' ``mean_confidence`` values (stored in the
             index) and the query's, with the same stride. With both, rule ``"least"`` runs the
-            confidence test (step 6) on a query that passes the coverage test.
+            confidence test (step 6) on a query that passes the coverage test (``query_confidence`` is
+            read only then, so a caller that knows the coverage test fails may leave it out).
 
     Returns:
         FusionResult whose ``gain`` holds ``beta`` for every class (the prior's weight), ``omega`` the
@@ -396,11 +397,12 @@ def calibrated_fusion(
         else checks.coverage_vector(query_coverage, n_classes, "query_coverage")
     )
     p, beta = calibrated_evidence(cov_q, cl, ref, alpha)
+    passes = beta == 0.0  # the coverage test
     union = union_mask(a_q, a_s, targets)
     p_conf, pixel_weights = None, None
     if rule == "least":
         beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q)
-        if beta == 0.0 and reference_confidences is not None and query_confidence is not None:
+        if passes and reference_confidences is not None and query_confidence is not None:
             p_conf = confidence_p_value(query_confidence, reference_confidences)
             if confidence_fails(p_conf, np.asarray(reference_confidences).size):
                 labels, pixel_weights = uncertainty_labels(q, s, union, a_q)

@@ -12,8 +12,14 @@ log-linear pooling with a per-pixel prior weight ``w``:
 - ``Pref``: the share of reference pixels (stored logits) more confident than this pixel;
 
 once for the frames less confident than *every* reference (``min:``, the product's level) and once for
-all frames below the 5 % quantile (``a05:``). Prints the pooled road IoU (severity 3, seed 0) of the
-previous default (``prior+query-coverage``) and of each rule.
+all frames below the 5 % quantile (``a05:``). Then, at the product's level only, weights that lean
+further on the prior (the frontier of NOTES.md section 6: how much snow they win and rain they lose):
+
+- ``ent^0.5``, ``ent^0.25``: powers of the normalised entropy (each larger than it, 0 and 1 kept);
+- ``1``: the prior alone inside the union.
+
+Prints the pooled road IoU (severity 3, seed 0) of the previous default (``prior+query-coverage``) and of
+each rule.
 """
 
 from __future__ import annotations
@@ -33,7 +39,14 @@ from app.core import fusion as fu  # noqa: E402
 from app.core.calibrated import log_softmax, normalised_entropy  # noqa: E402
 from app.engine import Engine  # noqa: E402
 
-RULES = ("default", "min:1-conf", "min:ent", "min:Pref", "a05:1-conf", "a05:ent", "a05:Pref")
+RULES = ("default", "min:1-conf", "min:ent", "min:Pref", "a05:1-conf", "a05:ent", "a05:Pref",
+         "min:ent^0.5", "min:ent^0.25", "min:1")  # fmt: skip
+
+
+def pooled_road(w: np.ndarray, inside: np.ndarray, lq: np.ndarray, ls: np.ndarray, a_q: np.ndarray,
+                road: int) -> np.ndarray:  # fmt: skip
+    """The road of log-linear pooling with per-pixel prior weight ``w`` inside ``inside``, the query's elsewhere."""
+    return np.where(inside, ((1 - w[None]) * lq + w[None] * ls).argmax(0), a_q) == road
 
 
 def main() -> None:
@@ -67,11 +80,15 @@ def main() -> None:
                 a_q = fu.argmax_labels(q)
                 inside = fu.union_mask(a_q, fu.argmax_labels(s), [eng.road])
                 ent = normalised_entropy(q.reshape(q.shape[0], -1)).reshape(conf.shape)
+
                 for j, w in enumerate((1 - conf, ent, 1 - np.searchsorted(pix, conf) / pix.size)):
-                    m = np.where(inside, ((1 - w[None]) * lq + w[None] * ls).argmax(0), a_q) == eng.road
+                    m = pooled_road(w, inside, lq, ls, a_q, eng.road)
                     if cq < ref_min:
                         answers[1 + j] = m
                     answers[4 + j] = m
+                if cq < ref_min:
+                    for j, w in enumerate((np.sqrt(ent), np.sqrt(np.sqrt(ent)), np.ones_like(ent))):
+                        answers[7 + j] = pooled_road(w, inside, lq, ls, a_q, eng.road)
             for j, m in enumerate(answers):
                 p = m & valid
                 inter[j] += (p & t_road).sum()
