@@ -5,8 +5,9 @@
 
 Reads ``explore_evidence.py``'s records: each frame's mean max-softmax (``conf``) and each reference's.
 The confidence test fires where a query is less confident than all but a share alpha of the calibration
-references. Prints, per network and condition, how often it fires when calibrated on all references and
-on the CamVid *val* references only (0016E5, frames the CamVid network was not trained on: it was trained
+references. Prints, per network and condition, the spread of the frames' confidence (10 % and 90 %
+quantiles, and the share below every reference), and how often the test fires when calibrated on all
+references and on the CamVid *val* references only (0016E5, frames the CamVid network was not trained on: it was trained
 on the train split, assets README), next to the two sets' median confidence.
 """
 
@@ -41,7 +42,8 @@ def main() -> None:
         conf = np.load(net / "references.npz")["conf"]
         print(f"\n== {net.name}: reference confidence, median: all {np.median(conf):.3f}, "
               f"val only {np.median(conf[val]):.3f} ({int(val.sum())} of {val.size})")  # fmt: skip
-        print(f"{'condition':<10} {'median conf':>11} {'fires (all refs)':>17} {'fires (val refs)':>17}")
+        print(f"{'condition':<10} {'median conf':>11} {'10-90 %':>13} {'below every ref':>16} "
+              f"{'fires (all refs)':>17} {'fires (val refs)':>17}")  # fmt: skip
         for c in CONDITIONS:
             f = net / f"{c}.npz"
             if not f.is_file():
@@ -49,7 +51,10 @@ def main() -> None:
             q = np.load(f)["conf"]
             fire_all = float(np.mean(p_low(q, conf) < DEFAULT_ALPHA))
             fire_val = float(np.mean(p_low(q, conf[val]) < DEFAULT_ALPHA))
-            print(f"{c:<10} {np.median(q):>11.3f} {fire_all:>16.0%} {fire_val:>16.0%}")
+            lo, hi = np.quantile(q, [0.1, 0.9])
+            below = float(np.mean(q < conf.min()))
+            print(f"{c:<10} {np.median(q):>11.3f} {lo:>6.3f}-{hi:.3f} {below:>15.0%} "
+                  f"{fire_all:>16.0%} {fire_val:>16.0%}")  # fmt: skip
 
 
 if __name__ == "__main__":
