@@ -2,7 +2,11 @@
 
 Fog and snow come from ``imagecorruptions`` (Michaelis et al., 2019, the corruption suite used by
 published robustness benchmarks of segmentation), patched here for NumPy 2 and current
-scikit-image. That library has no night and no rain, so those two are written here:
+scikit-image, and so do five more that a camera on the road meets, kept for held-out checks (the
+default method was designed on the first four conditions only): ``frost`` (ice on the lens or the
+windscreen), ``spatter`` (water and mud splashes), ``motion_blur`` (speed, long exposures),
+``gaussian_noise`` (sensor noise) and ``contrast`` (haze, overcast light). Their parameters per
+severity are the library's. That library has no night and no rain, so those two are written here:
 
 - **night**: exposure cut and a gamma curve (low light), a cool colour cast (sodium-free street
   light and the camera's white balance), then shot (Poisson) and read (Gaussian) sensor noise.
@@ -26,7 +30,11 @@ from PIL import Image, ImageDraw, ImageFilter
 
 from app.errors import UserError
 
-CONDITIONS = ("none", "night", "fog", "snow", "rain")
+#: From imagecorruptions, under the library's names.
+LIBRARY_CONDITIONS = ("fog", "snow", "frost", "spatter", "motion_blur", "gaussian_noise", "contrast")
+CONDITIONS = ("none", "night", "fog", "snow", "rain", *LIBRARY_CONDITIONS[2:])
+#: Conditions that draw nothing at random: the same bytes whatever the seed.
+UNSEEDED = ("none", "contrast")
 SEVERITIES = (1, 2, 3, 4, 5)
 
 
@@ -48,7 +56,9 @@ def _imagecorruptions() -> Callable[..., NDArray[np.uint8]]:
     try:
         from imagecorruptions import corruptions
     except ImportError as e:
-        raise ConditionError("fog and snow need imagecorruptions: pip install 'simplace[eval]'") from e
+        raise ConditionError(
+            f"{', '.join(LIBRARY_CONDITIONS)} need imagecorruptions: pip install 'simplace[eval]'"
+        ) from e
     gaussian = corruptions.gaussian
     if not getattr(gaussian, "_simplace_patched", False):
 

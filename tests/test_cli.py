@@ -54,3 +54,12 @@ def test_models_lists_every_builtin() -> None:
     for name in ("espnet-camvid", "espnet-cityscapes", "espnetv2-s0.5-cityscapes", "espnetv2-s2.0-cityscapes"):
         assert name in r.stdout
     assert "road = road" in r.stdout and "thumbnail, encoder-grid" in r.stdout
+
+
+def test_evaluate_help_names_every_condition() -> None:
+    from index_builder.conditions import CONDITIONS
+
+    r = run("evaluate", "--help")
+    assert r.returncode == 0, r.stderr
+    text = " ".join(r.stdout.split())  # argparse wraps the help
+    assert all(c in text for c in CONDITIONS), [c for c in CONDITIONS if c not in text]

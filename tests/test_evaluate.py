@@ -12,7 +12,7 @@ from PIL import Image
 
 from app.engine import Engine
 from index_builder.build import build_index
-from index_builder.conditions import CONDITIONS, ConditionError, apply_condition
+from index_builder.conditions import CONDITIONS, UNSEEDED, ConditionError, apply_condition
 from index_builder.evaluate import Scores, evaluate
 from tests.conftest import needs_assets
 from tests.helpers import link_frames, synthetic_scene, synthetic_torchscript, write_scenes
@@ -37,7 +37,7 @@ def test_conditions_are_deterministic_for_a_seed(condition: str) -> None:
     assert a.shape == img.shape and a.dtype == np.uint8
     assert np.array_equal(a, b)
     assert not np.array_equal(a, img)
-    assert not np.array_equal(a, c)
+    assert np.array_equal(a, c) == (condition in UNSEEDED)  # another seed, other random draws
 
 
 def test_night_is_dark_and_noisy_and_severity_matters() -> None:

@@ -37,6 +37,14 @@ COLUMNS = (
     ("snow", "day", "snow"),
     ("rain", "day", "rain"),
 )
+#: Conditions the default was never designed on, for held-out checks (``--columns``); not in Table I.
+HELD_OUT_COLUMNS = (
+    ("frost", "day", "frost"),
+    ("spatter", "day", "spatter"),
+    ("motion blur", "day", "motion_blur"),
+    ("noise", "day", "gaussian_noise"),
+    ("low contrast", "day", "contrast"),
+)
 ROWS = (
     ("base", "Base network"),
     ("dataset-avg", "Dataset-Avg Prior"),
@@ -66,7 +74,7 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
             print(f"built {idx} in {time.perf_counter() - t0:.0f} s", flush=True)
         eng = Engine.from_index(idx, assets / "weights", verify=False)
         net_res: dict[str, Any] = {}
-        for col, folder, cond in COLUMNS:
+        for col, folder, cond in COLUMNS + HELD_OUT_COLUMNS:
             if col not in columns:
                 continue
             out = work / f"eval-{tag}" / net / col.replace(" ", "_")
@@ -106,7 +114,9 @@ def main() -> None:
     ap.add_argument("--assets", type=Path, required=True)
     ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
     ap.add_argument("--networks", default=",".join(NETWORKS))
-    ap.add_argument("--columns", default=",".join(c for c, _, _ in COLUMNS))
+    ap.add_argument("--columns", default=",".join(c for c, _, _ in COLUMNS),
+                    help="comma-separated columns (default: Table I's); held out: "
+                    + ",".join(c for c, _, _ in HELD_OUT_COLUMNS))  # fmt: skip
     ap.add_argument("--k", type=int, default=5)
     ap.add_argument("--l", type=int, default=20)
     ap.add_argument("--severity", type=int, default=3)
