@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
 from app.core import fusion as fu
+from app.core import kernels
 from app.core.baselines import dataset_average_labels
 from app.core.calibrated import (
     CONFIDENCE_STRIDE,
@@ -160,6 +161,7 @@ class Engine:
         self.confidence_test = confidence_test
         self.road = index.road_class
         self.n_classes = len(index.class_names)
+        kernels.warm_up()  # compile the fusion's loops (or load them from the cache) before the first query
 
     @classmethod
     def from_index(

@@ -39,7 +39,8 @@ ENV PATH=/opt/simplace/bin:$PATH \
     SIMPLACE_PORT=8000 \
     SIMPLACE_INDEX=/index \
     SIMPLACE_WEIGHTS_DIR=/weights \
-    SIMPLACE_CACHE_DIR=/home/simplace/.cache/simplace
+    SIMPLACE_CACHE_DIR=/home/simplace/.cache/simplace \
+    NUMBA_CACHE_DIR=/home/simplace/.cache/numba
 USER simplace
 WORKDIR /home/simplace
 EXPOSE 8000

@@ -36,7 +36,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from app.core import checks
+from app.core import checks, kernels
 from app.core.checks import CoreInputError
 from app.core.fusion import (
     FusionResult,
@@ -211,23 +211,26 @@ def least_sufficient_weight(
     # Only their template logits are needed (a ResizedLogits forms no others).
     if pooling == "log-linear" and template_labels is not None:  # at beta = 1 the answer is the template's
         hot = np.flatnonzero(mask & (a_q != np.asarray(template_labels)))
-        sh = logit_columns(template_logits, hot)
+        if isinstance(template_logits, ResizedLogits):  # the query's columns and S - Q in one pass
+            qh, step = template_logits.columns_and_step(q, hot)
+        else:
+            qh = np.take(flat_q, hot, axis=1)
+            step = logit_columns(template_logits, hot) - qh
     else:
         idx = np.flatnonzero(mask)
         s_idx = logit_columns(template_logits, idx)
         at_1 = argmax_labels(query_weight(1.0, pooling) * np.take(flat_q, idx, axis=1) + s_idx)
         changes = a_q.reshape(-1)[idx] != at_1
         hot, sh = idx[changes], np.take(s_idx, np.flatnonzero(changes), axis=1)
-    qh = np.take(flat_q, hot, axis=1)  # (C, N) in C order, so that each try's argmax streams by class
-    # w_q Q + beta S as Q + beta D: one product and one sum per try
-    step = sh - qh if pooling == "log-linear" else sh
+        qh = np.take(flat_q, hot, axis=1)  # (C, N) in C order, so that each try's argmax streams by class
+        # w_q Q + beta S as Q + beta D: one product and one sum per try
+        step = sh - qh if pooling == "log-linear" else sh
     rest = counts_q - np.bincount(a_q.reshape(-1)[hot], minlength=n_classes)[:n_classes]
+    qh, step = np.ascontiguousarray(qh, dtype=np.float32), np.ascontiguousarray(step, dtype=np.float32)
 
     def trial(beta: float) -> tuple[float, NDArray[np.int64]]:
         """The p-value of the answer at weight ``beta``, and its labels at the hot pixels."""
-        scores = np.float32(beta) * step
-        scores += qh
-        inside = argmax_labels(scores)
+        inside = kernels.pooled_argmax(qh, step, np.float32(beta))  # argmax of beta * step + qh, one pass
         cov = (rest + np.bincount(inside, minlength=n_classes)[:n_classes]) / n_pix
         return p_value(coverage_deviation(cov, cl), ref), inside
 

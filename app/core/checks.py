@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from app.core import kernels
 from app.errors import UserError
 
 if TYPE_CHECKING:
@@ -29,7 +30,8 @@ def logits_chw(x: NDArray[np.floating], name: str) -> NDArray[np.floating]:
         raise CoreInputError(f"{name} must be a float array, got dtype {arr.dtype}")
     if arr.shape[0] < 2 or arr.shape[1] < 1 or arr.shape[2] < 1:
         raise CoreInputError(f"{name} needs at least 2 classes and 1x1 pixels, got shape {arr.shape}")
-    if not np.isfinite(arr).all():
+    finite = kernels.all_finite(arr) if arr.dtype == np.float32 and arr.flags.c_contiguous else np.isfinite(arr).all()
+    if not finite:
         raise CoreInputError(f"{name} contains NaN or inf; the segmenter output must be finite")
     return arr
 

@@ -14,7 +14,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from app.core import checks
+from app.core import checks, kernels
 from app.core.checks import CoreInputError
 
 Variant = Literal["bayes", "paper-literal"]
@@ -121,7 +121,11 @@ class ResizedLogits:
         self.small = np.ascontiguousarray(arr, dtype=np.float32)
         n_classes, h, w = self.small.shape
         self.shape = (n_classes, int(h_out), int(w_out))
-        self._wide = _lerp(self.small, *_taps(w_out, w), axis=2) if w_out != w else self.small  # (C, h, W)
+        if w_out != w:  # (C, h, W), as _lerp along the width computes it, in one compiled pass
+            lo, hi, frac = _taps(w_out, w)
+            self._wide = kernels.lerp_last(self.small, lo, hi, frac.astype(np.float32))
+        else:
+            self._wide = self.small
         self._lo, self._hi, frac = _taps(h_out, h)
         self._frac = frac.astype(np.float32)
         self._dense: NDArray[np.float32] | None = None
@@ -147,6 +151,22 @@ class ResizedLogits:
         if self.shape[1] == h:
             return np.take(flat, rows * w_out + cols, axis=1)
         return _lerp(flat, self._lo[rows] * w_out + cols, self._hi[rows] * w_out + cols, self._frac[rows], axis=1)
+
+    def columns_and_step(
+        self, query: NDArray[np.float32], idx: NDArray[np.integer]
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """``query``'s (C, N) columns at the flat pixels ``idx`` and ``self.at(idx)`` minus them, in one pass.
+
+        ``query`` is a (C, H, W) float32 map of this size. Equal bit for bit to ``take`` and ``at`` (the
+        same operations in the same order), without forming either separately.
+        """
+        q = np.ascontiguousarray(query, dtype=np.float32).reshape(self.shape[0], -1)
+        ix = np.ascontiguousarray(idx, dtype=np.int64)
+        if self._dense is not None:
+            cols = np.take(q, ix, axis=1)
+            return cols, self.at(ix) - cols
+        wide = self._wide.reshape(self.shape[0], -1)
+        return kernels.columns_and_step(q, wide, self._lo, self._hi, self._frac, ix, self.shape[2])
 
     def labels(self) -> NDArray[np.int64]:
         """``argmax_labels(self.dense())``, mostly read off the stored resolution.
@@ -232,14 +252,17 @@ def argmax_labels(logits: NDArray[np.floating]) -> NDArray[np.int64]:
     """(C, ...) finite logits -> (...) int64 argmax over classes, axis 0 (ties go to the lower class index).
 
     The same answer as ``logits.argmax(axis=0)``. For class planes laid one after another (C order, as
-    the network's maps are) at under half its cost: NumPy's argmax over a leading axis first copies the
-    array into class-last order, while the maximum over the planes and one comparison per class stream
-    through them as they lie. Arrays whose classes are already adjacent in memory (a column gather such
-    as ``x[:, idx]`` hands back that layout) go to NumPy's argmax, which is fast for them.
+    the network's maps are) at a fraction of its cost: NumPy's argmax over a leading axis first copies
+    the array into class-last order, while a running maximum streams through the planes as they lie (one
+    compiled pass for float32, else the maximum over the planes and one comparison per class). Arrays
+    whose classes are already adjacent in memory (a column gather such as ``x[:, idx]`` hands back that
+    layout) go to NumPy's argmax, which is fast for them.
     """
     x = np.asarray(logits)
     if x.ndim < 2 or x.shape[0] == 0 or not x.flags.c_contiguous:
         return x.argmax(axis=0).astype(np.int64)
+    if x.dtype == np.float32:
+        return kernels.argmax_rows(x.reshape(x.shape[0], -1)).reshape(x.shape[1:])
     top = x.max(axis=0)
     labels = np.full(x.shape[1:], x.shape[0] - 1, dtype=np.int64)
     for c in range(x.shape[0] - 2, -1, -1):  # downwards, so that a tie ends on the lower class
