@@ -4,7 +4,8 @@
 
 Measures on the same images: the bare segmenter forward (``Segmenter.run``), the engine's stages
 (forward, descriptor, search, template, fusion), and the service end to end through a real uvicorn on
-127.0.0.1 (decode and encode included). Prints the figures and writes overhead.json beside this file.
+127.0.0.1 (decode and encode included), against the bare forward in this process both frame by frame and
+in blocks of 8 frames (``blocked``). Prints the figures and writes overhead.json beside this file.
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ from index_builder.conditions import apply_condition  # noqa: E402
 
 sys.path.insert(0, str(HERE))
 import local_server  # noqa: E402
+
+#: Frames per block in the service's blocked comparison (bare forwards, then the same frames' requests).
+BLOCK = 8
 
 
 def _p(values: list[float], q: float) -> float:
@@ -103,6 +107,22 @@ def service(index: Path, images: list[Path], weights: Path | None, condition: st
                 assert r.status_code == 200, r.text
                 for k, v in r.json()["timings_ms"].items():
                     server.setdefault(k, []).append(v)
+            # Blocks of BLOCK frames: the bare forwards, then the requests of the same frames. Frame by frame,
+            # each side starts with the caches the other process just filled, which slows the server's
+            # forward by several per cent against itself alone; blocks keep that to one switch per block,
+            # while drift still hits both sides alike.
+            block_bare, block_lat, block_fwd = [], [], []
+            for i in range(0, len(bodies), BLOCK):
+                for im in frames[i : i + BLOCK]:
+                    t0 = time.perf_counter()
+                    seg.run([im])
+                    block_bare.append((time.perf_counter() - t0) * 1e3)
+                for b in bodies[i : i + BLOCK]:
+                    t0 = time.perf_counter()
+                    r = c.post(f"{url}/segment", content=b, headers={"Content-Type": "image/png"})
+                    block_lat.append((time.perf_counter() - t0) * 1e3)
+                    assert r.status_code == 200, r.text
+                    block_fwd.append(r.json()["timings_ms"]["forward"])
             metrics = c.get(f"{url}/metrics").text
         rss = next((float(line.split()[1]) for line in metrics.splitlines()
                     if line.startswith("process_resident_memory_bytes")), float("nan"))  # fmt: skip
@@ -120,7 +140,11 @@ def service(index: Path, images: list[Path], weights: Path | None, condition: st
                 "pictures_mean_ms": round(1e3 * pictures["simplace_stage_seconds_sum"]
                                           / pictures["simplace_stage_seconds_count"], 2),
                 # against the forward inside the same requests (same process): no second process's drift
-                "over_server_forward_p50": round(_p(lat, 50) / _p(server["forward"], 50), 3)}  # fmt: skip
+                "over_server_forward_p50": round(_p(lat, 50) / _p(server["forward"], 50), 3),
+                "blocked": {"block": BLOCK, "bare_p50_ms": round(_p(block_bare, 50), 1),
+                            "p50_ms": round(_p(block_lat, 50), 1),
+                            "server_forward_p50_ms": round(_p(block_fwd, 50), 1),
+                            "over_bare_p50": round(_p(block_lat, 50) / _p(block_bare, 50), 3)}}  # fmt: skip
     finally:
         local_server.stop(proc)
 
