@@ -7,7 +7,10 @@ the top-k stored float16 maps (NumPy's float16 mean against the store's float32 
 mean), the query's argmax (``argmax_labels`` against ``ndarray.argmax(0)``), the resize (two dense
 matrix products against ``ResizedLogits``), the template's labels (the argmax of the whole resized map
 against ``ResizedLogits.labels``) and the template at the pixels the least-weight search reads (the
-whole map, then a gather, against ``ResizedLogits.at``). Each pair is checked equal before it is timed.
+whole map, then a gather, against ``ResizedLogits.at``); and the compiled loops (``app/core/kernels.py``)
+against the NumPy they replaced: the argmax over class planes, the finiteness check, the template's
+width pass, the query's columns and S - Q at the search's pixels, and one try of the least-weight search.
+Each pair is checked equal before it is timed.
 Last, the confidence test's statistic: the query's mean max-softmax after an area resize to the store
 resolution (how the exploration measured it) against every 4th pixel at full resolution (the product's
 ``mean_confidence``); these are two statistics, not one, so they are not compared.
@@ -32,6 +35,7 @@ import numpy as np  # noqa: E402
 
 from app import imaging  # noqa: E402
 from app.core import fusion as fu  # noqa: E402
+from app.core import kernels  # noqa: E402
 from app.core.calibrated import CONFIDENCE_STRIDE, mean_confidence  # noqa: E402
 from app.engine import Engine  # noqa: E402
 from index_builder.build import downsample_logits  # noqa: E402
@@ -64,6 +68,22 @@ def dense_resize(small: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return interp_matrix(size[0], small.shape[1]) @ (small @ interp_matrix(size[1], small.shape[2]).T)
 
 
+def numpy_argmax(x: np.ndarray) -> np.ndarray:
+    """The NumPy way over class planes: the maximum, then one comparison per class (before the compiled loop)."""
+    top = x.max(axis=0)
+    labels = np.full(x.shape[1:], x.shape[0] - 1, dtype=np.int64)
+    for c in range(x.shape[0] - 2, -1, -1):
+        np.copyto(labels, c, where=x[c] == top)
+    return labels
+
+
+def numpy_try(cols: np.ndarray, step: np.ndarray, beta: np.float32) -> np.ndarray:
+    """One try of the least-weight search in NumPy: a product, a sum, the argmax."""
+    scores = beta * step
+    scores += cols
+    return numpy_argmax(scores)
+
+
 def frame_times(
     q: np.ndarray, rows: np.ndarray, rows32: np.ndarray, road: int, store: tuple[int, int]
 ) -> dict[str, float]:
@@ -77,11 +97,31 @@ def frame_times(
     assert np.array_equal(a_q, q.argmax(0)) and np.array_equal(a_s, whole.argmax(0))
     hot = np.flatnonzero(fu.union_mask(a_q, a_s, [road]) & (a_q != a_s))  # what the least-weight search reads
     assert np.array_equal(fu.ResizedLogits(small, size).at(hot), whole.reshape(len(q), -1)[:, hot])
+    assert np.array_equal(numpy_argmax(q), a_q)
+    flat = q.reshape(len(q), -1)
+    resized = fu.ResizedLogits(small, size)
+    cols, step = resized.columns_and_step(q, hot)
+    assert np.array_equal(cols, flat[:, hot]) and np.array_equal(step, resized.at(hot) - flat[:, hot])
+    beta = np.float32(0.25)
+    assert np.array_equal(kernels.pooled_argmax(cols, step, beta), numpy_try(cols, step, beta))
+    lo, hi, frac = fu._taps(size[1], small.shape[2])
+    assert np.array_equal(kernels.lerp_last(small, lo, hi, frac.astype(np.float32)), fu._lerp(small, lo, hi, frac, 2))
     return {
         "template mean: numpy float16": ms(lambda: rows.mean(axis=0, dtype=np.float32)),
         "template mean: decoded rows": ms(lambda: fu.template_mean(rows32)),
         "query argmax: numpy": ms(lambda: q.argmax(0)),
-        "query argmax: argmax_labels": ms(lambda: fu.argmax_labels(q)),
+        "query argmax: max, one comparison per class": ms(lambda: numpy_argmax(q)),
+        "query argmax: argmax_labels (compiled)": ms(lambda: fu.argmax_labels(q)),
+        "finiteness check: numpy": ms(lambda: np.isfinite(q).all()),
+        "finiteness check: compiled": ms(lambda: kernels.all_finite(q)),
+        "width pass: numpy": ms(lambda: fu._lerp(small, lo, hi, frac, 2)),
+        "width pass: compiled": ms(lambda: kernels.lerp_last(small, lo, hi, frac.astype(np.float32))),
+        "query and S - Q at the search's pixels: take, at, subtract": ms(
+            lambda: resized.at(hot) - np.take(flat, hot, axis=1)
+        ),
+        "query and S - Q at the search's pixels: compiled": ms(lambda: resized.columns_and_step(q, hot)),
+        "one try of the search: numpy": ms(lambda: numpy_try(cols, step, beta)),
+        "one try of the search: compiled": ms(lambda: kernels.pooled_argmax(cols, step, beta)),
         "resize: two matrix products": ms(lambda: dense_resize(small, size)),
         "resize: ResizedLogits.dense": ms(lambda: fu.ResizedLogits(small, size).dense()),
         "template labels: argmax of the resized": ms(lambda: fu.resize_logits(small, size).argmax(0)),
