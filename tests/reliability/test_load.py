@@ -35,6 +35,12 @@ from tests.test_server import KEY, Server
 #: (measured 6x with another job running on the machine).
 P95_FACTOR = 10.0
 LOAD_SECONDS = 8.0
+#: The load test's frames: large enough that a request's computation outweighs what the event loop and
+#: the load generator spend per request (parsing, 429s), as with a real network. At 240x320 the synthetic
+#: network and the compiled fusion answer in about 6 ms, and at twice that rate (330 requests/s) the test
+#: measured the event loop and the load generator sharing 2 cores more than the admission control (the
+#: admitted p95 was 32x the unloaded one in one run); at 480x640 capacity is about 47 requests/s.
+LOAD_SIZE = (480, 640)
 SOAK_REQUESTS = 2000
 SOAK_GROWTH_MB = 60.0
 #: The load generator keeps at most this many requests open (a fleet's clients are many, but each waits).
@@ -65,7 +71,7 @@ def pct(values: list[float], q: float) -> float:
 def test_load_at_twice_capacity(index: Path) -> None:
     srv = Server(index, SIMPLACE_MAX_CONCURRENCY="1", SIMPLACE_MAX_QUEUE="2")
     try:
-        data = png_bytes(240, 320)
+        data = png_bytes(LOAD_SIZE[0], LOAD_SIZE[1])
         with httpx.Client(timeout=30) as c:
             for _ in range(5):
                 c.post(f"{srv.url}/segment", content=data, headers=HEADERS)  # warm-up
