@@ -82,6 +82,34 @@ def decode(
     return rgb
 
 
+def check_readable(path: Path | str) -> tuple[int, int]:
+    """(width, height) of an image file whose data is whole, decoding no more of it than the format needs.
+
+    PNG: every chunk's CRC is checked (Pillow's ``verify``), which finds a truncated or damaged file
+    without inflating its pixels (0.1 ms against 5 ms for a 480x360 frame). JPEG: decoded at 1/8 scale,
+    which still reads every entropy-coded segment, so truncation is found. Other formats: a full decode.
+
+    Raises:
+        ImageError: ``unsupported_format`` (not an image Pillow reads) or ``corrupt``.
+    """
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as img:
+                w, h = img.size
+                if img.format == "PNG":
+                    img.verify()
+                else:
+                    if img.format == "JPEG":
+                        img.draft("RGB", (max(1, w // 8), max(1, h // 8)))
+                    img.load()
+    except UnidentifiedImageError as e:
+        raise ImageError("unsupported_format", "the file is not an image Pillow can read (PNG or JPEG)") from e
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
+        raise ImageError("corrupt", f"the image data is truncated or corrupt: {e}") from e
+    return w, h
+
+
 def _to_rgb(img: Image.Image) -> NDArray[np.uint8]:
     if img.mode in ("I;16", "I;16B", "I;16L", "I"):
         a = np.asarray(img, dtype=np.float64)

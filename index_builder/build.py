@@ -136,9 +136,7 @@ def scan_sources(
     for p in tqdm(files, desc="checking images", unit="img", leave=False, disable=None):
         rel = p.relative_to(images).as_posix()
         try:
-            with PILImage.open(p) as im:
-                w, h = im.size
-            imaging.decode(p)  # a full decode: truncated files are caught here, not mid-build
+            w, h = imaging.check_readable(p)  # truncated or damaged files are caught here, not mid-build
         except (imaging.ImageError, OSError) as e:
             skipped.append({"name": rel, "reason": str(e)})
             continue

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -24,7 +25,7 @@ from app.models.registry import get_segmenter
 from app.store.index import ReferenceIndex, StoreError, verify_files
 from index_builder.build import BuildError, build_index
 from tests.conftest import REPO, needs_assets
-from tests.helpers import link_frames, synthetic_segmenter, write_scenes
+from tests.helpers import link_frames, synthetic_scene, synthetic_segmenter, write_scenes
 from tests.reliability.report import record
 
 SEG = "espnetv2-s0.5-cityscapes"
@@ -215,10 +216,22 @@ def _syn_build(refs: Path, out: Path, **kw: object) -> Path:
 def test_unreadable_files_are_skipped_and_listed(syn_refs: Path, tmp_path: Path) -> None:
     (syn_refs / "placeA_9999.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
     (syn_refs / "notes.txt").write_text("not an image")
+    scene = Image.fromarray(synthetic_scene(4, 48, 64) ^ np.random.default_rng(0).integers(0, 8, (48, 64, 3), np.uint8))
+    for fmt, name in (("PNG", "placeA_9998.png"), ("JPEG", "placeA_9997.jpg")):
+        buf = io.BytesIO()
+        scene.save(buf, format=fmt)
+        (syn_refs / name).write_bytes(buf.getvalue()[: len(buf.getvalue()) * 2 // 3])  # cut off
+    buf = io.BytesIO()
+    scene.save(buf, format="PNG")
+    damaged = bytearray(buf.getvalue())
+    damaged[len(damaged) // 2] ^= 0xFF  # one byte inside the pixel data
+    (syn_refs / "placeA_9996.png").write_bytes(bytes(damaged))
     out = _syn_build(syn_refs, tmp_path / "idx")
     m = ReferenceIndex(out).manifest
-    assert m["counts"]["references"] == 12 and m["counts"]["skipped"] == 2
-    assert {s["name"] for s in m["skipped"]} == {"placeA_9999.png", "notes.txt"}
+    assert m["counts"]["references"] == 12 and m["counts"]["skipped"] == 5
+    assert {s["name"] for s in m["skipped"]} == {"placeA_9999.png", "placeA_9998.png", "placeA_9997.jpg",
+                                                 "placeA_9996.png", "notes.txt"}  # fmt: skip
+    assert all(s["reason"] for s in m["skipped"])
 
 
 def test_empty_folder_and_bad_labels_are_clear_errors(syn_refs: Path, tmp_path: Path) -> None:
