@@ -17,6 +17,8 @@ from index_builder.evaluate import Scores, evaluate
 from tests.conftest import needs_assets
 from tests.helpers import link_frames, synthetic_scene, synthetic_torchscript, write_scenes
 
+ROOT = Path(__file__).resolve().parents[1]
+
 
 def test_scores_pool_road_iou_and_ignore_void() -> None:
     s = Scores(n_classes=3, void=3, road=1)
@@ -115,3 +117,25 @@ def test_evaluate_five_real_frames_writes_every_file(tmp_path: Path, camvid: Pat
     assert res["settings"]["condition"] == "night" and res["settings"]["n_queries"] == 5
     assert res["model"]["segmenter"]["weights_sha256"].startswith("9412a86a")
     assert "| prior+query |" in (out / "results.md").read_text()
+
+
+@needs_assets
+@pytest.mark.parametrize("protocol", ["main", "queries-0006R0", "queries-0016E5"])
+def test_accuracy_protocols_never_index_a_query_drive(protocol: str, assets: Path, tmp_path: Path) -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("prepare", ROOT / "benchmarks" / "accuracy" / "prepare.py")
+    assert spec is not None and spec.loader is not None
+    prepare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(prepare)
+    prepare.main(assets, tmp_path, protocol)
+
+    def drives(group: str) -> set[str]:
+        return {p.name.split("_")[0] for p in (tmp_path / group).iterdir()}
+
+    assert drives("refs") and drives("day") and drives("dusk") == {"0001TP"}
+    assert not drives("refs") & (drives("day") | drives("dusk"))
+    for group in ("refs", "day", "dusk"):  # every frame has its label
+        assert sorted(p.name for p in (tmp_path / group).iterdir()) == sorted(
+            p.name for p in (tmp_path / f"{group}_labels").iterdir()
+        )

@@ -137,12 +137,15 @@ def main() -> None:
     ap.add_argument("--k", type=int, default=5)
     ap.add_argument("--l", type=int, default=20)
     ap.add_argument("--severity", type=int, default=3)
+    ap.add_argument("--protocol", default="main", help="run_table.py's protocol whose folders and indexes to use")
     args = ap.parse_args()
+    suffix = "" if args.protocol == "main" else f"-{args.protocol}"
     for net in args.networks.split(","):
-        eng = Engine.from_index(args.work / f"index-{net}-{args.descriptor}", args.assets / "weights", verify=False)
+        idx = args.work / f"index-{net}-{args.descriptor}{suffix}"
+        eng = Engine.from_index(idx, args.assets / "weights", verify=False)
         out = args.out / net
         out.mkdir(parents=True, exist_ok=True)
-        run(eng, args.work / "data", out, args.k, args.l, args.severity)
+        run(eng, args.work / f"data{suffix}", out, args.k, args.l, args.severity)
         (out / "settings.json").write_text(json.dumps(vars(args), default=str))
 
 

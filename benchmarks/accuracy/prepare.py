@@ -1,31 +1,53 @@
-"""Lay out the evaluation protocol's folders (METHOD.md) as symlinks into the asset folder.
+"""Lay out an evaluation protocol's folders (METHOD.md) as symlinks into the asset folder.
+
+Protocol ``main`` (Table I):
 
     refs/        day frames of 0006R0 and 0016E5 (train + val): 406 references
     refs_labels/ their labels
     dusk/ dusk_labels/   the 0001TP frames present (62, real dusk)
     day/  day_labels/    Seq05VD test (171, clean day; synthetic conditions are applied to these)
 
-Usage: python benchmarks/accuracy/prepare.py ASSETS_DIR OUT_DIR
+Protocols ``queries-0006R0`` and ``queries-0016E5`` (held-out checks on other real frames): the day
+queries are another drive and the references are the day frames of the other two day drives. 0006R0:
+101 frames, one second apart, brighter than the rest; references 0016E5 (train + val) and Seq05VD, 476.
+0016E5: its 204 train frames, spread over the whole drive (its val frames are one 7 s burst inside it);
+references 0006R0 and Seq05VD, 272. The dusk queries stay 0001TP.
+
+Usage: python benchmarks/accuracy/prepare.py ASSETS_DIR OUT_DIR [PROTOCOL]
 """
 
 from __future__ import annotations
 
 import csv
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
-GROUPS = {
-    "refs": lambda r: r["sequence"] in ("0006R0", "0016E5") and r["split"] in ("train", "val"),
-    "dusk": lambda r: r["sequence"] == "0001TP",
-    "day": lambda r: r["sequence"] == "Seq05VD",
+Row = dict[str, str]
+PROTOCOLS: dict[str, dict[str, Callable[[Row], bool]]] = {
+    "main": {
+        "refs": lambda r: r["sequence"] in ("0006R0", "0016E5") and r["split"] in ("train", "val"),
+        "dusk": lambda r: r["sequence"] == "0001TP",
+        "day": lambda r: r["sequence"] == "Seq05VD",
+    },
+    "queries-0006R0": {
+        "refs": lambda r: r["sequence"] in ("0016E5", "Seq05VD"),
+        "dusk": lambda r: r["sequence"] == "0001TP",
+        "day": lambda r: r["sequence"] == "0006R0",
+    },
+    "queries-0016E5": {
+        "refs": lambda r: r["sequence"] in ("0006R0", "Seq05VD"),
+        "dusk": lambda r: r["sequence"] == "0001TP",
+        "day": lambda r: r["sequence"] == "0016E5" and r["split"] == "train",
+    },
 }
 
 
-def main(assets: Path, out: Path) -> None:
+def main(assets: Path, out: Path, protocol: str = "main") -> None:
     camvid = assets / "camvid"
     with (camvid / "index.csv").open(newline="") as f:
         rows = list(csv.DictReader(f))
-    for group, keep in GROUPS.items():
+    for group, keep in PROTOCOLS[protocol].items():
         img_dir, lab_dir = out / group, out / f"{group}_labels"
         img_dir.mkdir(parents=True, exist_ok=True)
         lab_dir.mkdir(parents=True, exist_ok=True)
@@ -42,4 +64,4 @@ def main(assets: Path, out: Path) -> None:
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), Path(sys.argv[2]))
+    main(Path(sys.argv[1]), Path(sys.argv[2]), *sys.argv[3:4])

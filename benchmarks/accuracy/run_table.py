@@ -6,6 +6,9 @@ Builds one index per network from the 406 day references (0006R0 + 0016E5, with 
 `simplace evaluate`'s engine on every query set and condition, and writes TABLE.md and summary.json
 beside this script. Query sequences never retrieve from themselves (0001TP and Seq05VD are not
 indexed at all). Figures and per-frame files stay in --work: they show the licensed images.
+
+``--protocol queries-0006R0`` and ``queries-0016E5`` are held-out checks on other real frames
+(prepare.py): the day queries come from another drive, the references from the other two day drives.
 """
 
 from __future__ import annotations
@@ -61,12 +64,15 @@ ROWS = (
 
 
 def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity: int, columns: list[str],
-        descriptor: str, tag: str, methods: list[str] | None = None) -> dict[str, Any]:  # fmt: skip
-    prepare.main(assets, work / "data")
-    data = work / "data"
-    summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor, "networks": {}}
+        descriptor: str, tag: str, methods: list[str] | None = None,
+        protocol: str = "main") -> dict[str, Any]:  # fmt: skip
+    suffix = "" if protocol == "main" else f"-{protocol}"
+    data = work / f"data{suffix}"
+    prepare.main(assets, data, protocol)
+    summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor,
+                               "protocol": protocol, "networks": {}}  # fmt: skip
     for net in networks:
-        idx = work / f"index-{net}-{descriptor}"
+        idx = work / f"index-{net}-{descriptor}{suffix}"
         if not (idx / "manifest.json").is_file():
             t0 = time.perf_counter()
             build_index(data / "refs", idx, net, descriptor, labels=data / "refs_labels", gt_priors=True,
@@ -122,13 +128,16 @@ def main() -> None:
     ap.add_argument("--severity", type=int, default=3)
     ap.add_argument("--descriptor", default="thumbnail")
     ap.add_argument("--methods", default=None, help="comma-separated methods (default: all)")
+    ap.add_argument("--protocol", default="main", choices=sorted(prepare.PROTOCOLS),
+                    help="which frames are queries and which references (prepare.py)")  # fmt: skip
     ap.add_argument(
         "--tag", default="main", help="name of this run (results go to <work>/eval-<tag>, summary-<tag>.json)"
     )
     args = ap.parse_args()
     columns = args.columns.split(",")
     summary = run(args.assets, args.work, args.networks.split(","), args.k, args.l, args.severity, columns,
-                  args.descriptor, args.tag, args.methods.split(",") if args.methods else None)  # fmt: skip
+                  args.descriptor, args.tag, args.methods.split(",") if args.methods else None,
+                  args.protocol)  # fmt: skip
     summary["command"] = " ".join(sys.argv)
     (HERE / f"summary-{args.tag}.json").write_text(json.dumps(summary, indent=2))
     md = table(summary, columns)
