@@ -42,10 +42,13 @@ METHODS: dict[str, str] = {
     "prior": "similar place prior: argmax of the template (mean logits of the top-k references)",
     "paper": "the paper's Prior+Query, Gaussian product corrected (METHOD.md, variant bayes)",
     "paper-literal": "the paper's Prior+Query formula as printed (for comparison only)",
-    "prior+query": "the product's fusion: where the reference-calibrated coverage test says the network failed, "
-    "the least prior weight whose fused answer passes the test, log-linear pooling; where only the confidence "
-    "test does, a per-pixel weight from the network's own uncertainty (README)",
-    "prior+query-coverage": "the product's fusion without the confidence test (the previous default; ablation)",
+    "prior+query": "the product's fusion: where the prior corrects the query's class coverage more than it "
+    "corrects a working segmentation's (the reference-calibrated correction test), the least prior weight whose "
+    "fused answer passes the coverage test, log-linear pooling; where only the confidence test fires, a "
+    "per-pixel weight from the network's own uncertainty (README)",
+    "prior+query-coverage-trigger": "the product's fusion with the coverage test as the trigger instead of the "
+    "correction test (the previous default; ablation)",
+    "prior+query-coverage": "the coverage test as the trigger and no confidence test (an earlier default; ablation)",
     "prior+query-evidence": "the product's fusion with the prior weight taken straight from the query's p-value "
     "(an earlier default; ablation)",
     "prior+query-product": "the evidence weight with the query at full weight (a product of experts; ablation)",
@@ -53,9 +56,18 @@ METHODS: dict[str, str] = {
     "gt-prior+query": "the product's fusion with ground-truth pseudo-logit templates",
 }
 DEFAULT_METHOD = "prior+query"
-CALIBRATED = ("prior+query", "gt-prior+query", "prior+query-coverage", "prior+query-evidence", "prior+query-product")
-#: The calibrated methods with the least-weight rule, which also run the confidence test.
-LEAST_RULE = ("prior+query", "gt-prior+query")
+CALIBRATED = (
+    "prior+query",
+    "gt-prior+query",
+    "prior+query-coverage-trigger",
+    "prior+query-coverage",
+    "prior+query-evidence",
+    "prior+query-product",
+)
+#: The calibrated methods whose trigger is the correction test (they always build the template).
+CORRECTION_TRIGGER = ("prior+query", "gt-prior+query")
+#: The calibrated methods with the least-weight rule that also run the confidence test.
+LEAST_RULE = (*CORRECTION_TRIGGER, "prior+query-coverage-trigger")
 DEFAULT_K = 5
 DEFAULT_L = 20
 #: GPS exclusion radius around the query's position, in metres.
@@ -264,8 +276,14 @@ class Engine:
         return a._coverage_tests[gt]
 
     def _tests_confidence(self, method: str, a: Analysis, gt: bool) -> bool:
-        """Whether the confidence test runs: the least-weight methods, on a query that passes the coverage test."""
-        return self.confidence_test and method in LEAST_RULE and self.coverage_test(a, gt)[1] == 0.0
+        """Whether the confidence test may run: the least-weight methods, on a query their trigger leaves.
+
+        The correction test needs the template, so for those methods the fusion decides (the confidence
+        costs 0.25 ms); the coverage trigger is known here already.
+        """
+        if not (self.confidence_test and method in LEAST_RULE):
+            return False
+        return method in CORRECTION_TRIGGER or self.coverage_test(a, gt)[1] == 0.0
 
     def _coverages(self, a: Analysis, gt: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         if gt not in a._coverages:
@@ -293,7 +311,7 @@ class Engine:
         if gt and self.index.gt_logits is None:
             raise EngineError(f"method {method} needs an index built with --labels and --gt-priors")
         ck, cl = self._coverages(a, gt)
-        if method in CALIBRATED:
+        if method in CALIBRATED and method not in CORRECTION_TRIGGER:
             quick = self._unchanged_if_normal(a, method, ck, cl, gt)
             if quick is not None:
                 return quick
@@ -323,9 +341,10 @@ class Engine:
                 query_coverage=self.query_coverage(a),
                 with_logits=False,
                 rule=rule,
-                # the query's confidence is measured only where the coverage test passed (step 6)
+                # the query's confidence is measured only where its trigger may leave it (step 6)
                 reference_confidences=self.index.confidence if conf_test else None,
                 query_confidence=self.query_confidence(a) if conf_test else None,
+                reference_corrections=self.index.corrections if method in CORRECTION_TRIGGER else None,
             )
         else:
             variant: fu.Variant = "paper-literal" if method == "paper-literal" else "bayes"
@@ -341,7 +360,7 @@ class Engine:
             coverage_k=ck,
             coverage_l=cl,
             template_road=self._template_labels(a, gt) == self.road,
-            extra=_evidence(r.p_value, r.prior_weight, r.confidence_p_value),
+            extra=_evidence(r.p_value, r.prior_weight, r.confidence_p_value, r.correction_p_value),
             weight_map_later=None if r.prior_weight is None else _weight_map(r),
         )
 
@@ -396,11 +415,15 @@ class Engine:
         }
 
 
-def _evidence(p: float | None, weight: float | None, p_conf: float | None) -> dict[str, float]:
+def _evidence(
+    p: float | None, weight: float | None, p_conf: float | None, p_corr: float | None = None
+) -> dict[str, float]:
     """The calibrated methods' evidence for a response (empty for the other methods)."""
     if p is None or weight is None:
         return {}
     out = {"p_value": p, "prior_weight": weight}
+    if p_corr is not None:
+        out["correction_p_value"] = p_corr
     if p_conf is not None:
         out["confidence_p_value"] = p_conf
     return out

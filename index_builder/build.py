@@ -27,8 +27,8 @@ from tqdm import tqdm
 
 from app import imaging
 from app.core.baselines import class_mean_logits, gt_pseudo_logits
-from app.core.calibrated import CONFIDENCE_STRIDE, coverage_deviation, mean_confidence
-from app.core.fusion import argmax_labels, coverage, resize_logits
+from app.core.calibrated import CONFIDENCE_STRIDE, coverage_deviation, mean_confidence, prior_correction
+from app.core.fusion import argmax_labels, coverage, resize_logits, template_mean, union_mask
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import get_segmenter
@@ -52,6 +52,8 @@ DEFAULT_STORE_DIVISOR = 4
 THUMBNAIL_WIDTH = 96
 #: Neighbours per reference when calibrating the product's fusion (the service's default l).
 CALIBRATION_L = 20
+#: ... and references averaged into each one's template for its prior correction (the service's default k).
+CALIBRATION_K = 5
 #: At most this many references are calibrated (evenly spaced over the set).
 CALIBRATION_SAMPLE = 10_000
 #: Build engines: the in-process loop, or a Ray Data actor pool (``index_builder.distributed``).
@@ -353,6 +355,7 @@ def _finish(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg: Se
         "descriptor": desc.info(),
         "calibration": {
             "l": CALIBRATION_L,
+            "k": CALIBRATION_K,
             "references": int(extra["calibration"].size),
             "excludes": "the reference's own place",
         },
@@ -421,46 +424,58 @@ def _derive(
     extra: dict[str, NDArray[Any]] = {
         "sigma_ref": sigma_ref.astype(np.float64),
         "mean_logits": (total / n).astype(np.float32),
-        "calibration": calibration_deviations(
-            writer.read("descriptors"), writer.read("coverage"), [r.place for r in plan.references], CALIBRATION_L
-        ),
     }
+    extra["calibration"], extra["corrections"] = calibration_statistics(
+        writer.read("descriptors"), writer.read("coverage"), logits, [r.place for r in plan.references],
+        plan.road_class, CALIBRATION_L,
+    )  # fmt: skip
     if plan.gt_priors:
         extra["gt_logits"] = _gt_priors(logits, sources, table, n_label, _void_label(plan, table))
     return extra
 
 
-def calibration_deviations(
+def calibration_statistics(
     descriptors: NDArray[np.float32],
     cov: NDArray[np.float32],
+    logits: NDArray[np.floating],
     places: list[str],
+    road_class: int,
     l: int,
+    k: int = CALIBRATION_K,
     sample: int = CALIBRATION_SAMPLE,
-) -> NDArray[np.float64]:
-    """Each reference's coverage deviation from its own top-l neighbours (other places where possible).
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Each reference's coverage deviation from its own top-l neighbours (other places where possible),
+    and the prior's correction of it (``prior_correction`` with the mean of its top-k's stored logits).
 
-    The null distribution of the calibrated Prior+Query: how far a correctly segmented image's class
-    coverage lies from its look-alikes'. At most ``sample`` references (evenly spaced) are used.
+    The null distributions of the product's Prior+Query: how far a correctly segmented image's class
+    coverage lies from its look-alikes', and how far their template would pull it towards them. At most
+    ``sample`` references (evenly spaced) are used; both come back sorted.
     """
     n = len(places)
     if n < 2:
-        return np.zeros(0, dtype=np.float64)
+        return np.zeros(0, dtype=np.float64), np.zeros(0, dtype=np.float64)
     ll = min(l, n - 1)
     desc = np.ascontiguousarray(descriptors, dtype=np.float32)
     index = build_search_index(desc, choose_search(n, dim=desc.shape[1]))
     pl = np.asarray(places)
     counts = {p: int((pl == p).sum()) for p in set(places)}
     rows = np.unique(np.linspace(0, n - 1, min(n, sample)).astype(np.int64))
-    out = []
+    deviations, corrections = [], []
     c64 = np.asarray(cov, dtype=np.float64)
+    n_classes = c64.shape[1]
     for i in rows:
         own = counts[str(pl[i])] if n - counts[str(pl[i])] >= ll else 1  # too few other places: skip itself only
         _, ids = index.search(desc[i : i + 1], min(n, ll + own))
         ids = ids[0][ids[0] >= 0]
         keep = ids[(pl[ids] != pl[i]) if own > 1 else (ids != i)][:ll]
         if len(keep):
-            out.append(coverage_deviation(c64[i], c64[keep].mean(0)))
-    return np.sort(np.asarray(out, dtype=np.float64))
+            cl = c64[keep].mean(0)
+            deviations.append(coverage_deviation(c64[i], cl))
+            a_i = argmax_labels(np.asarray(logits[i], dtype=np.float32))
+            a_s = argmax_labels(template_mean(np.asarray(logits[np.sort(keep[:k])], dtype=np.float32)))
+            union = union_mask(a_i, a_s, [road_class])
+            corrections.append(prior_correction(a_i, a_s, union, cl, n_classes))
+    return np.sort(np.asarray(deviations, dtype=np.float64)), np.sort(np.asarray(corrections, dtype=np.float64))
 
 
 def _gt_priors(

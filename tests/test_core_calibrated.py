@@ -14,6 +14,7 @@ from app.core.calibrated import (
     calibrated_fusion,
     confidence_fails,
     confidence_p_value,
+    correction_explains,
     coverage_deviation,
     fused_labels,
     least_sufficient_weight,
@@ -22,6 +23,7 @@ from app.core.calibrated import (
     mean_confidence,
     normalised_entropy,
     p_value,
+    prior_correction,
     prior_weight,
     uncertainty_labels,
     uncertainty_update,
@@ -362,3 +364,93 @@ def test_uncertainty_path_properties(x: dict[str, np.ndarray]) -> None:
     if r.confidence_p_value is not None:  # the coverage test passed, so the per-pixel path ran
         want, _ = uncertainty_labels(q, s, r.union)
         assert np.array_equal(r.labels, want)
+
+
+def test_prior_correction_by_hand() -> None:
+    # 2 classes, road = 0, 2x2 pixels. The query sees no road; its neighbours are half road.
+    a_q = np.ones((2, 2), np.int64)
+    a_s = np.array([[0, 1], [0, 1]])  # the template: road on the left
+    union = union_mask(a_q, a_s, [0])
+    cl = np.array([0.5, 0.5])
+    # t(query) = 0.5; with the template's labels in the union the coverage is (0.5, 0.5): t = 0
+    assert prior_correction(a_q, a_s, union, cl, 2) == pytest.approx(0.5)
+    assert prior_correction(a_q, a_s, union, cl, 2, query_coverage=np.array([0.0, 1.0])) == pytest.approx(0.5)
+    # 3 classes: the query deviates in class 1 against class 2, with no road anywhere: nothing to correct
+    b_q, b_s = np.ones((2, 2), np.int64), np.full((2, 2), 2)
+    assert prior_correction(b_q, b_s, union_mask(b_q, b_s, [0]), np.array([0.0, 0.0, 1.0]), 3) == 0.0
+    # the template can also pull the wrong way: road where the neighbours have none
+    c_q = np.full((2, 2), 1)
+    assert prior_correction(c_q, a_s, union_mask(c_q, a_s, [0]), np.array([0.0, 1.0]), 2) == pytest.approx(-0.5)
+    assert correction_explains(0.01, 99) and not correction_explains(0.05, 99)
+    assert not correction_explains(0.001, 10)  # 10 references cannot reach 5 % significance
+
+
+def _collapsed_and_shifted() -> tuple[np.ndarray, ...]:
+    """(collapsed, shifted, template, neighbours' coverage): two queries failing the coverage test (road = 0).
+
+    Collapsed: the query sees no road where the template sees half the image as road, so the prior
+    explains the deviation. Shifted: its road is right and the deviation lies between two other classes.
+    """
+    rng = np.random.default_rng(3)
+    h, w = 12, 18
+    s = rng.normal(size=(3, h, w)).astype(np.float32) * 0.1
+    s[0, :, :9] += 8.0  # road on the left half
+    s[1, :, 9:] += 8.0
+    collapsed = rng.normal(size=(3, h, w)).astype(np.float32) * 0.1
+    collapsed[1] += 1.0  # class 1 everywhere, not sure of it
+    shifted = s.copy()
+    shifted[2, :, 9:] += 16.0  # class 2 where the template has class 1
+    cl = np.array([0.5, 0.5, 0.0])
+    return collapsed, shifted, s, cl
+
+
+def test_the_correction_test_uses_the_prior_only_where_it_explains_the_anomaly() -> None:
+    collapsed, shifted, s, cl = _collapsed_and_shifted()
+    corrections = np.linspace(-0.05, 0.1, 99)  # the references' own corrections: small
+    for q in (collapsed, shifted):  # both fail the coverage test: t = 0.5 against references up to 0.4
+        cov = np.bincount(q.argmax(0).ravel(), minlength=3) / q[0].size
+        assert p_value(coverage_deviation(cov, cl), REF) < 0.05
+    fixed = calibrated_fusion(collapsed, s, cl, cl, 0, REF, reference_corrections=corrections)
+    assert fixed.correction_p_value == pytest.approx(0.01) and fixed.prior_weight is not None
+    assert fixed.prior_weight > 0 and (fixed.labels == 0).mean() > 0.25  # the road is back
+    left = calibrated_fusion(shifted, s, cl, cl, 0, REF, reference_corrections=corrections)
+    assert left.correction_p_value is not None and left.correction_p_value > 0.5  # its road is the template's
+    assert left.prior_weight == 0.0 and np.array_equal(left.labels, shifted.argmax(0))
+    # the coverage trigger (no corrections given) would have fused the shifted query
+    assert calibrated_fusion(shifted, s, cl, cl, 0, REF).p_value < 0.05  # type: ignore[operator]
+
+
+def test_a_significant_correction_uses_the_prior_even_where_the_coverage_looks_normal() -> None:
+    collapsed, _, s, cl = _collapsed_and_shifted()
+    cov = np.bincount(collapsed.argmax(0).ravel(), minlength=3) / collapsed[0].size
+    wide = np.linspace(0.1, 0.99, 99)  # a null so wide that the query's coverage passes
+    tight = np.linspace(-0.05, 0.1, 99)
+    r = calibrated_fusion(collapsed, s, cl, cl, 0, wide, reference_corrections=tight)
+    assert r.p_value is not None and r.p_value >= 0.05 and r.correction_p_value == pytest.approx(0.01)
+    # the least weight that passes the coverage test, where the query passes already: the grid's first step
+    want = fused_labels(collapsed, s, 1 / 8, r.union)
+    assert r.prior_weight == pytest.approx(1 / 8) and np.array_equal(r.labels, want)
+    assert not np.array_equal(r.labels, collapsed.argmax(0)) and not np.allclose(cov, cl)
+    # no corrections in the index's range: the correction test does not fire, the query is left
+    same = calibrated_fusion(collapsed, s, cl, cl, 0, wide, reference_corrections=np.full(99, 1.0))
+    assert same.prior_weight == 0.0 and np.array_equal(same.labels, collapsed.argmax(0))
+
+
+@settings(max_examples=200, deadline=None)
+@given(inputs(), st.lists(st.floats(-1, 1), min_size=1, max_size=60))
+def test_correction_trigger_properties(x: dict[str, np.ndarray], corr: list[float]) -> None:
+    q, s, cl, ref = x["q"], x["s"], x["cl"], x["ref"]
+    road = int(x["road"])
+    corrections = np.sort(np.array(corr))
+    r = calibrated_fusion(q, s, cl, cl, road, ref, reference_corrections=corrections)
+    assert r.prior_weight is not None and 0.0 <= r.prior_weight <= 1.0 and r.correction_p_value is not None
+    assert np.array_equal(r.labels[~r.union], q.argmax(0)[~r.union])  # the query's own labels outside
+    assert r.logits is not None and np.isfinite(r.logits).all()
+    a_q, a_s = q.argmax(0), s.argmax(0)
+    c = prior_correction(a_q, a_s, union_mask(a_q, a_s, [road]), cl, len(cl))
+    assert r.correction_p_value == pytest.approx(p_value(c, corrections))
+    if not correction_explains(r.correction_p_value, corrections.size):  # left as it is (no confidence test)
+        assert r.prior_weight == 0.0 and np.array_equal(r.labels, a_q)
+    else:  # the least weight of the coverage path, started at the first step
+        beta, labels = least_sufficient_weight(q, s, r.union, cl, ref, use_prior=True)
+        assert r.prior_weight == beta and np.array_equal(r.labels, labels)

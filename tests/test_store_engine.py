@@ -18,7 +18,7 @@ from PIL import Image
 
 from app import imaging
 from app.core import fusion as fu
-from app.core.calibrated import mean_confidence, normalised_entropy
+from app.core.calibrated import mean_confidence, normalised_entropy, prior_correction
 from app.engine import Engine, EngineError
 from app.models.descriptors import ThumbnailDescriptor, get_descriptor
 from app.models.registry import get_segmenter
@@ -76,6 +76,15 @@ def test_real_index_contents(real_index: Path) -> None:
     assert (idx.sigma_ref > 0).all() and idx.mean_logits.shape == (20, 90, 120)
     assert 0.2 < m["road_coverage"]["mean"] < 0.6
     assert verify_files(real_index) == []
+    # the correction test's calibration: each reference's prior correction, defined as a query's is
+    assert idx.corrections.shape == idx.calibration.shape == (20,) and "corrections.npy" in m["files"]
+    assert np.all(np.diff(idx.corrections) >= 0) and np.abs(idx.corrections).max() <= 1
+    ids = [x.id for x in idx.search(np.asarray(idx.descriptors[0]), 19, exclude_ids=[0])]  # 2 places: too few
+    own = fu.argmax_labels(np.asarray(idx.logits[0], np.float32))
+    tmpl = fu.argmax_labels(fu.template_mean(idx.stored_logits(ids[:5], float32=True)))
+    union = fu.union_mask(own, tmpl, [m["road_class"]])
+    c0 = prior_correction(own, tmpl, union, idx.coverage[ids].mean(0), 20)
+    assert np.isclose(idx.corrections, c0, atol=1e-6).any()
 
 
 @needs_assets
@@ -295,7 +304,7 @@ def test_synthetic_engine_end_to_end(syn_refs: Path, tmp_path: Path) -> None:
 def test_a_normal_querys_template_road_is_formed_only_when_asked(syn_refs: Path, tmp_path: Path) -> None:
     eng = Engine(ReferenceIndex(_syn_build(syn_refs, tmp_path / "idx")), synthetic_segmenter(), ThumbnailDescriptor())
     img = imaging.decode(sorted(syn_refs.iterdir())[0])
-    a, r = eng.query(img, k=2, l=4, place="placeA")
+    a, r = eng.query(img, "prior+query-coverage-trigger", k=2, l=4, place="placeA")
     assert r.extra["prior_weight"] == 0.0 and "template" not in a.timings_ms  # the answer built no template
     assert r.template_road is None and r.template_road_later is not None
     road = r.template_road_mask()
@@ -305,6 +314,10 @@ def test_a_normal_querys_template_road_is_formed_only_when_asked(syn_refs: Path,
     prior = eng.apply(a, "prior").template_road_mask()
     assert prior is not None and (prior == road).mean() > 0.9
     assert eng.apply(a, "base").template_road_mask() is None
+    # the default's correction test needs the template's labels: it is built, and its road comes with it
+    a2, r2 = eng.query(img, k=2, l=4, place="placeA")
+    assert r2.extra["prior_weight"] == 0.0 and "correction_p_value" in r2.extra and "template" in a2.timings_ms
+    assert r2.template_road is not None and np.array_equal(r2.template_road, prior)
 
 
 def test_the_confidence_test_fuses_a_passing_query_per_pixel(syn_refs: Path, tmp_path: Path) -> None:
@@ -344,12 +357,24 @@ def test_the_confidence_test_fuses_a_passing_query_per_pixel(syn_refs: Path, tmp
     _, r3 = off.query(img, k=2, l=4, place="placeA")
     assert "confidence_p_value" not in r3.extra and r3.extra["prior_weight"] == 0.0
     assert np.array_equal(r3.labels, r.labels)
-    # a query that fails the coverage test takes the least weight: its confidence is never measured
+    # with the coverage test as the trigger (the previous default), a query that fails it takes the least
+    # weight: its confidence is never measured
     idx.calibration = np.zeros_like(idx.calibration)  # every reference matched its neighbours exactly
     loose = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), alpha=0.1)  # 12 references reach 1/13
-    a4, r4 = loose.query(img, k=2, l=4, place="placeA")
+    a4, r4 = loose.query(img, "prior+query-coverage-trigger", k=2, l=4, place="placeA")
     assert r4.extra["p_value"] < 0.1 and r4.extra["prior_weight"] > 0.0
     assert "confidence_p_value" not in r4.extra and a4._query_confidence is None
+    # the default asks whether the prior explains the deviation: it does no more than for the references,
+    # so the query goes to the confidence test (which fails, the references being surer)
+    _, r5 = loose.query(img, k=2, l=4, place="placeA")
+    assert r5.extra["p_value"] < 0.1 and r5.extra["correction_p_value"] >= 0.1
+    assert r5.extra["confidence_p_value"] == pytest.approx(1 / (n + 1))
+    # references the prior never corrects: this query's correction is significant, and the least weight used
+    idx.corrections = np.full_like(idx.corrections, -1.0)
+    _, r6 = loose.query(img, k=2, l=4, place="placeA")
+    assert r6.extra["correction_p_value"] < 0.1 and "confidence_p_value" not in r6.extra
+    assert r6.extra["prior_weight"] == pytest.approx(r4.extra["prior_weight"])
+    assert np.array_equal(r6.labels, r4.labels)
 
 
 def test_an_index_of_the_previous_format_asks_for_a_rebuild(syn_refs: Path, tmp_path: Path) -> None:
@@ -357,7 +382,7 @@ def test_an_index_of_the_previous_format_asks_for_a_rebuild(syn_refs: Path, tmp_
     m = json.loads((out / "manifest.json").read_text())
     m["format_version"] = 1
     (out / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(StoreError, match="format version 1; this build reads version 2: rebuild the index"):
+    with pytest.raises(StoreError, match="format version 1; this build reads version 3: rebuild the index"):
         ReferenceIndex(out)
 
 

@@ -57,9 +57,10 @@ class SegmentResponse(BaseModel):
     evidence: dict[str, float] | None = Field(
         None,
         description="prior+query only: p_value of the query's coverage deviation among the references, "
-        "prior_weight (beta), the weight given to the template (its mean over the union where the weight is "
-        "per pixel), and confidence_p_value, the share of references at most as confident as the query "
-        "(where the confidence test ran)",
+        "correction_p_value, the share of references whose coverage the prior corrects at least as much as the "
+        "query's (the prior is used below alpha), prior_weight (beta), the weight given to the template (its "
+        "mean over the union where the weight is per pixel), and confidence_p_value, the share of references "
+        "at most as confident as the query (where the confidence test ran)",
     )
 
 

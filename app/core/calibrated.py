@@ -26,6 +26,14 @@ even where the network is competent. Here the query's deviation is compared with
    normalised entropy there (``uncertainty_labels``), so the pixels the network is sure of keep their
    class. No constant is fitted: the level is the strictest the references allow, and the weight is the
    network's own uncertainty.
+7. The trigger (with ``reference_corrections``, the default): the coverage test alone fires on a working
+   network in a drive unlike the references' (the references' deviations only measure how their own
+   drives differ; NOTES.md section 8). So the prior is used where it *explains* the query's anomaly: the
+   correction ``c = t(labels) - t(labels with the template's in the road union)``, how far the prior
+   alone brings the coverage towards the neighbours', is compared with each reference's own (against
+   its template from other places), ``p_c = (1 + #{c_ref >= c}) / (n + 1)``. Where ``p_c < alpha`` the
+   weight is the least eighth whose answer passes the coverage test (the first eighth where the query
+   passes it already); elsewhere the query is left to step 6.
 """
 
 from __future__ import annotations
@@ -90,6 +98,41 @@ def calibrated_evidence(
     ref = np.asarray(reference_deviations, dtype=np.float64)
     p = p_value(coverage_deviation(coverage_query, coverage_l), ref)
     return p, prior_weight(p, ref.size, alpha)
+
+
+def prior_correction(
+    query_labels: NDArray[np.integer],
+    template_labels: NDArray[np.integer],
+    union: NDArray[np.bool_],
+    coverage_l: NDArray[np.floating],
+    n_classes: int,
+    query_coverage: NDArray[np.floating] | None = None,
+) -> float:
+    """``t(query) - t(query with the template's labels in union)``: the prior's pull towards the neighbours.
+
+    Positive where the template's labels bring the coverage closer to the top-l mean (step 7 of the
+    module docstring); the references' own values are the index's ``corrections``.
+    """
+    a_q = np.asarray(query_labels, dtype=np.int64)
+    a_s = np.asarray(template_labels, dtype=np.int64)
+    n_pix = a_q.size
+    if query_coverage is None:
+        counts = np.bincount(a_q.reshape(-1), minlength=n_classes)[:n_classes].astype(np.float64)
+    else:
+        counts = np.asarray(query_coverage, dtype=np.float64) * n_pix
+    t0 = coverage_deviation(counts / n_pix, coverage_l)
+    inside = union.reshape(-1)
+    moved = (
+        counts
+        - np.bincount(a_q.reshape(-1)[inside], minlength=n_classes)[:n_classes]
+        + np.bincount(a_s.reshape(-1)[inside], minlength=n_classes)[:n_classes]
+    )
+    return t0 - coverage_deviation(moved / n_pix, coverage_l)
+
+
+def correction_explains(p: float, n_reference: int, alpha: float = DEFAULT_ALPHA) -> bool:
+    """Whether the prior's correction is significant at ``alpha`` (with enough references to say so)."""
+    return prior_weight(p, n_reference, alpha) > 0.0
 
 
 def log_softmax(x: NDArray[np.floating]) -> NDArray[np.float32]:
@@ -182,10 +225,12 @@ def least_sufficient_weight(
     query_labels: NDArray[np.integer] | None = None,
     template_labels: NDArray[np.integer] | None = None,
     query_coverage: NDArray[np.floating] | None = None,
+    use_prior: bool = False,
 ) -> tuple[float, NDArray[np.int64]]:
     """The least prior weight whose fused labels pass the coverage test at ``alpha``, and those labels.
 
-    Zero when the query passes on its own. Otherwise the first weight of the grid ``j / WEIGHT_GRID`` that
+    Zero when the query passes on its own, unless ``use_prior`` (the correction test fired: the search
+    starts at the first step all the same). Otherwise the first weight of the grid ``j / WEIGHT_GRID`` that
     passes (the test need not be monotone in beta: the prior alone can overshoot the neighbours'
     coverage, so the search walks up from zero). Where no weight passes,
     the evidence weight ``beta_p`` (one for a query that deviates more than every reference). The union
@@ -203,7 +248,7 @@ def least_sufficient_weight(
     else:
         counts_q = np.rint(np.asarray(query_coverage, dtype=np.float64) * n_pix).astype(np.int64)
     beta_p = prior_weight(p_value(coverage_deviation(counts_q / n_pix, cl), ref), ref.size, alpha)
-    if beta_p == 0.0 or not mask.any():  # the query passes, or there is nothing for the prior to act on
+    if (beta_p == 0.0 and not use_prior) or not mask.any():  # it passes, or the prior has nothing to act on
         return 0.0, a_q.copy()
     flat_q = q.reshape(n_classes, -1)
     # Each class's fused score is linear in beta, so a pixel with the same label at beta = 0 and at
@@ -358,6 +403,7 @@ def calibrated_fusion(
     rule: str = "least",
     reference_confidences: NDArray[np.floating] | None = None,
     query_confidence: float | None = None,
+    reference_corrections: NDArray[np.floating] | None = None,
 ) -> FusionResult:
     """The product's Prior+Query (module docstring). Shapes as in ``similar_place_fusion``.
 
@@ -373,8 +419,11 @@ def calibrated_fusion(
             ``"evidence"`` (beta straight from the query's p-value, step 3).
         reference_confidences, query_confidence: the references' ``mean_confidence`` values (stored in the
             index) and the query's, with the same stride. With both, rule ``"least"`` runs the
-            confidence test (step 6) on a query that passes the coverage test (``query_confidence`` is
-            read only then, so a caller that knows the coverage test fails may leave it out).
+            confidence test (step 6) on a query the prior is not used for (``query_confidence`` is
+            read only then, so a caller that knows the prior is used may leave it out).
+        reference_corrections: the references' ``prior_correction`` values (stored in the index). With
+            them, rule ``"least"`` uses the prior where the correction test fires (step 7) instead of
+            where the coverage test does.
 
     Returns:
         FusionResult whose ``gain`` holds ``beta`` for every class (the prior's weight), ``omega`` the
@@ -402,9 +451,18 @@ def calibrated_fusion(
     p, beta = calibrated_evidence(cov_q, cl, ref, alpha)
     passes = beta == 0.0  # the coverage test
     union = union_mask(a_q, a_s, targets)
-    p_conf, pixel_weights = None, None
+    p_conf, pixel_weights, p_corr = None, None, None
     if rule == "least":
-        beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q)
+        if reference_corrections is not None:  # step 7: the prior is used where it explains the anomaly
+            corr = np.asarray(reference_corrections, dtype=np.float64)
+            p_corr = p_value(prior_correction(a_q, a_s, union, cl, n_classes, cov_q), corr)
+            passes = not correction_explains(p_corr, corr.size, alpha)
+        if passes and reference_corrections is not None:
+            beta, labels = 0.0, a_q.copy()
+        else:
+            beta, labels = least_sufficient_weight(
+                q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q, use_prior=reference_corrections is not None
+            )
         if passes and reference_confidences is not None and query_confidence is not None:
             p_conf = confidence_p_value(query_confidence, reference_confidences)
             if confidence_fails(p_conf, np.asarray(reference_confidences).size):
@@ -436,4 +494,5 @@ def calibrated_fusion(
         prior_weight=beta,
         confidence_p_value=p_conf,
         pixel_weights=pixel_weights,
+        correction_p_value=p_corr,
     )

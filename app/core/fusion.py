@@ -43,6 +43,7 @@ class FusionResult:
         coverage_query: (C,) float64, fraction of query pixels per argmax class.
         p_value, prior_weight: the calibrated method's evidence (None for the paper's variants).
         confidence_p_value: the confidence test's p-value, where it was run.
+        correction_p_value: the correction test's p-value, where it was run (the trigger of the default).
         pixel_weights: (H, W) float32, the prior's weight per pixel where the confidence test fused per pixel
             (``prior_weight`` is then its mean over the union); None otherwise.
     """
@@ -58,6 +59,7 @@ class FusionResult:
     coverage_query: NDArray[np.float64]
     p_value: float | None = None
     prior_weight: float | None = None
+    correction_p_value: float | None = None
     confidence_p_value: float | None = None
     pixel_weights: NDArray[np.float32] | None = None
 

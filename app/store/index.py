@@ -1,6 +1,6 @@
 """The reference index on disk: the one module that writes and reads its format.
 
-Layout of an index folder (format version 2)::
+Layout of an index folder (format version 3)::
 
     manifest.json      what built it, counts, shapes, settings, and the sha256 of every other file
     references.json    per reference: id, name (relative path), place, lat, lon
@@ -11,6 +11,7 @@ Layout of an index folder (format version 2)::
     sigma_ref.npy      (C,) float64 per-class logit spread over the whole set (the sigma fallback)
     mean_logits.npy    (C, h, w) float32 mean logits over all references (the Dataset-Avg prior)
     calibration.npy    (m,) float64 sorted coverage deviations of references from their own neighbours
+    corrections.npy    (m,) float64 sorted prior corrections of the same references (the correction test)
     confidence.npy     (N,) float32 each reference's mean max-softmax (full resolution, the confidence test)
     gt_logits.npy      optional (N, C, h, w) float16 ground-truth pseudo-logits
     thumbnails.npy     optional (N, th, tw, 3) uint8 small copies of the reference images
@@ -39,8 +40,8 @@ from numpy.typing import NDArray
 
 from app.errors import UserError
 
-#: 2: confidence.npy (the confidence test's calibration).
-FORMAT_VERSION = 2
+#: 2: confidence.npy (the confidence test's calibration). 3: corrections.npy (the correction test's).
+FORMAT_VERSION = 3
 MANIFEST = "manifest.json"
 REFERENCES = "references.json"
 PROGRESS = "progress.json"
@@ -477,6 +478,7 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
         "sigma_ref.npy": (c,),
         "mean_logits.npy": (c, h, w),
         "calibration.npy": (m.get("calibration", {}).get("references", 0),),
+        "corrections.npy": (m.get("calibration", {}).get("references", 0),),
         "confidence.npy": (n,),
     }
     if m.get("gt_priors"):
@@ -524,6 +526,7 @@ class ReferenceIndex:
         self.sigma_ref = np.load(root / "sigma_ref.npy", allow_pickle=False)
         self.mean_logits = np.load(root / "mean_logits.npy", allow_pickle=False)
         self.calibration = np.load(root / "calibration.npy", allow_pickle=False)
+        self.corrections = np.load(root / "corrections.npy", allow_pickle=False)
         self.confidence = np.load(root / "confidence.npy", allow_pickle=False)
         self.gt_logits = (
             np.load(root / "gt_logits.npy", mmap_mode="r", allow_pickle=False)
