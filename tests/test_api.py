@@ -86,12 +86,14 @@ def test_segment_returns_a_mask_of_the_image_size(client: TestClient) -> None:
     assert len(sims) == 6 and sims == sorted(sims, reverse=True)
     assert all(n["place"] != "placeA" for n in body["neighbours"])
     assert [n["in_template"] for n in body["neighbours"]] == [True] * 3 + [False] * 3
-    # a normal-looking query needs no template: the product leaves it as it is and says why
+    # the correction test needs the template; the answer says how each test came out
     assert {"decode", "forward", "descriptor", "search", "fusion", "encode", "total"} <= set(body["timings_ms"])
-    assert body["evidence"]["prior_weight"] == 0.0 or "template" in body["timings_ms"]
-    # both tests' p-values are reported: the coverage test's, and the confidence test's where it ran
+    assert "template" in body["timings_ms"]
+    # the tests' p-values are reported: the coverage test's, the correction test's, and the confidence
+    # test's where it ran (on a query the correction test leaves)
     ev = body["evidence"]
-    assert 0 < ev["p_value"] <= 1 and (ev["p_value"] < 0.05 or 0 < ev["confidence_p_value"] <= 1)
+    assert 0 < ev["p_value"] <= 1 and 0 < ev["correction_p_value"] <= 1
+    assert (ev["correction_p_value"] < 0.05) != ("confidence_p_value" in ev)
     paper = post(client, png(QUERY), place="placeA", method="paper").json()
     assert "template" in paper["timings_ms"] and paper["evidence"] is None
     assert body["model"]["segmenter"] == "colournet" and body["index"]["references"] == 24
@@ -261,7 +263,7 @@ def test_probes_metrics_version(client: TestClient) -> None:
     v = client.get("/version", headers=AUTH).json()
     assert v["product"] == "simplace" and v["index"]["references"] == 24
     assert v["fusion"] == {"alpha": 0.05, "confidence_test": True}
-    assert v["index"]["manifest"]["format_version"] == 2
+    assert v["index"]["manifest"]["format_version"] == 3
 
 
 def test_unknown_ids_are_404(client: TestClient) -> None:

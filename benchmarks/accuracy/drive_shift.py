@@ -14,7 +14,8 @@ each with the share of frames it fuses:
 - ``no fallback``: the same, leaving a frame alone where no tenth passes;
 - ``correction``: the coverage path only where the prior's correction ``t(0) - t(1)`` (how far the prior
   alone brings the answer's coverage towards the neighbours') is larger than all but ``alpha`` of the
-  references' own, each against its own template from other drives;
+  references' own, each against its own template from other drives (the index's ``corrections``; the
+  offline records' ``t(1)`` is the answer's deviation at beta = 1);
 - ``unsure``: the coverage path only where the query is also less confident than all but ``alpha`` of the
   references;
 - ``correction alone``: the correction test in place of the coverage test: where it fires, the least
@@ -38,26 +39,10 @@ sys.path.insert(0, str(HERE))
 
 from score_rules import CONDITIONS, p_high, p_low, pooled  # noqa: E402
 
-from app.core import fusion as fu  # noqa: E402
-from app.core.calibrated import DEFAULT_ALPHA, coverage_deviation, prior_weight  # noqa: E402
+from app.core.calibrated import DEFAULT_ALPHA, prior_weight  # noqa: E402
 from app.engine import Engine  # noqa: E402
 
 NETWORKS = ("espnetv2-s2.0-cityscapes", "espnet-cityscapes", "espnet-camvid")
-
-
-def reference_corrections(eng: Engine, k: int = 5, l: int = 20) -> NDArray[np.float64]:
-    """Each reference's ``t(0) - t(1)``: its template (top-k from other places) replacing its road union."""
-    idx, c = eng.index, eng.n_classes
-    out = np.zeros(len(idx))
-    for i in range(len(idx)):
-        ids = [m.id for m in idx.search(np.asarray(idx.descriptors[i]), l, exclude_place=str(idx.places[i]))]
-        own = np.asarray(idx.logits[i], dtype=np.float32).argmax(0)
-        tmpl = idx.stored_logits(ids[:k]).astype(np.float32).mean(0).argmax(0)
-        cl = idx.coverage[ids].mean(0)
-        union = (own == eng.road) | (tmpl == eng.road)
-        fused = np.where(union, tmpl, own)
-        out[i] = coverage_deviation(fu.coverage(own, c), cl) - coverage_deviation(fu.coverage(fused, c), cl)
-    return out
 
 
 def choose(z: dict[str, NDArray], cal: NDArray[np.floating], fire: NDArray[np.bool_], fallback: bool) -> NDArray:
@@ -84,7 +69,7 @@ def main() -> None:
         for net in args.networks.split(","):
             eng = Engine.from_index(args.work / f"index-{net}-thumbnail{suffix}", args.assets / "weights", verify=False)
             ref = dict(np.load(Path(folder) / net / "references.npz"))
-            cal, corr = ref["calibration"], reference_corrections(eng)
+            cal, corr = ref["calibration"], eng.index.corrections  # the build's (index format 3)
             print(f"\n## {protocol}, {net}: null deviation 10/50/90 % {q(cal)}, 95 % {np.quantile(cal, 0.95):.2f}")
             print("| condition | deviation 10/50/90 % | base | coverage | no fallback | correction | unsure "
                   "| correction alone |")  # fmt: skip
