@@ -417,7 +417,7 @@ def test_the_correction_test_uses_the_prior_only_where_it_explains_the_anomaly()
     assert left.correction_p_value is not None and left.correction_p_value > 0.5  # its road is the template's
     assert left.prior_weight == 0.0 and np.array_equal(left.labels, shifted.argmax(0))
     # the coverage trigger (no corrections given) would have fused the shifted query
-    assert calibrated_fusion(shifted, s, cl, cl, 0, REF).p_value < 0.05  # type: ignore[operator]
+    assert calibrated_fusion(shifted, s, cl, cl, 0, REF).prior_weight > 0  # type: ignore[operator]
 
 
 def test_a_significant_correction_uses_the_prior_even_where_the_coverage_looks_normal() -> None:

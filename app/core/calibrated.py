@@ -453,15 +453,16 @@ def calibrated_fusion(
     union = union_mask(a_q, a_s, targets)
     p_conf, pixel_weights, p_corr = None, None, None
     if rule == "least":
-        if reference_corrections is not None:  # step 7: the prior is used where it explains the anomaly
+        if reference_corrections is None:  # the coverage test is the trigger
+            beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q)
+        else:  # step 7: the prior is used where it explains the anomaly
             corr = np.asarray(reference_corrections, dtype=np.float64)
             p_corr = p_value(prior_correction(a_q, a_s, union, cl, n_classes, cov_q), corr)
             passes = not correction_explains(p_corr, corr.size, alpha)
-        if passes and reference_corrections is not None:
-            beta, labels = 0.0, a_q.copy()
-        else:
-            beta, labels = least_sufficient_weight(
-                q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q, use_prior=reference_corrections is not None
+            beta, labels = (
+                (0.0, a_q.copy())
+                if passes
+                else least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q, use_prior=True)
             )
         if passes and reference_confidences is not None and query_confidence is not None:
             p_conf = confidence_p_value(query_confidence, reference_confidences)

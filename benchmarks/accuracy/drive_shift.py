@@ -37,6 +37,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 sys.path.insert(0, str(HERE))
 
+import prepare  # noqa: E402
 from score_rules import CONDITIONS, p_high, p_low, pooled  # noqa: E402
 
 from app.core.calibrated import DEFAULT_ALPHA, prior_weight  # noqa: E402
@@ -65,9 +66,9 @@ def main() -> None:
     q = lambda a: "/".join(f"{x:.2f}" for x in np.quantile(a, [0.1, 0.5, 0.9]))  # noqa: E731
     for spec in args.explore:
         protocol, folder = spec.split("=", 1)
-        suffix = "" if protocol == "main" else f"-{protocol}"
         for net in args.networks.split(","):
-            eng = Engine.from_index(args.work / f"index-{net}-thumbnail{suffix}", args.assets / "weights", verify=False)
+            idx = prepare.index_dir(args.work, net, "thumbnail", protocol)
+            eng = Engine.from_index(idx, args.assets / "weights", verify=False)
             ref = dict(np.load(Path(folder) / net / "references.npz"))
             cal, corr = ref["calibration"], eng.index.corrections  # the build's (index format 3)
             print(f"\n## {protocol}, {net}: null deviation 10/50/90 % {q(cal)}, 95 % {np.quantile(cal, 0.95):.2f}")

@@ -39,6 +39,9 @@ from index_builder.build import downsample_logits  # noqa: E402
 from index_builder.conditions import apply_condition  # noqa: E402
 from index_builder.evaluate import _place_of, _queries  # noqa: E402
 
+sys.path.insert(0, str(HERE))
+import prepare  # noqa: E402
+
 BETAS = np.round(np.linspace(0.0, 1.0, 11), 2)
 COLUMNS = (("real_dusk", "dusk", "none"), ("clean_day", "day", "none"), ("night", "day", "night"),
            ("fog", "day", "fog"), ("snow", "day", "snow"), ("rain", "day", "rain"))  # fmt: skip
@@ -139,13 +142,12 @@ def main() -> None:
     ap.add_argument("--severity", type=int, default=3)
     ap.add_argument("--protocol", default="main", help="run_table.py's protocol whose folders and indexes to use")
     args = ap.parse_args()
-    suffix = "" if args.protocol == "main" else f"-{args.protocol}"
     for net in args.networks.split(","):
-        idx = args.work / f"index-{net}-{args.descriptor}{suffix}"
+        idx = prepare.index_dir(args.work, net, args.descriptor, args.protocol)
         eng = Engine.from_index(idx, args.assets / "weights", verify=False)
         out = args.out / net
         out.mkdir(parents=True, exist_ok=True)
-        run(eng, args.work / f"data{suffix}", out, args.k, args.l, args.severity)
+        run(eng, prepare.data_dir(args.work, args.protocol), out, args.k, args.l, args.severity)
         (out / "settings.json").write_text(json.dumps(vars(args), default=str))
 
 

@@ -43,6 +43,20 @@ PROTOCOLS: dict[str, dict[str, Callable[[Row], bool]]] = {
 }
 
 
+def _suffix(protocol: str) -> str:
+    return "" if protocol == "main" else f"-{protocol}"
+
+
+def data_dir(work: Path, protocol: str = "main") -> Path:
+    """Where a protocol's folders are laid out under ``--work`` (``data``, ``data-<protocol>``)."""
+    return work / f"data{_suffix(protocol)}"
+
+
+def index_dir(work: Path, network: str, descriptor: str, protocol: str = "main") -> Path:
+    """The index a protocol's references make for a network and descriptor, under ``--work``."""
+    return work / f"index-{network}-{descriptor}{_suffix(protocol)}"
+
+
 def main(assets: Path, out: Path, protocol: str = "main") -> None:
     camvid = assets / "camvid"
     with (camvid / "index.csv").open(newline="") as f:

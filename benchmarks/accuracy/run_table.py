@@ -67,13 +67,12 @@ ROWS = (
 def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity: int, columns: list[str],
         descriptor: str, tag: str, methods: list[str] | None = None,
         protocol: str = "main") -> dict[str, Any]:  # fmt: skip
-    suffix = "" if protocol == "main" else f"-{protocol}"
-    data = work / f"data{suffix}"
+    data = prepare.data_dir(work, protocol)
     prepare.main(assets, data, protocol)
     summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor,
                                "protocol": protocol, "networks": {}}  # fmt: skip
     for net in networks:
-        idx = work / f"index-{net}-{descriptor}{suffix}"
+        idx = prepare.index_dir(work, net, descriptor, protocol)
         if not (idx / "manifest.json").is_file():
             t0 = time.perf_counter()
             build_index(data / "refs", idx, net, descriptor, labels=data / "refs_labels", gt_priors=True,
