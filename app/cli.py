@@ -108,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--batch-size", type=int, default=8)
     b.add_argument("--store-resolution", type=_size, default=None, help="HxW of stored logits (default 1/4)")
     b.add_argument("--gt-priors", action="store_true", help="also store ground-truth pseudo-logits (needs --labels)")
+    b.add_argument("--fusion-classes", default=None,
+                   help="comma-separated classes the fusion updates (default: road; e.g. road,sky)")  # fmt: skip
     b.add_argument("--label-map", default=None, help="label set the --labels use (default: the segmenter's only map)")
     b.add_argument("--search", default="auto", help="FAISS index type: auto, flat, hnsw, ivf, ivfpq")
     b.add_argument("--no-thumbnails", action="store_true", help="do not keep reference thumbnails")

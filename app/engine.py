@@ -172,6 +172,7 @@ class Engine:
         self.alpha = alpha
         self.confidence_test = confidence_test
         self.road = index.road_class
+        self.targets = index.fusion_classes  # road first; the road mask is always the road class's
         self.n_classes = len(index.class_names)
         kernels.warm_up()  # compile the fusion's loops (or load them from the cache) before the first query
 
@@ -331,7 +332,7 @@ class Engine:
                 s,
                 ck,
                 cl,
-                self.road,
+                self.targets,
                 self.index.calibration,
                 self.alpha,
                 self.index.sigma_ref,
@@ -348,7 +349,8 @@ class Engine:
             )
         else:
             variant: fu.Variant = "paper-literal" if method == "paper-literal" else "bayes"
-            r = fu.similar_place_fusion(q, s, ck, cl, self.road, sigma_fallback=self.index.sigma_ref, variant=variant)
+            r = fu.similar_place_fusion(q, s, ck, cl, self.targets, sigma_fallback=self.index.sigma_ref,
+                                        variant=variant)  # fmt: skip
         a.spent("fusion", t0)
         return MethodResult(
             method,

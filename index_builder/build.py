@@ -14,6 +14,7 @@ import json
 import re
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -203,6 +204,20 @@ def thumbnail(image: NDArray[np.uint8], size: tuple[int, int]) -> NDArray[np.uin
     return np.asarray(PILImage.fromarray(image).resize((w, h), PILImage.Resampling.BILINEAR), dtype=np.uint8)
 
 
+def fusion_targets(class_names: Sequence[str], road_class: int, names: Sequence[str] | None) -> list[int]:
+    """Class indices for ``names``, the road class first (added where missing); road alone for None."""
+    targets = [road_class]
+    for name in names or ():
+        name = name.strip()
+        if name not in class_names:
+            raise BuildError(
+                f"--fusion-classes: {name!r} is not a class of the segmenter; it has {', '.join(class_names)}"
+            )
+        if class_names.index(name) not in targets:
+            targets.append(class_names.index(name))
+    return targets
+
+
 def build_index(
     images: Path,
     out: Path,
@@ -226,8 +241,13 @@ def build_index(
     engine: str = "local",
     workers: int = DEFAULT_RAY_WORKERS,
     ray_address: str | None = None,
+    fusion_classes: Sequence[str] | None = None,
 ) -> Path:
     """Build (or resume building) an index at ``out``; returns its path.
+
+    ``fusion_classes``: the segmenter's class names the fusion updates (METHOD.md's multi-class extension,
+    for example ``["road", "sky"]``); the road class is always one of them and comes first. The index's
+    calibration is made with the same classes, so they are fixed at build time.
 
     ``engine="ray"`` runs the network batches on a Ray Data actor pool of ``workers`` (``index_builder.distributed``);
     the index is identical to the local engine's.
@@ -239,6 +259,7 @@ def build_index(
     if gt_priors and labels is None:
         raise BuildError("--gt-priors needs --labels (the reference label folder)")
     seg = seg or get_segmenter(segmenter, weights_dir, threads)
+    targets = fusion_targets(seg.class_names, seg.road_class, fusion_classes)
     desc = desc or get_descriptor(descriptor, seg)
     map_name, table, n_label = _label_map(seg, label_map) if labels is not None else (None, None, seg.num_classes)
     sources, skipped = scan_sources(images, labels, meta, place_pattern, n_label if labels is not None else None)
@@ -267,6 +288,7 @@ def build_index(
         gt_priors=gt_priors,
         thumbnail_size=thumb,
         settings=settings,
+        fusion_classes=targets,
     )
     writer = IndexWriter(out, plan)
     engine_opts = EngineOptions(engine, workers, ray_address, weights_dir, threads)
@@ -427,7 +449,7 @@ def _derive(
     }
     extra["calibration"], extra["corrections"] = calibration_statistics(
         writer.read("descriptors"), writer.read("coverage"), logits, [r.place for r in plan.references],
-        plan.road_class, CALIBRATION_L,
+        plan.targets, CALIBRATION_L,
     )  # fmt: skip
     if plan.gt_priors:
         extra["gt_logits"] = _gt_priors(logits, sources, table, n_label, _void_label(plan, table))
@@ -439,7 +461,7 @@ def calibration_statistics(
     cov: NDArray[np.float32],
     logits: NDArray[np.floating],
     places: list[str],
-    road_class: int,
+    targets: Sequence[int],
     l: int,
     k: int = CALIBRATION_K,
     sample: int = CALIBRATION_SAMPLE,
@@ -473,7 +495,7 @@ def calibration_statistics(
             deviations.append(coverage_deviation(c64[i], cl))
             a_i = argmax_labels(np.asarray(logits[i], dtype=np.float32))
             a_s = argmax_labels(template_mean(np.asarray(logits[np.sort(keep[:k])], dtype=np.float32)))
-            union = union_mask(a_i, a_s, [road_class])
+            union = union_mask(a_i, a_s, targets)
             corrections.append(prior_correction(a_i, a_s, union, cl, n_classes))
     return np.sort(np.asarray(deviations, dtype=np.float64)), np.sort(np.asarray(corrections, dtype=np.float64))
 
@@ -532,6 +554,7 @@ def info(path: Path) -> dict[str, Any]:
         "skipped": m["counts"]["skipped"],
         "classes": m["class_names"],
         "road_class": m["class_names"][m["road_class"]],
+        "fusion_classes": [m["class_names"][c] for c in m.get("fusion_classes", [m["road_class"]])],
         "segmenter": m["segmenter"]["name"],
         "segmenter_sha256": m["segmenter"]["weights_sha256"],
         "descriptor": m["descriptor"],
@@ -570,6 +593,7 @@ def main(args: argparse.Namespace) -> int:
             engine=args.engine,
             workers=args.workers or DEFAULT_RAY_WORKERS,
             ray_address=args.ray_address,
+            fusion_classes=args.fusion_classes.split(",") if args.fusion_classes else None,
         )
         summary = info(out)
         print(

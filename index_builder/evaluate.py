@@ -160,7 +160,9 @@ def evaluate(
             timings[key] = timings.get(key, 0.0) + v
         frames.append(row)
     elapsed = time.perf_counter() - t_start
-    results = _summarise(engine, chosen, scores, frames, omegas, timings, elapsed,
+    # the multi-class extension: every class the fusion updates besides road, by its label value
+    extra_classes = {engine.index.class_names[c]: int(table[c]) for c in engine.targets[1:]}
+    results = _summarise(engine, chosen, scores, frames, omegas, timings, elapsed, extra_classes,
                          dict(condition=condition, severity=severity, seed=seed, k=k, l=l, label_map=label_map,
                               queries=str(queries), labels=str(labels), n_queries=len(pairs), limit=limit))  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
@@ -177,7 +179,7 @@ def evaluate(
 
 def _summarise(engine: Engine, chosen: list[str], scores: dict[str, Scores], frames: list[dict[str, Any]],
                omegas: list[NDArray[np.float64]], timings: dict[str, float], elapsed: float,
-               settings: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
+               extra_classes: dict[str, int], settings: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
     base = np.array([np.nan if fr["base"] is None else fr["base"] for fr in frames], dtype=np.float64)
     methods: dict[str, Any] = {}
     for m in chosen:
@@ -194,6 +196,12 @@ def _summarise(engine: Engine, chosen: list[str], scores: dict[str, Scores], fra
             "mean_frame_road_iou": _finite(float(np.nanmean(vals))) if ok.any() else None,
             "description": METHODS[m],
         }
+        if extra_classes:  # pooled IoU of the other classes the fusion updates (NaN: absent from the set)
+            iou = s.acc.iou()
+            methods[m]["class_iou"] = {
+                name: _finite(100.0 * float(iou[lab])) if lab < iou.size else None
+                for name, lab in extra_classes.items()
+            }
     ev = [fr["evidence"] for fr in frames if "evidence" in fr]
     if ev and DEFAULT_METHOD in methods:  # how often the default used the prior at all, and after which test
         fused = [e for e in ev if e["prior_weight"] > 0]
@@ -205,6 +213,7 @@ def _summarise(engine: Engine, chosen: list[str], scores: dict[str, Scores], fra
     return {
         "methods": methods,
         "default_method": DEFAULT_METHOD,
+        "fusion_classes": [engine.index.class_names[c] for c in engine.targets],
         "settings": settings,
         "model": engine.identity(),
         "timing_ms_per_query": {k: round(v / n, 2) for k, v in timings.items()}
@@ -224,11 +233,16 @@ def results_markdown(results: dict[str, Any]) -> str:
         f"segmenter {results['model']['segmenter']['name']}; index {results['model']['index']['path']} "
         f"({results['model']['index']['references']} references, descriptor {results['model']['descriptor']['name']}).",
         "",
-        "| method | road IoU | change | mIoU | frames worse by >5 | frames better by >5 |",
-        "|---|---|---|---|---|---|",
     ]
+    extra = list(results.get("fusion_classes", [])[1:])
+    lines += [
+        "| method | road IoU | change | " + "".join(f"{c} IoU | " for c in extra)
+        + "mIoU | frames worse by >5 | frames better by >5 |",
+        "|---|---|---|" + "---|" * len(extra) + "---|---|---|",
+    ]  # fmt: skip
     for m, v in results["methods"].items():
-        lines.append(f"| {m} | {v['road_iou']:.1f} | {v['delta_road_iou']:+.1f} | {v['miou']:.1f} | "
+        cells = "".join(f"{_cell(v['class_iou'][c])} | " for c in extra)
+        lines.append(f"| {m} | {v['road_iou']:.1f} | {v['delta_road_iou']:+.1f} | {cells}{v['miou']:.1f} | "
                      f"{100 * v['frames_worse_by_5']:.0f}% | {100 * v['frames_better_by_5']:.0f}% |")  # fmt: skip
     default = results["methods"].get(results["default_method"], {})
     fused = (
@@ -239,10 +253,15 @@ def results_markdown(results: dict[str, Any]) -> str:
     )
     lines += [
         "",
-        f"Default method: `{results['default_method']}`.{fused} IoU in percent, pooled over the set, void ignored.",
+        f"Default method: `{results['default_method']}`.{fused} IoU in percent, pooled over the set, void ignored."
+        + (f" The fusion updates {', '.join(results['fusion_classes'])}." if extra else ""),
         "",
     ]
     return "\n".join(lines)
+
+
+def _cell(x: float | None) -> str:
+    return "-" if x is None else f"{x:.1f}"
 
 
 def main(args: argparse.Namespace) -> int:

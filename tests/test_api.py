@@ -262,7 +262,7 @@ def test_probes_metrics_version(client: TestClient) -> None:
     assert 50e6 < rss < 8e9  # this worker's resident memory, for the replica sizing in RESULTS.md
     v = client.get("/version", headers=AUTH).json()
     assert v["product"] == "simplace" and v["index"]["references"] == 24
-    assert v["fusion"] == {"alpha": 0.05, "confidence_test": True}
+    assert v["fusion"] == {"alpha": 0.05, "confidence_test": True, "classes": ["road"]}
     assert v["index"]["manifest"]["format_version"] == 3
 
 

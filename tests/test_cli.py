@@ -41,6 +41,20 @@ def test_segment_writes_masks_and_overlays(tmp_path: Path) -> None:
     assert np.asarray(Image.open(tmp_path / "out2" / "q_0000.png")).shape == (60, 80)
 
 
+def test_build_takes_the_classes_the_fusion_updates(tmp_path: Path) -> None:
+    net = synthetic_torchscript(tmp_path / "net")
+    refs = write_scenes(tmp_path / "refs", 3, "placeA", 10)
+    write_scenes(refs, 3, "placeB", 50)
+    out = tmp_path / "idx"
+    build = ("index", "build", "--images", str(refs), "--segmenter", str(net))
+    r = run(*build, "--out", str(out), "--fusion-classes", "sky")
+    assert r.returncode == 0, r.stderr
+    info = run("index", "info", str(out), "--json")
+    assert info.returncode == 0 and '"fusion_classes": [\n    "road",\n    "sky"\n  ]' in info.stdout
+    r = run(*build, "--out", str(tmp_path / "bad"), "--fusion-classes", "road,sea")
+    assert r.returncode == 2 and "'sea' is not a class of the segmenter; it has road, building, sky, void" in r.stderr
+
+
 def test_user_errors_are_one_line_not_a_traceback(tmp_path: Path) -> None:
     r = run("segment", str(tmp_path / "missing.png"), "--segmenter", "espnet-camvid", "-o", str(tmp_path))
     assert r.returncode == 2 and r.stderr.startswith("simplace: error:") and "Traceback" not in r.stderr

@@ -98,6 +98,28 @@ def test_synthetic_evaluation_known_answers(tmp_path: Path) -> None:
     assert "It used the prior on" in (tmp_path / "out" / "results.md").read_text()
 
 
+def test_evaluation_scores_every_class_the_fusion_updates(tmp_path: Path) -> None:
+    refs = write_scenes(tmp_path / "refs", 6, "placeA", 0)
+    write_scenes(refs, 6, "placeB", 100)
+    net = synthetic_torchscript(tmp_path / "net")
+    eng = Engine.from_index(build_index(refs, tmp_path / "idx", str(net), progress=False, fusion_classes=["sky"]))
+    q, lab = tmp_path / "q", tmp_path / "lab"
+    q.mkdir()
+    lab.mkdir()
+    for i in range(3):
+        img = synthetic_scene(700 + i)
+        Image.fromarray(img).save(q / f"placeQ_{i}.png")
+        Image.fromarray(eng.segmenter.logits(img).argmax(0).astype(np.uint8)).save(lab / f"placeQ_{i}.png")
+    res = evaluate(eng, q, lab, tmp_path / "out", ["base", "paper"], k=2, l=4, label_map="synthetic",
+                   figures=False, progress=False)  # fmt: skip
+    assert res["fusion_classes"] == ["road", "sky"]
+    assert res["methods"]["base"]["class_iou"] == {"sky": 100.0}  # the labels are the network's own
+    assert 0.0 <= res["methods"]["paper"]["class_iou"]["sky"] <= 100.0
+    md = (tmp_path / "out" / "results.md").read_text()
+    assert "| method | road IoU | change | sky IoU | mIoU |" in md and "The fusion updates road, sky." in md
+    assert "| base | 100.0 | +0.0 | 100.0 | 100.0 |" in md
+
+
 @needs_assets
 def test_evaluate_five_real_frames_writes_every_file(tmp_path: Path, camvid: Path, weights_dir: Path) -> None:
     refs = tmp_path / "refs"

@@ -377,6 +377,42 @@ def test_the_confidence_test_fuses_a_passing_query_per_pixel(syn_refs: Path, tmp
     assert np.array_equal(r6.labels, r4.labels)
 
 
+def test_fusion_classes_extend_the_update_to_sky(syn_refs: Path, tmp_path: Path) -> None:
+    road_only = ReferenceIndex(_syn_build(syn_refs, tmp_path / "road"))
+    both = ReferenceIndex(_syn_build(syn_refs, tmp_path / "both", fusion_classes=["sky"]))  # road comes first
+    assert road_only.fusion_classes == (0,) and both.fusion_classes == (0, 2)
+    assert both.manifest["fusion_classes"] == [0, 2]
+    # the calibration is made with the classes the fusion updates: a sky-aware union corrects differently
+    assert not np.array_equal(road_only.corrections, both.corrections)
+    img = imaging.decode(sorted(syn_refs.iterdir())[3])  # its template disagrees with it about the sky
+    results = {}
+    for name, idx in (("road", road_only), ("both", both)):
+        eng = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor())
+        a = eng.analyse(img, 2, 4, place="placeA")
+        a_q, a_s = eng._query_labels(a), eng._template_labels(a, False)
+        r = eng.apply(a, "paper")
+        union = fu.union_mask(a_q, a_s, eng.targets)
+        assert np.array_equal(r.labels[~union], a_q[~union])  # only the union is updated
+        assert np.array_equal(r.road_mask, r.labels == 0)  # the mask is the road's, whatever else is fused
+        results[name] = (r.labels, a_q, a_s)
+        # the default, made to use the prior (no reference is corrected at all), updates the same union
+        idx.calibration, idx.corrections = np.zeros_like(idx.calibration), np.full_like(idx.corrections, -1.0)
+        d = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), alpha=0.1).apply(a, "prior+query")
+        assert d.extra["prior_weight"] > 0 and np.array_equal(d.labels[~union], a_q[~union])
+    lab_road, a_q, a_s = results["road"]
+    lab_both = results["both"][0]
+    sky_only = ((a_q == 2) | (a_s == 2)) & ~((a_q == 0) | (a_s == 0))
+    assert sky_only.any() and np.array_equal(lab_road[sky_only], a_q[sky_only])  # road only: sky left alone
+    assert not np.array_equal(lab_both[sky_only], a_q[sky_only])  # road + sky: the prior reaches the sky
+    with pytest.raises(BuildError, match="'sea' is not a class of the segmenter; it has road, building, sky, void"):
+        _syn_build(syn_refs, tmp_path / "bad", fusion_classes=["sea"])
+    m = json.loads((tmp_path / "both" / "manifest.json").read_text())
+    m["fusion_classes"] = [2, 0]
+    (tmp_path / "both" / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(StoreError, match=r"fusion_classes \[2, 0\] must list class indices with the road class first"):
+        ReferenceIndex(tmp_path / "both", verify=False)
+
+
 def test_an_index_of_the_previous_format_asks_for_a_rebuild(syn_refs: Path, tmp_path: Path) -> None:
     out = _syn_build(syn_refs, tmp_path / "idx")
     m = json.loads((out / "manifest.json").read_text())

@@ -473,7 +473,11 @@ def build_router(settings: Settings) -> APIRouter:
             "segmenter": ident["segmenter"],
             "descriptor": ident["descriptor"],
             "index": ident["index"] | {"manifest": _manifest_summary(engine)},
-            "fusion": {"alpha": engine.alpha, "confidence_test": engine.confidence_test},
+            "fusion": {
+                "alpha": engine.alpha,
+                "confidence_test": engine.confidence_test,
+                "classes": [engine.index.class_names[c] for c in engine.targets],
+            },
         }
 
     return router

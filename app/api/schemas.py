@@ -83,7 +83,8 @@ class VersionResponse(BaseModel):
     descriptor: dict[str, object]
     index: dict[str, object]
     fusion: dict[str, object] = Field(
-        description="prior+query's settings: alpha (the coverage test's level) and whether the confidence test runs"
+        description="prior+query's settings: alpha (the coverage test's level), whether the confidence test runs, "
+        "and the classes the fusion updates (road first; the index fixes them)"
     )
 
 

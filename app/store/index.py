@@ -193,6 +193,12 @@ class BuildPlan:
     gt_priors: bool
     thumbnail_size: tuple[int, int] | None
     settings: dict[str, Any]
+    #: The classes the fusion updates, road first (METHOD.md's multi-class extension); None: road only.
+    fusion_classes: list[int] | None = None
+
+    @property
+    def targets(self) -> list[int]:
+        return list(self.fusion_classes or [self.road_class])
 
     def fingerprint(self) -> str:
         d = asdict(self)
@@ -343,6 +349,7 @@ class IndexWriter:
             **manifest_extra,
             "class_names": p.class_names,
             "road_class": p.road_class,
+            "fusion_classes": p.targets,
             "void_class": p.void_class,
             "store_resolution": list(p.store_resolution),
             "counts": {
@@ -448,6 +455,14 @@ def read_manifest(path: Path) -> dict[str, Any]:
             f"{path} has format version {manifest.get('format_version')}; this build reads version {FORMAT_VERSION}: "
             "rebuild the index"
         )
+    targets = manifest.get("fusion_classes", [manifest.get("road_class")])
+    n_classes = len(manifest.get("class_names", []))
+    if (
+        not targets
+        or targets[0] != manifest.get("road_class")
+        or not all(isinstance(c, int) and 0 <= c < n_classes for c in targets)
+    ):
+        raise StoreError(f"{mpath}: fusion_classes {targets} must list class indices with the road class first")
     return dict(manifest)
 
 
@@ -564,6 +579,11 @@ class ReferenceIndex:
     @property
     def road_class(self) -> int:
         return int(self.manifest["road_class"])
+
+    @property
+    def fusion_classes(self) -> tuple[int, ...]:
+        """The classes the fusion updates, road first (the calibration's corrections were made with them)."""
+        return tuple(int(c) for c in self.manifest.get("fusion_classes", [self.road_class]))
 
     @property
     def identity(self) -> dict[str, Any]:

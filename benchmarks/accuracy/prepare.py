@@ -52,9 +52,10 @@ def data_dir(work: Path, protocol: str = "main") -> Path:
     return work / f"data{_suffix(protocol)}"
 
 
-def index_dir(work: Path, network: str, descriptor: str, protocol: str = "main") -> Path:
-    """The index a protocol's references make for a network and descriptor, under ``--work``."""
-    return work / f"index-{network}-{descriptor}{_suffix(protocol)}"
+def index_dir(work: Path, network: str, descriptor: str, protocol: str = "main", fusion: str | None = None) -> Path:
+    """The index a protocol's references make for a network and descriptor (and fusion classes), under ``--work``."""
+    classes = f"-{fusion.replace(',', '+')}" if fusion else ""
+    return work / f"index-{network}-{descriptor}{classes}{_suffix(protocol)}"
 
 
 def main(assets: Path, out: Path, protocol: str = "main") -> None:

@@ -9,6 +9,8 @@ indexed at all). Figures and per-frame files stay in --work: they show the licen
 
 ``--protocol queries-0006R0`` and ``queries-0016E5`` are held-out checks on other real frames
 (prepare.py): the day queries come from another drive, the references from the other two day drives.
+``--fusion-classes road,sky`` builds indexes whose fusion also updates the sky (METHOD.md's multi-class
+extension) and adds each extra class's IoU to the table.
 """
 
 from __future__ import annotations
@@ -66,17 +68,18 @@ ROWS = (
 
 def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity: int, columns: list[str],
         descriptor: str, tag: str, methods: list[str] | None = None,
-        protocol: str = "main") -> dict[str, Any]:  # fmt: skip
+        protocol: str = "main", fusion: str | None = None) -> dict[str, Any]:  # fmt: skip
     data = prepare.data_dir(work, protocol)
     prepare.main(assets, data, protocol)
     summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor,
-                               "protocol": protocol, "networks": {}}  # fmt: skip
+                               "protocol": protocol, "fusion_classes": fusion, "networks": {}}  # fmt: skip
     for net in networks:
-        idx = prepare.index_dir(work, net, descriptor, protocol)
+        idx = prepare.index_dir(work, net, descriptor, protocol, fusion)
         if not (idx / "manifest.json").is_file():
             t0 = time.perf_counter()
             build_index(data / "refs", idx, net, descriptor, labels=data / "refs_labels", gt_priors=True,
-                        weights_dir=assets / "weights", label_map="camvid")  # fmt: skip
+                        weights_dir=assets / "weights", label_map="camvid",
+                        fusion_classes=fusion.split(",") if fusion else None)  # fmt: skip
             print(f"built {idx} in {time.perf_counter() - t0:.0f} s", flush=True)
         eng = Engine.from_index(idx, assets / "weights", verify=False)
         net_res: dict[str, Any] = {}
@@ -105,9 +108,9 @@ def table(summary: dict[str, Any], columns: list[str]) -> str:
             cells = []
             for c in cols:
                 v = res[c][key]
-                cells.append(
-                    f"{v['road_iou']:.1f}" if key == "base" else f"{v['road_iou']:.1f} ({v['delta_road_iou']:+.1f})"
-                )
+                cell = f"{v['road_iou']:.1f}" if key == "base" else f"{v['road_iou']:.1f} ({v['delta_road_iou']:+.1f})"
+                extra = v.get("class_iou", {})
+                cells.append(cell + "".join(f"; {c} {x:.1f}" for c, x in extra.items() if x is not None))
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
         worse = [f"{100 * res[c]['prior+query']['frames_worse_by_5']:.0f}%" for c in cols]
         lines.append("| frames made worse by >5 IoU (default) | " + " | ".join(worse) + " |")
@@ -128,6 +131,7 @@ def main() -> None:
     ap.add_argument("--severity", type=int, default=3)
     ap.add_argument("--descriptor", default="thumbnail")
     ap.add_argument("--methods", default=None, help="comma-separated methods (default: all)")
+    ap.add_argument("--fusion-classes", default=None, help="classes the fusion updates, e.g. road,sky (default: road)")
     ap.add_argument("--protocol", default="main", choices=sorted(prepare.PROTOCOLS),
                     help="which frames are queries and which references (prepare.py)")  # fmt: skip
     ap.add_argument(
@@ -137,7 +141,7 @@ def main() -> None:
     columns = args.columns.split(",")
     summary = run(args.assets, args.work, args.networks.split(","), args.k, args.l, args.severity, columns,
                   args.descriptor, args.tag, args.methods.split(",") if args.methods else None,
-                  args.protocol)  # fmt: skip
+                  args.protocol, args.fusion_classes)  # fmt: skip
     summary["command"] = " ".join(sys.argv)
     (HERE / f"summary-{args.tag}.json").write_text(json.dumps(summary, indent=2))
     md = table(summary, columns)
