@@ -58,20 +58,25 @@ def test_bad_condition_names() -> None:
         apply_condition(synthetic_scene(0), "fog", 9)
 
 
-def test_synthetic_evaluation_known_answers(tmp_path: Path) -> None:
+def _synthetic_set(tmp_path: Path, seed0: int, **build: object) -> tuple[Engine, Path, Path]:
+    """An engine on 12 synthetic references, and 3 queries labelled with the network's own answer."""
     refs = write_scenes(tmp_path / "refs", 6, "placeA", 0)
     write_scenes(refs, 6, "placeB", 100)
     net = synthetic_torchscript(tmp_path / "net")
-    index = build_index(refs, tmp_path / "idx", str(net), "thumbnail", progress=False)
-    eng = Engine.from_index(index)
+    eng = Engine.from_index(build_index(refs, tmp_path / "idx", str(net), "thumbnail", progress=False, **build))  # type: ignore[arg-type]
     q, lab = tmp_path / "q", tmp_path / "lab"
     q.mkdir()
     lab.mkdir()
     for i in range(3):
-        img = synthetic_scene(500 + i)
+        img = synthetic_scene(seed0 + i)
         Image.fromarray(img).save(q / f"placeQ_{i}.png")
         truth = (eng.segmenter.logits(img).argmax(0)).astype(np.uint8)  # the network is right by construction
         Image.fromarray(truth).save(lab / f"placeQ_{i}.png")
+    return eng, q, lab
+
+
+def test_synthetic_evaluation_known_answers(tmp_path: Path) -> None:
+    eng, q, lab = _synthetic_set(tmp_path, 500)
     res = evaluate(
         eng,
         q,
@@ -99,17 +104,7 @@ def test_synthetic_evaluation_known_answers(tmp_path: Path) -> None:
 
 
 def test_evaluation_scores_every_class_the_fusion_updates(tmp_path: Path) -> None:
-    refs = write_scenes(tmp_path / "refs", 6, "placeA", 0)
-    write_scenes(refs, 6, "placeB", 100)
-    net = synthetic_torchscript(tmp_path / "net")
-    eng = Engine.from_index(build_index(refs, tmp_path / "idx", str(net), progress=False, fusion_classes=["sky"]))
-    q, lab = tmp_path / "q", tmp_path / "lab"
-    q.mkdir()
-    lab.mkdir()
-    for i in range(3):
-        img = synthetic_scene(700 + i)
-        Image.fromarray(img).save(q / f"placeQ_{i}.png")
-        Image.fromarray(eng.segmenter.logits(img).argmax(0).astype(np.uint8)).save(lab / f"placeQ_{i}.png")
+    eng, q, lab = _synthetic_set(tmp_path, 700, fusion_classes=["sky"])
     res = evaluate(eng, q, lab, tmp_path / "out", ["base", "paper"], k=2, l=4, label_map="synthetic",
                    figures=False, progress=False)  # fmt: skip
     assert res["fusion_classes"] == ["road", "sky"]
