@@ -213,7 +213,7 @@ def _summarise(engine: Engine, chosen: list[str], scores: dict[str, Scores], fra
     return {
         "methods": methods,
         "default_method": DEFAULT_METHOD,
-        "fusion_classes": [engine.index.class_names[c] for c in engine.targets],
+        "fusion_classes": engine.index.fusion_class_names,
         "settings": settings,
         "model": engine.identity(),
         "timing_ms_per_query": {k: round(v / n, 2) for k, v in timings.items()}

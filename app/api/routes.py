@@ -476,7 +476,7 @@ def build_router(settings: Settings) -> APIRouter:
             "fusion": {
                 "alpha": engine.alpha,
                 "confidence_test": engine.confidence_test,
-                "classes": [engine.index.class_names[c] for c in engine.targets],
+                "classes": engine.index.fusion_class_names,
             },
         }
 

@@ -586,6 +586,10 @@ class ReferenceIndex:
         return tuple(int(c) for c in self.manifest.get("fusion_classes", [self.road_class]))
 
     @property
+    def fusion_class_names(self) -> list[str]:
+        return [self.class_names[c] for c in self.fusion_classes]
+
+    @property
     def identity(self) -> dict[str, Any]:
         """What /version and results files report about this index."""
         m = self.manifest
