@@ -554,7 +554,7 @@ def info(path: Path) -> dict[str, Any]:
         "skipped": m["counts"]["skipped"],
         "classes": m["class_names"],
         "road_class": m["class_names"][m["road_class"]],
-        "fusion_classes": [m["class_names"][c] for c in m.get("fusion_classes", [m["road_class"]])],
+        "fusion_classes": [m["class_names"][c] for c in m["fusion_classes"]],
         "segmenter": m["segmenter"]["name"],
         "segmenter_sha256": m["segmenter"]["weights_sha256"],
         "descriptor": m["descriptor"],

@@ -455,7 +455,8 @@ def read_manifest(path: Path) -> dict[str, Any]:
             f"{path} has format version {manifest.get('format_version')}; this build reads version {FORMAT_VERSION}: "
             "rebuild the index"
         )
-    targets = manifest.get("fusion_classes", [manifest.get("road_class")])
+    # an index written before the multi-class extension fuses the road alone: filled in here, read everywhere
+    targets = manifest.setdefault("fusion_classes", [manifest.get("road_class")])
     n_classes = len(manifest.get("class_names", []))
     if (
         not targets
@@ -583,7 +584,7 @@ class ReferenceIndex:
     @property
     def fusion_classes(self) -> tuple[int, ...]:
         """The classes the fusion updates, road first (the calibration's corrections were made with them)."""
-        return tuple(int(c) for c in self.manifest.get("fusion_classes", [self.road_class]))
+        return tuple(int(c) for c in self.manifest["fusion_classes"])
 
     @property
     def fusion_class_names(self) -> list[str]:
