@@ -31,9 +31,10 @@ even where the network is competent. Here the query's deviation is compared with
    drives differ; NOTES.md section 8). So the prior is used where it *explains* the query's anomaly: the
    correction ``c = t(labels) - t(labels with the template's in the union)`` (the union of the fusion's
    classes: the road's by default), how far the prior alone brings the coverage towards the
-   neighbours', is compared with each reference's own (against its template from other places), ``p_c = (1 + #{c_ref >= c}) / (n + 1)``. Where ``p_c < alpha`` the
-   weight is the least eighth whose answer passes the coverage test (the first eighth where the query
-   passes it already); elsewhere the query is left to step 6.
+   neighbours', is compared with each reference's own (against its template from other places),
+   ``p_c = (1 + #{c_ref >= c}) / (n + 1)``. Where ``p_c < alpha`` the weight is the least eighth whose
+   answer passes the coverage test (the first eighth where the query passes it already); elsewhere the
+   query is left to step 6.
 """
 
 from __future__ import annotations
