@@ -482,3 +482,14 @@ def test_large_hnsw_indexes_search_harder(monkeypatch: pytest.MonkeyPatch) -> No
     assert store.search_effort(store.build_search_index(x, "hnsw")) == store.HNSW_EF_SEARCH
     monkeypatch.setattr(store, "HNSW_LARGE_FROM", 299)  # 300 references now count as large
     assert store.search_effort(store.build_search_index(x, "hnsw")) == store.HNSW_EF_SEARCH_LARGE == 2048
+
+
+def test_memory_benchmark_writes_an_index_the_service_opens(tmp_path: Path) -> None:
+    """The replica-memory benchmark writes its synthetic index through the store: it must keep up with the format."""
+    out = tmp_path / "memory.json"
+    script = Path(__file__).resolve().parents[1] / "benchmarks/performance/replica_memory.py"
+    run = subprocess.run([sys.executable, str(script), "--sizes", "300", "--dim", "16", "--out", str(out)],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    row = json.loads(out.read_text())["sizes"]["300"]
+    assert row["index_on_disk_mb"] > 0 and row["descriptor_bytes"] == 64

@@ -68,8 +68,10 @@ def write_index(out: Path, n: int, dim: int, search: str) -> None:
         cov = rng.dirichlet(np.ones(CLASSES), size=k).astype(np.float32)
         w.write(s, {"logits": np.zeros((k, CLASSES, 2, 2), np.float16), "coverage": cov, "descriptors": d})
     w.checkpoint(n, {})
-    extra = {"sigma_ref": np.ones(CLASSES), "mean_logits": np.zeros((CLASSES, 2, 2), np.float32),
-             "calibration": np.linspace(0.1, 0.4, 99)}  # fmt: skip
+    # every array the reader expects (the store lists them), with synthetic values
+    extra: dict[str, np.ndarray] = {"sigma_ref": np.ones(CLASSES), "mean_logits": np.zeros((CLASSES, 2, 2), np.float32),
+                                    "calibration": np.linspace(0.1, 0.4, 99), "corrections": np.linspace(-0.1, 0.2, 99),
+                                    "confidence": np.full(n, 0.9, np.float32)}  # fmt: skip
     w.finish(extra, {"segmenter": {"name": "synthetic"}, "descriptor": {"name": "synthetic", "dim": dim}}, search, [])
 
 
