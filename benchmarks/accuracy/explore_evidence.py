@@ -24,6 +24,7 @@ import json
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -87,7 +88,8 @@ def run(eng: Engine, data: Path, out: Path, k: int, l: int, severity: int) -> No
     void = int(table[seg.void_class]) if seg.void_class is not None else -1
     road_lab = int(table[seg.road_class])
     store_hw = tuple(eng.index.manifest["store_resolution"])
-    np.savez(out / "references.npz", **reference_stats(eng, k, l), calibration=eng.index.calibration)
+    arrays: dict[str, Any] = {**reference_stats(eng, k, l), "calibration": eng.index.calibration}
+    np.savez(out / "references.npz", **arrays)
     for col, folder, cond in COLUMNS:
         pairs = _queries(data / folder, data / f"{folder}_labels", None)
         rows: dict[str, list] = {
@@ -110,7 +112,7 @@ def run(eng: Engine, data: Path, out: Path, k: int, l: int, severity: int) -> No
             rows["agree"].append(float((q_small.argmax(0) == t_small.argmax(0)).mean()))
             rows["top1"].append(a.neighbours[0].similarity)
             s = eng._template(a, False).dense()
-            union = fu.union_mask(a_q, fu.argmax_labels(s), np.asarray([eng.road]))
+            union = fu.union_mask(a_q, fu.argmax_labels(s), [eng.road])
             lq, ls = log_softmax(q), log_softmax(s)
             lq_small, ls_small = log_softmax(q_small), log_softmax(t_small)
             inter, uni, dev_b, conf_b = [], [], [], []
@@ -127,7 +129,8 @@ def run(eng: Engine, data: Path, out: Path, k: int, l: int, severity: int) -> No
             rows["union"].append(uni)
             rows["cov_dev_beta"].append(dev_b)
             rows["conf_beta"].append(conf_b)
-        np.savez(out / f"{col}.npz", betas=BETAS, **{key: np.asarray(v) for key, v in rows.items()})
+        columns: dict[str, Any] = {key: np.asarray(v) for key, v in rows.items()}
+        np.savez(out / f"{col}.npz", betas=BETAS, **columns)
 
 
 def main() -> None:

@@ -116,8 +116,8 @@ def main() -> None:
         fit = fitted_confidence_rule(data)
         if fit is not None:
             t, b, change = fit
-            cells = " ".join(f"{c}: {v:+.1f}" for c, v in change.items())
-            print(f"== {net.name}: fitted on these frames: confidence < {t:.3f} -> weight {b:.1f}: {cells}")
+            changes = " ".join(f"{c}: {v:+.1f}" for c, v in change.items())
+            print(f"== {net.name}: fitted on these frames: confidence < {t:.3f} -> weight {b:.1f}: {changes}")
 
 
 if __name__ == "__main__":
