@@ -15,10 +15,12 @@ label of road is left as it was:
   against its own top-l (and top-k template) from other places;
 - ``stage``: where the sky's correction test fires, the least eighth whose answer passes the sky's
   coverage test (the evidence weight where none does);
-- ``stage, coverage trigger``: the same where the sky's coverage test fires instead.
+- ``stage, coverage trigger``: the same where the sky's coverage test fires instead;
+- ``stage, closest``: where the sky's correction test fires, the eighth whose sky share comes closest to
+  the neighbours' (the least such eighth at a tie), not the least that passes.
 
 Prints the pooled sky IoU (void ignored; severity 3, seed 0) of the base network, the default (road
-alone: the sky changes only where the road's fusion moves it), and the two stages.
+alone: the sky changes only where the road's fusion moves it), and the three stages.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from index_builder.build import build_search_index, choose_search  # noqa: E402
 from index_builder.conditions import apply_condition  # noqa: E402
 from index_builder.evaluate import _place_of, _queries  # noqa: E402
 
-METHODS = ("base", "default", "stage", "stage, coverage trigger")
+METHODS = ("base", "default", "stage", "stage, coverage trigger", "stage, closest")
 
 
 def sky_statistics(
@@ -105,6 +107,27 @@ def least_sky_weight(
     return out, beta
 
 
+def closest_sky_weight(
+    labels: NDArray[np.int64], ix: NDArray[np.intp], qh: NDArray[np.float32], step: NDArray[np.float32],
+    cl_sky: float, sky: int, road: int,
+) -> NDArray[np.int64]:  # fmt: skip
+    """The answer at the eighth whose sky share is closest to ``cl_sky`` (road kept as in ``least_sky_weight``)."""
+    out = labels.copy()
+    if ix.size == 0:
+        return out
+    old = labels.reshape(-1)[ix]
+    rest = int((labels == sky).sum() - (old == sky).sum())
+    best, best_gap = old, abs(float((labels == sky).sum()) / labels.size - cl_sky)
+    for j in range(1, WEIGHT_GRID + 1):
+        new = fu.argmax_labels(qh + np.float32(j / WEIGHT_GRID) * step)
+        new = np.where(new == road, old, new)
+        gap = abs((rest + float((new == sky).sum())) / labels.size - cl_sky)
+        if gap < best_gap:
+            best, best_gap = new, gap
+    out.reshape(-1)[ix] = best
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
@@ -139,12 +162,13 @@ def main() -> None:
             stage = (labels, ix, qh, step, cl[sky], devs, sky, road, alpha)
             by_corr, beta = least_sky_weight(*stage) if fires else (labels, 0.0)
             by_cov, _ = least_sky_weight(*stage) if p_value(dev, devs) < alpha else (labels, 0.0)
+            closest = closest_sky_weight(labels, ix, qh, step, cl[sky], sky, road) if fires else labels
             fired += fires
             weights.append(beta)
             truth = imaging.load_label(lab)
             valid = truth != void
             t_sky = (truth == table[sky]) & valid
-            for j, answer in enumerate((eng._query_labels(a), labels, by_corr, by_cov)):
+            for j, answer in enumerate((eng._query_labels(a), labels, by_corr, by_cov, closest)):
                 p_sky = (answer == sky) & valid
                 inter[j] += (p_sky & t_sky).sum()
                 union[j] += (p_sky | t_sky).sum()
