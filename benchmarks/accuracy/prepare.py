@@ -18,6 +18,7 @@ Usage: python benchmarks/accuracy/prepare.py ASSETS_DIR OUT_DIR [PROTOCOL]
 
 from __future__ import annotations
 
+import argparse
 import csv
 import sys
 from collections.abc import Callable
@@ -79,4 +80,11 @@ def main(assets: Path, out: Path, protocol: str = "main") -> None:
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), Path(sys.argv[2]), *sys.argv[3:4])
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("assets", type=Path, help="the asset folder (camvid/index.csv inside)")
+    ap.add_argument("out", type=Path, help="where to lay out the protocol's folders")
+    ap.add_argument("protocol", nargs="?", default="main", choices=sorted(PROTOCOLS))
+    args = ap.parse_args()
+    if not (args.assets / "camvid" / "index.csv").is_file():
+        sys.exit(f"error: {args.assets / 'camvid' / 'index.csv'} not found: pass the asset folder (README, assets)")
+    main(args.assets, args.out, args.protocol)
