@@ -5,7 +5,8 @@ published robustness benchmarks of segmentation), patched here for NumPy 2 and c
 scikit-image, and so do five more that a camera on the road meets, kept for held-out checks (the
 default method was designed on the first four conditions only): ``frost`` (ice on the lens or the
 windscreen), ``spatter`` (water and mud splashes), ``motion_blur`` (speed, long exposures),
-``gaussian_noise`` (sensor noise) and ``contrast`` (haze, overcast light). Their parameters per
+``gaussian_noise`` (sensor noise), ``contrast`` (haze, overcast light) and ``jpeg_compression`` (a
+camera's or an uplink's encoder; JPEG quality 25, 18, 15, 10, 7 by severity). Their parameters per
 severity are the library's. That library has no night and no rain, so those two are written here:
 
 - **night**: exposure cut and a gamma curve (low light), a cool colour cast (sodium-free street
@@ -31,10 +32,12 @@ from PIL import Image, ImageDraw, ImageFilter
 from app.errors import UserError
 
 #: From imagecorruptions, under the library's names.
-LIBRARY_CONDITIONS = ("fog", "snow", "frost", "spatter", "motion_blur", "gaussian_noise", "contrast")
+LIBRARY_CONDITIONS = (
+    "fog", "snow", "frost", "spatter", "motion_blur", "gaussian_noise", "contrast", "jpeg_compression",
+)  # fmt: skip
 CONDITIONS = ("none", "night", "fog", "snow", "rain", *LIBRARY_CONDITIONS[2:])
 #: Conditions that draw nothing at random: the same bytes whatever the seed.
-UNSEEDED = ("none", "contrast")
+UNSEEDED = ("none", "contrast", "jpeg_compression")
 SEVERITIES = (1, 2, 3, 4, 5)
 
 

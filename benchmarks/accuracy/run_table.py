@@ -49,6 +49,7 @@ HELD_OUT_COLUMNS = (
     ("motion blur", "day", "motion_blur"),
     ("noise", "day", "gaussian_noise"),
     ("low contrast", "day", "contrast"),
+    ("jpeg", "day", "jpeg_compression"),
 )
 ROWS = (
     ("base", "Base network"),
