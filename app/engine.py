@@ -46,6 +46,8 @@ METHODS: dict[str, str] = {
     "corrects a working segmentation's (the reference-calibrated correction test), the least prior weight whose "
     "fused answer passes the coverage test, log-linear pooling; where only the confidence test fires, a "
     "per-pixel weight from the network's own uncertainty (README)",
+    "prior+query-both-tests": "the product's fusion with the least weight whose answer passes the correction test "
+    "as well as the coverage test (a variant)",
     "prior+query-coverage-trigger": "the product's fusion with the coverage test as the trigger instead of the "
     "correction test (the previous default; ablation)",
     "prior+query-coverage": "the coverage test as the trigger and no confidence test (an earlier default; ablation)",
@@ -59,13 +61,14 @@ DEFAULT_METHOD = "prior+query"
 CALIBRATED = (
     "prior+query",
     "gt-prior+query",
+    "prior+query-both-tests",
     "prior+query-coverage-trigger",
     "prior+query-coverage",
     "prior+query-evidence",
     "prior+query-product",
 )
 #: The calibrated methods whose trigger is the correction test (they always build the template).
-CORRECTION_TRIGGER = ("prior+query", "gt-prior+query")
+CORRECTION_TRIGGER = ("prior+query", "gt-prior+query", "prior+query-both-tests")
 #: The calibrated methods with the least-weight rule that also run the confidence test.
 LEAST_RULE = (*CORRECTION_TRIGGER, "prior+query-coverage-trigger")
 DEFAULT_K = 5
@@ -326,6 +329,8 @@ class Engine:
         if method in CALIBRATED:
             pooling = "product" if method == "prior+query-product" else "log-linear"
             rule = "evidence" if method in ("prior+query-evidence", "prior+query-product") else "least"
+            if method == "prior+query-both-tests":
+                rule = "both"
             conf_test = self._tests_confidence(method, a, gt)
             r = calibrated_fusion(
                 q,

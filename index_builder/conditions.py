@@ -2,12 +2,16 @@
 
 Fog and snow come from ``imagecorruptions`` (Michaelis et al., 2019, the corruption suite used by
 published robustness benchmarks of segmentation), patched here for NumPy 2 and current
-scikit-image, and so do five more that a camera on the road meets, kept for held-out checks (the
+scikit-image, and so do six more that a camera on the road meets, kept for held-out checks (the
 default method was designed on the first four conditions only): ``frost`` (ice on the lens or the
 windscreen), ``spatter`` (water and mud splashes), ``motion_blur`` (speed, long exposures),
 ``gaussian_noise`` (sensor noise), ``contrast`` (haze, overcast light) and ``jpeg_compression`` (a
-camera's or an uplink's encoder; JPEG quality 25, 18, 15, 10, 7 by severity). Their parameters per
-severity are the library's. That library has no night and no rain, so those two are written here:
+camera's or an uplink's encoder; JPEG quality 25, 18, 15, 10, 7 by severity); and five more held out
+longer still (added after the others had been looked at): ``pixelate`` (a low-resolution stream),
+``defocus_blur`` (a lens out of focus), ``elastic_transform`` (local warping: a wet or warped
+windscreen), ``brightness`` (over-exposure, low sun) and ``zoom_blur`` (fast forward motion). Their
+parameters per severity are the library's. That library has no night and no rain, so those two are
+written here:
 
 - **night**: exposure cut and a gamma curve (low light), a cool colour cast (sodium-free street
   light and the camera's white balance), then shot (Poisson) and read (Gaussian) sensor noise.
@@ -34,10 +38,11 @@ from app.errors import UserError
 #: From imagecorruptions, under the library's names.
 LIBRARY_CONDITIONS = (
     "fog", "snow", "frost", "spatter", "motion_blur", "gaussian_noise", "contrast", "jpeg_compression",
+    "pixelate", "defocus_blur", "elastic_transform", "brightness", "zoom_blur",
 )  # fmt: skip
 CONDITIONS = ("none", "night", "fog", "snow", "rain", *LIBRARY_CONDITIONS[2:])
 #: Conditions that draw nothing at random: the same bytes whatever the seed.
-UNSEEDED = ("none", "contrast", "jpeg_compression")
+UNSEEDED = ("none", "contrast", "jpeg_compression", "pixelate", "defocus_blur", "brightness", "zoom_blur")
 SEVERITIES = (1, 2, 3, 4, 5)
 
 

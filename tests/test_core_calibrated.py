@@ -436,6 +436,27 @@ def test_a_significant_correction_uses_the_prior_even_where_the_coverage_looks_n
     assert same.prior_weight == 0.0 and np.array_equal(same.labels, collapsed.argmax(0))
 
 
+def test_rule_both_uses_the_prior_until_it_no_longer_explains_the_anomaly() -> None:
+    collapsed, _, s, cl = _collapsed_and_shifted()
+    sure = collapsed.copy()
+    sure[1] += 3.0  # class 1 everywhere, and sure of it: a confident collapse
+    wide = np.linspace(0.1, 0.99, 99)  # a null so wide that the query's coverage passes
+    tight = np.linspace(-0.05, 0.1, 99)
+    least = calibrated_fusion(sure, s, cl, cl, 0, wide, reference_corrections=tight)
+    assert least.prior_weight == pytest.approx(1 / 8) and not (least.labels == 0).any()  # the road stays lost
+    both = calibrated_fusion(sure, s, cl, cl, 0, wide, reference_corrections=tight, rule="both")
+    assert both.prior_weight == pytest.approx(3 / 8) and (both.labels == 0).mean() > 0.45  # the road is back
+    assert np.array_equal(both.labels, fused_labels(sure, s, 3 / 8, both.union))
+    # the least such eighth: the answers at 1/8 and 2/8 leave a correction no working reference shows
+    a_s = s.argmax(0)
+    for beta, explained in ((1 / 8, True), (2 / 8, True), (3 / 8, False)):
+        c = prior_correction(fused_labels(sure, s, beta, both.union), a_s, both.union, cl, 3)
+        assert correction_explains(p_value(c, tight), tight.size) == explained
+    # without the corrections there is no correction test: rule "both" is rule "least" with the coverage trigger
+    alone = calibrated_fusion(sure, s, cl, cl, 0, wide, rule="both")
+    assert alone.prior_weight == calibrated_fusion(sure, s, cl, cl, 0, wide).prior_weight == 0.0
+
+
 @settings(max_examples=200, deadline=None)
 @given(inputs(), st.lists(st.floats(-1, 1), min_size=1, max_size=60))
 def test_correction_trigger_properties(x: dict[str, np.ndarray], corr: list[float]) -> None:

@@ -34,7 +34,8 @@ even where the network is competent. Here the query's deviation is compared with
    neighbours', is compared with each reference's own (against its template from other places),
    ``p_c = (1 + #{c_ref >= c}) / (n + 1)``. Where ``p_c < alpha`` the weight is the least eighth whose
    answer passes the coverage test (the first eighth where the query passes it already); elsewhere the
-   query is left to step 6.
+   query is left to step 6. Rule ``"both"`` (a variant) asks the answer to pass the correction test as
+   well: the least eighth after which the prior no longer explains the answer's anomaly.
 """
 
 from __future__ import annotations
@@ -212,7 +213,7 @@ def fused_labels(
 #: not refined further: the exact crossing is where the answer only just passes, with the road still
 #: mostly the failed query's (NOTES.md, section 4), and one step of the grid leaves a margin.
 WEIGHT_GRID = 8
-WEIGHT_RULES = ("least", "evidence")
+WEIGHT_RULES = ("least", "both", "evidence")
 
 
 def least_sufficient_weight(
@@ -227,11 +228,16 @@ def least_sufficient_weight(
     template_labels: NDArray[np.integer] | None = None,
     query_coverage: NDArray[np.floating] | None = None,
     use_prior: bool = False,
+    reference_corrections: NDArray[np.floating] | None = None,
+    template_deviation: float | None = None,
 ) -> tuple[float, NDArray[np.int64]]:
     """The least prior weight whose fused labels pass the coverage test at ``alpha``, and those labels.
 
     Zero when the query passes on its own, unless ``use_prior`` (the correction test fired: the search
-    starts at the first step all the same). Otherwise the first weight of the grid ``j / WEIGHT_GRID`` that
+    starts at the first step all the same). With ``reference_corrections`` and ``template_deviation``
+    (the coverage deviation of the query with the template's labels in ``mask``, which no weight
+    changes) an answer must also pass the correction test: the prior must no longer explain its
+    anomaly (rule ``"both"`` of ``calibrated_fusion``). Otherwise the first weight of the grid ``j / WEIGHT_GRID`` that
     passes (the test need not be monotone in beta: the prior alone can overshoot the neighbours'
     coverage, so the search walks up from zero). Where no weight passes,
     the evidence weight ``beta_p`` (one for a query that deviates more than every reference). The union
@@ -274,11 +280,19 @@ def least_sufficient_weight(
     rest = counts_q - np.bincount(a_q.reshape(-1)[hot], minlength=n_classes)[:n_classes]
     qh, step = np.ascontiguousarray(qh, dtype=np.float32), np.ascontiguousarray(step, dtype=np.float32)
 
-    def trial(beta: float) -> tuple[float, NDArray[np.int64]]:
-        """The p-value of the answer at weight ``beta``, and its labels at the hot pixels."""
+    corr = None if reference_corrections is None else np.asarray(reference_corrections, dtype=np.float64)
+
+    def trial(beta: float) -> tuple[bool, NDArray[np.int64]]:
+        """Whether the answer at weight ``beta`` passes, and its labels at the hot pixels."""
         inside = kernels.pooled_argmax(qh, step, np.float32(beta))  # argmax of beta * step + qh, one pass
         cov = (rest + np.bincount(inside, minlength=n_classes)[:n_classes]) / n_pix
-        return p_value(coverage_deviation(cov, cl), ref), inside
+        t = coverage_deviation(cov, cl)
+        if p_value(t, ref) < alpha:
+            return False, inside
+        if corr is None or template_deviation is None:
+            return True, inside
+        # the answer's own correction: the template's labels in the mask give the same coverage whatever beta
+        return not correction_explains(p_value(t - template_deviation, corr), corr.size, alpha), inside
 
     def labels_for(inside: NDArray[np.int64]) -> NDArray[np.int64]:
         out = a_q.copy()
@@ -286,8 +300,8 @@ def least_sufficient_weight(
         return out
 
     for j in range(1, WEIGHT_GRID + 1):
-        p_j, inside = trial(j / WEIGHT_GRID)
-        if p_j >= alpha:
+        passes, inside = trial(j / WEIGHT_GRID)
+        if passes:
             return j / WEIGHT_GRID, labels_for(inside)
     return beta_p, labels_for(trial(beta_p)[1])
 
@@ -416,14 +430,16 @@ def calibrated_fusion(
         query_coverage: ``coverage(query_labels)``, where the caller has it already.
         with_logits: form the fused logits (two full log-softmaxes) and the class spreads (the paper's
             diagnostics); the labels and omega need neither.
-        rule: ``"least"`` (the least weight whose answer passes the coverage test, the default) or
+        rule: ``"least"`` (the least weight whose answer passes the coverage test, the default),
+            ``"both"`` (with ``reference_corrections``: the least weight whose answer passes the coverage
+            test and the correction test, so that the prior no longer explains its anomaly) or
             ``"evidence"`` (beta straight from the query's p-value, step 3).
         reference_confidences, query_confidence: the references' ``mean_confidence`` values (stored in the
-            index) and the query's, with the same stride. With both, rule ``"least"`` runs the
+            index) and the query's, with the same stride. With both, rules ``"least"`` and ``"both"`` run the
             confidence test (step 6) on a query the prior is not used for (``query_confidence`` is
             read only then, so a caller that knows the prior is used may leave it out).
         reference_corrections: the references' ``prior_correction`` values (stored in the index). With
-            them, rule ``"least"`` uses the prior where the correction test fires (step 7) instead of
+            them, rules ``"least"`` and ``"both"`` use the prior where the correction test fires (step 7) instead of
             where the coverage test does.
 
     Returns:
@@ -453,17 +469,33 @@ def calibrated_fusion(
     passes = beta == 0.0  # the coverage test
     union = union_mask(a_q, a_s, targets)
     p_conf, pixel_weights, p_corr = None, None, None
-    if rule == "least":
+    if rule in ("least", "both"):
         if reference_corrections is None:  # the coverage test is the trigger
             beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q)
         else:  # step 7: the prior is used where it explains the anomaly
             corr = np.asarray(reference_corrections, dtype=np.float64)
-            p_corr = p_value(prior_correction(a_q, a_s, union, cl, n_classes, cov_q), corr)
+            c = prior_correction(a_q, a_s, union, cl, n_classes, cov_q)
+            p_corr = p_value(c, corr)
             passes = not correction_explains(p_corr, corr.size, alpha)
+            both = rule == "both"  # the answer must pass the correction test as well
             beta, labels = (
                 (0.0, a_q.copy())
                 if passes
-                else least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q, use_prior=True)
+                else least_sufficient_weight(
+                    q,
+                    s,
+                    union,
+                    cl,
+                    ref,
+                    alpha,
+                    pooling,
+                    a_q,
+                    a_s,
+                    cov_q,
+                    use_prior=True,
+                    reference_corrections=corr if both else None,
+                    template_deviation=coverage_deviation(cov_q, cl) - c if both else None,
+                )
             )
         if passes and reference_confidences is not None and query_confidence is not None:
             p_conf = confidence_p_value(query_confidence, reference_confidences)

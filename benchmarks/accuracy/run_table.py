@@ -50,6 +50,11 @@ HELD_OUT_COLUMNS = (
     ("noise", "day", "gaussian_noise"),
     ("low contrast", "day", "contrast"),
     ("jpeg", "day", "jpeg_compression"),
+    ("pixelate", "day", "pixelate"),
+    ("defocus blur", "day", "defocus_blur"),
+    ("elastic", "day", "elastic_transform"),
+    ("brightness", "day", "brightness"),
+    ("zoom blur", "day", "zoom_blur"),
 )
 ROWS = (
     ("base", "Base network"),
@@ -58,6 +63,7 @@ ROWS = (
     ("paper", "Prior+Query (paper, Gaussian product corrected)"),
     ("paper-literal", "Prior+Query (paper, formula as printed)"),
     ("prior+query", "**Prior+Query (this product's default)**"),
+    ("prior+query-both-tests", "Prior+Query, weight until the correction test passes too (a variant)"),
     ("prior+query-coverage-trigger", "Prior+Query, coverage test as the trigger (previous default)"),
     ("prior+query-coverage", "Prior+Query, coverage test only (an earlier default)"),
     ("prior+query-evidence", "Prior+Query, weight from the p-value (an earlier default)"),
