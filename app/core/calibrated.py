@@ -234,14 +234,15 @@ def least_sufficient_weight(
     """The least prior weight whose fused labels pass the coverage test at ``alpha``, and those labels.
 
     Zero when the query passes on its own, unless ``use_prior`` (the correction test fired: the search
-    starts at the first step all the same). With ``reference_corrections`` and ``template_deviation``
-    (the coverage deviation of the query with the template's labels in ``mask``, which no weight
-    changes) an answer must also pass the correction test: the prior must no longer explain its
-    anomaly (rule ``"both"`` of ``calibrated_fusion``). Otherwise the first weight of the grid ``j / WEIGHT_GRID`` that
+    starts at the first step all the same). Otherwise the first weight of the grid ``j / WEIGHT_GRID`` that
     passes (the test need not be monotone in beta: the prior alone can overshoot the neighbours'
     coverage, so the search walks up from zero). Where no weight passes,
     the evidence weight ``beta_p`` (one for a query that deviates more than every reference). The union
     pixels whose label can change are gathered once: each try costs one argmax over them and a bincount.
+
+    With ``reference_corrections`` and ``template_deviation`` (the coverage deviation of the query with
+    the template's labels in ``mask``, which no weight changes) an answer must also pass the correction
+    test: the prior must no longer explain its anomaly (rule ``"both"`` of ``calibrated_fusion``).
     """
     query_weight(0.0, pooling)  # validates the pooling
     q = np.asarray(query_logits, dtype=np.float32)
