@@ -71,6 +71,8 @@ CALIBRATED = (
 CORRECTION_TRIGGER = ("prior+query", "gt-prior+query", "prior+query-both-tests")
 #: The calibrated methods with the least-weight rule that also run the confidence test.
 LEAST_RULE = (*CORRECTION_TRIGGER, "prior+query-coverage-trigger")
+#: The core's weight rule of each calibrated method that does not use ``"least"``.
+WEIGHT_RULE = {"prior+query-evidence": "evidence", "prior+query-product": "evidence", "prior+query-both-tests": "both"}
 DEFAULT_K = 5
 DEFAULT_L = 20
 #: GPS exclusion radius around the query's position, in metres.
@@ -328,9 +330,7 @@ class Engine:
         t0 = time.perf_counter()
         if method in CALIBRATED:
             pooling = "product" if method == "prior+query-product" else "log-linear"
-            rule = "evidence" if method in ("prior+query-evidence", "prior+query-product") else "least"
-            if method == "prior+query-both-tests":
-                rule = "both"
+            rule = WEIGHT_RULE.get(method, "least")
             conf_test = self._tests_confidence(method, a, gt)
             r = calibrated_fusion(
                 q,
