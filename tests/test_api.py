@@ -16,6 +16,7 @@ from PIL import Image
 
 from app import imaging
 from app.api import rle
+from app.engine import METHODS
 from app.main import create_app
 from app.settings import Settings
 from index_builder.build import build_index
@@ -145,7 +146,7 @@ def test_the_pictures_of_a_request_are_its_masks(client: TestClient) -> None:
 
 
 def test_every_method_answers(client: TestClient) -> None:
-    for method in ("base", "dataset-avg", "prior", "paper", "paper-literal", "prior+query"):
+    for method in (m for m in METHODS if not m.startswith("gt-")):  # the variants and ablations too
         r = post(client, png(QUERY), method=method)
         assert r.status_code == 200, (method, r.text)
         assert r.json()["method"] == method

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -156,3 +158,10 @@ def test_accuracy_protocols_never_index_a_query_drive(protocol: str, assets: Pat
         assert sorted(p.name for p in (tmp_path / group).iterdir()) == sorted(
             p.name for p in (tmp_path / f"{group}_labels").iterdir()
         )
+
+
+def test_protocol_layout_refuses_a_folder_without_the_asset_index(tmp_path: Path) -> None:
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "accuracy" / "prepare.py"), str(tmp_path),
+                          str(tmp_path / "out")], capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert run.returncode == 1 and "camvid/index.csv not found" in run.stderr
+    assert not (tmp_path / "out").exists()  # nothing laid out
