@@ -6,7 +6,9 @@ For every ``<work>/eval-<tag>/<network>/<column>/results.json`` (run with ``prio
 ``prior+query-coverage-trigger`` among the methods) it prints, per frame path of the default (README steps
 3 and 6):
 
-- *corrected*: the correction test fired and the prior was used (the least passing eighth);
+- *corrected*: the correction test fired and the prior was used (the least passing eighth): how many,
+  how many of them passed the coverage test as they were (they get the first eighth), and their median
+  weight;
 - *left, coverage flags*: the correction test left a frame whose coverage test fires, the frames the
   previous default (the coverage test as the trigger) fused: their mean base IoU and the previous
   default's on them, and the median p-values of the two tests;
@@ -57,10 +59,13 @@ def summary(results: dict[str, Any]) -> dict[str, Any]:
     for f in frames:
         by.setdefault(path_of(f), []).append(f)
     flagged, six = by.get("left, coverage flags", []), by.get("step 6", [])
+    corrected = by.get("corrected", [])
     deltas = [f["prior+query"] - f["base"] for f in six]
     return {
         "n": len(frames),
-        "corrected": len(by.get("corrected", [])),
+        "corrected": len(corrected),
+        "corrected_passing": sum(f["evidence"]["p_value"] >= DEFAULT_ALPHA for f in corrected),
+        "corrected_weight": median([f["evidence"]["prior_weight"] for f in corrected]),
         "flagged": len(flagged),
         "flagged_base": mean([f["base"] for f in flagged]),
         "flagged_previous": mean([f[PREVIOUS] for f in flagged if PREVIOUS in f]),
@@ -77,7 +82,8 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
     ap.add_argument("--tag", action="append", required=True, help="run_table.py's --tag (repeatable)")
     args = ap.parse_args()
-    print("| run | network | column | frames | corrected | left, coverage flags: n, base -> previous default "
+    print("| run | network | column | frames | corrected: n (passing the coverage test), median weight "
+          "| left, coverage flags: n, base -> previous default "
           "(median p, p_c) | step 6: n, mean change on them | step 6: change of the mean |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|")
     for tag in args.tag:
@@ -91,7 +97,10 @@ def main() -> None:
                 else ""
             )
             six = f"{s['step6']}" + (f", {s['step6_on']:+.1f}" if s["step6"] else "")
-            print(f"| {tag} | {net} | {col} | {s['n']} | {s['corrected']} | {flagged} | {six} "
+            corrected = f"{s['corrected']}" + (
+                f" ({s['corrected_passing']}), {s['corrected_weight']:.3f}" if s["corrected"] else ""
+            )
+            print(f"| {tag} | {net} | {col} | {s['n']} | {corrected} | {flagged} | {six} "
                   f"| {s['step6_change']:+.2f} |")  # fmt: skip
 
 

@@ -12,10 +12,13 @@ on the image and on its mirror (flipped back) and records
 - ``conf``: the mean max-softmax;
 - ``dis``: the share of pixels whose label differs between the two answers;
 - ``road_dis``: the same among the pixels either answer calls road;
+- ``energy``: the mean logsumexp of the logits, and ``margin``: the mean gap between the two largest
+  logits (the logits' scale, a standard training-free out-of-distribution score; one forward);
 
 and prints each column's median, the share of frames above every reference (the strictest level, as the
-confidence test uses) and above the references' 95 % quantile, next to the pooled road IoU of the
-network's answer and of the two answers' mean softmax (flip averaging). The test would need a second
+confidence test uses; below every reference for ``conf``, ``energy`` and ``margin``) and, for ``dis``,
+above the references' 95 % quantile, next to the pooled road IoU of the network's answer and of the two
+answers' mean softmax (flip averaging). The test would need a second
 forward per query: it is worth it only if it separates the columns the other statistics do not.
 """
 
@@ -38,7 +41,7 @@ from index_builder.evaluate import _queries  # noqa: E402
 
 COLUMNS = (("clean_day", "day", "none"), ("real_dusk", "dusk", "none"), ("night", "day", "night"),
            ("fog", "day", "fog"), ("snow", "day", "snow"), ("rain", "day", "rain"))  # fmt: skip
-STATS = ("conf", "dis", "road_dis")
+STATS = ("conf", "dis", "road_dis", "energy", "margin")
 
 
 def main() -> None:
@@ -54,24 +57,29 @@ def main() -> None:
 
     def both(img: np.ndarray) -> tuple[dict[str, float], np.ndarray, np.ndarray]:
         """The statistics, the network's labels and the flip-averaged labels."""
-        a = log_softmax(seg.logits(img))
+        x = seg.logits(img)
+        a = log_softmax(x)
         b = log_softmax(seg.logits(np.ascontiguousarray(img[:, ::-1]))[:, :, ::-1])
         la, lb = a.argmax(0), b.argmax(0)
         either = (la == road) | (lb == road)
+        top2 = np.sort(x, axis=0)[-2:]
         stats = {"conf": float(np.exp(a.max(0)).mean()), "dis": float((la != lb).mean()),
-                 "road_dis": float(((la == road) != (lb == road)).sum() / max(int(either.sum()), 1))}  # fmt: skip
+                 "road_dis": float(((la == road) != (lb == road)).sum() / max(int(either.sum()), 1)),
+                 "energy": float((x - a).mean()),  # log softmax = x - logsumexp(x), the same for every class
+                 "margin": float((top2[1] - top2[0]).mean())}  # fmt: skip
         return stats, la, (np.exp(a) + np.exp(b)).argmax(0)
 
     data = args.work / "data"
-    refs = {s: np.array(v) for s, v in zip(STATS, zip(*[[both(imaging.decode(f))[0][s] for s in STATS]
-                                                        for f in imaging.list_images(data / "refs")],
-                                                      strict=True), strict=True)}  # fmt: skip
+    ref_rows = [both(imaging.decode(f))[0] for f in imaging.list_images(data / "refs")]
+    refs = {s: np.array([r[s] for r in ref_rows]) for s in STATS}
     print(f"{args.network}: {refs['dis'].size} references; median conf {np.median(refs['conf']):.3f}, "
           f"dis {np.median(refs['dis']):.4f} (max {refs['dis'].max():.4f}), road_dis {np.median(refs['road_dis']):.4f} "
-          f"(max {refs['road_dis'].max():.4f})")  # fmt: skip
+          f"(max {refs['road_dis'].max():.4f}), energy {np.median(refs['energy']):.3f}, margin "
+          f"{np.median(refs['margin']):.3f}")  # fmt: skip
     print("| column | road IoU: base | flip-averaged | median conf | below every ref | median dis | above every ref "
-          "| above the 95 % quantile | median road_dis | above every ref |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| above the 95 % quantile | median road_dis | above every ref | energy below every ref "
+          "| margin below every ref |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for col, folder, cond in COLUMNS:
         rows: dict[str, list[float]] = {s: [] for s in STATS}
         inter, union = np.zeros(2), np.zeros(2)
@@ -88,11 +96,12 @@ def main() -> None:
                 inter[j] += (p & t_road).sum()
                 union[j] += (p | t_road).sum()
         iou = 100 * inter / np.maximum(union, 1)
-        c, d, rd = (np.array(rows[s]) for s in STATS)
+        c, d, rd, en, mg = (np.array(rows[s]) for s in STATS)
         print(f"| {col} | {iou[0]:.1f} | {iou[1]:.1f} | {np.median(c):.3f} | {np.mean(c < refs['conf'].min()):.0%} "
               f"| {np.median(d):.4f} | {np.mean(d > refs['dis'].max()):.0%} "
               f"| {np.mean(d > np.quantile(refs['dis'], 0.95)):.0%} | {np.median(rd):.4f} "
-              f"| {np.mean(rd > refs['road_dis'].max()):.0%} |", flush=True)  # fmt: skip
+              f"| {np.mean(rd > refs['road_dis'].max()):.0%} | {np.mean(en < refs['energy'].min()):.0%} "
+              f"| {np.mean(mg < refs['margin'].min()):.0%} |", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

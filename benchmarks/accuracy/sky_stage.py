@@ -20,7 +20,8 @@ label of road is left as it was:
   the neighbours' (the least such eighth at a tie), not the least that passes.
 
 Prints the pooled sky IoU (void ignored; severity 3, seed 0) of the base network, the default (road
-alone: the sky changes only where the road's fusion moves it), and the three stages.
+alone: the sky changes only where the road's fusion moves it), and the three stages; and the share of the
+true sky that lies inside the road's union (where the road alone can move it).
 """
 
 from __future__ import annotations
@@ -41,7 +42,6 @@ from app import imaging  # noqa: E402
 from app.core import fusion as fu  # noqa: E402
 from app.core.calibrated import DEFAULT_ALPHA, WEIGHT_GRID, p_value, prior_weight  # noqa: E402
 from app.engine import Engine  # noqa: E402
-from index_builder.build import build_search_index, choose_search  # noqa: E402
 from index_builder.conditions import apply_condition  # noqa: E402
 from index_builder.evaluate import _place_of, _queries  # noqa: E402
 
@@ -62,13 +62,10 @@ def sky_statistics(
 def reference_nulls(eng: Engine, sky: int, k: int, l: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Every reference's sky deviation and correction against its own top-l / top-k from other places."""
     idx = eng.index
-    desc = np.ascontiguousarray(idx.descriptors, dtype=np.float32)
-    places, cov = np.asarray(idx.places), np.asarray(idx.coverage, dtype=np.float64)
-    search = build_search_index(desc, choose_search(len(desc), dim=desc.shape[1]))
+    cov = np.asarray(idx.coverage, dtype=np.float64)
     devs, corrs = [], []
-    for i in range(len(desc)):
-        _, ids = search.search(desc[i : i + 1], min(len(desc), l + int((places == places[i]).sum())))
-        keep = ids[0][(ids[0] >= 0) & (places[np.maximum(ids[0], 0)] != places[i])][:l]
+    for i in range(len(idx)):
+        keep = np.array([n.id for n in idx.search(np.asarray(idx.descriptors[i]), l, exclude_place=str(idx.places[i]))])
         own = fu.argmax_labels(np.asarray(idx.logits[i], dtype=np.float32))
         tmpl = fu.argmax_labels(fu.template_mean(np.asarray(idx.logits[np.sort(keep[:k])], dtype=np.float32)))
         dev, corr, _ = sky_statistics(own, tmpl, cov[keep].mean(0), sky, eng.road)
@@ -142,12 +139,13 @@ def main() -> None:
     devs, corrs = reference_nulls(eng, sky, 5, 20)
     print(f"{args.network}: sky deviation null median {np.median(devs):.3f} (95 % {np.quantile(devs, 0.95):.3f}), "
           f"correction null median {np.median(corrs):.3f} (95 % {np.quantile(corrs, 0.95):.3f})")  # fmt: skip
-    print("| column | " + " | ".join(f"sky IoU: {m}" for m in METHODS) + " | stage fires on | its mean weight |")
-    print("|---" * (len(METHODS) + 3) + "|")
+    print("| column | " + " | ".join(f"sky IoU: {m}" for m in METHODS)
+          + " | stage fires on | its mean weight | true sky in the road's union |")  # fmt: skip
+    print("|---" * (len(METHODS) + 4) + "|")
     data = args.work / "data"
     for col, folder, cond in COLUMNS:
         inter, union = np.zeros(len(METHODS)), np.zeros(len(METHODS))
-        fired, weights = 0, []
+        fired, weights, sky_in_road, sky_total = 0, [], 0, 0
         for f, lab in _queries(data / folder, data / f"{folder}_labels", None):
             name = f.relative_to(data / folder).as_posix()
             a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
@@ -168,13 +166,17 @@ def main() -> None:
             truth = imaging.load_label(lab)
             valid = truth != void
             t_sky = (truth == table[sky]) & valid
-            for j, answer in enumerate((eng._query_labels(a), labels, by_corr, by_cov, closest)):
+            base = eng._query_labels(a)
+            sky_in_road += int((t_sky & fu.union_mask(base, a_s, [road])).sum())
+            sky_total += int(t_sky.sum())
+            for j, answer in enumerate((base, labels, by_corr, by_cov, closest)):
                 p_sky = (answer == sky) & valid
                 inter[j] += (p_sky & t_sky).sum()
                 union[j] += (p_sky | t_sky).sum()
         iou = 100 * inter / np.maximum(union, 1)
         print(f"| {col.replace('_', ' ')} | " + " | ".join(f"{v:.1f}" for v in iou)
-              + f" | {fired} of {len(weights)} | {np.mean(weights):.2f} |", flush=True)  # fmt: skip
+              + f" | {fired} of {len(weights)} | {np.mean(weights):.2f} | {sky_in_road / max(sky_total, 1):.2f} |",
+              flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -1,0 +1,178 @@
+"""Frame-level checks behind NOTES.md sections 9 and 10, replayed through the engine.
+
+    python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe guard
+    python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe agreement
+
+``guard`` (section 9): two guards on step 6 (the confidence test's per-pixel weight on a frame the
+correction test leaves): keep its answer only where the answer's coverage p-value is at least the
+query's own ("no less normal"), or only where the query's correction p-value is below 0.5 (the prior
+pulls the coverage towards the neighbours). It prints, per cell, the frames step 6 acts on, how many
+each guard keeps, and the pooled road IoU of the base, the default and the two guarded defaults.
+
+``agreement`` (section 10): among the frames whose correction test fires, the share of the template's
+road (top-k, store resolution) that the query also calls road, against the same share for every
+reference and its own template from other places. The frames are split by what the variant
+``prior+query-both-tests`` did to them against the default (harmed: more than 2 IoU lower, helped:
+more than 2 higher; from the ``both-*`` runs' per-frame records), and for each group it prints the
+median agreement, the share below every reference and the query's median confidence (mean max-softmax)
+on its true road pixels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+from app import imaging  # noqa: E402
+from app.core import fusion as fu  # noqa: E402
+from app.core.calibrated import DEFAULT_ALPHA, coverage_deviation, log_softmax, p_value  # noqa: E402
+from app.engine import Engine  # noqa: E402
+from index_builder.build import downsample_logits  # noqa: E402
+from index_builder.conditions import apply_condition  # noqa: E402
+from index_builder.evaluate import _place_of, _queries  # noqa: E402
+
+COLUMNS = {"real_dusk": ("dusk", "none"), "clean_day": ("day", "none"), "night": ("day", "night"),
+           "fog": ("day", "fog"), "snow": ("day", "snow"), "rain": ("day", "rain"),
+           "jpeg": ("day", "jpeg_compression")}  # fmt: skip
+GUARD_CELLS = [
+    ("queries-0006R0", "espnetv2-s2.0-cityscapes", c) for c in ("clean_day", "real_dusk", "snow", "fog", "rain")
+]
+GUARD_CELLS += [("main", "espnet-camvid", c) for c in ("snow", "rain", "fog")]
+GUARD_CELLS += [("main", "espnetv2-s2.0-cityscapes", c) for c in ("snow", "rain")]
+AGREEMENT_CELLS = [
+    ("both-main", "espnet-camvid", "real_dusk"), ("both-main", "espnet-camvid", "fog"),
+    ("both-main", "espnetv2-s2.0-cityscapes", "real_dusk"), ("both-main", "espnetv2-s2.0-cityscapes", "clean_day"),
+    ("both-main", "espnetv2-s2.0-cityscapes", "fog"), ("both-main", "espnetv2-s2.0-cityscapes", "night"),
+    ("both-main", "espnet-cityscapes", "night"), ("both-0006R0", "espnet-camvid", "real_dusk"),
+    ("both-0006R0", "espnet-camvid", "clean_day"), ("both-jpeg", "espnet-cityscapes", "jpeg"),
+    ("both-jpeg", "espnetv2-s2.0-cityscapes", "jpeg"),
+]  # fmt: skip
+
+
+def engine_for(work: Path, assets: Path, net: str, protocol: str) -> tuple[Engine, Path]:
+    suffix = "" if protocol == "main" else f"-{protocol}"
+    data = work / ("data" if protocol == "main" else f"data-{protocol}")
+    return Engine.from_index(work / f"index-{net}-thumbnail{suffix}", assets / "weights", verify=False), data
+
+
+def road_agreement(labels: NDArray[np.int64], template: NDArray[np.int64], road: int) -> float:
+    """The share of the template's road that ``labels`` also call road."""
+    t_road = template == road
+    return float(((labels == road) & t_road).sum() / max(int(t_road.sum()), 1))
+
+
+def reference_agreements(eng: Engine, k: int = 5) -> NDArray[np.float64]:
+    """Each reference's road agreement with the template of its top-k from other places (sorted)."""
+    idx = eng.index
+    out = []
+    for i in range(len(idx)):
+        nb = idx.search(np.asarray(idx.descriptors[i]), k, exclude_place=str(idx.places[i]))
+        own = fu.argmax_labels(np.asarray(idx.logits[i], dtype=np.float32))
+        tmpl = fu.argmax_labels(idx.stored_logits(sorted(n.id for n in nb)).astype(np.float32).mean(0))
+        out.append(road_agreement(own, tmpl, eng.road))
+    return np.sort(out)
+
+
+def guard(work: Path, assets: Path) -> None:
+    print("| protocol | network | column | step 6 acts on | kept: no less normal | kept: pull | base | default "
+          "| guarded: no less normal | guarded: pull |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for protocol, net, col in GUARD_CELLS:
+        eng, data = engine_for(work, assets, net, protocol)
+        table = np.asarray(eng.segmenter.label_maps["camvid"])
+        void = int(table[eng.segmenter.void_class]) if eng.segmenter.void_class is not None else -1
+        folder, cond = COLUMNS[col]
+        inter, union = np.zeros(4), np.zeros(4)
+        acts = kept = pulled = 0
+        for f, lab in _queries(data / folder, data / f"{folder}_labels", None):
+            name = f.relative_to(data / folder).as_posix()
+            a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
+            r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
+            ev, guarded, by_pull = r.extra, r.labels, r.labels
+            if (ev.get("correction_p_value", 1.0) >= DEFAULT_ALPHA and ev.get("confidence_p_value") is not None
+                    and ev.get("prior_weight", 0.0) > 0):  # fmt: skip
+                acts += 1
+                _, cl = eng._coverages(a, False)
+                p0, p1 = (p_value(coverage_deviation(fu.coverage(x, eng.n_classes), cl), eng.index.calibration)
+                          for x in (base, r.labels))  # fmt: skip
+                if p1 < p0:
+                    guarded = base
+                else:
+                    kept += 1
+                if ev["correction_p_value"] < 0.5:
+                    pulled += 1
+                else:
+                    by_pull = base
+            truth = imaging.load_label(lab)
+            valid = truth != void
+            t_road = (truth == table[eng.road]) & valid
+            for j, labels in enumerate((base, r.labels, guarded, by_pull)):
+                p = (labels == eng.road) & valid
+                inter[j] += (p & t_road).sum()
+                union[j] += (p | t_road).sum()
+        iou = 100 * inter / np.maximum(union, 1)
+        print(f"| {protocol} | {net} | {col} | {acts} | {kept} | {pulled} | "
+              + " | ".join(f"{v:.2f}" for v in iou) + " |", flush=True)  # fmt: skip
+
+
+def group_cell(group: list[tuple[float, float]], ref: NDArray[np.float64]) -> str:
+    """n, median agreement, share below every reference, median confidence on the true road."""
+    if not group:
+        return "0"
+    x, c = np.array(group).T
+    return f"{len(group)}, {np.median(x):.2f}, {np.mean(x < ref[0]):.0%}, {np.nanmedian(c):.2f}"
+
+
+def agreement(work: Path, assets: Path) -> None:
+    print("| run | network | column | references: median (5 %) | harmed: n, median, below every ref, confidence "
+          "| helped: the same | the rest: the same |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
+    nulls: dict[tuple[str, str], NDArray[np.float64]] = {}
+    for tag, net, col in AGREEMENT_CELLS:
+        protocol = "queries-0006R0" if tag == "both-0006R0" else "main"
+        eng, data = engine_for(work, assets, net, protocol)
+        ref = nulls.setdefault((net, protocol), reference_agreements(eng))
+        table = np.asarray(eng.segmenter.label_maps["camvid"])
+        records = json.loads((work / f"eval-{tag}/{net}/{col}/results.json").read_text())["per_frame"]
+        by_name = {r["name"]: r for r in records}
+        hw = tuple(eng.index.manifest["store_resolution"])
+        folder, cond = COLUMNS[col]
+        groups: dict[str, list[tuple[float, float]]] = {"harmed": [], "helped": [], "rest": []}
+        for f, lab in _queries(data / folder, data / f"{folder}_labels", None):
+            name = f.relative_to(data / folder).as_posix()
+            rec = by_name[name]
+            if rec["evidence"].get("correction_p_value", 1.0) >= DEFAULT_ALPHA:
+                continue
+            a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
+            small = fu.argmax_labels(downsample_logits(a.query_logits[None], hw)[0].astype(np.float32))
+            tmpl = fu.argmax_labels(eng.index.stored_logits([m.id for m in a.top_k]).astype(np.float32).mean(0))
+            t_road = imaging.load_label(lab) == table[eng.road]
+            conf = float(np.exp(log_softmax(a.query_logits).max(0))[t_road].mean()) if t_road.any() else float("nan")
+            change = rec["prior+query-both-tests"] - rec["prior+query"]
+            group = "harmed" if change < -2 else "helped" if change > 2 else "rest"
+            groups[group].append((road_agreement(small, tmpl, eng.road), conf))
+
+        print(f"| {tag} | {net} | {col} | {np.median(ref):.2f} ({np.quantile(ref, 0.05):.2f}) | "
+              + " | ".join(group_cell(groups[k], ref) for k in ("harmed", "helped", "rest")) + " |",
+              flush=True)  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
+    ap.add_argument("--assets", type=Path, required=True)
+    ap.add_argument("--probe", choices=("guard", "agreement"), required=True)
+    args = ap.parse_args()
+    (guard if args.probe == "guard" else agreement)(args.work, args.assets)
+
+
+if __name__ == "__main__":
+    main()
