@@ -2,6 +2,7 @@
 
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe guard
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe agreement
+    python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe weights
 
 ``guard`` (section 9): two guards on step 6 (the confidence test's per-pixel weight on a frame the
 correction test leaves): keep its answer only where the answer's coverage p-value is at least the
@@ -16,6 +17,13 @@ reference and its own template from other places. The frames are split by what t
 more than 2 higher; from the ``both-*`` runs' per-frame records), and for each group it prints the
 median agreement, the share below every reference and the query's median confidence (mean max-softmax)
 on its true road pixels.
+
+``weights`` (section 6): on the frames step 6 acts on, the default's per-pixel prior weight (the query's
+normalised entropy ``H_q``) against three others: inverse-entropy weights ``w = H_q / (H_q + H_t)``, with
+``H_t`` the template's normalised entropy at the same pixel (each expert counts as much as it is sure);
+``H_q`` of the query's logits at the store resolution (the template's own detail); and ``H_q`` averaged
+over a window of 1/8 of the image (a regional failure rather than a pixel's). Prints the pooled road IoU
+of the base, the default and each alternative per cell (``--cells PROTOCOL/NETWORK/COLUMN,...``).
 """
 
 from __future__ import annotations
@@ -33,7 +41,13 @@ sys.path.insert(0, str(HERE.parents[1]))
 
 from app import imaging  # noqa: E402
 from app.core import fusion as fu  # noqa: E402
-from app.core.calibrated import DEFAULT_ALPHA, coverage_deviation, log_softmax, p_value  # noqa: E402
+from app.core.calibrated import (  # noqa: E402
+    DEFAULT_ALPHA,
+    coverage_deviation,
+    log_softmax,
+    normalised_entropy,
+    p_value,
+)
 from app.engine import Engine  # noqa: E402
 from index_builder.build import downsample_logits  # noqa: E402
 from index_builder.conditions import apply_condition  # noqa: E402
@@ -55,6 +69,11 @@ AGREEMENT_CELLS = [
     ("both-0006R0", "espnet-camvid", "clean_day"), ("both-jpeg", "espnet-cityscapes", "jpeg"),
     ("both-jpeg", "espnetv2-s2.0-cityscapes", "jpeg"),
 ]  # fmt: skip
+
+
+WEIGHT_CELLS = [("main", n, c) for n in ("espnet-camvid", "espnetv2-s2.0-cityscapes", "espnet-cityscapes")
+                for c in ("clean_day", "real_dusk", "fog", "snow", "rain", "night")]  # fmt: skip
+WEIGHT_CELLS += [("queries-0006R0", "espnetv2-s2.0-cityscapes", c) for c in ("clean_day", "real_dusk", "rain")]
 
 
 def engine_for(work: Path, assets: Path, net: str, protocol: str) -> tuple[Engine, Path]:
@@ -97,8 +116,7 @@ def guard(work: Path, assets: Path) -> None:
             a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
             r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
             ev, guarded, by_pull = r.extra, r.labels, r.labels
-            if (ev.get("correction_p_value", 1.0) >= DEFAULT_ALPHA and ev.get("confidence_p_value") is not None
-                    and ev.get("prior_weight", 0.0) > 0):  # fmt: skip
+            if step6_acts(ev):
                 acts += 1
                 _, cl = eng._coverages(a, False)
                 p0, p1 = (p_value(coverage_deviation(fu.coverage(x, eng.n_classes), cl), eng.index.calibration)
@@ -121,6 +139,74 @@ def guard(work: Path, assets: Path) -> None:
         iou = 100 * inter / np.maximum(union, 1)
         print(f"| {protocol} | {net} | {col} | {acts} | {kept} | {pulled} | "
               + " | ".join(f"{v:.2f}" for v in iou) + " |", flush=True)  # fmt: skip
+
+
+def step6_acts(ev: dict[str, float]) -> bool:
+    """Whether the default's answer came from step 6 (the correction test left it, the confidence test fired)."""
+    return (ev.get("correction_p_value", 1.0) >= DEFAULT_ALPHA and ev.get("confidence_p_value") is not None
+            and ev.get("prior_weight", 0.0) > 0)  # fmt: skip
+
+
+def box_mean(x: NDArray[np.float32], size: tuple[int, int]) -> NDArray[np.float32]:
+    """(H, W) mean over a centred window of ``size`` (the window shrinks at the edges)."""
+    import torch
+    import torch.nn.functional as F
+
+    t = torch.from_numpy(np.ascontiguousarray(x))[None, None]
+    kh, kw = (s | 1 for s in size)  # odd, so the window is centred
+    return F.avg_pool2d(t, (kh, kw), stride=1, padding=(kh // 2, kw // 2), count_include_pad=False)[0, 0].numpy()
+
+
+WEIGHT_RULES = ("H_q / (H_q + H_t)", "H_q at the store resolution", "H_q over a window of 1/8 the image")
+
+
+def weights(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
+    print(
+        "| protocol | network | column | step 6 acts on | base | default (w = H_q) | " + " | ".join(WEIGHT_RULES) + " |"
+    )
+    print("|---|---|---|---|---|---|" + "---|" * len(WEIGHT_RULES))
+    for protocol, net, col in cells:
+        eng, data = engine_for(work, assets, net, protocol)
+        table = np.asarray(eng.segmenter.label_maps["camvid"])
+        void = int(table[eng.segmenter.void_class]) if eng.segmenter.void_class is not None else -1
+        hw = tuple(eng.index.manifest["store_resolution"])
+        folder, cond = COLUMNS[col]
+        n = 2 + len(WEIGHT_RULES)
+        inter, union = np.zeros(n), np.zeros(n)
+        acts = 0
+        for f, lab in _queries(data / folder, data / f"{folder}_labels", None):
+            name = f.relative_to(data / folder).as_posix()
+            a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
+            r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
+            answers = [base, r.labels] + [r.labels] * len(WEIGHT_RULES)
+            if step6_acts(r.extra):
+                acts += 1
+                q = a.query_logits
+                c, h, w_ = q.shape
+                inside = fu.union_mask(base, eng._template_labels(a, False), eng.targets)
+                idx = np.flatnonzero(inside)
+                qm = np.take(q.reshape(c, -1), idx, axis=1).astype(np.float32)
+                sm = fu.logit_columns(eng._template(a, False), idx)
+                hq, ht = normalised_entropy(qm), normalised_entropy(sm)
+                small = downsample_logits(q[None], hw)[0].astype(np.float32)
+                h_small = normalised_entropy(small.reshape(c, -1)).reshape(hw)
+                yi = np.minimum(np.arange(h) * hw[0] // h, hw[0] - 1)
+                xi = np.minimum(np.arange(w_) * hw[1] // w_, hw[1] - 1)
+                h_full = normalised_entropy(q.reshape(c, -1)).reshape(h, w_)
+                for j, w in enumerate((hq / np.maximum(hq + ht, 1e-6), h_small[yi][:, xi].reshape(-1)[idx],
+                                       box_mean(h_full, (h // 8, w_ // 8)).reshape(-1)[idx])):  # fmt: skip
+                    labels = base.copy()
+                    labels.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)
+                    answers[2 + j] = labels
+            truth = imaging.load_label(lab)
+            valid = truth != void
+            t_road = (truth == table[eng.road]) & valid
+            for j, labels in enumerate(answers):
+                p = (labels == eng.road) & valid
+                inter[j] += (p & t_road).sum()
+                union[j] += (p | t_road).sum()
+        iou = 100 * inter / np.maximum(union, 1)
+        print(f"| {protocol} | {net} | {col} | {acts} | " + " | ".join(f"{v:.2f}" for v in iou) + " |", flush=True)
 
 
 def group_cell(group: list[tuple[float, float]], ref: NDArray[np.float64]) -> str:
@@ -169,9 +255,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
     ap.add_argument("--assets", type=Path, required=True)
-    ap.add_argument("--probe", choices=("guard", "agreement"), required=True)
+    ap.add_argument("--probe", choices=("guard", "agreement", "weights"), required=True)
+    ap.add_argument("--cells", default=None, help="weights only: PROTOCOL/NETWORK/COLUMN,... (default: all)")
     args = ap.parse_args()
-    (guard if args.probe == "guard" else agreement)(args.work, args.assets)
+    if args.probe == "weights":
+        cells = [tuple(c.split("/")) for c in args.cells.split(",")] if args.cells else WEIGHT_CELLS
+        weights(args.work, args.assets, cells)
+    else:
+        (guard if args.probe == "guard" else agreement)(args.work, args.assets)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,102 @@
+"""Exploration: does shifting each reference onto the query before averaging make a better template?
+
+    python benchmarks/accuracy/template_alignment.py --work /tmp/simplace-eval --assets ../shared/assets
+
+The references are look-alikes, not revisits: their road sits a little left, right, higher or lower than
+the query's. Before the top-k are averaged, each is shifted (at the store resolution, edges repeated) by
+the offset within ``--radius`` store pixels at which its labels agree best with the query's own labels,
+each query pixel counted by the query's confidence there (max-softmax), so the pixels the network is sure
+of steer the shift. The template, the default and the prior alone are then scored with the shifted
+template; the references' stored calibration is left as it is (it was made with unshifted templates).
+
+Prints, per network and column, the pooled road IoU of the base, the prior alone (the template's labels)
+unshifted and shifted, and the default unshifted and shifted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+sys.path.insert(0, str(HERE))
+
+from frame_probes import COLUMNS, engine_for  # noqa: E402
+
+from app import imaging  # noqa: E402
+from app.core import fusion as fu  # noqa: E402
+from app.core.calibrated import log_softmax  # noqa: E402
+from app.engine import Analysis  # noqa: E402
+from index_builder.build import downsample_logits  # noqa: E402
+from index_builder.conditions import apply_condition  # noqa: E402
+from index_builder.evaluate import _place_of, _queries  # noqa: E402
+
+CELLS = [("espnet-camvid", c) for c in ("clean_day", "real_dusk", "snow", "rain", "fog")]
+CELLS += [("espnetv2-s2.0-cityscapes", c) for c in ("clean_day", "real_dusk", "snow", "night")]
+
+
+def shifted(x: NDArray[np.float32], dy: int, dx: int) -> NDArray[np.float32]:
+    """(C, h, w) moved by (dy, dx) pixels, the edges repeated."""
+    _, h, w = x.shape
+    yi = np.clip(np.arange(h) - dy, 0, h - 1)
+    xi = np.clip(np.arange(w) - dx, 0, w - 1)
+    return x[:, yi][:, :, xi]
+
+
+def aligned_template(rows: NDArray[np.float32], query_small: NDArray[np.float32], radius: int) -> NDArray[np.float32]:
+    """The mean of ``rows`` (k, C, h, w), each shifted to agree best with the query's confident labels."""
+    lq = log_softmax(query_small)
+    a_q, conf = lq.argmax(0), np.exp(lq.max(0))
+    offsets = [(dy, dx) for dy in range(-radius, radius + 1, 2) for dx in range(-radius, radius + 1, 2)]
+    out = []
+    for r in rows:
+        a_r = r.argmax(0)
+        scores = [float((conf * (shifted(a_r[None], dy, dx)[0] == a_q)).sum()) for dy, dx in offsets]
+        out.append(shifted(r, *offsets[int(np.argmax(scores))]))
+    return np.mean(out, axis=0).astype(np.float32)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
+    ap.add_argument("--assets", type=Path, required=True)
+    ap.add_argument("--radius", type=int, default=8, help="largest shift, in store pixels (steps of 2)")
+    args = ap.parse_args()
+    print("| network | column | base | prior | prior, shifted | default | default, shifted |")
+    print("|---|---|---|---|---|---|---|")
+    for net, col in CELLS:
+        eng, data = engine_for(args.work, args.assets, net, "main")
+        table = np.asarray(eng.segmenter.label_maps["camvid"])
+        void = int(table[eng.segmenter.void_class]) if eng.segmenter.void_class is not None else -1
+        hw = tuple(eng.index.manifest["store_resolution"])
+        folder, cond = COLUMNS[col]
+        inter, union = np.zeros(5), np.zeros(5)
+        for f, lab in _queries(data / folder, data / f"{folder}_labels", None):
+            name = f.relative_to(data / folder).as_posix()
+            image = apply_condition(imaging.decode(f), cond, 3, 0, name)
+            a = eng.analyse(image, 5, 20, place=_place_of(eng, name))
+            base, prior = eng._query_labels(a), eng._template_labels(a, False).copy()
+            default = eng.apply(a, "prior+query").labels
+            small = downsample_logits(a.query_logits[None], hw)[0].astype(np.float32)
+            rows = eng.index.stored_logits([n.id for n in a.top_k], float32=True)
+            b = Analysis(a.image_size, a.query_logits, a.descriptor, a.neighbours, a.k, a.l)  # fresh caches
+            b._templates[False] = fu.ResizedLogits(aligned_template(rows, small, args.radius), b.image_size)
+            answers = (base, prior, eng._template_labels(b, False), default, eng.apply(b, "prior+query").labels)
+            truth = imaging.load_label(lab)
+            valid = truth != void
+            t_road = (truth == table[eng.road]) & valid
+            for j, labels in enumerate(answers):
+                p = (labels == eng.road) & valid
+                inter[j] += (p & t_road).sum()
+                union[j] += (p | t_road).sum()
+        iou = 100 * inter / np.maximum(union, 1)
+        print(f"| {net} | {col} | " + " | ".join(f"{v:.2f}" for v in iou) + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
