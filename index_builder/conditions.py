@@ -9,8 +9,12 @@ windscreen), ``spatter`` (water and mud splashes), ``motion_blur`` (speed, long 
 camera's or an uplink's encoder; JPEG quality 25, 18, 15, 10, 7 by severity); and five more held out
 longer still (added after the others had been looked at): ``pixelate`` (a low-resolution stream),
 ``defocus_blur`` (a lens out of focus), ``elastic_transform`` (local warping: a wet or warped
-windscreen), ``brightness`` (over-exposure, low sun) and ``zoom_blur`` (fast forward motion). Their
-parameters per severity are the library's. That library has no night and no rain, so those two are
+windscreen), ``brightness`` (over-exposure, low sun) and ``zoom_blur`` (fast forward motion); and
+four added after those had been looked at: ``shot_noise`` (photon noise in poor light),
+``speckle_noise`` (multiplicative sensor noise), ``saturate`` (an over-saturating colour pipeline) and
+``gaussian_blur`` (a soft lens or a dirty windscreen). Their parameters per severity are the library's.
+(``glass_blur`` is left out: its pixel-swapping loop takes about 3 s a frame here; ``impulse_noise``
+too: the library draws it from an unseeded generator.) That library has no night and no rain, so those two are
 written here:
 
 - **night**: exposure cut and a gamma curve (low light), a cool colour cast (sodium-free street
@@ -39,10 +43,12 @@ from app.errors import UserError
 LIBRARY_CONDITIONS = (
     "fog", "snow", "frost", "spatter", "motion_blur", "gaussian_noise", "contrast", "jpeg_compression",
     "pixelate", "defocus_blur", "elastic_transform", "brightness", "zoom_blur",
+    "shot_noise", "speckle_noise", "saturate", "gaussian_blur",
 )  # fmt: skip
 CONDITIONS = ("none", "night", "fog", "snow", "rain", *LIBRARY_CONDITIONS[2:])
 #: Conditions that draw nothing at random: the same bytes whatever the seed.
-UNSEEDED = ("none", "contrast", "jpeg_compression", "pixelate", "defocus_blur", "brightness", "zoom_blur")
+UNSEEDED = ("none", "contrast", "jpeg_compression", "pixelate", "defocus_blur", "brightness", "zoom_blur", "saturate",
+            "gaussian_blur")  # fmt: skip
 SEVERITIES = (1, 2, 3, 4, 5)
 
 

@@ -55,6 +55,10 @@ HELD_OUT_COLUMNS = (
     ("elastic", "day", "elastic_transform"),
     ("brightness", "day", "brightness"),
     ("zoom blur", "day", "zoom_blur"),
+    ("shot noise", "day", "shot_noise"),
+    ("speckle noise", "day", "speckle_noise"),
+    ("saturate", "day", "saturate"),
+    ("gaussian blur", "day", "gaussian_blur"),
 )
 ROWS = (
     ("base", "Base network"),
