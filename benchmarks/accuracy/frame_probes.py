@@ -3,6 +3,7 @@
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe guard
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe agreement
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe weights
+    python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe local
 
 ``guard`` (section 9): two guards on step 6 (the confidence test's per-pixel weight on a frame the
 correction test leaves): keep its answer only where the answer's coverage p-value is at least the
@@ -24,6 +25,13 @@ normalised entropy ``H_q``) against three others: inverse-entropy weights ``w = 
 ``H_q`` of the query's logits at the store resolution (the template's own detail); and ``H_q`` averaged
 over a window of 1/8 of the image (a regional failure rather than a pixel's). Prints the pooled road IoU
 of the base, the default and each alternative per cell (``--cells PROTOCOL/NETWORK/COLUMN,...``).
+
+``local`` (section 6): the confidence test of step 6 against a local null. The default asks whether the
+query is less confident than every reference; the local test asks whether it is less confident than every
+one of its own top-l neighbours (l = 20: a p-value of 1/21, the level alpha), the references of the places
+most like it. On the frames the correction test leaves, each test's answer is step 6's per-pixel fusion
+where it fires and the query's labels where it does not. Prints, per cell, how many frames each test fires
+on and the pooled road IoU of the base, the default and the local test (same ``--cells``).
 """
 
 from __future__ import annotations
@@ -42,11 +50,14 @@ sys.path.insert(0, str(HERE.parents[1]))
 from app import imaging  # noqa: E402
 from app.core import fusion as fu  # noqa: E402
 from app.core.calibrated import (  # noqa: E402
+    CONFIDENCE_STRIDE,
     DEFAULT_ALPHA,
     coverage_deviation,
     log_softmax,
+    mean_confidence,
     normalised_entropy,
     p_value,
+    uncertainty_labels,
 )
 from app.engine import Engine  # noqa: E402
 from index_builder.build import downsample_logits  # noqa: E402
@@ -209,6 +220,44 @@ def weights(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None
         print(f"| {protocol} | {net} | {col} | {acts} | " + " | ".join(f"{v:.2f}" for v in iou) + " |", flush=True)
 
 
+def local(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
+    print("| protocol | network | column | left by the correction test | fires: every reference | fires: every "
+          "neighbour | base | default | local test |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
+    for protocol, net, col in cells:
+        eng, data = engine_for(work, assets, net, protocol)
+        table = np.asarray(eng.segmenter.label_maps["camvid"])
+        void = int(table[eng.segmenter.void_class]) if eng.segmenter.void_class is not None else -1
+        folder, cond = COLUMNS[col]
+        inter, union = np.zeros(3), np.zeros(3)
+        left = fires_global = fires_local = 0
+        for f, lab in _queries(data / folder, data / f"{folder}_labels", None):
+            name = f.relative_to(data / folder).as_posix()
+            a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
+            r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
+            by_local = r.labels
+            if r.extra.get("correction_p_value", 1.0) >= DEFAULT_ALPHA:
+                left += 1
+                fires_global += step6_acts(r.extra)
+                conf = mean_confidence(a.query_logits, CONFIDENCE_STRIDE)
+                if conf < eng.index.confidence[[n.id for n in a.neighbours]].min():
+                    fires_local += 1
+                    inside = fu.union_mask(base, eng._template_labels(a, False), eng.targets)
+                    by_local = uncertainty_labels(a.query_logits, eng._template(a, False), inside, base)[0]
+                else:
+                    by_local = base
+            truth = imaging.load_label(lab)
+            valid = truth != void
+            t_road = (truth == table[eng.road]) & valid
+            for j, labels in enumerate((base, r.labels, by_local)):
+                p = (labels == eng.road) & valid
+                inter[j] += (p & t_road).sum()
+                union[j] += (p | t_road).sum()
+        iou = 100 * inter / np.maximum(union, 1)
+        print(f"| {protocol} | {net} | {col} | {left} | {fires_global} | {fires_local} | "
+              + " | ".join(f"{v:.2f}" for v in iou) + " |", flush=True)  # fmt: skip
+
+
 def group_cell(group: list[tuple[float, float]], ref: NDArray[np.float64]) -> str:
     """n, median agreement, share below every reference, median confidence on the true road."""
     if not group:
@@ -255,12 +304,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
     ap.add_argument("--assets", type=Path, required=True)
-    ap.add_argument("--probe", choices=("guard", "agreement", "weights"), required=True)
-    ap.add_argument("--cells", default=None, help="weights only: PROTOCOL/NETWORK/COLUMN,... (default: all)")
+    ap.add_argument("--probe", choices=("guard", "agreement", "weights", "local"), required=True)
+    ap.add_argument("--cells", default=None, help="weights, local: PROTOCOL/NETWORK/COLUMN,... (default: all)")
     args = ap.parse_args()
-    if args.probe == "weights":
+    if args.probe in ("weights", "local"):
         cells = [tuple(c.split("/")) for c in args.cells.split(",")] if args.cells else WEIGHT_CELLS
-        weights(args.work, args.assets, cells)
+        (weights if args.probe == "weights" else local)(args.work, args.assets, cells)
     else:
         (guard if args.probe == "guard" else agreement)(args.work, args.assets)
 
