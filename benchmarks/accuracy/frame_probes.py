@@ -4,6 +4,7 @@
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe agreement
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe weights
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe local
+    python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe gate
 
 ``guard`` (section 9): two guards on step 6 (the confidence test's per-pixel weight on a frame the
 correction test leaves): keep its answer only where the answer's coverage p-value is at least the
@@ -32,6 +33,13 @@ one of its own top-l neighbours (l = 20: a p-value of 1/21, the level alpha), th
 most like it. On the frames the correction test leaves, each test's answer is step 6's per-pixel fusion
 where it fires and the query's labels where it does not. Prints, per cell, how many frames each test fires
 on and the pooled road IoU of the base, the default and the local test (same ``--cells``).
+
+``gate`` (section 10): the variant ``prior+query-both-tests`` only for a query less sure than a typical
+reference (its mean confidence below the references' median), the default elsewhere: a network that is as
+sure as on the references it was trained on (ESPNet CamVid at 0001TP's dusk) keeps the default's least
+weight. Prints, per cell, the frames where the variant's answer differs from the default's, how many of
+them the gate lets through, and the pooled road IoU of the base, the default, the variant and the gated
+variant (same ``--cells``; default: GATE_CELLS).
 """
 
 from __future__ import annotations
@@ -85,6 +93,10 @@ AGREEMENT_CELLS = [
 WEIGHT_CELLS = [("main", n, c) for n in ("espnet-camvid", "espnetv2-s2.0-cityscapes", "espnet-cityscapes")
                 for c in ("clean_day", "real_dusk", "fog", "snow", "rain", "night")]  # fmt: skip
 WEIGHT_CELLS += [("queries-0006R0", "espnetv2-s2.0-cityscapes", c) for c in ("clean_day", "real_dusk", "rain")]
+
+GATE_CELLS = [("main", "espnet-camvid", c) for c in ("real_dusk", "fog", "night", "snow", "rain")]
+GATE_CELLS += [("main", "espnetv2-s2.0-cityscapes", c) for c in ("real_dusk", "night", "snow", "clean_day", "jpeg")]
+GATE_CELLS += [("main", "espnet-cityscapes", c) for c in ("real_dusk", "night", "jpeg")]
 
 
 def engine_for(work: Path, assets: Path, net: str, protocol: str) -> tuple[Engine, Path]:
@@ -258,6 +270,41 @@ def local(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
               + " | ".join(f"{v:.2f}" for v in iou) + " |", flush=True)  # fmt: skip
 
 
+def gate(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
+    print("| protocol | network | column | variant differs | gate lets through | base | default | variant "
+          "| gated variant |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
+    for protocol, net, col in cells:
+        eng, data = engine_for(work, assets, net, protocol)
+        table = np.asarray(eng.segmenter.label_maps["camvid"])
+        void = int(table[eng.segmenter.void_class]) if eng.segmenter.void_class is not None else -1
+        typical = float(np.median(eng.index.confidence))
+        folder, cond = COLUMNS[col]
+        inter, union = np.zeros(4), np.zeros(4)
+        differs = through = 0
+        for f, lab in _queries(data / folder, data / f"{folder}_labels", None):
+            name = f.relative_to(data / folder).as_posix()
+            a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
+            base, default = eng._query_labels(a), eng.apply(a, "prior+query").labels
+            variant = eng.apply(a, "prior+query-both-tests").labels
+            gated = default
+            if not np.array_equal(variant, default):
+                differs += 1
+                if eng.query_confidence(a) < typical:
+                    through += 1
+                    gated = variant
+            truth = imaging.load_label(lab)
+            valid = truth != void
+            t_road = (truth == table[eng.road]) & valid
+            for j, labels in enumerate((base, default, variant, gated)):
+                p = (labels == eng.road) & valid
+                inter[j] += (p & t_road).sum()
+                union[j] += (p | t_road).sum()
+        iou = 100 * inter / np.maximum(union, 1)
+        print(f"| {protocol} | {net} | {col} | {differs} | {through} | " + " | ".join(f"{v:.2f}" for v in iou) + " |",
+              flush=True)  # fmt: skip
+
+
 def group_cell(group: list[tuple[float, float]], ref: NDArray[np.float64]) -> str:
     """n, median agreement, share below every reference, median confidence on the true road."""
     if not group:
@@ -304,12 +351,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
     ap.add_argument("--assets", type=Path, required=True)
-    ap.add_argument("--probe", choices=("guard", "agreement", "weights", "local"), required=True)
-    ap.add_argument("--cells", default=None, help="weights, local: PROTOCOL/NETWORK/COLUMN,... (default: all)")
+    ap.add_argument("--probe", choices=("guard", "agreement", "weights", "local", "gate"), required=True)
+    ap.add_argument("--cells", default=None, help="weights, local, gate: PROTOCOL/NETWORK/COLUMN,...")
     args = ap.parse_args()
-    if args.probe in ("weights", "local"):
-        cells = [tuple(c.split("/")) for c in args.cells.split(",")] if args.cells else WEIGHT_CELLS
-        (weights if args.probe == "weights" else local)(args.work, args.assets, cells)
+    if args.probe in ("weights", "local", "gate"):
+        default_cells = GATE_CELLS if args.probe == "gate" else WEIGHT_CELLS
+        cells = [tuple(c.split("/")) for c in args.cells.split(",")] if args.cells else default_cells
+        {"weights": weights, "local": local, "gate": gate}[args.probe](args.work, args.assets, cells)
     else:
         (guard if args.probe == "guard" else agreement)(args.work, args.assets)
 
