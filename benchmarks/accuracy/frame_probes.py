@@ -47,6 +47,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -58,11 +59,9 @@ sys.path.insert(0, str(HERE.parents[1]))
 from app import imaging  # noqa: E402
 from app.core import fusion as fu  # noqa: E402
 from app.core.calibrated import (  # noqa: E402
-    CONFIDENCE_STRIDE,
     DEFAULT_ALPHA,
     coverage_deviation,
     log_softmax,
-    mean_confidence,
     normalised_entropy,
     p_value,
     uncertainty_labels,
@@ -71,6 +70,9 @@ from app.engine import Engine  # noqa: E402
 from index_builder.build import downsample_logits  # noqa: E402
 from index_builder.conditions import apply_condition  # noqa: E402
 from index_builder.evaluate import _place_of, _queries  # noqa: E402
+
+sys.path.insert(0, str(HERE))
+from explore_evidence import road_frames  # noqa: E402
 
 COLUMNS = {"real_dusk": ("dusk", "none"), "clean_day": ("day", "none"), "night": ("day", "night"),
            "fog": ("day", "fog"), "snow": ("day", "snow"), "rain": ("day", "rain"),
@@ -97,6 +99,22 @@ WEIGHT_CELLS += [("queries-0006R0", "espnetv2-s2.0-cityscapes", c) for c in ("cl
 GATE_CELLS = [("main", "espnet-camvid", c) for c in ("real_dusk", "fog", "night", "snow", "rain")]
 GATE_CELLS += [("main", "espnetv2-s2.0-cityscapes", c) for c in ("real_dusk", "night", "snow", "clean_day", "jpeg")]
 GATE_CELLS += [("main", "espnet-cityscapes", c) for c in ("real_dusk", "night", "jpeg")]
+
+
+class PooledRoad:
+    """Pooled road IoU of several answers over a cell's frames (void ignored)."""
+
+    def __init__(self, n: int, road: int) -> None:
+        self.inter, self.union, self.road = np.zeros(n), np.zeros(n), road
+
+    def add(self, answers: Sequence[NDArray[np.int64]], valid: NDArray[np.bool_], t_road: NDArray[np.bool_]) -> None:
+        for j, labels in enumerate(answers):
+            p = (labels == self.road) & valid
+            self.inter[j] += (p & t_road).sum()
+            self.union[j] += (p | t_road).sum()
+
+    def cells(self) -> str:
+        return " | ".join(f"{v:.2f}" for v in 100 * self.inter / np.maximum(self.union, 1))
 
 
 def engine_for(work: Path, assets: Path, net: str, protocol: str) -> tuple[Engine, Path]:
@@ -129,14 +147,10 @@ def guard(work: Path, assets: Path) -> None:
     print("|---|---|---|---|---|---|---|---|---|---|")
     for protocol, net, col in GUARD_CELLS:
         eng, data = engine_for(work, assets, net, protocol)
-        table = np.asarray(eng.segmenter.label_maps["camvid"])
-        void = int(table[eng.segmenter.void_class]) if eng.segmenter.void_class is not None else -1
         folder, cond = COLUMNS[col]
-        inter, union = np.zeros(4), np.zeros(4)
+        score = PooledRoad(4, eng.road)
         acts = kept = pulled = 0
-        for f, lab in _queries(data / folder, data / f"{folder}_labels", None):
-            name = f.relative_to(data / folder).as_posix()
-            a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
+        for a, valid, t_road in road_frames(eng, data, folder, cond):
             r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
             ev, guarded, by_pull = r.extra, r.labels, r.labels
             if step6_acts(ev):
@@ -152,16 +166,9 @@ def guard(work: Path, assets: Path) -> None:
                     pulled += 1
                 else:
                     by_pull = base
-            truth = imaging.load_label(lab)
-            valid = truth != void
-            t_road = (truth == table[eng.road]) & valid
-            for j, labels in enumerate((base, r.labels, guarded, by_pull)):
-                p = (labels == eng.road) & valid
-                inter[j] += (p & t_road).sum()
-                union[j] += (p | t_road).sum()
-        iou = 100 * inter / np.maximum(union, 1)
+            score.add((base, r.labels, guarded, by_pull), valid, t_road)
         print(f"| {protocol} | {net} | {col} | {acts} | {kept} | {pulled} | "
-              + " | ".join(f"{v:.2f}" for v in iou) + " |", flush=True)  # fmt: skip
+              + score.cells() + " |", flush=True)  # fmt: skip
 
 
 def step6_acts(ev: dict[str, float]) -> bool:
@@ -190,16 +197,12 @@ def weights(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None
     print("|---|---|---|---|---|---|" + "---|" * len(WEIGHT_RULES))
     for protocol, net, col in cells:
         eng, data = engine_for(work, assets, net, protocol)
-        table = np.asarray(eng.segmenter.label_maps["camvid"])
-        void = int(table[eng.segmenter.void_class]) if eng.segmenter.void_class is not None else -1
         hw = tuple(eng.index.manifest["store_resolution"])
         folder, cond = COLUMNS[col]
         n = 2 + len(WEIGHT_RULES)
-        inter, union = np.zeros(n), np.zeros(n)
+        score = PooledRoad(n, eng.road)
         acts = 0
-        for f, lab in _queries(data / folder, data / f"{folder}_labels", None):
-            name = f.relative_to(data / folder).as_posix()
-            a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
+        for a, valid, t_road in road_frames(eng, data, folder, cond):
             r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
             answers = [base, r.labels] + [r.labels] * len(WEIGHT_RULES)
             if step6_acts(r.extra):
@@ -221,15 +224,8 @@ def weights(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None
                     labels = base.copy()
                     labels.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)
                     answers[2 + j] = labels
-            truth = imaging.load_label(lab)
-            valid = truth != void
-            t_road = (truth == table[eng.road]) & valid
-            for j, labels in enumerate(answers):
-                p = (labels == eng.road) & valid
-                inter[j] += (p & t_road).sum()
-                union[j] += (p | t_road).sum()
-        iou = 100 * inter / np.maximum(union, 1)
-        print(f"| {protocol} | {net} | {col} | {acts} | " + " | ".join(f"{v:.2f}" for v in iou) + " |", flush=True)
+            score.add(answers, valid, t_road)
+        print(f"| {protocol} | {net} | {col} | {acts} | " + score.cells() + " |", flush=True)
 
 
 def local(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
@@ -238,36 +234,24 @@ def local(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     for protocol, net, col in cells:
         eng, data = engine_for(work, assets, net, protocol)
-        table = np.asarray(eng.segmenter.label_maps["camvid"])
-        void = int(table[eng.segmenter.void_class]) if eng.segmenter.void_class is not None else -1
         folder, cond = COLUMNS[col]
-        inter, union = np.zeros(3), np.zeros(3)
+        score = PooledRoad(3, eng.road)
         left = fires_global = fires_local = 0
-        for f, lab in _queries(data / folder, data / f"{folder}_labels", None):
-            name = f.relative_to(data / folder).as_posix()
-            a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
+        for a, valid, t_road in road_frames(eng, data, folder, cond):
             r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
             by_local = r.labels
             if r.extra.get("correction_p_value", 1.0) >= DEFAULT_ALPHA:
                 left += 1
                 fires_global += step6_acts(r.extra)
-                conf = mean_confidence(a.query_logits, CONFIDENCE_STRIDE)
-                if conf < eng.index.confidence[[n.id for n in a.neighbours]].min():
+                if eng.query_confidence(a) < eng.index.confidence[[n.id for n in a.neighbours]].min():
                     fires_local += 1
                     inside = fu.union_mask(base, eng._template_labels(a, False), eng.targets)
                     by_local = uncertainty_labels(a.query_logits, eng._template(a, False), inside, base)[0]
                 else:
                     by_local = base
-            truth = imaging.load_label(lab)
-            valid = truth != void
-            t_road = (truth == table[eng.road]) & valid
-            for j, labels in enumerate((base, r.labels, by_local)):
-                p = (labels == eng.road) & valid
-                inter[j] += (p & t_road).sum()
-                union[j] += (p | t_road).sum()
-        iou = 100 * inter / np.maximum(union, 1)
+            score.add((base, r.labels, by_local), valid, t_road)
         print(f"| {protocol} | {net} | {col} | {left} | {fires_global} | {fires_local} | "
-              + " | ".join(f"{v:.2f}" for v in iou) + " |", flush=True)  # fmt: skip
+              + score.cells() + " |", flush=True)  # fmt: skip
 
 
 def gate(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
@@ -276,15 +260,11 @@ def gate(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     for protocol, net, col in cells:
         eng, data = engine_for(work, assets, net, protocol)
-        table = np.asarray(eng.segmenter.label_maps["camvid"])
-        void = int(table[eng.segmenter.void_class]) if eng.segmenter.void_class is not None else -1
         typical = float(np.median(eng.index.confidence))
         folder, cond = COLUMNS[col]
-        inter, union = np.zeros(4), np.zeros(4)
+        score = PooledRoad(4, eng.road)
         differs = through = 0
-        for f, lab in _queries(data / folder, data / f"{folder}_labels", None):
-            name = f.relative_to(data / folder).as_posix()
-            a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
+        for a, valid, t_road in road_frames(eng, data, folder, cond):
             base, default = eng._query_labels(a), eng.apply(a, "prior+query").labels
             variant = eng.apply(a, "prior+query-both-tests").labels
             gated = default
@@ -293,15 +273,8 @@ def gate(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
                 if eng.query_confidence(a) < typical:
                     through += 1
                     gated = variant
-            truth = imaging.load_label(lab)
-            valid = truth != void
-            t_road = (truth == table[eng.road]) & valid
-            for j, labels in enumerate((base, default, variant, gated)):
-                p = (labels == eng.road) & valid
-                inter[j] += (p & t_road).sum()
-                union[j] += (p | t_road).sum()
-        iou = 100 * inter / np.maximum(union, 1)
-        print(f"| {protocol} | {net} | {col} | {differs} | {through} | " + " | ".join(f"{v:.2f}" for v in iou) + " |",
+            score.add((base, default, variant, gated), valid, t_road)
+        print(f"| {protocol} | {net} | {col} | {differs} | {through} | " + score.cells() + " |",
               flush=True)  # fmt: skip
 
 

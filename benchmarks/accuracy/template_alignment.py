@@ -26,15 +26,13 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 sys.path.insert(0, str(HERE))
 
-from frame_probes import COLUMNS, engine_for  # noqa: E402
+from explore_evidence import road_frames  # noqa: E402
+from frame_probes import COLUMNS, PooledRoad, engine_for  # noqa: E402
 
-from app import imaging  # noqa: E402
 from app.core import fusion as fu  # noqa: E402
 from app.core.calibrated import log_softmax  # noqa: E402
 from app.engine import Analysis  # noqa: E402
 from index_builder.build import downsample_logits  # noqa: E402
-from index_builder.conditions import apply_condition  # noqa: E402
-from index_builder.evaluate import _place_of, _queries  # noqa: E402
 
 CELLS = [("espnet-camvid", c) for c in ("clean_day", "real_dusk", "snow", "rain", "fog")]
 CELLS += [("espnetv2-s2.0-cityscapes", c) for c in ("clean_day", "real_dusk", "snow", "night")]
@@ -71,31 +69,19 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for net, col in CELLS:
         eng, data = engine_for(args.work, args.assets, net, "main")
-        table = np.asarray(eng.segmenter.label_maps["camvid"])
-        void = int(table[eng.segmenter.void_class]) if eng.segmenter.void_class is not None else -1
         hw = tuple(eng.index.manifest["store_resolution"])
         folder, cond = COLUMNS[col]
-        inter, union = np.zeros(5), np.zeros(5)
-        for f, lab in _queries(data / folder, data / f"{folder}_labels", None):
-            name = f.relative_to(data / folder).as_posix()
-            image = apply_condition(imaging.decode(f), cond, 3, 0, name)
-            a = eng.analyse(image, 5, 20, place=_place_of(eng, name))
+        score = PooledRoad(5, eng.road)
+        for a, valid, t_road in road_frames(eng, data, folder, cond):
             base, prior = eng._query_labels(a), eng._template_labels(a, False).copy()
             default = eng.apply(a, "prior+query").labels
             small = downsample_logits(a.query_logits[None], hw)[0].astype(np.float32)
             rows = eng.index.stored_logits([n.id for n in a.top_k], float32=True)
             b = Analysis(a.image_size, a.query_logits, a.descriptor, a.neighbours, a.k, a.l)  # fresh caches
             b._templates[False] = fu.ResizedLogits(aligned_template(rows, small, args.radius), b.image_size)
-            answers = (base, prior, eng._template_labels(b, False), default, eng.apply(b, "prior+query").labels)
-            truth = imaging.load_label(lab)
-            valid = truth != void
-            t_road = (truth == table[eng.road]) & valid
-            for j, labels in enumerate(answers):
-                p = (labels == eng.road) & valid
-                inter[j] += (p & t_road).sum()
-                union[j] += (p | t_road).sum()
-        iou = 100 * inter / np.maximum(union, 1)
-        print(f"| {net} | {col} | " + " | ".join(f"{v:.2f}" for v in iou) + " |", flush=True)
+            score.add((base, prior, eng._template_labels(b, False), default, eng.apply(b, "prior+query").labels),
+                      valid, t_road)  # fmt: skip
+        print(f"| {net} | {col} | " + score.cells() + " |", flush=True)
 
 
 if __name__ == "__main__":
