@@ -136,7 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--condition", default="none",
                    help="none, night, fog, snow, rain; also frost, spatter, motion_blur, gaussian_noise, "
                    "contrast, jpeg_compression, pixelate, defocus_blur, elastic_transform, brightness, zoom_blur, "
-                   "shot_noise, speckle_noise, saturate, gaussian_blur (synthetic, seeded)")  # fmt: skip
+                   "shot_noise, speckle_noise, saturate, gaussian_blur, glass_blur (slow); synthetic, "
+                   "seeded")  # fmt: skip
     e.add_argument("--severity", type=int, default=3)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--k", type=int, default=5)

@@ -12,9 +12,10 @@ longer still (added after the others had been looked at): ``pixelate`` (a low-re
 windscreen), ``brightness`` (over-exposure, low sun) and ``zoom_blur`` (fast forward motion); and
 four added after those had been looked at: ``shot_noise`` (photon noise in poor light),
 ``speckle_noise`` (multiplicative sensor noise), ``saturate`` (an over-saturating colour pipeline) and
-``gaussian_blur`` (a soft lens or a dirty windscreen). Their parameters per severity are the library's.
-(``glass_blur`` is left out: its pixel-swapping loop takes about 3 s a frame here; ``impulse_noise``
-too: the library draws it from an unseeded generator.) That library has no night and no rain, so those two are
+``gaussian_blur`` (a soft lens or a dirty windscreen); and ``glass_blur`` (frosted or textured glass),
+offered but slow: its pixel-swapping loop takes about 3 s for a 480x360 frame here. Their parameters per
+severity are the library's. (``impulse_noise`` is left out: the library draws it from an unseeded
+generator.) That library has no night and no rain, so those two are
 written here:
 
 - **night**: exposure cut and a gamma curve (low light), a cool colour cast (sodium-free street
@@ -43,7 +44,7 @@ from app.errors import UserError
 LIBRARY_CONDITIONS = (
     "fog", "snow", "frost", "spatter", "motion_blur", "gaussian_noise", "contrast", "jpeg_compression",
     "pixelate", "defocus_blur", "elastic_transform", "brightness", "zoom_blur",
-    "shot_noise", "speckle_noise", "saturate", "gaussian_blur",
+    "shot_noise", "speckle_noise", "saturate", "gaussian_blur", "glass_blur",
 )  # fmt: skip
 CONDITIONS = ("none", "night", "fog", "snow", "rain", *LIBRARY_CONDITIONS[2:])
 #: Conditions that draw nothing at random: the same bytes whatever the seed.
