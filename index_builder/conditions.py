@@ -9,13 +9,13 @@ windscreen), ``spatter`` (water and mud splashes), ``motion_blur`` (speed, long 
 camera's or an uplink's encoder; JPEG quality 25, 18, 15, 10, 7 by severity); and five more held out
 longer still (added after the others had been looked at): ``pixelate`` (a low-resolution stream),
 ``defocus_blur`` (a lens out of focus), ``elastic_transform`` (local warping: a wet or warped
-windscreen), ``brightness`` (over-exposure, low sun) and ``zoom_blur`` (fast forward motion); and
-four added after those had been looked at: ``shot_noise`` (photon noise in poor light),
+windscreen), ``brightness`` (over-exposure, low sun) and ``zoom_blur`` (fast forward motion). Four
+more were added after those had been looked at: ``shot_noise`` (photon noise in poor light),
 ``speckle_noise`` (multiplicative sensor noise), ``saturate`` (an over-saturating colour pipeline) and
-``gaussian_blur`` (a soft lens or a dirty windscreen); and ``glass_blur`` (frosted or textured glass),
-offered but slow: its pixel-swapping loop takes about 3 s for a 480x360 frame here. Their parameters per
-severity are the library's. (``impulse_noise`` is left out: the library draws it from an unseeded
-generator.) That library has no night and no rain, so those two are
+``gaussian_blur`` (a soft lens or a dirty windscreen). ``glass_blur`` (frosted or textured glass) is
+offered too, but it is slow: its pixel-swapping loop takes about 3 s for a 480x360 frame here.
+``impulse_noise`` is left out, because the library draws it from an unseeded generator. Their
+parameters per severity are the library's. That library has no night and no rain, so those two are
 written here:
 
 - **night**: exposure cut and a gamma curve (low light), a cool colour cast (sodium-free street

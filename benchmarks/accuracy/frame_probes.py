@@ -141,6 +141,12 @@ def reference_agreements(eng: Engine, k: int = 5) -> NDArray[np.float64]:
     return np.sort(out)
 
 
+def step6_acts(ev: dict[str, float]) -> bool:
+    """Whether the default's answer came from step 6 (the correction test left it, the confidence test fired)."""
+    return (ev.get("correction_p_value", 1.0) >= DEFAULT_ALPHA and ev.get("confidence_p_value") is not None
+            and ev.get("prior_weight", 0.0) > 0)  # fmt: skip
+
+
 def guard(work: Path, assets: Path) -> None:
     print("| protocol | network | column | step 6 acts on | kept: no less normal | kept: pull | base | default "
           "| guarded: no less normal | guarded: pull |")  # fmt: skip
@@ -169,12 +175,6 @@ def guard(work: Path, assets: Path) -> None:
             score.add((base, r.labels, guarded, by_pull), valid, t_road)
         print(f"| {protocol} | {net} | {col} | {acts} | {kept} | {pulled} | "
               + score.cells() + " |", flush=True)  # fmt: skip
-
-
-def step6_acts(ev: dict[str, float]) -> bool:
-    """Whether the default's answer came from step 6 (the correction test left it, the confidence test fired)."""
-    return (ev.get("correction_p_value", 1.0) >= DEFAULT_ALPHA and ev.get("confidence_p_value") is not None
-            and ev.get("prior_weight", 0.0) > 0)  # fmt: skip
 
 
 def box_mean(x: NDArray[np.float32], size: tuple[int, int]) -> NDArray[np.float32]:

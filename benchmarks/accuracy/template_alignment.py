@@ -73,7 +73,7 @@ def main() -> None:
         folder, cond = COLUMNS[col]
         score = PooledRoad(5, eng.road)
         for a, valid, t_road in road_frames(eng, data, folder, cond):
-            base, prior = eng._query_labels(a), eng._template_labels(a, False).copy()
+            base, prior = eng._query_labels(a), eng._template_labels(a, False)
             default = eng.apply(a, "prior+query").labels
             small = downsample_logits(a.query_logits[None], hw)[0].astype(np.float32)
             rows = eng.index.stored_logits([n.id for n in a.top_k], float32=True)
