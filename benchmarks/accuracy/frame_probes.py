@@ -5,6 +5,7 @@
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe weights
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe local
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe gate
+    python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe union
 
 ``guard`` (section 9): two guards on step 6 (the confidence test's per-pixel weight on a frame the
 correction test leaves): keep its answer only where the answer's coverage p-value is at least the
@@ -40,6 +41,14 @@ sure as on the references it was trained on (ESPNet CamVid at 0001TP's dusk) kee
 weight. Prints, per cell, the frames where the variant's answer differs from the default's, how many of
 them the gate lets through, and the pooled road IoU of the base, the default, the variant and the gated
 variant (same ``--cells``; default: GATE_CELLS).
+
+``union`` (section 6): step 6's confidence test measured where the fusion acts. The default compares the
+query's mean max-softmax over the whole image with every reference's; this test compares its mean over the
+road union (its own road or the template's) with each reference's over the union of its own road and its
+template's from other places, both at the store resolution. On the frames the correction test leaves, it
+prints how many frames the default's test, the union test and both together fire on, and the pooled road
+IoU of the base, the default, the union test in place of the default's, and both tests required (same
+``--cells``).
 """
 
 from __future__ import annotations
@@ -278,6 +287,57 @@ def gate(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
               flush=True)  # fmt: skip
 
 
+def union_confidence(logits: NDArray[np.float32], template: NDArray[np.float32], road: int) -> float:
+    """Mean max-softmax of ``logits`` over the union of its road and the template's (one resolution)."""
+    inside = (fu.argmax_labels(logits) == road) | (fu.argmax_labels(template) == road)
+    conf = np.exp(log_softmax(logits).max(0))
+    return float(conf[inside].mean()) if inside.any() else float(conf.mean())
+
+
+def reference_union_confidences(eng: Engine, k: int = 5) -> NDArray[np.float64]:
+    """Each reference's union confidence against the template of its top-k from other places (sorted)."""
+    idx = eng.index
+    out = []
+    for i in range(len(idx)):
+        nb = idx.search(np.asarray(idx.descriptors[i]), k, exclude_place=str(idx.places[i]))
+        own = np.asarray(idx.logits[i], dtype=np.float32)
+        out.append(union_confidence(own, idx.stored_logits(sorted(n.id for n in nb)).astype(np.float32).mean(0),
+                                    eng.road))  # fmt: skip
+    return np.sort(out)
+
+
+def union(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
+    print("| protocol | network | column | left by the correction test | fires: image | fires: union | fires: both "
+          "| base | default | union test | both tests |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    nulls: dict[tuple[str, str], NDArray[np.float64]] = {}
+    for protocol, net, col in cells:
+        eng, data = engine_for(work, assets, net, protocol)
+        ref = nulls.setdefault((net, protocol), reference_union_confidences(eng))
+        hw = tuple(eng.index.manifest["store_resolution"])
+        folder, cond = COLUMNS[col]
+        score = PooledRoad(4, eng.road)
+        left = fires_image = fires_union = fires_both = 0
+        for a, valid, t_road in road_frames(eng, data, folder, cond):
+            r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
+            by_union = by_both = r.labels
+            if r.extra.get("correction_p_value", 1.0) >= DEFAULT_ALPHA:
+                left += 1
+                image = eng.query_confidence(a) < eng.index.confidence.min()
+                small = downsample_logits(a.query_logits[None], hw)[0].astype(np.float32)
+                tmpl = eng.index.stored_logits(sorted(m.id for m in a.top_k)).astype(np.float32).mean(0)
+                in_union = union_confidence(small, tmpl, eng.road) < ref[0]
+                fires_image, fires_union, fires_both = (fires_image + image, fires_union + in_union,
+                                                        fires_both + (image and in_union))  # fmt: skip
+                inside = fu.union_mask(base, eng._template_labels(a, False), eng.targets)
+                fused = uncertainty_labels(a.query_logits, eng._template(a, False), inside, base)[0]
+                by_union = fused if in_union else base
+                by_both = fused if image and in_union else base
+            score.add((base, r.labels, by_union, by_both), valid, t_road)
+        print(f"| {protocol} | {net} | {col} | {left} | {fires_image} | {fires_union} | {fires_both} | "
+              + score.cells() + " |", flush=True)  # fmt: skip
+
+
 def group_cell(group: list[tuple[float, float]], ref: NDArray[np.float64]) -> str:
     """n, median agreement, share below every reference, median confidence on the true road."""
     if not group:
@@ -324,13 +384,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
     ap.add_argument("--assets", type=Path, required=True)
-    ap.add_argument("--probe", choices=("guard", "agreement", "weights", "local", "gate"), required=True)
-    ap.add_argument("--cells", default=None, help="weights, local, gate: PROTOCOL/NETWORK/COLUMN,...")
+    ap.add_argument("--probe", choices=("guard", "agreement", "weights", "local", "gate", "union"), required=True)
+    ap.add_argument("--cells", default=None, help="weights, local, gate, union: PROTOCOL/NETWORK/COLUMN,...")
     args = ap.parse_args()
-    if args.probe in ("weights", "local", "gate"):
+    if args.probe in ("weights", "local", "gate", "union"):
         default_cells = GATE_CELLS if args.probe == "gate" else WEIGHT_CELLS
         cells = [tuple(c.split("/")) for c in args.cells.split(",")] if args.cells else default_cells
-        {"weights": weights, "local": local, "gate": gate}[args.probe](args.work, args.assets, cells)
+        {"weights": weights, "local": local, "gate": gate, "union": union}[args.probe](args.work, args.assets, cells)
     else:
         (guard if args.probe == "guard" else agreement)(args.work, args.assets)
 
