@@ -59,7 +59,7 @@ HELD_OUT_COLUMNS = (
     ("speckle noise", "day", "speckle_noise"),
     ("saturate", "day", "saturate"),
     ("gaussian blur", "day", "gaussian_blur"),
-    ("glass blur", "day", "glass_blur"),  # about 3 s a frame: not run in TABLE.md
+    ("glass blur", "day", "glass_blur"),  # about 3 s a frame for the effect alone
 )
 ROWS = (
     ("base", "Base network"),
