@@ -1,4 +1,4 @@
-"""Frame-level checks behind NOTES.md sections 9 and 10, replayed through the engine.
+"""Frame-level checks behind NOTES.md sections 6, 9 and 10, replayed through the engine.
 
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe guard
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe agreement
