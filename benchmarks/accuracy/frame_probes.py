@@ -6,6 +6,7 @@
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe local
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe gate
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe union
+    python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe floor
 
 ``guard`` (section 9): two guards on step 6 (the confidence test's per-pixel weight on a frame the
 correction test leaves): keep its answer only where the answer's coverage p-value is at least the
@@ -49,6 +50,12 @@ template's from other places, both at the store resolution. On the frames the co
 prints how many frames the default's test, the union test and both together fire on, and the pooled road
 IoU of the base, the default, the union test in place of the default's, and both tests required (same
 ``--cells``).
+
+``floor`` (section 6): on the frames the correction test fires on, the least weight ``beta`` of step 5
+as a floor under step 6's per-pixel weight, ``w = max(beta, H_q)`` inside the road union: a pixel the
+network is unsure of leans on the template at least as far as it would in step 6. Prints, per cell, the
+frames the correction test fires on and the pooled road IoU of the base, the default and the floored
+weight (same ``--cells``).
 """
 
 from __future__ import annotations
@@ -338,6 +345,31 @@ def union(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
               + score.cells() + " |", flush=True)  # fmt: skip
 
 
+def floor(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
+    print("| protocol | network | column | correction test fires | base | default | w = max(beta, H_q) |")
+    print("|---|---|---|---|---|---|---|")
+    for protocol, net, col in cells:
+        eng, data = engine_for(work, assets, net, protocol)
+        folder, cond = COLUMNS[col]
+        score = PooledRoad(3, eng.road)
+        fires = 0
+        for a, valid, t_road in road_frames(eng, data, folder, cond):
+            r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
+            floored = r.labels
+            beta = r.extra.get("prior_weight", 0.0)
+            if r.extra.get("correction_p_value", 1.0) < DEFAULT_ALPHA and beta > 0:
+                fires += 1
+                inside = fu.union_mask(base, eng._template_labels(a, False), eng.targets)
+                idx = np.flatnonzero(inside)
+                qm = np.take(a.query_logits.reshape(a.query_logits.shape[0], -1), idx, axis=1).astype(np.float32)
+                sm = fu.logit_columns(eng._template(a, False), idx)
+                w = np.maximum(beta, normalised_entropy(qm))
+                floored = base.copy()
+                floored.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)
+            score.add((base, r.labels, floored), valid, t_road)
+        print(f"| {protocol} | {net} | {col} | {fires} | " + score.cells() + " |", flush=True)
+
+
 def group_cell(group: list[tuple[float, float]], ref: NDArray[np.float64]) -> str:
     """n, median agreement, share below every reference, median confidence on the true road."""
     if not group:
@@ -381,16 +413,17 @@ def agreement(work: Path, assets: Path) -> None:
 
 
 def main() -> None:
+    cell_probes = {"weights": weights, "local": local, "gate": gate, "union": union, "floor": floor}
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
     ap.add_argument("--assets", type=Path, required=True)
-    ap.add_argument("--probe", choices=("guard", "agreement", "weights", "local", "gate", "union"), required=True)
-    ap.add_argument("--cells", default=None, help="weights, local, gate, union: PROTOCOL/NETWORK/COLUMN,...")
+    ap.add_argument("--probe", choices=("guard", "agreement", *cell_probes), required=True)
+    ap.add_argument("--cells", default=None, help=", ".join(cell_probes) + ": PROTOCOL/NETWORK/COLUMN,...")
     args = ap.parse_args()
-    if args.probe in ("weights", "local", "gate", "union"):
+    if args.probe in cell_probes:
         default_cells = GATE_CELLS if args.probe == "gate" else WEIGHT_CELLS
         cells = [tuple(c.split("/")) for c in args.cells.split(",")] if args.cells else default_cells
-        {"weights": weights, "local": local, "gate": gate, "union": union}[args.probe](args.work, args.assets, cells)
+        cell_probes[args.probe](args.work, args.assets, cells)
     else:
         (guard if args.probe == "guard" else agreement)(args.work, args.assets)
 
