@@ -63,7 +63,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +82,7 @@ from app.core.calibrated import (  # noqa: E402
     p_value,
     uncertainty_labels,
 )
-from app.engine import Engine  # noqa: E402
+from app.engine import Analysis, Engine  # noqa: E402
 from index_builder.build import downsample_logits  # noqa: E402
 from index_builder.conditions import apply_condition  # noqa: E402
 from index_builder.evaluate import _place_of, _queries  # noqa: E402
@@ -145,16 +145,29 @@ def road_agreement(labels: NDArray[np.int64], template: NDArray[np.int64], road:
     return float(((labels == road) & t_road).sum() / max(int(t_road.sum()), 1))
 
 
-def reference_agreements(eng: Engine, k: int = 5) -> NDArray[np.float64]:
-    """Each reference's road agreement with the template of its top-k from other places (sorted)."""
+def reference_templates(eng: Engine, k: int = 5) -> Iterator[tuple[NDArray[np.float32], NDArray[np.float32]]]:
+    """Each reference's stored logits and the template of its top-k from other places (store resolution)."""
     idx = eng.index
-    out = []
     for i in range(len(idx)):
         nb = idx.search(np.asarray(idx.descriptors[i]), k, exclude_place=str(idx.places[i]))
-        own = fu.argmax_labels(np.asarray(idx.logits[i], dtype=np.float32))
-        tmpl = fu.argmax_labels(idx.stored_logits(sorted(n.id for n in nb)).astype(np.float32).mean(0))
-        out.append(road_agreement(own, tmpl, eng.road))
-    return np.sort(out)
+        own = np.asarray(idx.logits[i], dtype=np.float32)
+        yield own, idx.stored_logits(sorted(n.id for n in nb)).astype(np.float32).mean(0)
+
+
+def reference_agreements(eng: Engine, k: int = 5) -> NDArray[np.float64]:
+    """Each reference's road agreement with its template from other places (sorted)."""
+    return np.sort([road_agreement(fu.argmax_labels(own), fu.argmax_labels(tmpl), eng.road)
+                    for own, tmpl in reference_templates(eng, k)])  # fmt: skip
+
+
+def union_columns(
+    eng: Engine, a: Analysis, base: NDArray[np.int64]
+) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32]]:
+    """The road union's flat pixel indices and the query's and template's logits there, (C, n) each."""
+    q = a.query_logits
+    idx = np.flatnonzero(fu.union_mask(base, eng._template_labels(a, False), eng.targets))
+    qm = np.take(q.reshape(q.shape[0], -1), idx, axis=1).astype(np.float32)
+    return idx, qm, fu.logit_columns(eng._template(a, False), idx)
 
 
 def step6_acts(ev: dict[str, float]) -> bool:
@@ -225,10 +238,7 @@ def weights(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None
                 acts += 1
                 q = a.query_logits
                 c, h, w_ = q.shape
-                inside = fu.union_mask(base, eng._template_labels(a, False), eng.targets)
-                idx = np.flatnonzero(inside)
-                qm = np.take(q.reshape(c, -1), idx, axis=1).astype(np.float32)
-                sm = fu.logit_columns(eng._template(a, False), idx)
+                idx, qm, sm = union_columns(eng, a, base)
                 hq, ht = normalised_entropy(qm), normalised_entropy(sm)
                 small = downsample_logits(q[None], hw)[0].astype(np.float32)
                 h_small = normalised_entropy(small.reshape(c, -1)).reshape(hw)
@@ -302,15 +312,8 @@ def union_confidence(logits: NDArray[np.float32], template: NDArray[np.float32],
 
 
 def reference_union_confidences(eng: Engine, k: int = 5) -> NDArray[np.float64]:
-    """Each reference's union confidence against the template of its top-k from other places (sorted)."""
-    idx = eng.index
-    out = []
-    for i in range(len(idx)):
-        nb = idx.search(np.asarray(idx.descriptors[i]), k, exclude_place=str(idx.places[i]))
-        own = np.asarray(idx.logits[i], dtype=np.float32)
-        out.append(union_confidence(own, idx.stored_logits(sorted(n.id for n in nb)).astype(np.float32).mean(0),
-                                    eng.road))  # fmt: skip
-    return np.sort(out)
+    """Each reference's union confidence against its template from other places (sorted)."""
+    return np.sort([union_confidence(own, tmpl, eng.road) for own, tmpl in reference_templates(eng, k)])
 
 
 def union(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
@@ -336,10 +339,11 @@ def union(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
                 in_union = union_confidence(small, tmpl, eng.road) < ref[0]
                 fires_image, fires_union, fires_both = (fires_image + image, fires_union + in_union,
                                                         fires_both + (image and in_union))  # fmt: skip
-                inside = fu.union_mask(base, eng._template_labels(a, False), eng.targets)
-                fused = uncertainty_labels(a.query_logits, eng._template(a, False), inside, base)[0]
-                by_union = fused if in_union else base
-                by_both = fused if image and in_union else base
+                by_union = by_both = base
+                if in_union:  # step 6's answer, built only where a test asks for it
+                    inside = fu.union_mask(base, eng._template_labels(a, False), eng.targets)
+                    by_union = uncertainty_labels(a.query_logits, eng._template(a, False), inside, base)[0]
+                    by_both = by_union if image else base
             score.add((base, r.labels, by_union, by_both), valid, t_road)
         print(f"| {protocol} | {net} | {col} | {left} | {fires_image} | {fires_union} | {fires_both} | "
               + score.cells() + " |", flush=True)  # fmt: skip
@@ -359,10 +363,7 @@ def floor(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
             beta = r.extra.get("prior_weight", 0.0)
             if r.extra.get("correction_p_value", 1.0) < DEFAULT_ALPHA and beta > 0:
                 fires += 1
-                inside = fu.union_mask(base, eng._template_labels(a, False), eng.targets)
-                idx = np.flatnonzero(inside)
-                qm = np.take(a.query_logits.reshape(a.query_logits.shape[0], -1), idx, axis=1).astype(np.float32)
-                sm = fu.logit_columns(eng._template(a, False), idx)
+                idx, qm, sm = union_columns(eng, a, base)
                 w = np.maximum(beta, normalised_entropy(qm))
                 floored = base.copy()
                 floored.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)

@@ -1,20 +1,27 @@
 """TABLE.md's held-out cells from run_table.py's summaries: base -> default (change, share of the paper's gain).
 
     python benchmarks/accuracy/held_out_cells.py --tag sev1-v2 [--prev prior+query-coverage-trigger] [--label prev.]
+        [--work /tmp/simplace-eval]
 
 Each cell: the base network's road IoU -> the default's (its change and, where the paper's method gains,
 the share of that gain it keeps); the paper's Prior+Query; the ``--prev`` method (the previous default, or
 another method named by ``--label``); the share of frames the default made worse by more than 5 IoU.
+With ``--work`` (run_table.py's, holding the per-frame records) it also counts, per cell, the frames the
+default's correction test fires on and those step 6 acts on.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+from app.core.calibrated import DEFAULT_ALPHA  # noqa: E402
 
 
 def cell(res: dict[str, Any], prev: str | None, label: str = "prev.") -> str:
@@ -28,11 +35,24 @@ def cell(res: dict[str, Any], prev: str | None, label: str = "prev.") -> str:
     return out + f"; {100 * res['prior+query']['frames_worse_by_5']:.0f} %"
 
 
+def acts(work: Path, tag: str, net: str, col: str) -> str:
+    """``frames, correction test fires, step 6 acts`` from a cell's per-frame records."""
+    sys.path.insert(0, str(HERE))
+    from frame_probes import step6_acts
+
+    frames = json.loads((work / f"eval-{tag}" / net / col.replace(" ", "_") / "results.json").read_text())["per_frame"]
+    fired = sum(f["evidence"].get("correction_p_value", 1.0) < DEFAULT_ALPHA for f in frames)
+    return f"{len(frames)} | {fired} | {sum(step6_acts(f['evidence']) for f in frames)}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tag", required=True, help="run_table.py's --tag (reads summary-<tag>.json beside this script)")
     ap.add_argument("--prev", default="prior+query-coverage-trigger", help="the method shown as '--label'")
     ap.add_argument("--label", default="prev.", help="what the --prev method is called in the cells")
+    ap.add_argument(
+        "--work", type=Path, default=None, help="run_table.py's --work: also count the frames each test acts on"
+    )
     args = ap.parse_args()
     summary = json.loads((HERE / f"summary-{args.tag}.json").read_text())
     nets = summary["networks"]
@@ -41,6 +61,11 @@ def main() -> None:
     print("|---|" + "---|" * len(columns))
     for net, res in nets.items():
         print(f"| {net} | " + " | ".join(cell(res[c], args.prev, args.label) for c in columns) + " |")
+    if args.work is not None:
+        print("\n| network | column | frames | correction test fires | step 6 acts |\n|---|---|---|---|---|")
+        for net in nets:
+            for c in columns:
+                print(f"| {net} | {c} | {acts(args.work, args.tag, net, c)} |")
 
 
 if __name__ == "__main__":
