@@ -3,6 +3,7 @@
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe guard
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe agreement
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe weights
+    python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe decision
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe local
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe gate
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe union
@@ -26,8 +27,14 @@ on its true road pixels.
 normalised entropy ``H_q``) against three others: inverse-entropy weights ``w = H_q / (H_q + H_t)``, with
 ``H_t`` the template's normalised entropy at the same pixel (each expert counts as much as it is sure);
 ``H_q`` of the query's logits at the store resolution (the template's own detail); and ``H_q`` averaged
-over a window of 1/8 of the image (a regional failure rather than a pixel's). Prints the pooled road IoU
+over a window of 1/8 of the image (a regional failure rather than a pixel's); and the entropy of the
+decision the fusion is about alone (road against not road: the softmax collapsed to the target classes and
+the rest), so that a pixel unsure only among classes that are not road keeps its label. Prints the pooled road IoU
 of the base, the default and each alternative per cell (``--cells PROTOCOL/NETWORK/COLUMN,...``).
+
+``decision`` (section 13): step 6 with the road decision's entropy as the per-pixel weight (as in
+``weights``), against the default, with the frames each makes worse than the base by more than 5 road IoU.
+A column may be any condition on the day queries and may carry a severity: ``frost@1``, ``snow@5``.
 
 ``local`` (section 6): the confidence test of step 6 against a local null. The default asks whether the
 query is less confident than every reference; the local test asks whether it is less confident than every
@@ -160,6 +167,13 @@ def reference_agreements(eng: Engine, k: int = 5) -> NDArray[np.float64]:
                     for own, tmpl in reference_templates(eng, k)])  # fmt: skip
 
 
+def cell_frames(eng: Engine, data: Path, col: str) -> Iterator[tuple[Analysis, NDArray[np.bool_], NDArray[np.bool_]]]:
+    """A cell's frames: ``col`` is a column of COLUMNS or any condition on the day queries, ``@S`` for severity S."""
+    name, _, sev = col.partition("@")
+    folder, cond = COLUMNS.get(name, ("day", name))
+    return road_frames(eng, data, folder, cond, int(sev or 3))
+
+
 def union_columns(
     eng: Engine, a: Analysis, base: NDArray[np.int64]
 ) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32]]:
@@ -182,10 +196,9 @@ def guard(work: Path, assets: Path) -> None:
     print("|---|---|---|---|---|---|---|---|---|---|")
     for protocol, net, col in GUARD_CELLS:
         eng, data = engine_for(work, assets, net, protocol)
-        folder, cond = COLUMNS[col]
         score = PooledRoad(4, eng.road)
         acts = kept = pulled = 0
-        for a, valid, t_road in road_frames(eng, data, folder, cond):
+        for a, valid, t_road in cell_frames(eng, data, col):
             r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
             ev, guarded, by_pull = r.extra, r.labels, r.labels
             if step6_acts(ev):
@@ -216,7 +229,24 @@ def box_mean(x: NDArray[np.float32], size: tuple[int, int]) -> NDArray[np.float3
     return F.avg_pool2d(t, (kh, kw), stride=1, padding=(kh // 2, kw // 2), count_include_pad=False)[0, 0].numpy()
 
 
-WEIGHT_RULES = ("H_q / (H_q + H_t)", "H_q at the store resolution", "H_q over a window of 1/8 the image")
+WEIGHT_RULES = (
+    "H_q / (H_q + H_t)",
+    "H_q at the store resolution",
+    "H_q over a window of 1/8 the image",
+    "H of the road decision",
+)
+
+
+def decision_entropy(columns: NDArray[np.float32], targets: Sequence[int]) -> NDArray[np.float32]:
+    """(N,) entropy of the fused decision alone: softmax collapsed to each target class and "the rest",
+    divided by ``ln(len(targets) + 1)`` (for road alone, the binary entropy of road against not road)."""
+    z = columns - columns.max(axis=0, keepdims=True)
+    p = np.exp(z)
+    p /= p.sum(axis=0, keepdims=True)
+    t = p[list(targets)]
+    parts = np.concatenate([t, np.clip(1 - t.sum(axis=0, keepdims=True), 0, 1)])
+    h = -(parts * np.log(np.maximum(parts, 1e-12))).sum(axis=0)
+    return np.clip(h / np.log(len(targets) + 1), 0, 1).astype(np.float32)
 
 
 def weights(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
@@ -227,11 +257,10 @@ def weights(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None
     for protocol, net, col in cells:
         eng, data = engine_for(work, assets, net, protocol)
         hw = tuple(eng.index.manifest["store_resolution"])
-        folder, cond = COLUMNS[col]
         n = 2 + len(WEIGHT_RULES)
         score = PooledRoad(n, eng.road)
         acts = 0
-        for a, valid, t_road in road_frames(eng, data, folder, cond):
+        for a, valid, t_road in cell_frames(eng, data, col):
             r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
             answers = [base, r.labels] + [r.labels] * len(WEIGHT_RULES)
             if step6_acts(r.extra):
@@ -246,12 +275,38 @@ def weights(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None
                 xi = np.minimum(np.arange(w_) * hw[1] // w_, hw[1] - 1)
                 h_full = normalised_entropy(q.reshape(c, -1)).reshape(h, w_)
                 for j, w in enumerate((hq / np.maximum(hq + ht, 1e-6), h_small[yi][:, xi].reshape(-1)[idx],
-                                       box_mean(h_full, (h // 8, w_ // 8)).reshape(-1)[idx])):  # fmt: skip
+                                       box_mean(h_full, (h // 8, w_ // 8)).reshape(-1)[idx],
+                                       decision_entropy(qm, eng.targets))):  # fmt: skip
                     labels = base.copy()
                     labels.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)
                     answers[2 + j] = labels
             score.add(answers, valid, t_road)
         print(f"| {protocol} | {net} | {col} | {acts} | " + score.cells() + " |", flush=True)
+
+
+def decision(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
+    print("| protocol | network | column | step 6 acts on | base | default (w = H_q) | w = H of the road decision "
+          "| worse by >5: default, decision |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
+    for protocol, net, col in cells:
+        eng, data = engine_for(work, assets, net, protocol)
+        score = PooledRoad(3, eng.road)
+        acts, worse = 0, np.zeros(2, dtype=int)
+        for a, valid, t_road in cell_frames(eng, data, col):
+            r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
+            by_decision = r.labels
+            if step6_acts(r.extra):
+                acts += 1
+                idx, qm, sm = union_columns(eng, a, base)
+                w = decision_entropy(qm, eng.targets)
+                by_decision = base.copy()
+                by_decision.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)
+            frame = PooledRoad(3, eng.road)
+            frame.add((base, r.labels, by_decision), valid, t_road)
+            iou = 100 * frame.inter / np.maximum(frame.union, 1)
+            worse += iou[1:] < iou[0] - 5
+            score.add((base, r.labels, by_decision), valid, t_road)
+        print(f"| {protocol} | {net} | {col} | {acts} | " + score.cells() + f" | {worse[0]}, {worse[1]} |", flush=True)
 
 
 def local(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
@@ -260,10 +315,9 @@ def local(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     for protocol, net, col in cells:
         eng, data = engine_for(work, assets, net, protocol)
-        folder, cond = COLUMNS[col]
         score = PooledRoad(3, eng.road)
         left = fires_global = fires_local = 0
-        for a, valid, t_road in road_frames(eng, data, folder, cond):
+        for a, valid, t_road in cell_frames(eng, data, col):
             r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
             by_local = r.labels
             if r.extra.get("correction_p_value", 1.0) >= DEFAULT_ALPHA:
@@ -287,10 +341,9 @@ def gate(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
     for protocol, net, col in cells:
         eng, data = engine_for(work, assets, net, protocol)
         typical = float(np.median(eng.index.confidence))
-        folder, cond = COLUMNS[col]
         score = PooledRoad(4, eng.road)
         differs = through = 0
-        for a, valid, t_road in road_frames(eng, data, folder, cond):
+        for a, valid, t_road in cell_frames(eng, data, col):
             base, default = eng._query_labels(a), eng.apply(a, "prior+query").labels
             variant = eng.apply(a, "prior+query-both-tests").labels
             gated = default
@@ -325,10 +378,9 @@ def union(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
         eng, data = engine_for(work, assets, net, protocol)
         ref = nulls.setdefault((net, protocol), reference_union_confidences(eng))
         hw = tuple(eng.index.manifest["store_resolution"])
-        folder, cond = COLUMNS[col]
         score = PooledRoad(4, eng.road)
         left = fires_image = fires_union = fires_both = 0
-        for a, valid, t_road in road_frames(eng, data, folder, cond):
+        for a, valid, t_road in cell_frames(eng, data, col):
             r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
             by_union = by_both = r.labels
             if r.extra.get("correction_p_value", 1.0) >= DEFAULT_ALPHA:
@@ -354,10 +406,9 @@ def floor(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
     print("|---|---|---|---|---|---|---|")
     for protocol, net, col in cells:
         eng, data = engine_for(work, assets, net, protocol)
-        folder, cond = COLUMNS[col]
         score = PooledRoad(3, eng.road)
         fires = 0
-        for a, valid, t_road in road_frames(eng, data, folder, cond):
+        for a, valid, t_road in cell_frames(eng, data, col):
             r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
             floored = r.labels
             beta = r.extra.get("prior_weight", 0.0)
@@ -414,7 +465,14 @@ def agreement(work: Path, assets: Path) -> None:
 
 
 def main() -> None:
-    cell_probes = {"weights": weights, "local": local, "gate": gate, "union": union, "floor": floor}
+    cell_probes = {
+        "weights": weights,
+        "decision": decision,
+        "local": local,
+        "gate": gate,
+        "union": union,
+        "floor": floor,
+    }
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
     ap.add_argument("--assets", type=Path, required=True)
