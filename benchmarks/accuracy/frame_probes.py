@@ -477,7 +477,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
     ap.add_argument("--assets", type=Path, required=True)
     ap.add_argument("--probe", choices=("guard", "agreement", *cell_probes), required=True)
-    ap.add_argument("--cells", default=None, help=", ".join(cell_probes) + ": PROTOCOL/NETWORK/COLUMN,...")
+    ap.add_argument("--cells", default=None, help=", ".join(cell_probes) + ": PROTOCOL/NETWORK/COLUMN[@SEVERITY],...")
     args = ap.parse_args()
     if args.probe in cell_probes:
         default_cells = GATE_CELLS if args.probe == "gate" else WEIGHT_CELLS
