@@ -184,6 +184,19 @@ def union_columns(
     return idx, qm, fu.logit_columns(eng._template(a, False), idx)
 
 
+def pooled(
+    base: NDArray[np.int64],
+    idx: NDArray[np.intp],
+    qm: NDArray[np.float32],
+    sm: NDArray[np.float32],
+    w: NDArray[np.floating],
+) -> NDArray[np.int64]:
+    """The query's labels with ``argmax (1 - w) Q + w S`` at the union's pixels ``idx`` (log-linear pooling)."""
+    labels = base.copy()
+    labels.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)
+    return labels
+
+
 def step6_acts(ev: dict[str, float]) -> bool:
     """Whether the default's answer came from step 6 (the correction test left it, the confidence test fired)."""
     return (ev.get("correction_p_value", 1.0) >= DEFAULT_ALPHA and ev.get("confidence_p_value") is not None
@@ -277,9 +290,7 @@ def weights(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None
                 for j, w in enumerate((hq / np.maximum(hq + ht, 1e-6), h_small[yi][:, xi].reshape(-1)[idx],
                                        box_mean(h_full, (h // 8, w_ // 8)).reshape(-1)[idx],
                                        decision_entropy(qm, eng.targets))):  # fmt: skip
-                    labels = base.copy()
-                    labels.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)
-                    answers[2 + j] = labels
+                    answers[2 + j] = pooled(base, idx, qm, sm, w)
             score.add(answers, valid, t_road)
         print(f"| {protocol} | {net} | {col} | {acts} | " + score.cells() + " |", flush=True)
 
@@ -298,9 +309,7 @@ def decision(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> Non
             if step6_acts(r.extra):
                 acts += 1
                 idx, qm, sm = union_columns(eng, a, base)
-                w = decision_entropy(qm, eng.targets)
-                by_decision = base.copy()
-                by_decision.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)
+                by_decision = pooled(base, idx, qm, sm, decision_entropy(qm, eng.targets))
             frame = PooledRoad(3, eng.road)
             frame.add((base, r.labels, by_decision), valid, t_road)
             iou = 100 * frame.inter / np.maximum(frame.union, 1)
@@ -415,9 +424,7 @@ def floor(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
             if r.extra.get("correction_p_value", 1.0) < DEFAULT_ALPHA and beta > 0:
                 fires += 1
                 idx, qm, sm = union_columns(eng, a, base)
-                w = np.maximum(beta, normalised_entropy(qm))
-                floored = base.copy()
-                floored.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)
+                floored = pooled(base, idx, qm, sm, np.maximum(beta, normalised_entropy(qm)))
             score.add((base, r.labels, floored), valid, t_road)
         print(f"| {protocol} | {net} | {col} | {fires} | " + score.cells() + " |", flush=True)
 
