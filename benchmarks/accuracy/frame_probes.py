@@ -130,11 +130,17 @@ class PooledRoad:
     def __init__(self, n: int, road: int) -> None:
         self.inter, self.union, self.road = np.zeros(n), np.zeros(n), road
 
-    def add(self, answers: Sequence[NDArray[np.int64]], valid: NDArray[np.bool_], t_road: NDArray[np.bool_]) -> None:
+    def add(
+        self, answers: Sequence[NDArray[np.int64]], valid: NDArray[np.bool_], t_road: NDArray[np.bool_]
+    ) -> NDArray[np.float64]:
+        """Adds one frame's answers; returns that frame's road IoU (%) for each."""
+        inter, union = np.zeros(len(answers)), np.zeros(len(answers))
         for j, labels in enumerate(answers):
             p = (labels == self.road) & valid
-            self.inter[j] += (p & t_road).sum()
-            self.union[j] += (p | t_road).sum()
+            inter[j], union[j] = (p & t_road).sum(), (p | t_road).sum()
+        self.inter += inter
+        self.union += union
+        return 100 * inter / np.maximum(union, 1)
 
     def cells(self) -> str:
         return " | ".join(f"{v:.2f}" for v in 100 * self.inter / np.maximum(self.union, 1))
@@ -253,10 +259,7 @@ WEIGHT_RULES = (
 def decision_entropy(columns: NDArray[np.float32], targets: Sequence[int]) -> NDArray[np.float32]:
     """(N,) entropy of the fused decision alone: softmax collapsed to each target class and "the rest",
     divided by ``ln(len(targets) + 1)`` (for road alone, the binary entropy of road against not road)."""
-    z = columns - columns.max(axis=0, keepdims=True)
-    p = np.exp(z)
-    p /= p.sum(axis=0, keepdims=True)
-    t = p[list(targets)]
+    t = np.exp(log_softmax(columns))[list(targets)]
     parts = np.concatenate([t, np.clip(1 - t.sum(axis=0, keepdims=True), 0, 1)])
     h = -(parts * np.log(np.maximum(parts, 1e-12))).sum(axis=0)
     return np.clip(h / np.log(len(targets) + 1), 0, 1).astype(np.float32)
@@ -310,11 +313,8 @@ def decision(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> Non
                 acts += 1
                 idx, qm, sm = union_columns(eng, a, base)
                 by_decision = pooled(base, idx, qm, sm, decision_entropy(qm, eng.targets))
-            frame = PooledRoad(3, eng.road)
-            frame.add((base, r.labels, by_decision), valid, t_road)
-            iou = 100 * frame.inter / np.maximum(frame.union, 1)
+            iou = score.add((base, r.labels, by_decision), valid, t_road)
             worse += iou[1:] < iou[0] - 5
-            score.add((base, r.labels, by_decision), valid, t_road)
         print(f"| {protocol} | {net} | {col} | {acts} | " + score.cells() + f" | {worse[0]}, {worse[1]} |", flush=True)
 
 
