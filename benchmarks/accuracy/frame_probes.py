@@ -8,6 +8,8 @@
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe gate
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe union
     python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe floor
+    python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe errors
+    python benchmarks/accuracy/frame_probes.py --work /tmp/simplace-eval --assets ../shared/assets --probe classes
 
 ``guard`` (section 9): two guards on step 6 (the confidence test's per-pixel weight on a frame the
 correction test leaves): keep its answer only where the answer's coverage p-value is at least the
@@ -63,6 +65,23 @@ as a floor under step 6's per-pixel weight, ``w = max(beta, H_q)`` inside the ro
 network is unsure of leans on the template at least as far as it would in step 6. Prints, per cell, the
 frames the correction test fires on and the pooled road IoU of the base, the default and the floored
 weight (same ``--cells``).
+
+``errors`` (section 6): what the base network gets wrong about the road, and how much of it the template
+could mend. Per cell: the false road and the missed road (each as a share of the true road), the share of
+each that the network is sure of (normalised entropy ``H_q`` below 0.1, where step 6 leaves the query's
+label) and the share the template gets wrong as well; among the sure pixels of the road union, how many
+the template gets right where the query is wrong, and the reverse (thousands of pixels over the cell); and
+the pooled road IoU of the base, the default, the template's labels in the union (the prior alone) and a
+per-pixel oracle that takes, in the union, whichever of the two is right (the most any weight could reach
+with this template).
+
+``classes`` (section 6): the coverage test of step 2 class by class. Each class's deviation from the top-l
+neighbours' mean share, ``|C_q[c] - C_l[c]|``, gets a p-value against the references' deviations for
+that class (each against its own neighbours from other places); the test fires where the least p-value,
+times the number of classes (Bonferroni), is below alpha. The total variation sums the deviations over
+the classes, so one class whose share moves alone is diluted there. Prints, per cell, the share of frames
+it fires on, the class that fires most, and the median base road IoU of all frames and of those it fires
+on (same ``--cells``).
 """
 
 from __future__ import annotations
@@ -429,6 +448,84 @@ def floor(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
         print(f"| {protocol} | {net} | {col} | {fires} | " + score.cells() + " |", flush=True)
 
 
+SURE = 0.1  # normalised entropy below which step 6 moves a pixel by at most a tenth of the way
+
+
+def errors(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
+    print(
+        "| protocol | network | column | false road: of true road, sure, template too | missed road: the same "
+        "| sure, in the union: template right, query right (k px) | base | default | prior alone | oracle |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for protocol, net, col in cells:
+        eng, data = engine_for(work, assets, net, protocol)
+        score = PooledRoad(4, eng.road)
+        n = np.zeros(9)  # true road, false road: all, sure, template too; missed: the same; sure: t right, q right
+        for a, valid, t_road in cell_frames(eng, data, col):
+            base = eng._query_labels(a)
+            idx, qm, sm = union_columns(eng, a, base)
+            truth = t_road.reshape(-1)[idx]
+            v = valid.reshape(-1)[idx]
+            q_ok = ((qm.argmax(0) == eng.road) == truth) & v
+            t_ok = ((sm.argmax(0) == eng.road) == truth) & v
+            q = a.query_logits
+            sure_all = normalised_entropy(q.reshape(q.shape[0], -1)) < SURE
+            sure = sure_all[idx]
+            q_road = (base == eng.road) & valid
+            false, missed = (q_road & ~t_road).reshape(-1), (~q_road & t_road).reshape(-1)
+            in_false, in_missed = false[idx], missed[idx]  # every false road pixel lies in the union
+            n += [t_road.sum(), false.sum(), (false & sure_all).sum(), (in_false & ~t_ok).sum(), missed.sum(),
+                  (missed & sure_all).sum(), missed.sum() - (in_missed & t_ok).sum(),
+                  (sure & t_ok & ~q_ok).sum(), (sure & q_ok & ~t_ok).sum()]  # fmt: skip
+            prior, oracle = base.copy(), base.copy()
+            prior.reshape(-1)[idx] = sm.argmax(0)
+            oracle.reshape(-1)[idx[~q_ok & t_ok]] = sm.argmax(0)[~q_ok & t_ok]
+            score.add((base, eng.apply(a, "prior+query").labels, prior, oracle), valid, t_road)
+        f, m = n[1], n[4]
+        print(f"| {protocol} | {net} | {col} | {f / n[0]:.0%}, {n[2] / max(f, 1):.0%}, {n[3] / max(f, 1):.0%} | "
+              f"{m / n[0]:.0%}, {n[5] / max(m, 1):.0%}, {n[6] / max(m, 1):.0%} | {n[7] / 1e3:.0f}, {n[8] / 1e3:.0f} | "
+              + score.cells() + " |", flush=True)  # fmt: skip
+
+
+def reference_class_deviations(eng: Engine, l: int = 20) -> NDArray[np.float64]:
+    """(N, C) each reference's |coverage - its top-l neighbours' mean coverage| (other places)."""
+    idx = eng.index
+    dev = np.zeros(idx.coverage.shape)
+    for i in range(len(idx)):
+        nb = idx.search(np.asarray(idx.descriptors[i]), l, exclude_place=str(idx.places[i]))
+        dev[i] = np.abs(idx.coverage[i] - idx.coverage[[m.id for m in nb]].mean(0))
+    return dev
+
+
+def classes(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
+    print(
+        "| protocol | network | column | frames | fires | fires most on (class, share) | median base IoU: all, fired |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    nulls: dict[tuple[str, str], NDArray[np.float64]] = {}
+    for protocol, net, col in cells:
+        eng, data = engine_for(work, assets, net, protocol)
+        ref = nulls.setdefault((net, protocol), reference_class_deviations(eng))
+        names = eng.segmenter.class_names
+        fired, most, ious = [], np.zeros(eng.n_classes), []
+        for a, valid, t_road in cell_frames(eng, data, col):
+            base = eng._query_labels(a)
+            _, cl = eng._coverages(a, False)
+            dev = np.abs(eng.query_coverage(a) - cl)
+            p = (1 + (ref >= dev).sum(0)) / (len(ref) + 1)
+            fires = p.min() * eng.n_classes < DEFAULT_ALPHA
+            fired.append(fires)
+            most[np.argmin(p)] += fires
+            q_road = (base == eng.road) & valid
+            ious.append(100 * (q_road & t_road).sum() / max((q_road | t_road).sum(), 1))
+        f, iou = np.array(fired), np.array(ious)
+        top = int(np.argmax(most))
+        fired_iou = f"{np.median(iou[f]):.1f}" if f.any() else "-"
+        share = most[top] / max(int(f.sum()), 1)
+        print(f"| {protocol} | {net} | {col} | {len(f)} | {f.mean():.0%} | {names[top]}, {share:.0%} "
+              f"| {np.median(iou):.1f}, {fired_iou} |", flush=True)  # fmt: skip
+
+
 def group_cell(group: list[tuple[float, float]], ref: NDArray[np.float64]) -> str:
     """n, median agreement, share below every reference, median confidence on the true road."""
     if not group:
@@ -479,6 +576,8 @@ def main() -> None:
         "gate": gate,
         "union": union,
         "floor": floor,
+        "errors": errors,
+        "classes": classes,
     }
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
