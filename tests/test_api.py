@@ -267,6 +267,14 @@ def test_probes_metrics_version(client: TestClient) -> None:
     assert v["index"]["manifest"]["format_version"] == 3
 
 
+def test_neighbours_needs_exactly_one_id(client: TestClient) -> None:
+    for params in ({}, {"request_id": "x" * 22, "reference_id": 0}):
+        r = client.get("/neighbours", params=params, headers=AUTH)
+        err = r.json()["error"]
+        assert r.status_code == 422 and err["code"] == "invalid_parameter"
+        assert "request_id" in err["message"] and "reference_id (an indexed reference, 0..23)" in err["message"]
+
+
 def test_unknown_ids_are_404(client: TestClient) -> None:
     assert client.get("/neighbours", params={"request_id": "x" * 22}, headers=AUTH).status_code == 404
     assert client.get("/neighbours", params={"reference_id": 9999}, headers=AUTH).status_code == 404

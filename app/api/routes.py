@@ -339,7 +339,12 @@ def build_router(settings: Settings) -> APIRouter:
         l: Annotated[int | None, Query(ge=2, le=settings.l_max)] = None,
     ) -> Any:
         if (request_id is None) == (reference_id is None):
-            raise ApiError(422, "invalid_parameter", "give exactly one of request_id or reference_id")
+            raise ApiError(
+                422,
+                "invalid_parameter",
+                "give exactly one of request_id (the request_id of a recent POST /segment answer) or "
+                f"reference_id (an indexed reference, 0..{len(service.engine.index) - 1})",
+            )
         if request_id is not None:
             rec = service.recall(request_id, key)
             p = rec.payload
