@@ -202,6 +202,8 @@ def test_bad_parameters_are_422_with_the_allowed_range(
 def test_k_range_is_in_the_message(client: TestClient) -> None:
     assert "less than or equal to 50" in post(client, png(QUERY), k=51).json()["error"]["message"]
     assert "k in 1..50" in post(client, png(QUERY), k=6, l=6).json()["error"]["message"]
+    r = client.get("/neighbours", params={"reference_id": 0, "k": 6, "l": 6}, headers=AUTH)
+    assert r.status_code == 422 and "need k < l, got k=6, l=6 (k in 1..50" in r.json()["error"]["message"]
 
 
 def test_auth_errors_never_reach_the_model(client: TestClient) -> None:

@@ -151,6 +151,18 @@ def build_router(settings: Settings) -> APIRouter:
     router = APIRouter()
     formats = settings.format_list
 
+    def k_and_l(k: int | None, l: int | None) -> tuple[int, int]:
+        """The request's k and l, the settings' where it gives none (omega compares top-k with top-l: k < l)."""
+        kk = k if k is not None else settings.k
+        ll = l if l is not None else settings.l
+        if not kk < ll:
+            raise ApiError(
+                422,
+                "invalid_parameter",
+                f"need k < l, got k={kk}, l={ll} (k in 1..{settings.k_max}, l in 2..{settings.l_max})",
+            )
+        return kk, ll
+
     @router.post(
         "/segment",
         response_model=SegmentResponse,
@@ -194,14 +206,7 @@ def build_router(settings: Settings) -> APIRouter:
         ),
         format: Annotated[Literal["json", "png"], Query(description="json, or png for the mask alone")] = "json",
     ) -> Any:
-        kk = k if k is not None else settings.k
-        ll = l if l is not None else settings.l
-        if not kk < ll:
-            raise ApiError(
-                422,
-                "invalid_parameter",
-                f"need k < l, got k={kk}, l={ll} (k in 1..{settings.k_max}, l in 2..{settings.l_max})",
-            )
+        kk, ll = k_and_l(k, l)
         if (lat is None) != (lon is None):
             raise ApiError(422, "invalid_parameter", "send both lat and lon, or neither")
         wanted = {p.strip() for p in include.split(",") if p.strip()}
@@ -362,9 +367,7 @@ def build_router(settings: Settings) -> APIRouter:
         assert reference_id is not None
         if reference_id >= len(engine.index):
             raise ApiError(404, "not_found", f"no reference {reference_id}; ids run 0..{len(engine.index) - 1}")
-        kk, ll = k or settings.k, l or settings.l
-        if not kk < ll:
-            raise ApiError(422, "invalid_parameter", f"need k < l, got k={kk}, l={ll}")
+        kk, ll = k_and_l(k, l)
         ref = engine.index.references[reference_id]
 
         def work() -> dict[str, Any]:
