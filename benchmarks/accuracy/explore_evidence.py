@@ -48,10 +48,10 @@ COLUMNS = (("real_dusk", "dusk", "none"), ("clean_day", "day", "none"), ("night"
            ("fog", "day", "fog"), ("snow", "day", "snow"), ("rain", "day", "rain"))  # fmt: skip
 
 
-def road_frames(
+def labelled_frames(
     eng: Engine, data: Path, folder: str, cond: str, severity: int = 3
-) -> Iterator[tuple[Analysis, np.ndarray, np.ndarray]]:
-    """Replays a query folder under a condition: per frame (analysis, valid pixels, true road pixels)."""
+) -> Iterator[tuple[Analysis, np.ndarray, np.ndarray, np.ndarray]]:
+    """Replays a query folder under a condition: per frame (analysis, CamVid labels, valid pixels, true road)."""
     seg = eng.segmenter
     table = np.asarray(seg.label_maps["camvid"], dtype=np.int64)
     void = int(table[seg.void_class]) if seg.void_class is not None else -1
@@ -61,7 +61,15 @@ def road_frames(
         truth = imaging.load_label(lab_path)
         valid = truth != void
         img = apply_condition(imaging.decode(f), cond, severity, 0, name)
-        yield eng.analyse(img, 5, 20, place=_place_of(eng, name)), valid, (truth == road_label) & valid
+        yield eng.analyse(img, 5, 20, place=_place_of(eng, name)), truth, valid, (truth == road_label) & valid
+
+
+def road_frames(
+    eng: Engine, data: Path, folder: str, cond: str, severity: int = 3
+) -> Iterator[tuple[Analysis, np.ndarray, np.ndarray]]:
+    """Replays a query folder under a condition: per frame (analysis, valid pixels, true road pixels)."""
+    for a, _, valid, t_road in labelled_frames(eng, data, folder, cond, severity):
+        yield a, valid, t_road
 
 
 def softmax_conf(x: np.ndarray) -> float:

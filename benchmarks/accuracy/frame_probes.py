@@ -69,7 +69,8 @@ weight (same ``--cells``).
 ``errors`` (section 6): what the base network gets wrong about the road, and how much of it the template
 could mend. Per cell: the false road and the missed road (each as a share of the true road), the share of
 each that the network is sure of (normalised entropy ``H_q`` below 0.1, where step 6 leaves the query's
-label) and the share the template gets wrong as well; among the sure pixels of the road union, how many
+label), the share the template gets wrong as well and, for the false road, the commonest true (CamVid)
+class and its share; among the sure pixels of the road union, how many
 the template gets right where the query is wrong, and the reverse (thousands of pixels over the cell); and
 the pooled road IoU of the base, the default, the template's labels in the union (the prior alone) and a
 per-pixel oracle that takes, in the union, whichever of the two is right (the most any weight could reach
@@ -109,12 +110,13 @@ from app.core.calibrated import (  # noqa: E402
     uncertainty_labels,
 )
 from app.engine import Analysis, Engine  # noqa: E402
+from app.models.classes import CAMVID_CLASSES  # noqa: E402
 from index_builder.build import downsample_logits  # noqa: E402
 from index_builder.conditions import apply_condition  # noqa: E402
 from index_builder.evaluate import _place_of, _queries  # noqa: E402
 
 sys.path.insert(0, str(HERE))
-from explore_evidence import road_frames  # noqa: E402
+from explore_evidence import labelled_frames, road_frames  # noqa: E402
 
 COLUMNS = {"real_dusk": ("dusk", "none"), "clean_day": ("day", "none"), "night": ("day", "night"),
            "fog": ("day", "fog"), "snow": ("day", "snow"), "rain": ("day", "rain"),
@@ -192,11 +194,16 @@ def reference_agreements(eng: Engine, k: int = 5) -> NDArray[np.float64]:
                     for own, tmpl in reference_templates(eng, k)])  # fmt: skip
 
 
-def cell_frames(eng: Engine, data: Path, col: str) -> Iterator[tuple[Analysis, NDArray[np.bool_], NDArray[np.bool_]]]:
-    """A cell's frames: ``col`` is a column of COLUMNS or any condition on the day queries, ``@S`` for severity S."""
+def cell_of(col: str) -> tuple[str, str, int]:
+    """(query folder, condition, severity) of a column of COLUMNS or any condition on the day queries (``@S``)."""
     name, _, sev = col.partition("@")
     folder, cond = COLUMNS.get(name, ("day", name))
-    return road_frames(eng, data, folder, cond, int(sev or 3))
+    return folder, cond, int(sev or 3)
+
+
+def cell_frames(eng: Engine, data: Path, col: str) -> Iterator[tuple[Analysis, NDArray[np.bool_], NDArray[np.bool_]]]:
+    """A cell's frames (see ``cell_of``): analysis, valid pixels, true road pixels."""
+    return road_frames(eng, data, *cell_of(col))
 
 
 def union_columns(
@@ -453,7 +460,8 @@ SURE = 0.1  # normalised entropy below which step 6 moves a pixel by at most a t
 
 def errors(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
     print(
-        "| protocol | network | column | false road: of true road, sure, template too | missed road: the same "
+        "| protocol | network | column | false road: of true road, sure, template too, commonest true class "
+        "| missed road: of true road, sure, template too "
         "| sure, in the union: template right, query right (k px) | base | default | prior alone | oracle |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -461,13 +469,15 @@ def errors(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
         eng, data = engine_for(work, assets, net, protocol)
         score = PooledRoad(4, eng.road)
         n = np.zeros(9)  # true road, false road: all, sure, template too; missed: the same; sure: t right, q right
-        for a, valid, t_road in cell_frames(eng, data, col):
+        false_truth = np.zeros(len(CAMVID_CLASSES))  # the CamVid label under the false road
+        for a, truth, valid, t_road in labelled_frames(eng, data, *cell_of(col)):
             base = eng._query_labels(a)
-            idx, qm, sm = union_columns(eng, a, base)
-            truth = t_road.reshape(-1)[idx]
+            idx, _, sm = union_columns(eng, a, base)
+            tl = fu.argmax_labels(sm)  # the template's labels in the union
+            road_in = t_road.reshape(-1)[idx]
             v = valid.reshape(-1)[idx]
-            q_ok = ((qm.argmax(0) == eng.road) == truth) & v
-            t_ok = ((sm.argmax(0) == eng.road) == truth) & v
+            q_ok = ((base.reshape(-1)[idx] == eng.road) == road_in) & v
+            t_ok = ((tl == eng.road) == road_in) & v
             q = a.query_logits
             sure_all = normalised_entropy(q.reshape(q.shape[0], -1)) < SURE
             sure = sure_all[idx]
@@ -477,12 +487,16 @@ def errors(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
             n += [t_road.sum(), false.sum(), (false & sure_all).sum(), (in_false & ~t_ok).sum(), missed.sum(),
                   (missed & sure_all).sum(), missed.sum() - (in_missed & t_ok).sum(),
                   (sure & t_ok & ~q_ok).sum(), (sure & q_ok & ~t_ok).sum()]  # fmt: skip
+            false_truth += np.bincount(truth.reshape(-1)[false], minlength=len(CAMVID_CLASSES))
             prior, oracle = base.copy(), base.copy()
-            prior.reshape(-1)[idx] = sm.argmax(0)
-            oracle.reshape(-1)[idx[~q_ok & t_ok]] = sm.argmax(0)[~q_ok & t_ok]
+            prior.reshape(-1)[idx] = tl
+            mend = ~q_ok & t_ok
+            oracle.reshape(-1)[idx[mend]] = tl[mend]
             score.add((base, eng.apply(a, "prior+query").labels, prior, oracle), valid, t_road)
         f, m = n[1], n[4]
-        print(f"| {protocol} | {net} | {col} | {f / n[0]:.0%}, {n[2] / max(f, 1):.0%}, {n[3] / max(f, 1):.0%} | "
+        top = int(np.argmax(false_truth))
+        print(f"| {protocol} | {net} | {col} | {f / n[0]:.0%}, {n[2] / max(f, 1):.0%}, {n[3] / max(f, 1):.0%}, "
+              f"{CAMVID_CLASSES[top]} {false_truth[top] / max(f, 1):.0%} | "
               f"{m / n[0]:.0%}, {n[5] / max(m, 1):.0%}, {n[6] / max(m, 1):.0%} | {n[7] / 1e3:.0f}, {n[8] / 1e3:.0f} | "
               + score.cells() + " |", flush=True)  # fmt: skip
 
@@ -507,17 +521,16 @@ def classes(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None
         eng, data = engine_for(work, assets, net, protocol)
         ref = nulls.setdefault((net, protocol), reference_class_deviations(eng))
         names = eng.segmenter.class_names
+        score = PooledRoad(1, eng.road)
         fired, most, ious = [], np.zeros(eng.n_classes), []
         for a, valid, t_road in cell_frames(eng, data, col):
-            base = eng._query_labels(a)
             _, cl = eng._coverages(a, False)
             dev = np.abs(eng.query_coverage(a) - cl)
-            p = (1 + (ref >= dev).sum(0)) / (len(ref) + 1)
+            p = np.array([p_value(dev[c], ref[:, c]) for c in range(eng.n_classes)])
             fires = p.min() * eng.n_classes < DEFAULT_ALPHA
             fired.append(fires)
             most[np.argmin(p)] += fires
-            q_road = (base == eng.road) & valid
-            ious.append(100 * (q_road & t_road).sum() / max((q_road | t_road).sum(), 1))
+            ious.append(score.add((eng._query_labels(a),), valid, t_road)[0])
         f, iou = np.array(fired), np.array(ious)
         top = int(np.argmax(most))
         fired_iou = f"{np.median(iou[f]):.1f}" if f.any() else "-"
