@@ -46,8 +46,16 @@ class SegmentResponse(BaseModel):
     k: int
     l: int
     mask: MaskRLE | None = None
-    omega: dict[str, float] | None = Field(None, description="tempering factor per class: large = trust the query")
-    gain: dict[str, float] | None = Field(None, description="weight of the template per class, in [0, 1]")
+    omega: dict[str, float] | None = Field(
+        None,
+        description="the paper's tempering factor per class, |C_l - C_k| / |C_q - C_l| (large = trust the query); "
+        "the paper's methods weigh by it, prior+query reports it and weighs by its tests (evidence)",
+    )
+    gain: dict[str, float] | None = Field(
+        None,
+        description="weight of the template per class inside the fused classes' union, in [0, 1]; prior+query "
+        "pools whole distributions there, so every class has its one weight (evidence.prior_weight)",
+    )
     coverage: dict[str, dict[str, float]] | None = Field(None, description="query / top-k / top-l class coverages")
     neighbours: list[NeighbourOut] | None = None
     timings_ms: dict[str, float]
