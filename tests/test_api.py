@@ -289,6 +289,10 @@ def test_not_ready_without_index() -> None:
         r = c.get("/readyz")
         assert r.status_code == 503 and "no index" in r.json()["detail"]
         assert post(c, png(QUERY), headers={}).status_code == 503
+        # a request that names no id is wrong whatever the index: 422, not "come back later"
+        r = c.get("/neighbours")
+        assert r.status_code == 422 and "give exactly one of request_id" in r.json()["error"]["message"]
+        assert c.get("/neighbours", params={"reference_id": 0}).status_code == 503
 
 
 def test_concurrency_cap_gives_429(syn_index: Path) -> None:

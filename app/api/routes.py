@@ -344,11 +344,14 @@ def build_router(settings: Settings) -> APIRouter:
         l: Annotated[int | None, Query(ge=2, le=settings.l_max)] = None,
     ) -> Any:
         if (request_id is None) == (reference_id is None):
+            # a 422 whether or not an index is loaded yet: the range is only a hint
+            n = service.references
+            ids = f", 0..{n - 1}" if n is not None else ""
             raise ApiError(
                 422,
                 "invalid_parameter",
                 "give exactly one of request_id (the request_id of a recent POST /segment answer) or "
-                f"reference_id (an indexed reference, 0..{len(service.engine.index) - 1})",
+                f"reference_id (an indexed reference{ids})",
             )
         if request_id is not None:
             rec = service.recall(request_id, key)

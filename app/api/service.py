@@ -105,6 +105,12 @@ class Service:
             raise ApiError(503, "not_ready", self.ready_reason, {"Retry-After": str(self.settings.retry_after_s)})
         return eng
 
+    @property
+    def references(self) -> int | None:
+        """How many references the loaded index holds (None before one is loaded)."""
+        eng = self._engine
+        return None if eng is None else len(eng.index)
+
     def load(self, path: Path) -> Engine:
         """Load, verify and probe an engine for ``path`` (does not swap it in)."""
         eng = self.engine_factory(path)
