@@ -36,11 +36,12 @@ from numpy.typing import NDArray
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
-from app import imaging  # noqa: E402
 from app.engine import Analysis, Engine  # noqa: E402
 from app.store.index import Neighbour  # noqa: E402
-from index_builder.conditions import apply_condition  # noqa: E402
-from index_builder.evaluate import Scores, _place_of, _queries  # noqa: E402
+
+sys.path.insert(0, str(HERE))
+from explore_evidence import labelled_frames  # noqa: E402
+from frame_probes import PooledRoad  # noqa: E402
 
 METHODS = ("base", "prior", "paper")
 SETS = (("clean day", "day", "none"), ("real dusk", "dusk", "none"), ("night", "day", "night"), ("snow", "day", "snow"))
@@ -81,25 +82,14 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=None, help="first N frames of each set")
     args = ap.parse_args()
     eng = Engine.from_index(args.index, weights_dir=args.weights_dir, verify=False)
-    seg = eng.segmenter
-    table = np.asarray(seg.label_maps["camvid"], dtype=np.int64)
-    n_labels = int(table.max()) + 1
-    void = int(table[seg.void_class]) if seg.void_class is not None else None
-    road = int(table[seg.road_class])
-    n_scored = n_labels - 1 if void == n_labels - 1 else n_labels
     desc = np.asarray(eng.index.descriptors, dtype=np.float32)
     variants = ("usual", "similarity", "stretch")
     print(f"index {args.index}, k = {args.k}, l = {args.l}, pool {args.pool}, gap {args.gap}")
     for column, folder, condition in SETS:
-        scores = {(v, m): Scores(n_scored, void, road) for v in variants for m in METHODS}
+        scores = {v: PooledRoad(len(METHODS), eng.road) for v in variants}
         spread: dict[str, list[float]] = {v: [] for v in variants}
         short = dict.fromkeys(variants, 0)
-        for f, lab in _queries(args.data / folder, args.data / f"{folder}_labels", args.limit):
-            name = f.relative_to(args.data / folder).as_posix()
-            img = apply_condition(imaging.decode(f), condition, 3, 0, name)
-            truth = imaging.load_label(lab)
-            truth = np.where(truth >= n_labels, void if void is not None else -1, truth)
-            wide = eng.analyse(img, args.k, args.pool, place=_place_of(eng, name))
+        for wide, _, valid, t_road in labelled_frames(eng, args.data, folder, condition, 3, args.pool, args.limit):
             for v in variants:
                 top, differ = (
                     (wide.neighbours[: args.k], args.k)
@@ -112,14 +102,11 @@ def main() -> None:
                 a = Analysis(wide.image_size, wide.query_logits, wide.descriptor, neighbours, args.k, args.l)
                 ids = [n.id for n in top]
                 spread[v].append(float(np.mean([desc[i] @ desc[j] for i in ids for j in ids if i < j])))
-                for m in METHODS:
-                    pred = table[eng.apply(a, m).labels]
-                    if void is not None:
-                        pred = np.where(pred == void, -1, pred)  # a void prediction counts as wrong
-                    scores[v, m].add(pred, truth)
+                scores[v].add([eng.apply(a, m).labels for m in METHODS], valid, t_road)
         print(f"{column}:")
         for v in variants:
-            cells = ", ".join(f"{m} {scores[v, m].road_iou:.2f}" for m in METHODS)
+            iou = 100 * scores[v].inter / np.maximum(scores[v].union, 1)
+            cells = ", ".join(f"{m} {x:.2f}" for m, x in zip(METHODS, iou, strict=True))
             print(f"  {v:10s} top-k similarity {np.mean(spread[v]):.3f}, filled up {short[v]} times; {cells}")
 
 

@@ -49,19 +49,20 @@ COLUMNS = (("real_dusk", "dusk", "none"), ("clean_day", "day", "none"), ("night"
 
 
 def labelled_frames(
-    eng: Engine, data: Path, folder: str, cond: str, severity: int = 3
+    eng: Engine, data: Path, folder: str, cond: str, severity: int = 3, l: int = 20, limit: int | None = None
 ) -> Iterator[tuple[Analysis, np.ndarray, np.ndarray, np.ndarray]]:
-    """Replays a query folder under a condition: per frame (analysis, CamVid labels, valid pixels, true road)."""
+    """Replays a query folder under a condition (its first ``limit`` frames, the top ``l`` retrieved): per frame
+    (analysis, CamVid labels, valid pixels, true road)."""
     seg = eng.segmenter
     table = np.asarray(seg.label_maps["camvid"], dtype=np.int64)
     void = int(table[seg.void_class]) if seg.void_class is not None else -1
     road_label = int(table[seg.road_class])
-    for f, lab_path in _queries(data / folder, data / f"{folder}_labels", None):
+    for f, lab_path in _queries(data / folder, data / f"{folder}_labels", limit):
         name = f.relative_to(data / folder).as_posix()
         truth = imaging.load_label(lab_path)
         valid = truth != void
         img = apply_condition(imaging.decode(f), cond, severity, 0, name)
-        yield eng.analyse(img, 5, 20, place=_place_of(eng, name)), truth, valid, (truth == road_label) & valid
+        yield eng.analyse(img, 5, l, place=_place_of(eng, name)), truth, valid, (truth == road_label) & valid
 
 
 def road_frames(
