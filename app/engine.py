@@ -142,6 +142,17 @@ class MethodResult:
         return None if self.weight_map_later is None else self.weight_map_later()
 
 
+@dataclass(frozen=True)
+class ReferenceNeighbours:
+    """An indexed reference's neighbours from other places, with the statistics a query would get."""
+
+    neighbours: list[Neighbour]  # top-l, best first
+    coverage_query: NDArray[np.float64]
+    coverage_k: NDArray[np.floating]
+    coverage_l: NDArray[np.floating]
+    omega: NDArray[np.float64]
+
+
 class Engine:
     """Answers queries against one index with one segmenter and one descriptor."""
 
@@ -401,6 +412,27 @@ class Engine:
         yi = np.minimum((np.arange(h) * lab.shape[0]) // h, lab.shape[0] - 1)
         xi = np.minimum((np.arange(w) * lab.shape[1]) // w, lab.shape[1] - 1)
         return np.asarray(lab[yi][:, xi] == self.road)
+
+    def reference_neighbours(self, reference_id: int, k: int, l: int) -> ReferenceNeighbours:
+        """An indexed reference as a query: its top-l from other places, and the coverages and omega it
+        would get (what /neighbours shows for a reference)."""
+        if not 0 <= reference_id < len(self.index):
+            raise EngineError(f"no reference {reference_id}; ids run 0..{len(self.index) - 1}")
+        if not 1 <= k < l:
+            raise EngineError(f"need 1 <= k < l, got k={k}, l={l}")
+        ref = self.index.references[reference_id]
+        try:
+            ns = self.index.search(self.index.descriptors[reference_id], l, exclude_place=ref.place)
+        except StoreError as e:
+            raise EngineError(str(e)) from e
+        cov = self.index.coverage
+        ck = cov[[n.id for n in ns[:k]]].mean(0)
+        cl = cov[[n.id for n in ns]].mean(0)
+        cq = cov[reference_id].astype(np.float64)
+        h, w = self.index.manifest["store_resolution"]
+        ones = np.ones(len(cq))
+        omega, _ = fu.omega_and_gain(cq, ck, cl, ones, ones, h * w)
+        return ReferenceNeighbours(ns, cq, ck, cl, omega)
 
     def query(
         self,

@@ -13,15 +13,28 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 from app.errors import UserError
 
 #: Default limit on decoded pixels (a decompression bomb is refused before it is decoded).
-DEFAULT_MAX_PIXELS = 40_000_000
+MAX_PIXELS = 40_000_000
+#: Default largest image analysed at its own size: 4x the largest built-in network's input (1024x512),
+#: above any camera frame the networks gain from, and a bound on each request's memory (REPORT.md).
+WORK_PIXELS = 2_097_152
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 #: Overlay colour of the road mask (RGB) and its opacity.
 ROAD_COLOUR = (255, 0, 180)
 OVERLAY_ALPHA = 0.45
 
 
+#: The EXIF tag that says how the camera was held.
+ORIENTATION_TAG = 0x0112
 #: Leading bytes of the formats a client is likely to send: data that starts so but fails is corrupt.
-_SIGNATURES = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"GIF8", b"RIFF", b"BM", b"II*\x00", b"MM\x00*")
+_SIGNATURES = (
+    (b"\x89PNG\r\n\x1a\n", "PNG"),
+    (b"\xff\xd8\xff", "JPEG"),
+    (b"GIF8", "GIF"),
+    (b"RIFF", "WEBP"),
+    (b"BM", "BMP"),
+    (b"II*\x00", "TIFF"),
+    (b"MM\x00*", "TIFF"),
+)
 
 
 class ImageError(UserError, ValueError):
@@ -34,15 +47,35 @@ class ImageError(UserError, ValueError):
 
 def decode(
     data: bytes | Path | str,
-    max_pixels: int = DEFAULT_MAX_PIXELS,
+    max_pixels: int = MAX_PIXELS,
     min_side: int = 1,
     formats: tuple[str, ...] | None = None,
 ) -> NDArray[np.uint8]:
-    """Decode to RGB, honouring EXIF orientation; the first frame of an animation.
+    """Decode to RGB at the image's own size, honouring EXIF orientation; the first frame of an animation.
 
     Raises:
         ImageError: code ``unsupported_format`` (not an image / format not accepted), ``too_many_pixels``,
             ``too_small`` or ``corrupt`` (truncated or undecodable data).
+    """
+    return decode_within(data, None, max_pixels, min_side, formats)[0]
+
+
+def decode_within(
+    data: bytes | Path | str,
+    work_pixels: int | None,
+    max_pixels: int = MAX_PIXELS,
+    min_side: int = 1,
+    formats: tuple[str, ...] | None = None,
+) -> tuple[NDArray[np.uint8], tuple[int, int]]:
+    """Decode to RGB of at most ``work_pixels`` pixels (None: any size up to ``max_pixels``); also the
+    image's own (height, width) after EXIF orientation.
+
+    A larger image is shrunk while it is decoded: a JPEG by its decoder's own scaling (it never exists at
+    full size), any other format before it is widened to RGB, so a 1-bit PNG costs one byte per pixel,
+    not seven. ``formats`` restricts the decoders Pillow tries, not only the formats accepted after.
+
+    Raises:
+        ImageError: as ``decode``.
     """
     src: io.BytesIO | Path = io.BytesIO(data) if isinstance(data, bytes) else Path(data)
     if isinstance(data, bytes) and not data:
@@ -50,36 +83,83 @@ def decode(
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # our own limit below decides
-            img = Image.open(src)
+            img = Image.open(src, formats=formats)
     except Image.DecompressionBombError as e:
         raise ImageError("too_many_pixels", f"image declares too many pixels: {e}") from e
     except (UnidentifiedImageError, OSError) as e:
-        if isinstance(data, bytes):
-            head = data[:8]
-        else:
-            with Path(data).open("rb") as f:
-                head = f.read(8)
-        if any(head.startswith(sig) for sig in _SIGNATURES):
-            raise ImageError("corrupt", "the image data is truncated or corrupt: send the whole file") from e
-        raise ImageError("unsupported_format", "the data is not an image Pillow can read (send PNG or JPEG)") from e
+        raise _unopened(data, formats) from e
     with img:
         fmt = (img.format or "").upper()
-        if formats is not None and fmt not in formats:
-            raise ImageError(
-                "unsupported_format", f"format {fmt or 'unknown'} is not accepted; send {', '.join(formats)}"
-            )
         w, h = img.size
         if w * h > max_pixels:
             raise ImageError("too_many_pixels", f"image is {w}x{h} = {w * h} pixels; the limit is {max_pixels}")
         if min(w, h) < min_side:
             raise ImageError("too_small", f"image is {w}x{h}; both sides must be at least {min_side} pixels")
+        draft = None if work_pixels is None else fit_size(h, w, work_pixels)
         try:
             img.seek(0)
+            if draft is not None and fmt == "JPEG":
+                img.draft("RGB", (draft[1], draft[0]))  # the decoder's 1/2..1/8 scaling, at least that size
             img.load()
-            rgb = _to_rgb(ImageOps.exif_transpose(img) or img)
+            turned = img.getexif().get(ORIENTATION_TAG) in (5, 6, 7, 8)  # the EXIF turns it by 90 degrees
+            size = (w, h) if turned else (h, w)  # (height, width) as the viewer sees it
+            oriented = ImageOps.exif_transpose(img) or img
+            target = None if work_pixels is None else fit_size(size[0], size[1], work_pixels)
+            if target is not None:
+                oriented = _shrink(oriented, *target)
+            rgb = _to_rgb(oriented)
         except (OSError, ValueError, SyntaxError) as e:
             raise ImageError("corrupt", f"the {fmt or 'image'} data is truncated or corrupt: {e}") from e
-    return rgb
+    return rgb, size
+
+
+def _unopened(data: bytes | Path | str, formats: tuple[str, ...] | None) -> ImageError:
+    """Why Pillow could not open the data: corrupt if it starts like an accepted format, else not accepted."""
+    if isinstance(data, bytes):
+        head = data[:8]
+    else:
+        with Path(data).open("rb") as f:
+            head = f.read(8)
+    kind = next((name for sig, name in _SIGNATURES if head.startswith(sig)), None)
+    if kind is not None and (formats is None or kind in formats):
+        return ImageError("corrupt", "the image data is truncated or corrupt: send the whole file")
+    if kind is not None:
+        return ImageError("unsupported_format", f"format {kind} is not accepted; send {', '.join(formats or ())}")
+    accepted = ", ".join(formats) if formats else "PNG or JPEG"
+    return ImageError("unsupported_format", f"the data is not an image Pillow can read (send {accepted})")
+
+
+def fit_size(h: int, w: int, max_pixels: int) -> tuple[int, int] | None:
+    """(h', w') of the same aspect with at most ``max_pixels`` pixels, or None where (h, w) fits already."""
+    if h * w <= max_pixels:
+        return None
+    scale = (max_pixels / (h * w)) ** 0.5
+    return max(1, int(h * scale)), max(1, int(w * scale))
+
+
+def _shrink(img: Image.Image, h: int, w: int) -> Image.Image:
+    """Resize (antialiased) in the image's own mode where Pillow can, so the pixels are widened only after."""
+    if img.mode == "1":
+        img = img.convert("L")
+    elif img.mode == "P":
+        img = img.convert("RGBA" if "transparency" in img.info else "RGB")
+    elif img.mode == "CMYK":
+        img = img.convert("RGB")
+    if img.size == (w, h):
+        return img
+    # reducing_gap: a box reduction by whole factors first, then bilinear (Pillow has none for 16-bit modes)
+    gap = None if img.mode.startswith("I;16") else 2.0
+    return img.resize((w, h), Image.Resampling.BILINEAR, reducing_gap=gap)
+
+
+def resize_mask(mask: NDArray[np.bool_], h: int, w: int) -> NDArray[np.bool_]:
+    """(h0, w0) bool -> (h, w) bool by nearest neighbour (pixel centres): the mask of a shrunk analysis."""
+    mh, mw = mask.shape
+    if (mh, mw) == (h, w):
+        return mask
+    yi = np.minimum(((np.arange(h) + 0.5) * mh / h).astype(np.int64), mh - 1)
+    xi = np.minimum(((np.arange(w) + 0.5) * mw / w).astype(np.int64), mw - 1)
+    return np.ascontiguousarray(mask[yi][:, xi])
 
 
 def check_readable(path: Path | str) -> tuple[int, int]:

@@ -24,6 +24,7 @@ from starlette.datastructures import MutableHeaders
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api import errors
+from app.api.protocol import PROTOCOL
 from app.api.routes import PRODUCT, VERSION, build_router
 from app.api.service import EngineFactory, Service
 from app.engine import Engine
@@ -127,6 +128,8 @@ def create_app(settings: Settings | None = None, engine_factory: EngineFactory |
         version=VERSION,
         lifespan=lifespan,
         description="Road segmentation in challenging conditions with similar place priors.",
+        docs_url="/docs" if s.docs else None,
+        redoc_url="/redoc" if s.docs else None,
     )
     errors.install(app)
     app.include_router(build_router(s))
@@ -159,7 +162,9 @@ class RequestContext:
             nonlocal status
             if message["type"] == "http.response.start":
                 status = int(message["status"])
-                MutableHeaders(scope=message)["X-Request-Id"] = rid
+                headers = MutableHeaders(scope=message)
+                headers["X-Request-Id"] = rid
+                headers["X-Content-Type-Options"] = "nosniff"  # every answer is what its type says
             await send(message)
 
         try:
@@ -232,6 +237,10 @@ def serve(args: argparse.Namespace) -> int:
         host=s.host,
         port=s.port,
         workers=s.workers,
+        # h11 (not httptools) for a bounded head; the protocol adds a head deadline and a connection cap
+        http=PROTOCOL,
+        h11_max_incomplete_event_size=s.max_header_bytes,
+        timeout_keep_alive=s.keep_alive_s,
         timeout_graceful_shutdown=int(s.drain_timeout_s) or None,
         log_level=s.log_level,
         access_log=False,

@@ -10,6 +10,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from app.core.calibrated import DEFAULT_ALPHA
 from app.engine import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, DEFAULT_METHOD, METHODS
+from app.imaging import MAX_PIXELS, WORK_PIXELS
 
 
 class Settings(BaseSettings):
@@ -34,7 +35,15 @@ class Settings(BaseSettings):
 
     # request limits
     max_body_bytes: int = Field(20_000_000, ge=1024, description="largest accepted upload (413 beyond)")
-    max_pixels: int = Field(40_000_000, ge=1, description="largest decoded image (decompression bombs are refused)")
+    max_pixels: int = Field(
+        MAX_PIXELS, ge=1, description="largest decoded image (decompression bombs are refused; REPORT.md: peak memory)"
+    )
+    work_pixels: int = Field(
+        WORK_PIXELS,
+        ge=4096,
+        description="largest image worked on at its own size; a larger one is analysed shrunk to this many pixels "
+        "and only its mask is scaled back (bounds each request's memory)",
+    )
     min_side: int = Field(16, ge=1, description="smallest accepted image side in pixels")
     formats: str = Field("PNG,JPEG", description="accepted image formats (415 otherwise)")
     k: int = Field(DEFAULT_K, ge=1, description="default number of references averaged into the template")
@@ -55,6 +64,27 @@ class Settings(BaseSettings):
         description="prior+query also fuses, per pixel by the network's own uncertainty, a query that passes the "
         "coverage test but is less confident than every reference",
     )
+
+    # connections (the server's own limits: app/api/protocol.py)
+    body_timeout_s: float = Field(30.0, gt=0, description="longest time to receive a request body (408 beyond)")
+    header_timeout_s: float = Field(10.0, gt=0, description="longest time to receive a request's headers (closed)")
+    max_header_bytes: int = Field(16384, ge=1024, description="largest request head: request line and headers (431)")
+    keep_alive_s: int = Field(5, ge=1, description="an idle kept-alive connection is closed after this many seconds")
+    max_connections: int = Field(
+        512, ge=8, description="open connections per worker; a new one beyond it gets 503 and is closed"
+    )
+    max_buffered_bytes: int = Field(
+        160_000_000,
+        ge=1024,
+        description="bytes of request bodies held at once, received or arriving (a stalled upload holds what it "
+        "sent); an upload that would exceed it gets 429, and the rest of it is read and dropped, not kept",
+    )
+    public_url: str | None = Field(
+        None,
+        description="absolute base URL for links in answers (e.g. https://simplace.example.com); "
+        "unset: links are relative paths (the Host header is never echoed)",
+    )
+    docs: bool = Field(True, description="serve the interactive API docs at /docs and /redoc (the schema is public)")
 
     # capacity
     max_concurrency: int = Field(2, ge=1, description="requests computed at once (a bounded thread pool)")
@@ -84,6 +114,16 @@ class Settings(BaseSettings):
             raise ValueError(f"unknown method {v!r}; valid: {', '.join(METHODS)}")
         return v
 
+    @field_validator("public_url")
+    @classmethod
+    def _public_url(cls, v: str | None) -> str | None:
+        if v is None or not v.strip():
+            return None
+        v = v.strip().rstrip("/")
+        if not v.startswith(("http://", "https://")):
+            raise ValueError(f"public_url must start with http:// or https://, got {v!r}")
+        return v
+
     @field_validator("formats")
     @classmethod
     def _formats(cls, v: str) -> str:
@@ -96,6 +136,11 @@ class Settings(BaseSettings):
     def _consistent(self) -> Settings:
         if not 1 <= self.k < self.l:
             raise ValueError(f"need 1 <= k < l, got k={self.k}, l={self.l}")
+        if self.max_buffered_bytes < self.max_body_bytes:
+            raise ValueError(
+                f"max_buffered_bytes={self.max_buffered_bytes} must hold at least one body of "
+                f"max_body_bytes={self.max_body_bytes}"
+            )
         if self.k > self.k_max or self.l > self.l_max:
             raise ValueError(f"defaults k={self.k}, l={self.l} exceed k_max={self.k_max}, l_max={self.l_max}")
         if self.auth == "on" and not self.api_key_list():

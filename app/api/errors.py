@@ -28,6 +28,17 @@ class ApiError(UserError):
         self.headers = headers or {}
 
 
+#: nginx's status for a request whose client went away before the answer (no HTTP client ever sees it).
+CLIENT_CLOSED = 499
+
+
+class ClientGone(ApiError):
+    """The client hung up before its request was read: its doing, logged and counted as such."""
+
+    def __init__(self) -> None:
+        super().__init__(CLIENT_CLOSED, "client_closed", "the client closed the connection before the body was sent")
+
+
 #: Statuses of the lower layers' error codes (anything not listed is a 400).
 STATUS_BY_CODE: dict[str, int] = {
     "unsupported_format": 415,
@@ -73,7 +84,7 @@ def install(app: FastAPI) -> None:
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
         msg = str(exc.detail) if exc.detail else code
         if exc.status_code == 404 and msg == "Not Found":
-            msg = f"no such endpoint: {request.url.path}; see /docs for the API"
+            msg = f"no such endpoint: {request.url.path}; see /openapi.json for the API"
         return JSONResponse(
             error_body(code, msg, _rid(request)), exc.status_code, headers=getattr(exc, "headers", None)
         )

@@ -1,5 +1,6 @@
 """HTTP routes. Thin: parse and check the request, run the engine in the bounded pool, shape the answer."""
 
+import asyncio
 import contextlib
 import time
 from collections.abc import AsyncGenerator, Callable
@@ -12,10 +13,11 @@ from fastapi.responses import HTMLResponse, PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartParser
+from starlette.requests import ClientDisconnect
 
 from app import imaging
 from app.api import rle
-from app.api.errors import ApiError
+from app.api.errors import ApiError, ClientGone
 from app.api.schemas import (
     ErrorResponse,
     HealthResponse,
@@ -25,7 +27,6 @@ from app.api.schemas import (
     VersionResponse,
 )
 from app.api.service import Record, Service
-from app.core.fusion import omega_and_gain
 from app.engine import METHODS, Engine
 from app.settings import Settings
 from app.store.index import Neighbour
@@ -36,6 +37,15 @@ IMAGE_TYPES = {"image/png": "PNG", "image/jpeg": "JPEG", "image/jpg": "JPEG", "a
 INCLUDE_ALL = ("mask", "omega", "gain", "coverage", "neighbours")
 #: The debug view: one self-contained page (no CDN, no build step); its data needs the API key.
 DEBUG_PAGE = (resources.files("app.api") / "static" / "debug.html").read_text(encoding="utf-8")
+#: The debug page runs its own inline script and loads only this origin's data and pictures (blob: URLs
+#: of fetched images); no other site may frame it (clickjacking) or read its referrer.
+PAGE_HEADERS = {
+    "Content-Security-Policy": "default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; "
+    "img-src 'self' blob: data:; connect-src 'self'; form-action 'none'; base-uri 'none'; frame-ancestors 'none'",
+    "X-Frame-Options": "DENY",
+    "Referrer-Policy": "no-referrer",
+}
+L_HELP = "references retrieved; at most the index's size (a larger l is clamped to it: the answer's l is the one used)"
 #: Width of the query copy kept for the debug view.
 DEBUG_IMAGE_WIDTH = 480
 
@@ -70,24 +80,70 @@ ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
-async def read_body(request: Request, limit: int) -> bytes:
-    """The body, refused with 413 as soon as it is known to exceed ``limit`` (never read in full first)."""
+#: Sent with an error answered before the body was read in full: the connection cannot carry another request.
+CLOSE = {"Connection": "close"}
+
+
+async def read_body(request: Request, limit: int, timeout_s: float, hold: Callable[[int], None] | None = None) -> bytes:
+    """The body, refused with 413 as soon as it is known to exceed ``limit`` (never read in full first)
+    and with 408 when it has not arrived within ``timeout_s``. ``hold(size)`` is told the bytes received
+    so far and may refuse them (an ApiError): the rest is then read and dropped, and that error raised."""
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
         raise ApiError(
-            413, "body_too_large", f"the body is {declared} bytes; the limit is {limit}: send a smaller image"
+            413, "body_too_large", f"the body is {declared} bytes; the limit is {limit}: send a smaller image", CLOSE
         )
     chunks: list[bytes] = []
     size = 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise ApiError(413, "body_too_large", f"the body exceeds the limit of {limit} bytes: send a smaller image")
-        chunks.append(chunk)
+    refused: ApiError | None = None
+    try:
+        async with asyncio.timeout(timeout_s):
+            async for chunk in request.stream():
+                size += len(chunk)
+                if refused is not None:  # dropping the rest of a refused body
+                    if size > limit:
+                        break
+                    continue
+                if size > limit:
+                    raise ApiError(
+                        413, "body_too_large", f"the body exceeds {limit} bytes: send a smaller image", CLOSE
+                    )
+                if hold is not None:
+                    try:
+                        hold(size)
+                    except ApiError as e:
+                        refused, chunks = e, []
+                        continue
+                chunks.append(chunk)
+    except TimeoutError:
+        if refused is not None:
+            raise refused from None
+        raise ApiError(
+            408,
+            "body_timeout",
+            f"the body did not arrive within {timeout_s:g} s ({size} bytes came): send it at once, or a smaller image",
+            CLOSE,
+        ) from None
+    except ClientDisconnect:
+        raise ClientGone() from None
+    if refused is not None:
+        raise refused
     return b"".join(chunks)
 
 
-async def image_bytes(request: Request, settings: Settings) -> bytes:
+async def drain(request: Request, limit: int, timeout_s: float) -> None:
+    """Read and drop an upload that is refused (429, 503), within the body's limits: the client then reads
+    the answer instead of a reset connection, and nothing of the body is kept."""
+    with contextlib.suppress(TimeoutError, ClientDisconnect, RuntimeError):
+        size = 0
+        async with asyncio.timeout(timeout_s):
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > limit:
+                    return
+
+
+async def image_bytes(request: Request, settings: Settings, hold: Callable[[int], None] | None = None) -> bytes:
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype not in IMAGE_TYPES and ctype != "multipart/form-data":
         raise ApiError(
@@ -96,7 +152,7 @@ async def image_bytes(request: Request, settings: Settings) -> bytes:
             f"Content-Type {ctype or 'missing'} is not accepted; send the image "
             "as image/png or image/jpeg, or as the multipart/form-data field 'image'",
         )
-    body = await read_body(request, settings.max_body_bytes)
+    body = await read_body(request, settings.max_body_bytes, settings.body_timeout_s, hold)
     if ctype != "multipart/form-data":
         return body
 
@@ -120,6 +176,7 @@ def _by_name(names: list[str], values: np.ndarray | None) -> dict[str, float] | 
 
 
 def neighbour_out(engine: Engine, ns: list[Neighbour], k: int, base_url: str) -> list[NeighbourOut]:
+    """The neighbours as the API shows them; links start with ``base_url`` ("" for relative paths)."""
     road = engine.road
     thumbs = engine.index.thumbnails is not None
     return [
@@ -131,7 +188,7 @@ def neighbour_out(engine: Engine, ns: list[Neighbour], k: int, base_url: str) ->
             similarity=round(n.similarity, 6),
             in_template=i < k,
             road_coverage=round(float(engine.index.coverage[n.id, road]), 6),
-            thumbnail=f"{base_url}references/{n.id}/thumbnail" if thumbs else None,
+            thumbnail=f"{base_url}/references/{n.id}/thumbnail" if thumbs else None,
         )
         for i, n in enumerate(ns)
     ]
@@ -151,15 +208,19 @@ def build_router(settings: Settings) -> APIRouter:
     router = APIRouter()
     formats = settings.format_list
 
-    def k_and_l(k: int | None, l: int | None) -> tuple[int, int]:
-        """The request's k and l, the settings' where it gives none (omega compares top-k with top-l: k < l)."""
+    links = settings.public_url or ""
+
+    def k_and_l(k: int | None, l: int | None, references: int) -> tuple[int, int]:
+        """The request's k and l, the settings' where it gives none; l at most the index's size (the answer
+        says which l was used). omega compares top-k with top-l, so k < l."""
         kk = k if k is not None else settings.k
-        ll = l if l is not None else settings.l
+        ll = min(l if l is not None else settings.l, references)
         if not kk < ll:
             raise ApiError(
                 422,
                 "invalid_parameter",
-                f"need k < l, got k={kk}, l={ll} (k in 1..{settings.k_max}, l in 2..{settings.l_max})",
+                f"need k < l, got k={kk}, l={ll} (k in 1..{settings.k_max}, l in 2..{settings.l_max}, "
+                f"and l at most the {references} references of the index)",
             )
         return kk, ll
 
@@ -193,7 +254,7 @@ def build_router(settings: Settings) -> APIRouter:
         service: ServiceDep,
         key: KeyDep,
         k: Annotated[int | None, Query(ge=1, le=settings.k_max, description="references averaged")] = None,
-        l: Annotated[int | None, Query(ge=2, le=settings.l_max, description="references retrieved")] = None,
+        l: Annotated[int | None, Query(ge=2, le=settings.l_max, description=L_HELP)] = None,
         method: Annotated[
             str | None,
             Query(description="fusion method; default the product's", json_schema_extra={"enum": list(METHODS)}),
@@ -206,7 +267,6 @@ def build_router(settings: Settings) -> APIRouter:
         ),
         format: Annotated[Literal["json", "png"], Query(description="json, or png for the mask alone")] = "json",
     ) -> Any:
-        kk, ll = k_and_l(k, l)
         if (lat is None) != (lon is None):
             raise ApiError(422, "invalid_parameter", "send both lat and lon, or neither")
         wanted = {p.strip() for p in include.split(",") if p.strip()}
@@ -216,17 +276,23 @@ def build_router(settings: Settings) -> APIRouter:
         meth = method or settings.method
         if meth not in METHODS:
             raise ApiError(422, "invalid_parameter", f"unknown method {meth!r}; valid: {', '.join(METHODS)}")
+        # The body is received before a compute slot is taken, so a slow upload holds only its bytes
+        # (of MAX_BUFFERED_BYTES), for at most BODY_TIMEOUT_S, and never the computations of other clients.
         try:
-            service.admit()
+            engine = service.engine
+            kk, ll = k_and_l(k, l, len(engine.index))
+            service.check_capacity()
+            held = service.hold_body()
         except ApiError:
-            # read (and drop) the upload first: answering while the client still sends would reset the
-            # connection, and the client would see an error instead of the 429 and its Retry-After
-            with contextlib.suppress(ApiError):
-                await read_body(request, settings.max_body_bytes)
+            await drain(request, settings.max_body_bytes, settings.body_timeout_s)
             raise
         try:
-            body = await image_bytes(request, settings)
-            engine = service.engine
+            body = await image_bytes(request, settings, held.grow)
+            service.admit()
+        except BaseException:
+            held.close()
+            raise
+        try:
             rid = request.state.request_id
             t_start = time.perf_counter()
             gps = (lat, lon) if lat is not None and lon is not None else None
@@ -234,15 +300,19 @@ def build_router(settings: Settings) -> APIRouter:
             def work() -> tuple[dict[str, Any], bytes | None, Callable[[], dict[str, bytes]], dict[str, float]]:
                 t: dict[str, float] = {}
                 t0 = time.perf_counter()
-                img = imaging.decode(body, settings.max_pixels, settings.min_side, formats)
+                # an image larger than WORK_PIXELS is analysed shrunk; only its mask comes back at full size
+                img, (height, width) = imaging.decode_within(
+                    body, settings.work_pixels, settings.max_pixels, settings.min_side, formats
+                )
                 t["decode"] = (time.perf_counter() - t0) * 1e3
-                a = engine.analyse(img, kk, min(ll, len(engine.index)), place, gps)
+                a = engine.analyse(img, kk, ll, place, gps)
                 r = engine.apply(a, meth)
                 base = r if meth == "base" else engine.apply(a, "base")
                 t.update(a.timings_ms)
                 t1 = time.perf_counter()
-                png = imaging.mask_png(r.road_mask) if format == "png" else None
-                mask = rle.encode(r.road_mask)
+                road = imaging.resize_mask(r.road_mask, height, width)
+                png = imaging.mask_png(road) if format == "png" else None
+                mask = rle.encode(road)
                 t["encode"] = (time.perf_counter() - t1) * 1e3
                 names = engine.index.class_names
                 cov = None
@@ -257,17 +327,15 @@ def build_router(settings: Settings) -> APIRouter:
                 payload: dict[str, Any] = {
                     "request_id": rid,
                     "road_class": names[engine.road],
-                    "image": {"width": img.shape[1], "height": img.shape[0]},
+                    "image": {"width": width, "height": height},
                     "method": meth,
                     "k": kk,
                     "l": a.l,
-                    "mask": {"encoding": "coco_rle", **mask, "road_fraction": round(float(r.road_mask.mean()), 6)},
+                    "mask": {"encoding": "coco_rle", **mask, "road_fraction": round(float(road.mean()), 6)},
                     "omega": _by_name(names, r.omega),
                     "gain": _by_name(names, r.gain),
                     "coverage": cov,
-                    "neighbours": [
-                        n.model_dump() for n in neighbour_out(engine, a.neighbours, kk, str(request.base_url))
-                    ],
+                    "neighbours": [n.model_dump() for n in neighbour_out(engine, a.neighbours, kk, links)],
                     "model": {
                         "segmenter": engine.segmenter.name,
                         "weights_sha256": engine.segmenter.weights_sha256,
@@ -278,7 +346,7 @@ def build_router(settings: Settings) -> APIRouter:
                         "references": len(engine.index),
                         "created": engine.index.manifest["created"],
                     },
-                    "debug_url": f"{request.base_url}debug/{rid}",
+                    "debug_url": f"{links}/debug/{rid}",
                     "evidence": {k_: round(float(v), 6) for k_, v in r.extra.items()} or None,
                 }
 
@@ -287,7 +355,7 @@ def build_router(settings: Settings) -> APIRouter:
                     t2 = time.perf_counter()
                     images = {
                         "query.jpg": _small_jpeg(img),
-                        "fused.png": png if png is not None else imaging.mask_png(r.road_mask),
+                        "fused.png": imaging.mask_png(r.road_mask),
                         "base.png": imaging.mask_png(base.road_mask),
                     }
                     template_road = r.template_road_mask()
@@ -304,6 +372,7 @@ def build_router(settings: Settings) -> APIRouter:
             payload, png, pictures, stage_ms = await service.run(work)
         finally:
             service.release()
+            held.close()
         stage_ms["total"] = (time.perf_counter() - t_start) * 1e3
         for st, ms in stage_ms.items():
             if st != "total":
@@ -341,7 +410,7 @@ def build_router(settings: Settings) -> APIRouter:
         request_id: Annotated[str | None, Query(max_length=64)] = None,
         reference_id: Annotated[int | None, Query(ge=0)] = None,
         k: Annotated[int | None, Query(ge=1, le=settings.k_max)] = None,
-        l: Annotated[int | None, Query(ge=2, le=settings.l_max)] = None,
+        l: Annotated[int | None, Query(ge=2, le=settings.l_max, description=L_HELP)] = None,
     ) -> Any:
         if (request_id is None) == (reference_id is None):
             # a 422 whether or not an index is loaded yet: the range is only a hint
@@ -370,27 +439,23 @@ def build_router(settings: Settings) -> APIRouter:
         assert reference_id is not None
         if reference_id >= len(engine.index):
             raise ApiError(404, "not_found", f"no reference {reference_id}; ids run 0..{len(engine.index) - 1}")
-        kk, ll = k_and_l(k, l)
-        ref = engine.index.references[reference_id]
+        kk, ll = k_and_l(k, l, len(engine.index))
 
         def work() -> dict[str, Any]:
-            ns = engine.index.search(engine.index.descriptors[reference_id], ll, exclude_place=ref.place)
-            cov = engine.index.coverage
-            ck = cov[[n.id for n in ns[:kk]]].mean(0)
-            cl = cov[[n.id for n in ns]].mean(0)
-            cq = cov[reference_id].astype(np.float64)
-            h, w = engine.index.manifest["store_resolution"]
-            ones = np.ones(len(cq))
-            omega, _ = omega_and_gain(cq, ck, cl, ones, ones, h * w)
+            rn = engine.reference_neighbours(reference_id, kk, ll)
             names = engine.index.class_names
             return {
                 "source": "reference",
                 "reference_id": reference_id,
                 "k": kk,
                 "l": ll,
-                "neighbours": [n.model_dump() for n in neighbour_out(engine, ns, kk, str(request.base_url))],
-                "omega": _by_name(names, omega),
-                "coverage": {"query": _by_name(names, cq), "top_k": _by_name(names, ck), "top_l": _by_name(names, cl)},
+                "neighbours": [n.model_dump() for n in neighbour_out(engine, rn.neighbours, kk, links)],
+                "omega": _by_name(names, rn.omega),
+                "coverage": {
+                    "query": _by_name(names, rn.coverage_query),
+                    "top_k": _by_name(names, rn.coverage_k),
+                    "top_l": _by_name(names, rn.coverage_l),
+                },
             }
 
         service.admit()
@@ -445,11 +510,11 @@ def build_router(settings: Settings) -> APIRouter:
 
     @router.get("/debug", response_class=HTMLResponse, summary="The debug view (upload an image, see why)")
     async def debug_page() -> HTMLResponse:
-        return HTMLResponse(DEBUG_PAGE)
+        return HTMLResponse(DEBUG_PAGE, headers=PAGE_HEADERS)
 
     @router.get("/debug/{request_id}", response_class=HTMLResponse, summary="The debug view of a recent request")
     async def debug_request(request_id: Annotated[str, Path(max_length=64)]) -> HTMLResponse:
-        return HTMLResponse(DEBUG_PAGE)
+        return HTMLResponse(DEBUG_PAGE, headers=PAGE_HEADERS)
 
     @router.get("/healthz", response_model=HealthResponse, summary="Liveness: the process answers")
     async def healthz() -> dict[str, str]:
@@ -483,7 +548,8 @@ def build_router(settings: Settings) -> APIRouter:
             "version": VERSION,
             "segmenter": ident["segmenter"],
             "descriptor": ident["descriptor"],
-            "index": ident["index"] | {"manifest": _manifest_summary(engine)},
+            # no filesystem path: where the server keeps its files is none of a client's business
+            "index": {k: v for k, v in ident["index"].items() if k != "path"} | {"manifest": _manifest_summary(engine)},
             "fusion": {
                 "alpha": engine.alpha,
                 "confidence_test": engine.confidence_test,

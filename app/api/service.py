@@ -78,6 +78,26 @@ class Record:
         return await asyncio.wrap_future(self.pictures)
 
 
+class BodyHold:
+    """A request body's share of MAX_BUFFERED_BYTES: grows with the bytes received, given back on close."""
+
+    def __init__(self, service: Service) -> None:
+        self._service = service
+        self.bytes = 0
+        self._open = True
+
+    def grow(self, size: int) -> None:
+        """Hold at least ``size`` bytes (an ApiError 429 where the budget has no room)."""
+        if size > self.bytes and self._open:
+            self._service._take_body_bytes(size - self.bytes)
+            self.bytes = size
+
+    def close(self) -> None:
+        if self._open:
+            self._open = False
+            self._service._give_body_bytes(self.bytes)
+
+
 class Service:
     def __init__(self, settings: Settings, engine_factory: EngineFactory) -> None:
         self.settings = settings
@@ -85,10 +105,14 @@ class Service:
         self.metrics = Metrics()
         self._engine: Engine | None = None
         self._engine_lock = threading.Lock()
+        self._reload_lock = threading.Lock()
+        self._reloading = False
+        self._reload_again = False
         self.index_path: Path | None = settings.index
         self.index_real: str | None = None
         self.pool = ThreadPoolExecutor(max_workers=settings.max_concurrency, thread_name_prefix="simplace-work")
         self._pending = 0
+        self._body_bytes = 0
         self._pending_lock = threading.Lock()
         self.cache: OrderedDict[str, Record] = OrderedDict()
         self._cache_lock = threading.Lock()
@@ -137,7 +161,32 @@ class Service:
         log.info("index loaded", extra={"index": str(self.index_path), "references": len(eng.index)})
 
     def reload(self) -> bool:
-        """Load the configured index path anew beside the old engine; swap only if it verifies and answers."""
+        """Load the configured index path anew beside the old engine; swap only if it verifies and answers.
+
+        One load at a time: a reload asked for while one runs is coalesced into a single further load
+        (so five SIGHUPs cost two loads at most, never five engines at once). Returns whether this call
+        swapped an engine in (False for a coalesced call).
+        """
+        with self._reload_lock:
+            if self._reloading:
+                self._reload_again = True
+                self.metrics.reloads.labels("coalesced").inc()
+                return False
+            self._reloading = True
+        while True:
+            try:
+                swapped = self._reload_once()
+            except BaseException:
+                with self._reload_lock:
+                    self._reloading = self._reload_again = False
+                raise
+            with self._reload_lock:  # decided under the lock, so a request arriving now is never lost
+                if not self._reload_again:
+                    self._reloading = False
+                    return swapped
+                self._reload_again = False
+
+    def _reload_once(self) -> bool:
         if self.index_path is None:
             return False
         try:
@@ -189,27 +238,64 @@ class Service:
         return digest.hex()[:16]
 
     # ------------------------------------------------------------------ admission and the pool
-    def admit(self) -> None:
+    def _refusal(self) -> ApiError | None:
+        """Why a request cannot be admitted now (draining, or every compute and queue slot taken)."""
+        if self.draining:
+            self.metrics.rejections.labels("draining").inc()
+            return ApiError(
+                503,
+                "draining",
+                "the server is shutting down; retry on another replica",
+                {"Retry-After": str(self.settings.retry_after_s)},
+            )
         cap = self.settings.max_concurrency + self.settings.max_queue
+        if self._pending >= cap:
+            self.metrics.rejections.labels("overloaded").inc()
+            return ApiError(
+                429,
+                "overloaded",
+                f"{cap} requests are already in progress; retry after {self.settings.retry_after_s} s",
+                {"Retry-After": str(self.settings.retry_after_s)},
+            )
+        return None
+
+    def check_capacity(self) -> None:
+        """Refuse now, before a body is received, what ``admit`` would refuse; takes nothing."""
         with self._pending_lock:
-            if self.draining:
-                self.metrics.rejections.labels("draining").inc()
-                raise ApiError(
-                    503,
-                    "draining",
-                    "the server is shutting down; retry on another replica",
-                    {"Retry-After": str(self.settings.retry_after_s)},
-                )
-            if self._pending >= cap:
-                self.metrics.rejections.labels("overloaded").inc()
+            err = self._refusal()
+        if err is not None:
+            raise err
+
+    def admit(self) -> None:
+        with self._pending_lock:
+            err = self._refusal()
+            if err is not None:
+                raise err
+            self._pending += 1
+        self.metrics.in_flight.inc()
+
+    def hold_body(self) -> BodyHold:
+        """A request body's share of MAX_BUFFERED_BYTES, grown by the bytes as they arrive (so a stalled
+        upload holds only what it sent) and given back with ``close`` once the request is answered."""
+        return BodyHold(self)
+
+    def _take_body_bytes(self, n: int) -> None:
+        limit = self.settings.max_buffered_bytes
+        with self._pending_lock:
+            if self._body_bytes + n > limit:
+                self.metrics.rejections.labels("buffered_bytes").inc()
                 raise ApiError(
                     429,
                     "overloaded",
-                    f"{cap} requests are already in progress; retry after {self.settings.retry_after_s} s",
+                    f"the bodies being held already take {self._body_bytes} of {limit} bytes; retry after "
+                    f"{self.settings.retry_after_s} s",
                     {"Retry-After": str(self.settings.retry_after_s)},
                 )
-            self._pending += 1
-        self.metrics.in_flight.inc()
+            self._body_bytes += n
+
+    def _give_body_bytes(self, n: int) -> None:
+        with self._pending_lock:
+            self._body_bytes -= n
 
     def release(self) -> None:
         with self._pending_lock:
