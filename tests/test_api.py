@@ -5,7 +5,8 @@ from __future__ import annotations
 import io
 import json
 import threading
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -295,6 +296,16 @@ def test_not_ready_without_index() -> None:
         assert c.get("/neighbours", params={"reference_id": 0}).status_code == 503
 
 
+def wait_until(cond: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+    """Poll ``cond`` until it holds or ``timeout_s`` passes (a test fails instead of hanging)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
 def test_concurrency_cap_gives_429(syn_index: Path) -> None:
     with make_client(syn_index, max_concurrency=1, max_queue=0) as c:
         service = c.app.state.service  # type: ignore[attr-defined]
@@ -310,10 +321,7 @@ def test_concurrency_cap_gives_429(syn_index: Path) -> None:
         threads = [threading.Thread(target=lambda: results.append(post(c, png(QUERY)).status_code)) for _ in range(4)]
         for t in threads:
             t.start()
-        deadline = 0
-        while service.pending < 1 and deadline < 200:
-            threading.Event().wait(0.01)
-            deadline += 1
+        assert wait_until(lambda: service.pending >= 1), "no request was admitted"
         threading.Event().wait(0.2)
         release.set()
         for t in threads:
@@ -323,8 +331,7 @@ def test_concurrency_cap_gives_429(syn_index: Path) -> None:
         release.clear()
         t = threading.Thread(target=lambda: post(c, png(QUERY)))
         t.start()
-        while service.pending < 1:
-            threading.Event().wait(0.01)
+        assert wait_until(lambda: service.pending >= 1), "the slow request was never admitted"
         r429 = post(c, png(QUERY))
         release.set()
         t.join(20)
@@ -369,3 +376,90 @@ def test_weight_picture_grey_levels() -> None:
     w = np.array([[0.0, 0.5, 1.0, 1.7, -0.2]], np.float32)
     grey = np.asarray(Image.open(io.BytesIO(imaging.weight_png(w))))
     assert grey.tolist() == [[0, 128, 255, 255, 0]]
+
+
+def _ids(client: TestClient) -> tuple[str, str]:
+    body = post(client, png(QUERY), place="placeA").json()
+    return body["request_id"], f"/requests/{body['request_id']}"
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/neighbours?reference_id=0",
+        "/neighbours?request_id={rid}",
+        "/references/0/thumbnail",
+        "/requests/{rid}",
+        "/requests/{rid}/images/query.jpg",
+        "/requests/{rid}/images/fused.png",
+        "/version",
+    ],
+)
+def test_every_endpoint_with_data_needs_a_valid_key(client: TestClient, path: str) -> None:
+    rid, _ = _ids(client)
+    url = path.format(rid=rid)
+    assert client.get(url, headers=AUTH).status_code == 200  # the path is right: a 401 below is the key's
+    for headers in ({}, {"Authorization": "Bearer not-a-key"}, {"Authorization": f"Basic {KEY}"}):
+        r = client.get(url, headers=headers)
+        assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized", (url, headers)
+        assert r.headers["WWW-Authenticate"].startswith("Bearer")
+
+
+def test_neighbours_of_a_reference_are_admitted_like_segment(syn_index: Path) -> None:
+    # /neighbours computes (a search), so it takes a compute slot: with the only one held it is a 429
+    with make_client(syn_index, max_concurrency=1, max_queue=0) as c:
+        service = c.app.state.service  # type: ignore[attr-defined]
+        release = threading.Event()
+        real = service.engine.analyse
+
+        def slow(*a: Any, **kw: Any) -> Any:
+            release.wait(10)
+            return real(*a, **kw)
+
+        service.engine.analyse = slow
+        t = threading.Thread(target=lambda: post(c, png(QUERY)))
+        t.start()
+        try:
+            assert wait_until(lambda: service.pending >= 1), "the slow request was never admitted"
+            r = c.get("/neighbours", params={"reference_id": 0}, headers=AUTH)
+            assert r.status_code == 429 and r.json()["error"]["code"] == "overloaded"
+            assert r.headers["Retry-After"] == "1"
+        finally:
+            release.set()
+            t.join(20)
+        assert c.get("/neighbours", params={"reference_id": 0}, headers=AUTH).status_code == 200
+
+
+def test_a_large_image_is_analysed_shrunk_and_answered_at_its_size(syn_index: Path) -> None:
+    big = synthetic_scene(999, 300, 400)  # 120,000 pixels, over a WORK_PIXELS of 30,000
+    with make_client(syn_index, work_pixels=30_000) as c:
+        r = post(c, png(big), place="placeA", method="base")
+        body = r.json()
+        assert r.status_code == 200 and body["image"] == {"width": 400, "height": 300}
+        mask = rle.decode(body["mask"])
+        assert mask.shape == (300, 400) and body["mask"]["road_fraction"] == pytest.approx(mask.mean(), abs=1e-6)
+        # the mask is the shrunk image's (150 x 200), each of its pixels a 2 x 2 block
+        work, size = imaging.decode_within(png(big), 30_000)
+        assert work.shape == (150, 200, 3) and size == (300, 400)
+        engine = c.app.state.service.engine  # type: ignore[attr-defined]
+        small = engine.query(work, method="base", k=3, l=6, place="placeA")[1].road_mask
+        np.testing.assert_array_equal(mask, np.repeat(np.repeat(small, 2, 0), 2, 1))
+        # the pictures are the analysis' size
+        images = c.get(f"/requests/{body['request_id']}/images/base.png", headers=AUTH)
+        assert Image.open(io.BytesIO(images.content)).size == (200, 150)
+    with make_client(syn_index) as c:  # under the default WORK_PIXELS the same image is worked at its size
+        full = rle.decode(post(c, png(big), place="placeA", method="base").json()["mask"])
+        assert full.shape == (300, 400) and 0.9 < (full == mask).mean() < 1.0
+
+
+def test_only_the_accepted_formats_are_decoded() -> None:
+    scene = synthetic_scene(5, 40, 40)
+    for fmt in ("BMP", "TIFF", "GIF", "WEBP"):
+        data = png(scene, fmt)
+        with pytest.raises(imaging.ImageError, match=f"format {fmt} is not accepted") as e:
+            imaging.decode(data, formats=("PNG", "JPEG"))
+        assert e.value.code == "unsupported_format"
+        assert imaging.decode(data).shape == (40, 40, 3)  # a decoder exists: it was not offered the data
+    with pytest.raises(imaging.ImageError, match="truncated or corrupt") as e:
+        imaging.decode(png(scene)[:60], formats=("PNG", "JPEG"))
+    assert e.value.code == "corrupt"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -30,3 +31,32 @@ def test_round_trip(mask: np.ndarray) -> None:
     enc = rle.encode(mask)
     assert enc["size"] == list(mask.shape)
     np.testing.assert_array_equal(rle.decode(enc), mask)
+
+
+# COCO's own implementation is the oracle: a client decoding with it must get the mask we meant.
+coco = pytest.importorskip("pycocotools.mask", reason="pycocotools (the dev extra) is the independent decoder")
+
+#: Two rows, three columns, no symmetry: row-major and column-major runs differ, as do the transposes.
+ASYMMETRIC = np.array([[1, 1, 0], [0, 1, 1]], dtype=bool)
+
+
+def _coco_decode(enc: dict[str, object]) -> np.ndarray:
+    return coco.decode({"size": enc["size"], "counts": str(enc["counts"]).encode()}).astype(bool)
+
+
+def test_coco_decodes_our_mask_as_sent() -> None:
+    enc = rle.encode(ASYMMETRIC)
+    # column-major runs: column 0 is (1, 0), column 1 is (1, 1), column 2 is (0, 1) -> 0 1 1 2 1 1
+    assert enc == {
+        "size": [2, 3],
+        "counts": coco.encode(np.asfortranarray(ASYMMETRIC.astype(np.uint8)))["counts"].decode(),
+    }
+    np.testing.assert_array_equal(_coco_decode(enc), ASYMMETRIC)
+
+
+@settings(max_examples=200, deadline=None)
+@given(hnp.arrays(np.bool_, st.tuples(st.integers(1, 30), st.integers(1, 30))))
+def test_coco_agrees_both_ways(mask: np.ndarray) -> None:
+    np.testing.assert_array_equal(_coco_decode(rle.encode(mask)), mask)
+    theirs = coco.encode(np.asfortranarray(mask.astype(np.uint8)))
+    np.testing.assert_array_equal(rle.decode({"size": theirs["size"], "counts": theirs["counts"].decode()}), mask)

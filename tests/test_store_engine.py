@@ -493,3 +493,90 @@ def test_memory_benchmark_writes_an_index_the_service_opens(tmp_path: Path) -> N
     assert run.returncode == 0, run.stderr[-2000:]
     row = json.loads(out.read_text())["sizes"]["300"]
     assert row["index_on_disk_mb"] > 0 and row["descriptor_bytes"] == 64
+
+
+# ----------------------------------------------------------------------------- checksums (synthetic)
+
+SYN_INDEX_FILES = (
+    "logits.npy",
+    "coverage.npy",
+    "descriptors.npy",
+    "search.faiss",
+    "sigma_ref.npy",
+    "mean_logits.npy",
+    "references.json",
+    "thumbnails.npy",
+    "calibration.npy",
+    "corrections.npy",
+    "confidence.npy",
+)
+
+
+@pytest.fixture(scope="module")
+def syn_index_once(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("syn-verify")
+    refs = write_scenes(root / "refs", 6, "placeA", 0)
+    write_scenes(refs, 6, "placeB", 100)
+    return _syn_build(refs, root / "idx")
+
+
+@pytest.mark.parametrize("name", SYN_INDEX_FILES)
+def test_every_file_of_an_index_is_checksummed(name: str, syn_index_once: Path, tmp_path: Path) -> None:
+    # every file the store writes, the three calibration files included, is refused when one byte changes
+    assert sorted(SYN_INDEX_FILES) == sorted(p.name for p in syn_index_once.iterdir() if p.name != "manifest.json")
+    bad = tmp_path / "bad"
+    shutil.copytree(syn_index_once, bad)
+    f = bad / name
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    f.write_bytes(bytes(data))
+    assert verify_files(bad) == [f"{name}: sha256 differs from the manifest (file changed or corrupt)"]
+    with pytest.raises(StoreError, match=f"failed verification: {name}"):
+        ReferenceIndex(bad)
+
+
+def test_a_file_the_manifest_does_not_list_is_refused(syn_index_once: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad"
+    shutil.copytree(syn_index_once, bad)
+    np.save(bad / "extra.npy", np.zeros(3))
+    assert verify_files(bad) == ["extra.npy: not listed in the manifest"]
+    with pytest.raises(StoreError, match=r"extra\.npy: not listed in the manifest"):
+        ReferenceIndex(bad)
+    (bad / "extra.npy").unlink()
+    (bad / "confidence.npy").unlink()
+    assert verify_files(bad) == ["confidence.npy: missing"]
+
+
+# ----------------------------------------------------------------------------- which references form what
+
+
+def test_the_template_and_coverages_come_from_exactly_the_top_k_and_top_l(tmp_path: Path) -> None:
+    # An index of scenes that differ (sky heights, road widths) so that any other choice of references
+    # changes the answer; the oracle is computed here from the stored arrays and torch's own resize.
+    import torch
+    from torch.nn import functional as F
+
+    refs = write_scenes(tmp_path / "refs", 8, "placeA", 0)
+    write_scenes(refs, 8, "placeB", 300)
+    write_scenes(refs, 8, "placeC", 600)
+    index = ReferenceIndex(_syn_build(refs, tmp_path / "idx"))
+    eng = Engine(index, synthetic_segmenter(), ThumbnailDescriptor())
+    img = synthetic_scene(4242, 60, 80)
+    k, l = 3, 9
+    a = eng.analyse(img, k, l, place="placeA")
+    ids = [n.id for n in a.neighbours]
+    assert len(ids) == l and len(set(ids)) == l
+    r = eng.apply(a, "prior")
+    cov = index.coverage.astype(np.float64)
+    np.testing.assert_allclose(r.coverage_k, cov[ids[:k]].mean(0), rtol=0, atol=1e-7)
+    np.testing.assert_allclose(r.coverage_l, cov[ids].mean(0), rtol=0, atol=1e-7)
+    # the choices a wiring slip would make give other numbers here (so the checks above can fail)
+    assert np.abs(cov[ids[: k + 1]].mean(0) - cov[ids[:k]].mean(0)).max() > 1e-4
+    assert np.abs(cov[ids[: l - 1]].mean(0) - cov[ids].mean(0)).max() > 1e-4
+    stored = torch.from_numpy(np.asarray(index.logits[sorted(ids[:k])], dtype=np.float32))
+    big = F.interpolate(stored.mean(0, keepdim=True), size=(60, 80), mode="bilinear", align_corners=False)[0]
+    want = big.argmax(0).numpy()
+    assert (r.labels == want).mean() >= 0.999  # float ties aside
+    every = torch.from_numpy(np.asarray(index.logits[sorted(ids)], dtype=np.float32)).mean(0, keepdim=True)
+    other = F.interpolate(every, size=(60, 80), mode="bilinear", align_corners=False)[0].argmax(0).numpy()
+    assert (other != want).mean() > 0.01  # a template of all l would be told apart
