@@ -129,6 +129,13 @@ def evaluate(
             raise EvaluationError(f"method {m} needs an index built with --labels and --gt-priors")
     if "base" not in chosen:
         chosen = ["base", *chosen]
+    if figures:  # before any frame is run: the figures' library is the eval extra's
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError as e:
+            raise EvaluationError(
+                "the figures need matplotlib: pip install 'simplace[eval]', or pass --no-figures"
+            ) from e
     pairs = _queries(queries, labels, limit)
     scores = {m: Scores(n_scored, void, road) for m in chosen}
     frames: list[dict[str, Any]] = []

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Sets up a virtual environment with the dev extras and runs lint, types and the test suite.
-# Extra arguments go to pytest (e.g. `bash scripts/test.sh -m slow`).
+# Extra arguments go to pytest (e.g. `bash scripts/test.sh tests/test_api.py -x`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}

@@ -25,6 +25,14 @@ needs_assets = pytest.mark.skipif(
 )
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark every test that needs the assets (through the ``assets`` fixture) ``assets``: ``-m "not assets"``
+    runs the rest, which is what a fresh clone without ../shared runs anyway."""
+    for item in items:
+        if "assets" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.assets)
+
+
 @pytest.fixture(scope="session")
 def assets() -> Path:
     if ASSETS is None:

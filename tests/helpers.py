@@ -32,10 +32,18 @@ def link_frames(camvid: Path, out: Path, pattern: str, n: int, split: str = "tra
 
 def synthetic_scene(seed: int, h: int = 48, w: int = 64) -> np.ndarray:
     """A street-like picture: sky on top, buildings in the middle, a grey road trapezoid below."""
+    return scene_and_truth(seed, h, w)[0]
+
+
+def scene_and_truth(seed: int, h: int = 48, w: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """``synthetic_scene`` and its true classes as drawn (SYN_CLASSES ids: road 0, building 1, sky 2):
+    ground truth that owes nothing to any network."""
     rng = np.random.default_rng(seed)
     img = np.zeros((h, w, 3), np.uint8)
+    truth = np.full((h, w), 1, np.uint8)
     horizon = int(h * rng.uniform(0.3, 0.5))
     img[:horizon] = (110, 150, 230)
+    truth[:horizon] = 2
     img[horizon:] = (150, 60, 40)
     half = rng.uniform(0.2, 0.45) * w
     for y in range(horizon, h):
@@ -43,8 +51,9 @@ def synthetic_scene(seed: int, h: int = 48, w: int = 64) -> np.ndarray:
         c = w / 2 + rng.normal(0, 1)
         x0, x1 = int(c - t * half * 1.8), int(c + t * half * 1.8)
         img[y, max(0, x0) : max(0, x1)] = (90, 90, 90)
+        truth[y, max(0, x0) : max(0, x1)] = 0
     noise = rng.integers(-8, 9, size=img.shape)
-    return np.clip(img.astype(np.int64) + noise, 0, 255).astype(np.uint8)
+    return np.clip(img.astype(np.int64) + noise, 0, 255).astype(np.uint8), truth
 
 
 def write_scenes(folder: Path, n: int, prefix: str, seed0: int = 0, h: int = 48, w: int = 64) -> Path:

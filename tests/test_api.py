@@ -263,7 +263,10 @@ def test_probes_metrics_version(client: TestClient) -> None:
     assert 'simplace_requests_total{endpoint="/segment",status="200"}' in text
     assert 'simplace_stage_seconds_bucket{le="0.001",stage="forward"}' in text
     rss = next(float(x.split()[1]) for x in text.splitlines() if x.startswith("process_resident_memory_bytes"))
-    assert 50e6 < rss < 8e9  # this worker's resident memory, for the replica sizing in RESULTS.md
+    # this worker's resident memory (for the replica sizing in RESULTS.md): the kernel's figure, to 10 %
+    status = Path("/proc/self/status").read_text()
+    actual = next(int(ln.split()[1]) * 1024 for ln in status.splitlines() if ln.startswith("VmRSS:"))
+    assert rss == pytest.approx(actual, rel=0.10)
     v = client.get("/version", headers=AUTH).json()
     assert v["product"] == "simplace" and v["index"]["references"] == 24
     assert v["fusion"] == {"alpha": 0.05, "confidence_test": True, "classes": ["road"]}

@@ -17,7 +17,7 @@ from index_builder.build import build_index
 from index_builder.conditions import CONDITIONS, UNSEEDED, ConditionError, apply_condition
 from index_builder.evaluate import Scores, evaluate
 from tests.conftest import needs_assets
-from tests.helpers import link_frames, synthetic_scene, synthetic_torchscript, write_scenes
+from tests.helpers import link_frames, scene_and_truth, synthetic_scene, synthetic_torchscript, write_scenes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -103,6 +103,40 @@ def test_synthetic_evaluation_known_answers(tmp_path: Path) -> None:
     assert d["frames_fused"] == pytest.approx(np.mean([e["prior_weight"] > 0 for e in ev]), abs=1e-4)
     assert 0 <= d["frames_fused_by_confidence"] <= d["frames_fused"] <= 1
     assert "It used the prior on" in (tmp_path / "out" / "results.md").read_text()
+
+
+def test_known_answers_from_the_drawn_scenes(tmp_path: Path) -> None:
+    # Ground truth as the scenes were drawn, not the network's own answer: by day the colour network is
+    # right, at night it calls every pixel void (a collapse), in fog it loses most of the road. 30 day
+    # references (more than 1/alpha - 1 = 19, so that a p-value can fall below alpha at all).
+    refs = write_scenes(tmp_path / "refs", 15, "placeA", 0)
+    write_scenes(refs, 15, "placeB", 100)
+    eng = Engine.from_index(
+        build_index(refs, tmp_path / "idx", str(synthetic_torchscript(tmp_path / "net")), "thumbnail", progress=False)
+    )
+    q, lab = tmp_path / "q", tmp_path / "lab"
+    q.mkdir()
+    lab.mkdir()
+    for i in range(6):
+        img, truth = scene_and_truth(500 + i)
+        Image.fromarray(img).save(q / f"placeQ_{i}.png")
+        Image.fromarray(truth).save(lab / f"placeQ_{i}.png")
+    iou: dict[str, dict[str, float]] = {}
+    fused: dict[str, float] = {}
+    for condition in ("none", "night", "fog"):
+        res = evaluate(eng, q, lab, tmp_path / condition, ["base", "prior", "paper", "prior+query"], k=2, l=4,
+                       label_map="synthetic", condition=condition, figures=False, progress=False)  # fmt: skip
+        iou[condition] = {m: v["road_iou"] for m, v in res["methods"].items()}
+        fused[condition] = res["methods"]["prior+query"]["frames_fused"]
+    # golden figures of this run (road IoU %): the default leaves the working network alone and restores
+    # the road where it collapses, as far as the template does
+    assert iou["none"]["base"] == 100.0 and iou["none"]["prior+query"] == 100.0 and fused["none"] == 0.0
+    assert iou["none"]["prior"] == pytest.approx(85.0, abs=0.5)  # a template is a look-alike, not the scene
+    assert iou["night"]["base"] == 0.0 and fused["night"] == 1.0
+    assert iou["night"]["prior+query"] == pytest.approx(84.7, abs=0.5)
+    assert iou["night"]["paper"] == pytest.approx(84.3, abs=0.5)
+    assert iou["fog"]["base"] == pytest.approx(26.5, abs=0.5) and fused["fog"] == 1.0
+    assert iou["fog"]["prior+query"] == pytest.approx(77.3, abs=0.5)
 
 
 def test_evaluation_scores_every_class_the_fusion_updates(tmp_path: Path) -> None:

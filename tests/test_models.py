@@ -18,9 +18,6 @@ from app.models.descriptors import ThumbnailDescriptor, get_descriptor
 from app.models.espnetv2 import SCALE_CHANNELS, ESPNetv2Seg
 from app.models.segmenter import ModelError
 from app.models.weights import WeightsError
-from tests.conftest import needs_assets
-
-pytestmark = needs_assets
 
 
 def _seq05(camvid: Path) -> list[Path]:

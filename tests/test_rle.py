@@ -60,3 +60,16 @@ def test_coco_agrees_both_ways(mask: np.ndarray) -> None:
     np.testing.assert_array_equal(_coco_decode(rle.encode(mask)), mask)
     theirs = coco.encode(np.asfortranarray(mask.astype(np.uint8)))
     np.testing.assert_array_equal(rle.decode({"size": theirs["size"], "counts": theirs["counts"].decode()}), mask)
+
+
+def test_any_mask_dtype_encodes_as_its_truth_and_decodes_to_bool() -> None:
+    # a 0/255 uint8 mask (as read from a PNG) means the same as its bool mask
+    encoded = rle.encode(ASYMMETRIC.astype(np.uint8) * 255)
+    assert encoded == rle.encode(ASYMMETRIC)
+    out = rle.decode(encoded)
+    assert out.dtype == np.bool_ and out.shape == (2, 3)
+
+
+def test_counts_that_do_not_cover_the_size_are_refused() -> None:
+    with pytest.raises(ValueError, match=r"RLE counts cover 5 pixels, the size 2x3 has 6"):
+        rle.decode({"size": [2, 3], "counts": "05"})

@@ -6,7 +6,6 @@ Built once in the lifespan and reached through typed dependencies; no globals.
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import hmac
 import logging
 import os
@@ -22,6 +21,7 @@ from typing import Any, TypeVar
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector
 
+from app.api.access import Admission, BodyHold, Keys
 from app.api.errors import ApiError
 from app.engine import Engine
 from app.settings import Settings
@@ -78,26 +78,6 @@ class Record:
         return await asyncio.wrap_future(self.pictures)
 
 
-class BodyHold:
-    """A request body's share of MAX_BUFFERED_BYTES: grows with the bytes received, given back on close."""
-
-    def __init__(self, service: Service) -> None:
-        self._service = service
-        self.bytes = 0
-        self._open = True
-
-    def grow(self, size: int) -> None:
-        """Hold at least ``size`` bytes (an ApiError 429 where the budget has no room)."""
-        if size > self.bytes and self._open:
-            self._service._take_body_bytes(size - self.bytes)
-            self.bytes = size
-
-    def close(self) -> None:
-        if self._open:
-            self._open = False
-            self._service._give_body_bytes(self.bytes)
-
-
 class Service:
     def __init__(self, settings: Settings, engine_factory: EngineFactory) -> None:
         self.settings = settings
@@ -111,15 +91,17 @@ class Service:
         self.index_path: Path | None = settings.index
         self.index_real: str | None = None
         self.pool = ThreadPoolExecutor(max_workers=settings.max_concurrency, thread_name_prefix="simplace-work")
-        self._pending = 0
-        self._body_bytes = 0
-        self._pending_lock = threading.Lock()
+        self.admission = Admission(
+            settings.max_concurrency + settings.max_queue,
+            settings.max_buffered_bytes,
+            settings.retry_after_s,
+            lambda reason: self.metrics.rejections.labels(reason).inc(),
+        )
         self.cache: OrderedDict[str, Record] = OrderedDict()
         self._cache_lock = threading.Lock()
-        self.draining = False
         self.ready = False
         self.ready_reason = "starting: the index is not loaded yet"
-        self._key_digests = [hashlib.sha256(k.encode()).digest() for k in settings.api_key_list()]
+        self.keys = Keys(settings.api_key_list(), required=settings.auth == "on")
 
     # ------------------------------------------------------------------ engine
     @property
@@ -214,97 +196,37 @@ class Service:
 
     # ------------------------------------------------------------------ auth
     def key_id(self, token: str | None) -> str:
-        """The caller's key id (a short hash) if the token is a configured key; compared in constant time."""
-        if self.settings.auth == "off":
-            return "anonymous"
-        if not token:
-            raise ApiError(
-                401,
-                "unauthorized",
-                "send `Authorization: Bearer <API key>`",
-                {"WWW-Authenticate": 'Bearer realm="simplace"'},
-            )
-        digest = hashlib.sha256(token.encode()).digest()
-        ok = False
-        for d in self._key_digests:  # no early exit: the time does not depend on which key matched
-            ok |= hmac.compare_digest(d, digest)
-        if not ok:
-            raise ApiError(
-                401,
-                "unauthorized",
-                "the API key is not valid",
-                {"WWW-Authenticate": 'Bearer realm="simplace", error="invalid_token"'},
-            )
-        return digest.hex()[:16]
+        """The caller's key id if the token is a configured key (app.api.access.Keys)."""
+        return self.keys.key_id(token)
 
     # ------------------------------------------------------------------ admission and the pool
-    def _refusal(self) -> ApiError | None:
-        """Why a request cannot be admitted now (draining, or every compute and queue slot taken)."""
-        if self.draining:
-            self.metrics.rejections.labels("draining").inc()
-            return ApiError(
-                503,
-                "draining",
-                "the server is shutting down; retry on another replica",
-                {"Retry-After": str(self.settings.retry_after_s)},
-            )
-        cap = self.settings.max_concurrency + self.settings.max_queue
-        if self._pending >= cap:
-            self.metrics.rejections.labels("overloaded").inc()
-            return ApiError(
-                429,
-                "overloaded",
-                f"{cap} requests are already in progress; retry after {self.settings.retry_after_s} s",
-                {"Retry-After": str(self.settings.retry_after_s)},
-            )
-        return None
+    @property
+    def draining(self) -> bool:
+        return self.admission.draining
+
+    @draining.setter
+    def draining(self, value: bool) -> None:
+        self.admission.draining = value
 
     def check_capacity(self) -> None:
         """Refuse now, before a body is received, what ``admit`` would refuse; takes nothing."""
-        with self._pending_lock:
-            err = self._refusal()
-        if err is not None:
-            raise err
+        self.admission.check()
 
     def admit(self) -> None:
-        with self._pending_lock:
-            err = self._refusal()
-            if err is not None:
-                raise err
-            self._pending += 1
+        self.admission.admit()
         self.metrics.in_flight.inc()
 
-    def hold_body(self) -> BodyHold:
-        """A request body's share of MAX_BUFFERED_BYTES, grown by the bytes as they arrive (so a stalled
-        upload holds only what it sent) and given back with ``close`` once the request is answered."""
-        return BodyHold(self)
-
-    def _take_body_bytes(self, n: int) -> None:
-        limit = self.settings.max_buffered_bytes
-        with self._pending_lock:
-            if self._body_bytes + n > limit:
-                self.metrics.rejections.labels("buffered_bytes").inc()
-                raise ApiError(
-                    429,
-                    "overloaded",
-                    f"the bodies being held already take {self._body_bytes} of {limit} bytes; retry after "
-                    f"{self.settings.retry_after_s} s",
-                    {"Retry-After": str(self.settings.retry_after_s)},
-                )
-            self._body_bytes += n
-
-    def _give_body_bytes(self, n: int) -> None:
-        with self._pending_lock:
-            self._body_bytes -= n
-
     def release(self) -> None:
-        with self._pending_lock:
-            self._pending -= 1
+        self.admission.release()
         self.metrics.in_flight.dec()
+
+    def hold_body(self) -> BodyHold:
+        """A request body's share of MAX_BUFFERED_BYTES (app.api.access.Admission.hold_body)."""
+        return self.admission.hold_body()
 
     @property
     def pending(self) -> int:
-        return self._pending
+        return self.admission.pending
 
     async def run(self, fn: Callable[..., T], *args: Any) -> T:
         loop = asyncio.get_running_loop()

@@ -130,7 +130,8 @@ def test_bad_image_outcomes(name: str, client: TestClient) -> None:
         err = r.json()["error"]
         assert err["code"] and err["message"] and err["request_id"]
     growth = rss_mb() - before
-    assert growth < 600, f"{name}: resident memory grew by {growth:.0f} MB"
+    # the largest case, a 12 Mpx JPEG, is decoded at 1/2 scale and analysed at WORK_PIXELS: +189 MB measured
+    assert growth < 300, f"{name}: resident memory grew by {growth:.0f} MB"
     ok = client.post("/segment", content=encode(SCENE, "PNG"), headers={**AUTH, "Content-Type": "image/png"})
     assert ok.status_code == 200  # the next normal request succeeds
     outcomes = RESULTS.setdefault("bad images", {})

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import schemathesis
 from fastapi.testclient import TestClient
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck, seed, settings
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from app.main import create_app
@@ -24,6 +24,10 @@ from tests.reliability.report import record
 KEY = "fuzz-key"
 #: Examples per operation: small by default, larger in CI's long run (SIMPLACE_FUZZ_EXAMPLES).
 EXAMPLES = int(os.environ.get("SIMPLACE_FUZZ_EXAMPLES", "30"))
+#: The examples are drawn from a pinned seed, so that a run is repeatable (one unexplained failure in about
+#: 20 runs was reported and not reproduced in 16 more, 4 of them at CI's 100 examples); set
+#: SIMPLACE_FUZZ_SEED to explore other draws, and keep a failing draw here as a regression case.
+SEED = int(os.environ.get("SIMPLACE_FUZZ_SEED", "20261218"))
 
 _root = Path(tempfile.mkdtemp(prefix="simplace-fuzz-"))
 _refs = write_scenes(_root / "refs", 5, "placeA", 0)
@@ -38,6 +42,7 @@ seen: dict[str, int] = {}
 
 
 @schema.parametrize()
+@seed(SEED)
 @settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
 def test_api_never_fails_and_matches_its_schema(case: schemathesis.Case) -> None:
     # Schema-valid requests may still be refused on purpose (k >= l, a 1x1 image, random bytes as a PNG):
