@@ -75,7 +75,8 @@ def main() -> int:
         f"| **all** | {tot['mutants']} | {tot['killed']} | {tot['equivalent']} | {tot['surviving']} | "
         f"**{100 * tot['killed'] / denom:.1f} %** |"
     )
-    lines += ["", "## Every mutant the tests did not kill", "", "| mutant | status | change | verdict |", "|---|---|---|---|"]
+    lines += ["", "## Every mutant the tests did not kill", ""]
+    lines += ["| mutant | status | change | verdict |", "|---|---|---|---|"]
     for name, status, verdict in sorted(survivors):
         change = diff_of(name).replace("|", "\\|")
         lines.append(f"| `{name}` | {status} | `{change}` | {verdict or '**unexplained**'} |")
