@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -69,9 +70,34 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return serve(args)
 
 
+WEIGHTS_HELP = (
+    "local folder of weight files, checked before the cache and any download (default: $SIMPLACE_WEIGHTS_DIR; "
+    "a file found there once is found again without it)"
+)
+
+
+class _Help(argparse.HelpFormatter):
+    """Adds an option's default to its help where it has one the help does not already name."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS) or not action.option_strings:
+            return text
+        return text + " (default: %(default)s)"
+
+
+class _Parser(argparse.ArgumentParser):
+    """Subcommand parsers that show each option's default in --help."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _Help)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="simplace", description="Road segmentation with similar place priors.")
-    sub = p.add_subparsers(dest="command", required=True)
+    # every option says what it does and, through the formatter, its default
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     m = sub.add_parser("models", help="list the built-in segmenters and descriptors")
     m.add_argument("--json", action="store_true", help="machine-readable output")
@@ -84,15 +110,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overlay", action="store_true", help="also write a colour overlay per image")
     s.add_argument("--index", type=Path, help="apply similar place priors from this index")
     s.add_argument("--method", default=None, help="fusion method with --index (default: the product's)")
-    s.add_argument("--k", type=int, default=None)
-    s.add_argument("--l", type=int, default=None)
-    s.add_argument("--batch-size", type=int, default=4)
-    s.add_argument("--weights-dir", type=Path, default=None, help="local folder of weight files")
-    s.add_argument("--threads", type=int, default=None, help="torch threads")
+    s.add_argument("--k", type=int, default=None, help="references averaged into the template (default: 5)")
+    s.add_argument("--l", type=int, default=None, help="references retrieved for the statistics (default: 20)")
+    s.add_argument("--batch-size", type=int, default=4, help="images per forward pass")
+    s.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
+    s.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
     s.set_defaults(func=_cmd_segment)
 
     i = sub.add_parser("index", help="build, inspect and verify a reference index")
-    isub = i.add_subparsers(dest="index_command", required=True)
+    isub = i.add_subparsers(dest="index_command", required=True, parser_class=_Parser)
     b = isub.add_parser("build", help="precompute reference logits, coverage and descriptors")
     b.add_argument("--images", required=True, type=Path, help="folder of daytime reference images")
     b.add_argument("--labels", type=Path, help="folder of label PNGs with the same names (for --gt-priors)")
@@ -105,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--segmenter", required=True, help="registry name or TorchScript/ONNX file")
     b.add_argument("--descriptor", default="thumbnail", help="thumbnail, encoder-grid or a TorchScript file")
     b.add_argument("--out", required=True, type=Path, help="index folder to create")
-    b.add_argument("--batch-size", type=int, default=8)
+    b.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
     b.add_argument("--store-resolution", type=_size, default=None, help="HxW of stored logits (default 1/4)")
     b.add_argument("--gt-priors", action="store_true", help="also store ground-truth pseudo-logits (needs --labels)")
     b.add_argument("--fusion-classes", default=None,
@@ -113,8 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--label-map", default=None, help="label set the --labels use (default: the segmenter's only map)")
     b.add_argument("--search", default="auto", help="FAISS index type: auto, flat, hnsw, ivf, ivfpq")
     b.add_argument("--no-thumbnails", action="store_true", help="do not keep reference thumbnails")
-    b.add_argument("--weights-dir", type=Path, default=None)
-    b.add_argument("--threads", type=int, default=None)
+    b.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
+    b.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
     b.add_argument("--checkpoint-every", type=int, default=32, help="images between resumable checkpoints")
     b.add_argument("--if-missing", action="store_true", help="do nothing when a verified index is already at --out")
     b.add_argument("--engine", default="local", help="local (this process) or ray (a Ray Data actor pool; extra [ray])")
@@ -122,40 +148,44 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local instance)")
     b.set_defaults(func=_cmd_index)
     inf = isub.add_parser("info", help="summarise an index")
-    inf.add_argument("index", type=Path)
-    inf.add_argument("--json", action="store_true")
+    inf.add_argument("index", type=Path, help="the index folder")
+    inf.add_argument("--json", action="store_true", help="machine-readable output")
     inf.set_defaults(func=_cmd_index)
     v = isub.add_parser("verify", help="recompute every checksum and check shapes against the manifest")
-    v.add_argument("index", type=Path)
+    v.add_argument("index", type=Path, help="the index folder")
     v.set_defaults(func=_cmd_index)
 
     e = sub.add_parser("evaluate", help="score methods on labelled queries (road IoU, per frame)")
-    e.add_argument("--index", required=True, type=Path)
-    e.add_argument("--queries", required=True, type=Path)
-    e.add_argument("--labels", required=True, type=Path)
+    e.add_argument("--index", required=True, type=Path, help="the index to evaluate against")
+    e.add_argument("--queries", required=True, type=Path, help="folder of query images")
+    e.add_argument("--labels", required=True, type=Path,
+                   help="folder of label PNGs with the queries' relative names, in --label-map's encoding")  # fmt: skip
     e.add_argument("--condition", default="none",
                    help="none, night, fog, snow, rain; also frost, spatter, motion_blur, gaussian_noise, "
                    "contrast, jpeg_compression, pixelate, defocus_blur, elastic_transform, brightness, zoom_blur, "
                    "shot_noise, speckle_noise, saturate, gaussian_blur, glass_blur (slow); synthetic, "
                    "seeded")  # fmt: skip
-    e.add_argument("--severity", type=int, default=3)
-    e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--k", type=int, default=5)
-    e.add_argument("--l", type=int, default=20)
+    e.add_argument("--severity", type=int, default=3, help="condition severity, 1..5")
+    e.add_argument("--seed", type=int, default=0, help="seed of the condition's random draws")
+    e.add_argument("--k", type=int, default=5, help="references averaged into the template")
+    e.add_argument("--l", type=int, default=20, help="references retrieved for the statistics")
     e.add_argument("--methods", default=None, help="comma-separated method names (default: all)")
     e.add_argument("--limit", type=int, default=None, help="only the first N queries")
-    e.add_argument("--label-map", default="camvid")
-    e.add_argument("--out", type=Path, default=Path("evaluation"))
-    e.add_argument("--weights-dir", type=Path, default=None)
-    e.add_argument("--threads", type=int, default=None)
-    e.add_argument("--no-figures", action="store_true")
+    e.add_argument("--label-map", default="camvid",
+                   help="the labels' encoding: camvid (CamVid's 11 classes, 11 = void; every built-in network "
+                   "has it), or a map a bring-your-own network's sidecar names (`simplace models` lists "
+                   "them)")  # fmt: skip
+    e.add_argument("--out", type=Path, default=Path("evaluation"), help="folder for results.json, results.md, figures")
+    e.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
+    e.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
+    e.add_argument("--no-figures", action="store_true", help="skip scatter.png and examples.png (no matplotlib)")
     e.set_defaults(func=_cmd_evaluate)
 
     sv = sub.add_parser("serve", help="run the REST service")
     sv.add_argument("--index", type=Path, default=None, help="index folder (or SIMPLACE_INDEX)")
-    sv.add_argument("--host", default=None)
-    sv.add_argument("--port", type=int, default=None)
-    sv.add_argument("--workers", type=int, default=None)
+    sv.add_argument("--host", default=None, help="address to listen on (or SIMPLACE_HOST; default 127.0.0.1)")
+    sv.add_argument("--port", type=int, default=None, help="port (or SIMPLACE_PORT; default 8000)")
+    sv.add_argument("--workers", type=int, default=None, help="worker processes (or SIMPLACE_WORKERS; default 1)")
     sv.set_defaults(func=_cmd_serve)
     return p
 

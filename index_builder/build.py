@@ -24,7 +24,6 @@ import torch
 from numpy.typing import NDArray
 from PIL import Image as PILImage
 from torch.nn import functional as F
-from tqdm import tqdm
 
 from app import imaging
 from app.core.baselines import class_mean_logits, gt_pseudo_logits
@@ -34,6 +33,7 @@ from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import get_segmenter
 from app.models.segmenter import Segmenter
+from app.progress import Progress
 from app.store.index import (
     BuildPlan,
     IndexWriter,
@@ -136,7 +136,9 @@ def scan_sources(
     pattern = re.compile(place_pattern or DEFAULT_PLACE_PATTERN)
     sources: list[Source] = []
     skipped: list[dict[str, str]] = []
-    for p in tqdm(files, desc="checking images", unit="img", leave=False, disable=None):
+    checking = Progress(len(files), "checking images")
+    for p in files:
+        checking.update(1)
         rel = p.relative_to(images).as_posix()
         try:
             w, h = imaging.check_readable(p)  # truncated or damaged files are caught here, not mid-build
@@ -351,7 +353,7 @@ def _run(
 def _run_local(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg: Segmenter, desc: Descriptor,
                batch_size: int, every: int, progress: bool, done: int) -> None:  # fmt: skip
     n = len(sources)
-    bar = tqdm(total=n, initial=done, desc="indexing", unit="img", disable=not progress or None, file=sys.stderr)
+    bar = Progress(n, "indexing", initial=done, enabled=progress)
     since_ckpt = 0
     for start in range(done, n, batch_size):
         batch = sources[start : start + batch_size]

@@ -14,18 +14,17 @@ Workers must see the images, the weights folder and the index's ``.partial`` fol
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from tqdm import tqdm
 
 from app import imaging
 from app.errors import UserError
 from app.models.descriptors import get_descriptor
 from app.models.registry import get_segmenter
+from app.progress import Progress
 from app.store.index import BuildPlan, IndexWriter, read_shard, write_shard
 from index_builder.build import process_batch  # the very function the local engine runs
 
@@ -127,11 +126,9 @@ def run_ray(
             num_cpus=threads or 1,
             batch_format="numpy",
         )
-        bar = tqdm(total=n, initial=int(done_ids.sum()), desc=f"indexing (ray, {workers} workers)", unit="img",
-                   disable=not progress or None, file=sys.stderr)  # fmt: skip
-        for b in out.iter_batches(batch_size=1, batch_format="numpy"):
-            bar.update(int(b["rows"].sum()))
-        bar.close()
+        with Progress(n, f"indexing (ray, {workers} workers)", initial=int(done_ids.sum()), enabled=progress) as bar:
+            for b in out.iter_batches(batch_size=1, batch_format="numpy"):
+                bar.update(int(b["rows"].sum()))
     finally:
         if started_here:
             ray.shutdown()

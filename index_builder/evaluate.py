@@ -10,7 +10,6 @@ import argparse
 import json
 import math
 import re
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,12 +17,12 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from tqdm import tqdm
 
 from app import imaging
 from app.core.metrics import IoUAccumulator, binary_iou
 from app.engine import DEFAULT_METHOD, METHODS, Engine
 from app.errors import UserError
+from app.progress import Progress
 from index_builder.conditions import apply_condition
 
 #: A frame counts as "made worse" when its road IoU drops by more than this many points.
@@ -142,8 +141,8 @@ def evaluate(
     omegas: list[NDArray[np.float64]] = []
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
-    for f, lab_path in tqdm(pairs, desc=f"evaluating {condition}", unit="img", disable=not progress or None,
-                            file=sys.stderr):  # fmt: skip
+    bar = Progress(len(pairs), f"evaluating {condition}", enabled=progress)
+    for f, lab_path in pairs:
         name = f.relative_to(queries).as_posix()
         img = apply_condition(imaging.decode(f), condition, severity, seed, name)
         truth = imaging.load_label(lab_path)
@@ -166,6 +165,8 @@ def evaluate(
         for key, v in a.timings_ms.items():
             timings[key] = timings.get(key, 0.0) + v
         frames.append(row)
+        bar.update(1)
+    bar.close()
     elapsed = time.perf_counter() - t_start
     # the multi-class extension: every class the fusion updates besides road, by its label value
     extra_classes = {engine.index.class_names[c]: int(table[c]) for c in engine.targets[1:]}

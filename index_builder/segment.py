@@ -7,10 +7,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from app import imaging
 from app.errors import UserError
+from app.progress import Progress
 
 
 def _inputs(items: list[str]) -> list[Path]:
@@ -48,7 +48,7 @@ def segment_paths(args: argparse.Namespace) -> int:
         seg = get_segmenter(args.segmenter, args.weights_dir, args.threads)
     failed = 0
     bs = max(1, args.batch_size)
-    with tqdm(total=len(files), desc="segmenting", unit="img", file=sys.stderr, disable=None) as bar:
+    with Progress(len(files), "segmenting") as bar:
         for start in range(0, len(files), bs):
             chunk = files[start : start + bs]
             images = []

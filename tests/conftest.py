@@ -25,6 +25,12 @@ needs_assets = pytest.mark.skipif(
 )
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _own_weights_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """The weights cache of this test session (and of the servers it starts), not the user's."""
+    os.environ["SIMPLACE_CACHE_DIR"] = str(tmp_path_factory.mktemp("weights-cache"))
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Mark every test that needs the assets (through the ``assets`` fixture) ``assets``: ``-m "not assets"``
     runs the rest, which is what a fresh clone without ../shared runs anyway."""

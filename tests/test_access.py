@@ -69,6 +69,7 @@ def test_draining_refuses_with_503_before_counting_slots() -> None:
         with pytest.raises(ApiError) as e:
             refuse()
         assert (e.value.status, e.value.code) == (503, "draining")
+        assert str(e.value) == "the server is shutting down; retry on another replica"
         assert e.value.headers == {"Retry-After": "1"}
     assert adm.pending == 0 and seen == ["draining", "draining"]
 

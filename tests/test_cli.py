@@ -77,3 +77,24 @@ def test_evaluate_help_names_every_condition() -> None:
     assert r.returncode == 0, r.stderr
     text = " ".join(r.stdout.split())  # argparse wraps the help
     assert all(c in text for c in CONDITIONS), [c for c in CONDITIONS if c not in text]
+
+
+def test_every_option_of_every_command_says_what_it_does() -> None:
+    import argparse
+
+    from app.cli import build_parser
+
+    missing: list[str] = []
+
+    def walk(parser: argparse.ArgumentParser, path: list[str]) -> None:
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    walk(sub, [*path, name])
+            elif not action.help:
+                missing.append(" ".join([*path, *(action.option_strings or [action.dest])]))
+
+    walk(build_parser(), ["simplace"])
+    assert not missing, missing
+    text = build_parser()._subparsers._group_actions[0].choices["evaluate"].format_help()  # type: ignore[union-attr]
+    assert "(default: 3)" in text and "camvid" in text  # defaults and the label maps are shown

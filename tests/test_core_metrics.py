@@ -71,7 +71,7 @@ def test_gt_pseudo_logits_from_class_means() -> None:
     assert mu[0].tolist() == [3.0, 1.0] and mu[1].tolist() == [0.0, 6.0]
     overall = total / 4
     pseudo = gt_pseudo_logits(labels, mu, overall, void=2)
-    assert pseudo.shape == (2, 2, 2)
+    assert pseudo.shape == (2, 2, 2) and pseudo.dtype == np.float32  # float64 means in, float32 logits out
     assert pseudo[:, 0, 0].tolist() == [3.0, 1.0]
     assert pseudo[:, 1, 1].tolist() == pytest.approx(overall.tolist())  # void: the overall mean
 
@@ -119,13 +119,14 @@ def test_binary_iou_reads_any_mask_as_its_truth() -> None:
 
 
 def test_the_accumulator_ignores_void_and_keeps_each_frame() -> None:
-    acc = IoUAccumulator(n_classes=2, void=2)
+    acc = IoUAccumulator(n_classes=3, void=2)  # the void is one of the scored label values
     assert acc.cm.dtype == np.int64
     f1 = acc.add(np.array([0, 1, 1]), np.array([0, 1, 2]))  # the void truth pixel is skipped
-    np.testing.assert_array_equal(f1, [1.0, 1.0])
+    np.testing.assert_array_equal(f1[:2], [1.0, 1.0])
+    assert np.isnan(f1[2])  # not counted as a class with a wrong pixel
     f2 = acc.add(np.array([1, 1]), np.array([0, 1]))
     assert len(acc.per_frame) == 2 and acc.per_frame[0] is f1 and acc.per_frame[1] is f2
-    np.testing.assert_allclose(acc.iou(), [1 / 2, 2 / 3])
+    np.testing.assert_allclose(acc.iou()[:2], [1 / 2, 2 / 3])
 
 
 def test_class_means_by_hand_and_their_refusals() -> None:
@@ -137,14 +138,23 @@ def test_class_means_by_hand_and_their_refusals() -> None:
     np.testing.assert_array_equal(total, [16, 8])
     np.testing.assert_array_equal(counts, [2, 1, 0])
     assert sums.dtype == np.float64 and counts.dtype == np.int64
-    # a float64 sum of float16 inputs: exact for these small whole numbers
-    np.testing.assert_array_equal(class_mean_logits(logits.astype(np.float16), labels, 3)[0][2], [7, 2])
+    # float16 inputs are summed in float64: 1000 + 1000 + 1000 + 0.5 is 3000 in float16's own arithmetic
+    half = np.array([[[1000, 1000, 1000, 0.5]], [[0, 0, 0, 0]]], np.float16)
+    assert class_mean_logits(half, labels, 3)[1][0] == 3000.5
+    # labels of any numeric type count alike
+    np.testing.assert_array_equal(class_mean_logits(logits, labels.astype(np.float32), 3, void=2)[2], [2, 1, 0])
     with pytest.raises(CoreInputError, match=r"labels \(1, 3\) do not match the logits' size \(1, 4\)"):
         class_mean_logits(logits, labels[:, :3], 3)
     with pytest.raises(CoreInputError, match=r"labels must lie in 0\.\.2, got 0\.\.3"):
         class_mean_logits(logits, np.array([[0, 0, 1, 3]]), 3)
     with pytest.raises(CoreInputError, match=r"labels must lie in 0\.\.2, got -1\.\.1"):
         class_mean_logits(logits, np.array([[0, -1, 1, 1]]), 3)
+
+
+def test_pseudo_logits_take_labels_of_any_numeric_type() -> None:
+    mu = np.array([[1.0, 0.0], [0.0, 1.0]])
+    out = gt_pseudo_logits(np.array([[0.0, 1.0]]), mu, np.zeros(2), None)
+    np.testing.assert_array_equal(out[:, 0, :], [[1, 0], [0, 1]])
 
 
 def test_the_label_baselines_are_the_argmaxes() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -233,3 +234,24 @@ def test_onnx_export_gives_the_same_logits(weights_dir: Path, camvid: Path, tmp_
     mine = registry.get_segmenter(str(path))
     img = decode(_seq05(camvid)[5])
     np.testing.assert_allclose(mine.logits(img), seg.logits(img), atol=1e-3)
+
+
+def test_a_local_weight_file_is_found_again_without_its_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.models import weights as wmod
+
+    folder = tmp_path / "local"
+    folder.mkdir()
+    (folder / "net.pth").write_bytes(b"weights")
+    pinned = wmod.WeightsFile("net.pth", "https://example.invalid/net.pth", hashlib.sha256(b"weights").hexdigest())
+    monkeypatch.setenv("SIMPLACE_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("SIMPLACE_WEIGHTS_DIR", raising=False)
+    assert wmod.resolve(pinned, folder) == folder / "net.pth"
+    # the CLI after the server's set-up: no folder given, no network, and the same file is found
+    again = wmod.resolve(pinned, download=False)
+    assert again == tmp_path / "cache" / "net.pth" and again.read_bytes() == b"weights"
+    # an unpinned file is never remembered: only a local folder may vouch for it
+    (folder / "free.pth").write_bytes(b"x")
+    free = wmod.WeightsFile("free.pth", "https://example.invalid/free.pth", None)
+    assert wmod.resolve(free, folder) == folder / "free.pth"
+    with pytest.raises(WeightsError, match="no pinned sha256"):
+        wmod.resolve(free)

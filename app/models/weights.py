@@ -60,20 +60,36 @@ def _check(path: Path, wf: WeightsFile) -> Path:
     return path
 
 
+def _remember(local: Path, cached: Path) -> None:
+    """Link a verified local weight file into the cache (no copy), so that a later call without the local
+    folder (the CLI after the server's set-up, say) finds it offline. Best effort: a read-only cache is fine."""
+    if cached.exists() or cached.is_symlink():
+        return
+    try:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        cached.symlink_to(local.resolve())
+    except OSError:
+        pass
+
+
 def resolve(wf: WeightsFile, weights_dir: Path | str | None = None, download: bool = True) -> Path:
     """Return a verified local path for ``wf``.
 
     Order: ``weights_dir`` (or ``$SIMPLACE_WEIGHTS_DIR``), then the cache, then a download from
-    ``wf.url`` into the cache (atomically: a partial download never looks like a finished one).
+    ``wf.url`` into the cache (atomically: a partial download never looks like a finished one). A file
+    found in the local folder is linked into the cache, so later calls find it without the folder.
     """
     folder = weights_dir if weights_dir is not None else os.environ.get(WEIGHTS_DIR_ENV)
     searched: list[str] = []
+    cache = default_cache_dir()
     if folder:
         local = Path(folder) / wf.filename
         searched.append(str(local))
         if local.is_file():
-            return _check(local, wf)
-    cache = default_cache_dir()
+            _check(local, wf)
+            if wf.sha256 is not None:  # only a file whose hash is pinned stands in for the download
+                _remember(local, cache / wf.filename)
+            return local
     cached = cache / wf.filename
     searched.append(str(cached))
     if cached.is_file():
