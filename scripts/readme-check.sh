@@ -39,6 +39,11 @@ road = rle.decode(a["mask"])
 assert road.shape == (360, 480) and Image.open(sys.argv[2]).size == (480, 360)
 print("README /segment:", a["omega"]["road"], a["gain"]["road"], a["timings_ms"]["total"])
 PY
+# the README's Python example, as written (only the port is this check's)
+sed -n '/^```python$/,/^```$/p' README.md | sed '1d;$d' | sed "s/127.0.0.1:8000/127.0.0.1:$PORT/" > "$W/example.py"
+REPO=$(pwd)
+(cd "$W" && ln -s "$REPO/.cache" .cache && ln -s "$FRAME" frame.png && PYTHONPATH="$REPO" "$REPO/.venv/bin/python" example.py) \
+  || fail "the README's Python example"
 # 3. the index commands on a few of your own images
 mkdir -p "$W/refs"
 A=("$ASSETS"/camvid/train/0006R0_*.png); B=("$ASSETS"/camvid/train/0016E5_*.png)

@@ -140,7 +140,8 @@ def test_class_means_by_hand_and_their_refusals() -> None:
     assert sums.dtype == np.float64 and counts.dtype == np.int64
     # float16 inputs are summed in float64: 1000 + 1000 + 1000 + 0.5 is 3000 in float16's own arithmetic
     half = np.array([[[1000, 1000, 1000, 0.5]], [[0, 0, 0, 0]]], np.float16)
-    assert class_mean_logits(half, labels, 3)[1][0] == 3000.5
+    total_half = class_mean_logits(half, labels, 3)[1]
+    assert total_half.dtype == np.float64 and float(total_half[0]) == 3000.5
     # labels of any numeric type count alike
     np.testing.assert_array_equal(class_mean_logits(logits, labels.astype(np.float32), 3, void=2)[2], [2, 1, 0])
     with pytest.raises(CoreInputError, match=r"labels \(1, 3\) do not match the logits' size \(1, 4\)"):

@@ -42,6 +42,9 @@ def main() -> int:
     for name, status in statuses.items():
         module = name.split(".x_")[0].split(".xǁ")[0]
         c = by_file.setdefault(module, Counter())
+        if status == "not checked":  # outside this run (run.sh with mutant names), or interrupted
+            c["not run"] += 1
+            continue
         c["mutants"] += 1
         if status in KILLED:
             c["killed"] += 1
@@ -59,21 +62,22 @@ def main() -> int:
         "each mutant is one small change to the code (an operator, a constant, a dropped call); the tests listed "
         "under `[tool.mutmut]` in pyproject.toml must fail for it. Score = killed / (mutants - equivalent).",
         "",
-        "| module | mutants | killed | equivalent | surviving | score |",
-        "|---|---|---|---|---|---|",
+        "| module | mutants | killed | equivalent | surviving | score | not run |",
+        "|---|---|---|---|---|---|---|",
     ]
     tot: Counter[str] = Counter()
     for module, c in sorted(by_file.items()):
         tot.update(c)
         denom = c["mutants"] - c["equivalent"]
-        score = 100 * c["killed"] / denom if denom else 100.0
+        score = f"{100 * c['killed'] / denom:.1f} %" if denom else "-"
         lines.append(
-            f"| {module} | {c['mutants']} | {c['killed']} | {c['equivalent']} | {c['surviving']} | {score:.1f} % |"
+            f"| {module} | {c['mutants']} | {c['killed']} | {c['equivalent']} | {c['surviving']} | {score} | "
+            f"{c['not run']} |"
         )
     denom = tot["mutants"] - tot["equivalent"]
     lines.append(
-        f"| **all** | {tot['mutants']} | {tot['killed']} | {tot['equivalent']} | {tot['surviving']} | "
-        f"**{100 * tot['killed'] / denom:.1f} %** |"
+        f"| **all run** | {tot['mutants']} | {tot['killed']} | {tot['equivalent']} | {tot['surviving']} | "
+        f"**{100 * tot['killed'] / denom:.1f} %** | {tot['not run']} |"
     )
     lines += ["", "## Every mutant the tests did not kill", ""]
     lines += ["| mutant | status | change | verdict |", "|---|---|---|---|"]

@@ -29,6 +29,8 @@ BODY_TIMEOUT_S = 3.0
 HEADER_TIMEOUT_S = 2.0
 AUTH = {"Authorization": f"Bearer {KEY}"}
 PNG_HEADERS = {**AUTH, "Content-Type": "image/png"}
+#: The largest image's peak memory per PNG mode, for the replica's budget.
+PEAKS: dict[str, float] = {}
 #: Every status the suite saw, so that one assertion covers "no 5xx anywhere".
 STATUSES: dict[str, int] = {}
 
@@ -402,6 +404,22 @@ def test_any_image_the_limits_accept_costs_bounded_memory(index: Path, mode: str
         f"+{peak:.0f} MB ({peak / mpx:.1f} MB/Mpx), {len(data) // 1024} KB upload"
     )
     record("memory per request (peak, server process)", RESULTS["memory per request (peak, server process)"])
+    # what a replica must hold at the defaults: MAX_CONCURRENCY requests at their peak, MAX_QUEUE received
+    # bodies waiting, the body budget, and the ~650 MB of a loaded replica (RESULTS.md, replica memory)
+    PEAKS[mode] = peak
+    worst = max(PEAKS.values())
+    need = 650 + limits.max_concurrency * worst + (limits.max_queue * limits.max_body_bytes
+                                                   + limits.max_buffered_bytes) / 1e6  # fmt: skip
+    record(
+        "memory budget of a replica at the default limits",
+        {
+            "worst peak per request (MB)": round(worst),
+            "MAX_CONCURRENCY x peak + MAX_QUEUE x MAX_BODY_BYTES + MAX_BUFFERED_BYTES + 650 MB loaded (MB)": round(
+                need
+            ),
+            "the Kubernetes manifest's limit (MB)": 2048,
+        },
+    )
 
 
 def test_no_5xx_anywhere_in_the_suite() -> None:
