@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import io
 import shutil
+import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -37,6 +39,17 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     srv.stop()
 
 
+def wait_js(page: Any, expression: str, timeout_s: float) -> None:
+    """Poll a JavaScript expression until it is true. (Playwright's wait_for_function evaluates a string
+    inside the page, which the page's CSP rightly forbids; evaluate goes through the debugger protocol.)"""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if page.evaluate(expression):
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"not true within {timeout_s:g} s: {expression}")
+
+
 def test_debug_page_upload_toggle_and_chart(server: Server, tmp_path: Path) -> None:
     playwright = pytest.importorskip("playwright.sync_api")
     query = tmp_path / "query.png"
@@ -58,18 +71,19 @@ def test_debug_page_upload_toggle_and_chart(server: Server, tmp_path: Path) -> N
         page = browser.new_page(viewport={"width": 1280, "height": 1000})
         requests: list[str] = []
         page.on("request", lambda r: requests.append(r.url))
+        # the page runs under its own Content-Security-Policy: anything it blocks is logged here
+        console: list[str] = []
+        page.on("console", lambda m: console.append(m.text))
         page.goto(f"{server.url}/debug")
         page.fill("#key", KEY)
         page.click("#save-key")
         page.set_input_files("#file", str(query))
         page.fill("#place", "placeA")
         page.click("#upload button[type=submit]")
-        page.wait_for_function("document.body.dataset.loaded !== undefined", timeout=30_000)
+        wait_js(page, "document.body.dataset.loaded !== undefined", 30.0)
         assert "/debug/" in page.url
         # every neighbour thumbnail loaded (fetched with the key, shown from a blob)
-        page.wait_for_function(
-            "[...document.querySelectorAll('#strip img')].every(i => i.complete && i.naturalWidth > 0)", timeout=20_000
-        )
+        wait_js(page, "[...document.querySelectorAll('#strip img')].every(i => i.complete && i.naturalWidth > 0)", 20.0)
         assert page.locator("#strip img").count() == 6
         # the overlay toggle changes the canvas
         before = page.evaluate("document.getElementById('overlay').toDataURL()")
@@ -87,6 +101,7 @@ def test_debug_page_upload_toggle_and_chart(server: Server, tmp_path: Path) -> N
         ARTEFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTEFACTS / "debug-view.png"), full_page=True)
         browser.close()
+    assert not [m for m in console if "Content Security Policy" in m], console
     # the key never travels in a URL
     assert requests and not any(KEY in u for u in requests)
     # the page is a shell: its data needs the key
