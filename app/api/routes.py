@@ -71,10 +71,11 @@ ERRORS: dict[int | str, dict[str, Any]] = {
         400: "corrupt image",
         401: "missing or unknown API key",
         404: "unknown id",
+        408: "the body did not arrive within BODY_TIMEOUT_S",
         413: "body or image too large",
         415: "not an accepted image type",
         422: "a parameter is out of range",
-        429: "overloaded: retry later",
+        429: "overloaded (the compute queue or the body budget is full): retry after Retry-After seconds",
         503: "not ready or draining",
     }.items()
 }
