@@ -334,27 +334,36 @@ def test_concurrent_reloads_are_serialised(index: Path, tmp_path: Path) -> None:
     try:
         for _ in range(5):
             srv.proc.send_signal(signal.SIGHUP)
-        deadline = time.monotonic() + 60
-        text = ""
-        while time.monotonic() < deadline:
+
+        def counts() -> tuple[int, int]:
             text = httpx.get(f"{srv.url}/metrics").text
-            swapped = re.search(r'simplace_index_reloads_total\{outcome="swapped"\} (\d+)', text)
-            coalesced = re.search(r'simplace_index_reloads_total\{outcome="coalesced"\} (\d+)', text)
-            n_swapped = int(swapped.group(1)) if swapped else 0
-            n_coalesced = int(coalesced.group(1)) if coalesced else 0
-            if n_swapped + n_coalesced >= 5 and n_swapped >= 1:
-                break
+            found = [
+                re.search(rf'simplace_index_reloads_total\{{outcome="{o}"\}} (\d+)', text)
+                for o in ("swapped", "coalesced")
+            ]
+            return tuple(int(m.group(1)) if m else 0 for m in found)  # type: ignore[return-value]
+
+        # settled: a load done and nothing changing for 3 s (longer than a load of this index). The kernel
+        # itself merges a signal that arrives while the same one is pending, so fewer than 5 may be seen.
+        deadline = time.monotonic() + 60
+        last, since = counts(), time.monotonic()
+        while time.monotonic() < deadline:
             time.sleep(0.2)
-        time.sleep(1.0)  # a coalesced reload runs after the first: let it finish
-        text = httpx.get(f"{srv.url}/metrics").text
-        swapped = re.search(r'simplace_index_reloads_total\{outcome="swapped"\} (\d+)', text)
-        n_swapped = int(swapped.group(1)) if swapped else 0
+            now = counts()
+            if now != last:
+                last, since = now, time.monotonic()
+            elif now[0] >= 1 and time.monotonic() - since >= 3.0:
+                break
+        n_swapped, n_coalesced = last
+        text = f"swapped {n_swapped}, coalesced {n_coalesced}"
         assert 1 <= n_swapped <= 2, text
         assert httpx.post(f"{srv.url}/segment", content=png(), headers=PNG_HEADERS).status_code == 200
     finally:
         log = srv.stop()
-    assert log.count("index swapped") == n_swapped
-    note("five SIGHUPs at once", f"{n_swapped} loads, one at a time; the rest coalesced")
+    # five signals, at most two loads (the first, and one for all that came during it), never at once
+    loads = log.count("index swapped")
+    assert n_swapped <= loads <= 2, (loads, text)
+    note("five SIGHUPs at once", f"{loads} loads, one after the other; {n_coalesced} coalesced")
 
 
 def test_connections_beyond_the_cap_get_503(index: Path) -> None:
