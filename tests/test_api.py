@@ -466,3 +466,29 @@ def test_only_the_accepted_formats_are_decoded() -> None:
     with pytest.raises(imaging.ImageError, match="truncated or corrupt") as e:
         imaging.decode(png(scene)[:60], formats=("PNG", "JPEG"))
     assert e.value.code == "corrupt"
+
+
+def test_reloads_asked_for_during_a_load_coalesce_into_one(syn_index: Path) -> None:
+    # five reloads at once: the first loads, the four that arrive meanwhile cost one more load, not four
+    from app.api.service import Service
+    from app.engine import Engine
+
+    loads: list[float] = []
+
+    def slow_factory(path: Path) -> Engine:
+        loads.append(time.monotonic())
+        time.sleep(0.5)
+        return Engine.from_index(path)
+
+    service = Service(Settings(index=syn_index, api_keys=KEY, k=3, l=6), slow_factory)
+    results: list[bool] = []
+    threads = [threading.Thread(target=lambda: results.append(service.reload())) for _ in range(5)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert len(loads) == 2 and loads[1] - loads[0] >= 0.5  # one after the other, never two engines at once
+    assert sorted(results) == [False, False, False, False, True]
+    assert service.metrics.reloads.labels("coalesced")._value.get() == 4
+    assert service.metrics.reloads.labels("swapped")._value.get() == 2
+    service.shutdown()

@@ -363,7 +363,12 @@ def test_concurrent_reloads_are_serialised(index: Path, tmp_path: Path) -> None:
     # five signals, at most two loads (the first, and one for all that came during it), never at once
     loads = log.count("index swapped")
     assert n_swapped <= loads <= 2, (loads, text)
-    note("five SIGHUPs at once", f"{loads} loads, one after the other; {n_coalesced} coalesced")
+    note(
+        "five SIGHUPs at once",
+        f"{loads} load(s), one after the other; {n_swapped + n_coalesced} reloads reached the service (the kernel "
+        f"merges a pending signal), {n_coalesced} coalesced; five reloads at once in-process: 2 loads "
+        "(test_reloads_asked_for_during_a_load_coalesce_into_one)",
+    )
 
 
 def test_connections_beyond_the_cap_get_503(index: Path) -> None:
