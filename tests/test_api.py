@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import threading
@@ -311,35 +312,20 @@ def wait_until(cond: Callable[[], bool], timeout_s: float = 10.0) -> bool:
 
 def test_concurrency_cap_gives_429(syn_index: Path) -> None:
     with make_client(syn_index, max_concurrency=1, max_queue=0) as c:
-        service = c.app.state.service  # type: ignore[attr-defined]
-        release = threading.Event()
-        real = service.engine.analyse
-
-        def slow(*a: Any, **kw: Any) -> Any:
-            release.wait(10)
-            return real(*a, **kw)
-
-        service.engine.analyse = slow
-        results: list[int] = []
-        threads = [threading.Thread(target=lambda: results.append(post(c, png(QUERY)).status_code)) for _ in range(4)]
-        for t in threads:
-            t.start()
-        assert wait_until(lambda: service.pending >= 1), "no request was admitted"
-        threading.Event().wait(0.2)
-        release.set()
-        for t in threads:
-            t.join(20)
-        assert sorted(results).count(200) >= 1 and 429 in results, results
-        service.engine.analyse = slow
-        release.clear()
-        t = threading.Thread(target=lambda: post(c, png(QUERY)))
-        t.start()
-        assert wait_until(lambda: service.pending >= 1), "the slow request was never admitted"
-        r429 = post(c, png(QUERY))
-        release.set()
-        t.join(20)
+        with only_slot_taken(c):
+            results: list[int] = []
+            threads = [
+                threading.Thread(target=lambda: results.append(post(c, png(QUERY)).status_code)) for _ in range(3)
+            ]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(20)
+            r429 = post(c, png(QUERY))
+        assert results == [429, 429, 429], results  # refused while the only slot is taken, not queued
         assert r429.status_code == 429 and r429.headers["Retry-After"] == "1"
         assert r429.json()["error"]["code"] == "overloaded"
+        assert post(c, png(QUERY)).status_code == 200  # and served once it is free
 
 
 def test_openapi_json_is_current() -> None:
@@ -408,28 +394,36 @@ def test_every_endpoint_with_data_needs_a_valid_key(client: TestClient, path: st
         assert r.headers["WWW-Authenticate"].startswith("Bearer")
 
 
+@contextlib.contextmanager
+def only_slot_taken(c: TestClient) -> Iterator[None]:
+    """A /segment request held inside the engine for the block, so that it takes the pool's only slot."""
+    service = c.app.state.service  # type: ignore[attr-defined]
+    release = threading.Event()
+    real = service.engine.analyse
+
+    def slow(*a: Any, **kw: Any) -> Any:
+        release.wait(10)
+        return real(*a, **kw)
+
+    service.engine.analyse = slow
+    t = threading.Thread(target=lambda: post(c, png(QUERY)))
+    t.start()
+    try:
+        assert wait_until(lambda: service.pending >= 1), "the slow request was never admitted"
+        yield
+    finally:
+        release.set()
+        t.join(20)
+        service.engine.analyse = real
+
+
 def test_neighbours_of_a_reference_are_admitted_like_segment(syn_index: Path) -> None:
     # /neighbours computes (a search), so it takes a compute slot: with the only one held it is a 429
     with make_client(syn_index, max_concurrency=1, max_queue=0) as c:
-        service = c.app.state.service  # type: ignore[attr-defined]
-        release = threading.Event()
-        real = service.engine.analyse
-
-        def slow(*a: Any, **kw: Any) -> Any:
-            release.wait(10)
-            return real(*a, **kw)
-
-        service.engine.analyse = slow
-        t = threading.Thread(target=lambda: post(c, png(QUERY)))
-        t.start()
-        try:
-            assert wait_until(lambda: service.pending >= 1), "the slow request was never admitted"
+        with only_slot_taken(c):
             r = c.get("/neighbours", params={"reference_id": 0}, headers=AUTH)
             assert r.status_code == 429 and r.json()["error"]["code"] == "overloaded"
             assert r.headers["Retry-After"] == "1"
-        finally:
-            release.set()
-            t.join(20)
         assert c.get("/neighbours", params={"reference_id": 0}, headers=AUTH).status_code == 200
 
 

@@ -31,6 +31,22 @@ from tests.reliability.report import record
 SEG = "espnetv2-s0.5-cityscapes"
 
 
+#: Every file an index holds besides its manifest (a build with thumbnails and without GT priors).
+INDEX_FILES = (
+    "logits.npy",
+    "coverage.npy",
+    "descriptors.npy",
+    "search.faiss",
+    "sigma_ref.npy",
+    "mean_logits.npy",
+    "references.json",
+    "thumbnails.npy",
+    "calibration.npy",
+    "corrections.npy",
+    "confidence.npy",
+)
+
+
 @pytest.fixture(scope="session")
 def real_refs(tmp_path_factory: pytest.TempPathFactory, camvid: Path) -> Path:
     root = tmp_path_factory.mktemp("refs20")
@@ -59,17 +75,7 @@ def test_real_index_contents(real_index: Path) -> None:
     np.testing.assert_allclose(np.linalg.norm(idx.descriptors, axis=1), 1.0, atol=1e-5)
     assert m["segmenter"]["weights_sha256"].startswith("9412a86a")
     assert m["search"]["type"] == "flat"
-    assert set(m["files"]) >= {
-        "logits.npy",
-        "coverage.npy",
-        "descriptors.npy",
-        "search.faiss",
-        "sigma_ref.npy",
-        "mean_logits.npy",
-        "references.json",
-        "thumbnails.npy",
-        "confidence.npy",
-    }
+    assert set(m["files"]) == set(INDEX_FILES)
     # the confidence test's calibration: every reference's mean max-softmax
     assert idx.confidence.shape == (20,) and idx.confidence.dtype == np.float32
     assert 0.5 < idx.confidence.min() <= idx.confidence.max() < 1.0
@@ -176,19 +182,7 @@ def test_build_resumes_after_kill_to_the_identical_index(
 
 
 @needs_assets
-@pytest.mark.parametrize(
-    "name",
-    [
-        "logits.npy",
-        "coverage.npy",
-        "descriptors.npy",
-        "search.faiss",
-        "sigma_ref.npy",
-        "mean_logits.npy",
-        "references.json",
-        "thumbnails.npy",
-    ],
-)
+@pytest.mark.parametrize("name", INDEX_FILES)
 def test_verify_catches_a_flipped_byte(name: str, real_index: Path, tmp_path: Path) -> None:
     bad = tmp_path / "bad"
     shutil.copytree(real_index, bad)
@@ -497,20 +491,6 @@ def test_memory_benchmark_writes_an_index_the_service_opens(tmp_path: Path) -> N
 
 # ----------------------------------------------------------------------------- checksums (synthetic)
 
-SYN_INDEX_FILES = (
-    "logits.npy",
-    "coverage.npy",
-    "descriptors.npy",
-    "search.faiss",
-    "sigma_ref.npy",
-    "mean_logits.npy",
-    "references.json",
-    "thumbnails.npy",
-    "calibration.npy",
-    "corrections.npy",
-    "confidence.npy",
-)
-
 
 @pytest.fixture(scope="module")
 def syn_index_once(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -520,10 +500,10 @@ def syn_index_once(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _syn_build(refs, root / "idx")
 
 
-@pytest.mark.parametrize("name", SYN_INDEX_FILES)
+@pytest.mark.parametrize("name", INDEX_FILES)
 def test_every_file_of_an_index_is_checksummed(name: str, syn_index_once: Path, tmp_path: Path) -> None:
     # every file the store writes, the three calibration files included, is refused when one byte changes
-    assert sorted(SYN_INDEX_FILES) == sorted(p.name for p in syn_index_once.iterdir() if p.name != "manifest.json")
+    assert sorted(INDEX_FILES) == sorted(p.name for p in syn_index_once.iterdir() if p.name != "manifest.json")
     bad = tmp_path / "bad"
     shutil.copytree(syn_index_once, bad)
     f = bad / name
