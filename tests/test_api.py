@@ -486,3 +486,17 @@ def test_reloads_asked_for_during_a_load_coalesce_into_one(syn_index: Path) -> N
     assert service.metrics.reloads.labels("coalesced")._value.get() == 4
     assert service.metrics.reloads.labels("swapped")._value.get() == 2
     service.shutdown()
+
+
+def test_the_schema_declares_the_bearer_key_and_a_raw_body_generated_clients_send(client: TestClient) -> None:
+    doc = json.loads((REPO / "openapi.json").read_text())
+    assert doc["components"]["securitySchemes"]["HTTPBearer"] == {
+        "type": "http",
+        "scheme": "bearer",
+        "description": "an API key: `Authorization: Bearer <key>`",
+    }
+    assert doc["paths"]["/segment"]["post"]["security"] == [{"HTTPBearer": []}]
+    assert "application/octet-stream" in doc["paths"]["/segment"]["post"]["requestBody"]["content"]
+    # what such a client sends: raw bytes as application/octet-stream, the key as a bearer token
+    r = post(client, png(QUERY), ctype="application/octet-stream")
+    assert r.status_code == 200 and r.json()["image"] == {"width": 80, "height": 60}

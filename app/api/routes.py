@@ -10,6 +10,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from fastapi.responses import HTMLResponse, PlainTextResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartParser
@@ -57,10 +58,15 @@ def get_service(request: Request) -> Service:
 ServiceDep = Annotated[Service, Depends(get_service)]
 
 
-def require_key(request: Request, service: ServiceDep) -> str:
-    header = request.headers.get("authorization", "")
-    scheme, _, token = header.partition(" ")
-    return service.key_id(token.strip() if scheme.lower() == "bearer" else None)
+#: Declares the bearer scheme in the OpenAPI document (so that generated clients send the key); the check
+#: and its 401 answers stay the service's own.
+BEARER = HTTPBearer(auto_error=False, description="an API key: `Authorization: Bearer <key>`")
+
+
+def require_key(
+    service: ServiceDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)]
+) -> str:
+    return service.key_id(credentials.credentials.strip() if credentials is not None else None)
 
 
 KeyDep = Annotated[str, Depends(require_key)]
@@ -238,6 +244,8 @@ def build_router(settings: Settings) -> APIRouter:
                 "content": {
                     "image/png": {"schema": {"type": "string", "format": "binary"}},
                     "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
+                    # what generated clients send for raw bytes; the image's own format decides
+                    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
                     "multipart/form-data": {
                         "schema": {
                             "type": "object",
