@@ -25,7 +25,7 @@ from app.models.registry import get_segmenter
 from app.store.index import ReferenceIndex, StoreError, verify_files
 from index_builder.build import BuildError, build_index
 from tests.conftest import REPO, needs_assets
-from tests.helpers import link_frames, synthetic_scene, synthetic_segmenter, write_scenes
+from tests.helpers import link_frames, synthetic_scene, synthetic_segmenter, synthetic_torchscript, write_scenes
 from tests.reliability.report import record
 
 SEG = "espnetv2-s0.5-cityscapes"
@@ -560,3 +560,31 @@ def test_the_template_and_coverages_come_from_exactly_the_top_k_and_top_l(tmp_pa
     every = torch.from_numpy(np.asarray(index.logits[sorted(ids)], dtype=np.float32)).mean(0, keepdim=True)
     other = F.interpolate(every, size=(60, 80), mode="bilinear", align_corners=False)[0].argmax(0).numpy()
     assert (other != want).mean() > 0.01  # a template of all l would be told apart
+
+
+def test_from_index_loads_what_the_index_names_and_passes_each_setting_on(tmp_path: Path) -> None:
+    refs = write_scenes(tmp_path / "refs", 6, "placeA", 0)
+    write_scenes(refs, 6, "placeB", 100)
+    net = synthetic_torchscript(tmp_path / "net")
+    index = build_index(refs, tmp_path / "idx", str(net), "thumbnail", progress=False)
+    eng = Engine.from_index(index, exclusion_radius_m=42.0, alpha=0.1, confidence_test=False)
+    assert (eng.exclusion_radius_m, eng.alpha, eng.confidence_test) == (42.0, 0.1, False)
+    assert eng.segmenter.name == "colournet" and eng.descriptor.name == "thumbnail"
+    assert Engine.from_index(index).confidence_test is True  # the default runs the confidence test
+    # verification is on unless turned off: a changed byte is refused, and opens when asked not to check
+    f = index / "coverage.npy"
+    data = bytearray(f.read_bytes())
+    data[-1] ^= 0x01
+    f.write_bytes(bytes(data))
+    with pytest.raises(StoreError, match=r"failed verification: coverage\.npy"):
+        Engine.from_index(index)
+    assert len(Engine.from_index(index, verify=False).index) == 12
+    data[-1] ^= 0x01
+    f.write_bytes(bytes(data))
+    # without the build's own settings, the manifest's names are used: a TorchScript network's name is not
+    # a registry entry nor a file, and the error says so
+    m = json.loads((index / "manifest.json").read_text())
+    m["build_settings"].pop("segmenter")
+    (index / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(EngineError, match="built with segmenter 'colournet', which is neither a registry name"):
+        Engine.from_index(index)
