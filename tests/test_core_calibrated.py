@@ -284,6 +284,13 @@ def test_confidence_statistics_by_hand() -> None:
     h = -(0.75 * math.log(0.75) + 0.25 * math.log(0.25)) / math.log(2)
     np.testing.assert_allclose(normalised_entropy(x.reshape(2, -1)), [h, 1.0], rtol=1e-6)
     assert normalised_entropy(np.array([[80.0], [0.0], [0.0]]))[0] == pytest.approx(0.0, abs=1e-6)
+    # several unsure columns at once, each its own entropy (against the definition, one column at a time)
+    cols = np.array([[1.0, 0.2, -1.0, 3.0], [0.0, 0.4, 2.0, 3.0], [-2.0, 0.1, 0.5, 0.0]], np.float64)
+    p = np.exp(cols) / np.exp(cols).sum(axis=0)
+    want = -(p * np.log(p)).sum(axis=0) / math.log(3)
+    got = normalised_entropy(cols)
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    assert got.dtype == np.float32 and got.shape == (4,)
     ref = np.linspace(0.6, 0.9, 99)
     assert confidence_p_value(0.5, ref) == pytest.approx(0.01)  # below every reference: 1 / (n + 1)
     assert confidence_p_value(0.6, ref) == pytest.approx(0.02)  # ties count as at most as confident

@@ -307,3 +307,14 @@ def test_resize_matches_torch_bilinear() -> None:
     for size in [(22, 30), (5, 7), (11, 15), (37, 13)]:
         ref = torch.nn.functional.interpolate(torch.from_numpy(x)[None], size=size, mode="bilinear")[0].numpy()
         np.testing.assert_allclose(resize_logits(x, size), ref, atol=1e-5)
+
+
+def test_gain_from_omega_by_hand() -> None:
+    # g = sq^2 / (sq^2 + (omega * ss)^2): sq 3, ss 1, omega 1 -> 9 / 10; sq 3, ss 3, omega 2 -> 9 / 45;
+    # sq 1, ss 2, omega 0.5 -> 1 / 2; omega 0 -> 1 (the template alone... no: the query's spread alone)
+    g = gain_from_omega(np.array([1.0, 2.0, 0.5, 0.0]), np.array([3.0, 3.0, 1.0, 2.0]), np.array([1.0, 3.0, 2.0, 5.0]))
+    np.testing.assert_allclose(g, [0.9, 0.2, 0.5, 1.0], rtol=1e-12)
+    assert g.dtype == np.float64
+    # float32 inputs are computed in float64: 1e-4 squared would lose digits in float32's own sums
+    g32 = gain_from_omega(np.float32([3e-4]), np.float32([1e-4]), np.float32([1.0]))
+    np.testing.assert_allclose(g32, [1e-8 / (1e-8 + 9e-8)], rtol=1e-6)
