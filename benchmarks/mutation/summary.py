@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from mutmut.stats import status_by_exit_code
@@ -81,8 +82,10 @@ def main() -> int:
     )
     lines += ["", "## Every mutant the tests did not kill", ""]
     lines += ["| mutant | status | change | verdict |", "|---|---|---|---|"]
+    with ThreadPoolExecutor(max_workers=4) as pool:  # one `mutmut show` process per survivor
+        diffs = dict(zip((n for n, _, _ in survivors), pool.map(diff_of, (n for n, _, _ in survivors)), strict=True))
     for name, status, verdict in sorted(survivors):
-        change = diff_of(name).replace("|", "\\|")
+        change = diffs[name].replace("|", "\\|")
         lines.append(f"| `{name}` | {status} | `{change}` | {verdict or '**unexplained**'} |")
     (HERE / "REPORT.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {HERE / 'REPORT.md'}: {tot['killed']}/{denom} killed ({100 * tot['killed'] / denom:.1f} %)")
