@@ -102,6 +102,11 @@ class Analysis:
     _query_confidence: float | None = None
     _coverage_tests: dict[bool, tuple[float, float]] = field(default_factory=dict)  # gt -> (p, beta)
 
+    def use_template(self, template: fu.ResizedLogits, gt: bool = False) -> None:
+        """Answer this query with another template (an ablation's): every method then fuses with it."""
+        self._templates[gt] = template
+        self._labels.pop("gt-template" if gt else "template", None)
+
     @property
     def top_k(self) -> list[Neighbour]:
         return self.neighbours[: self.k]
@@ -253,7 +258,8 @@ class Engine:
         h, w = image.shape[:2]
         return Analysis((h, w), out.logits[0], desc, neigh, k, l, t)
 
-    def _template(self, a: Analysis, gt: bool) -> fu.ResizedLogits:
+    def template(self, a: Analysis, gt: bool = False) -> fu.ResizedLogits:
+        """The mean logits of the query's top-k, at the image's size (formed once per query)."""
         if gt not in a._templates:
             t0 = time.perf_counter()
             small = fu.template_mean(self.index.stored_logits([n.id for n in a.top_k], gt=gt, float32=True))
@@ -261,21 +267,23 @@ class Engine:
             a.spent("template", t0)
         return a._templates[gt]
 
-    def _query_labels(self, a: Analysis) -> NDArray[np.int64]:
+    def query_labels(self, a: Analysis) -> NDArray[np.int64]:
+        """(H, W) the network's own labels (computed once per query)."""
         if "query" not in a._labels:
             a._labels["query"] = fu.argmax_labels(a.query_logits)
         return a._labels["query"]
 
-    def _template_labels(self, a: Analysis, gt: bool) -> NDArray[np.int64]:
+    def template_labels(self, a: Analysis, gt: bool = False) -> NDArray[np.int64]:
+        """(H, W) the template's labels (computed once per query)."""
         key = "gt-template" if gt else "template"
         if key not in a._labels:
-            a._labels[key] = self._template(a, gt).labels()
+            a._labels[key] = self.template(a, gt).labels()
         return a._labels[key]
 
     def query_coverage(self, a: Analysis) -> NDArray[np.float64]:
         """(C,) class coverage of the query's own labels (computed once per query)."""
         if a._query_coverage is None:
-            a._query_coverage = fu.coverage(self._query_labels(a), self.n_classes)
+            a._query_coverage = fu.coverage(self.query_labels(a), self.n_classes)
         return a._query_coverage
 
     def query_confidence(self, a: Analysis) -> float:
@@ -288,7 +296,7 @@ class Engine:
         """(p, beta) of the query's coverage against its top-l neighbours' (computed once per query)."""
         if gt not in a._coverage_tests:
             a._coverage_tests[gt] = calibrated_evidence(
-                self.query_coverage(a), self._coverages(a, gt)[1], self.index.calibration, self.alpha
+                self.query_coverage(a), self.neighbour_coverages(a, gt)[1], self.index.calibration, self.alpha
             )
         return a._coverage_tests[gt]
 
@@ -302,7 +310,8 @@ class Engine:
             return False
         return method in CORRECTION_TRIGGER or self.coverage_test(a, gt)[1] == 0.0
 
-    def _coverages(self, a: Analysis, gt: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def neighbour_coverages(self, a: Analysis, gt: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(C_k, C_l): the mean class coverage of the top-k and of the top-l (computed once per query)."""
         if gt not in a._coverages:
             ids = [n.id for n in a.neighbours]
             if gt:
@@ -319,7 +328,7 @@ class Engine:
             raise EngineError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
         q = a.query_logits
         if method == "base":
-            lab = self._query_labels(a)
+            lab = self.query_labels(a)
             return MethodResult(method, lab, lab == self.road)
         if method == "dataset-avg":
             lab = dataset_average_labels(self.index.mean_logits, a.image_size)
@@ -327,14 +336,14 @@ class Engine:
         gt = method.startswith("gt-")
         if gt and self.index.gt_logits is None:
             raise EngineError(f"method {method} needs an index built with --labels and --gt-priors")
-        ck, cl = self._coverages(a, gt)
+        ck, cl = self.neighbour_coverages(a, gt)
         if method in CALIBRATED and method not in CORRECTION_TRIGGER:
             quick = self._unchanged_if_normal(a, method, ck, cl, gt)
             if quick is not None:
                 return quick
-        s = self._template(a, gt)
+        s = self.template(a, gt)
         if method in ("prior", "gt-prior"):
-            lab = self._template_labels(a, gt)
+            lab = self.template_labels(a, gt)
             return MethodResult(
                 method, lab, lab == self.road, coverage_k=ck, coverage_l=cl, template_road=lab == self.road
             )
@@ -353,8 +362,8 @@ class Engine:
                 self.alpha,
                 self.index.sigma_ref,
                 pooling,
-                query_labels=self._query_labels(a),
-                template_labels=self._template_labels(a, gt),
+                query_labels=self.query_labels(a),
+                template_labels=self.template_labels(a, gt),
                 query_coverage=self.query_coverage(a),
                 with_logits=False,
                 rule=rule,
@@ -377,7 +386,7 @@ class Engine:
             coverage_query=r.coverage_query,
             coverage_k=ck,
             coverage_l=cl,
-            template_road=self._template_labels(a, gt) == self.road,
+            template_road=self.template_labels(a, gt) == self.road,
             extra=_evidence(r.p_value, r.prior_weight, r.confidence_p_value, r.correction_p_value),
             weight_map_later=None if r.prior_weight is None else _weight_map(r),
         )
@@ -386,7 +395,7 @@ class Engine:
                              gt: bool) -> MethodResult | None:  # fmt: skip
         """The calibrated methods leave a normal-looking query as it is: answer without building the template."""
         t0 = time.perf_counter()
-        a_q = self._query_labels(a)
+        a_q = self.query_labels(a)
         cov_q = self.query_coverage(a)
         p, beta = self.coverage_test(a, gt)
         p_conf = None

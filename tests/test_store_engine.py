@@ -333,7 +333,7 @@ def test_the_confidence_test_fuses_a_passing_query_per_pixel(syn_refs: Path, tmp
     assert 0.0 < r2.extra["prior_weight"] <= 1.0 and "template" in a2.timings_ms
     assert r2.template_road is not None
     # the picture of the weights: the network's normalised entropy inside the road union, 0 outside
-    union = fu.union_mask(eng._query_labels(a2), eng._template_labels(a2, False), [eng.road])
+    union = fu.union_mask(eng.query_labels(a2), eng.template_labels(a2, False), [eng.road])
     w = r2.prior_weight_map()
     assert w is not None and w.shape == img.shape[:2] and not w[~union].any()
     q2 = a2.query_logits.reshape(a2.query_logits.shape[0], -1)[:, union.reshape(-1)]
@@ -383,7 +383,7 @@ def test_fusion_classes_extend_the_update_to_sky(syn_refs: Path, tmp_path: Path)
     for name, idx in (("road", road_only), ("both", both)):
         eng = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor())
         a = eng.analyse(img, 2, 4, place="placeA")
-        a_q, a_s = eng._query_labels(a), eng._template_labels(a, False)
+        a_q, a_s = eng.query_labels(a), eng.template_labels(a, False)
         r = eng.apply(a, "paper")
         union = fu.union_mask(a_q, a_s, eng.targets)
         assert np.array_equal(r.labels[~union], a_q[~union])  # only the union is updated

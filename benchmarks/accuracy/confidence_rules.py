@@ -74,7 +74,7 @@ def main() -> None:
             cq = eng.query_confidence(a)
             if r.extra["prior_weight"] == 0 and cq < ref_q05:
                 fired += cq < ref_min
-                q, s = a.query_logits, eng._template(a, False).dense()
+                q, s = a.query_logits, eng.template(a, False).dense()
                 lq, ls = log_softmax(q), log_softmax(s)
                 conf = np.exp(lq.max(0))
                 a_q = fu.argmax_labels(q)

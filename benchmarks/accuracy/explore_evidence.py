@@ -112,7 +112,7 @@ def run(eng: Engine, data: Path, out: Path, k: int, l: int, severity: int) -> No
             t_road = (truth == road_lab) & valid
             a = eng.analyse(img, k, l, place=_place_of(eng, name))
             q = a.query_logits
-            _, cl = eng._coverages(a, False)
+            _, cl = eng.neighbour_coverages(a, False)
             a_q = fu.argmax_labels(q)
             q_small = downsample_logits(q[None], store_hw)[0].astype(np.float32)
             t_small = eng.index.stored_logits([m.id for m in a.top_k]).astype(np.float32).mean(0)
@@ -120,7 +120,7 @@ def run(eng: Engine, data: Path, out: Path, k: int, l: int, severity: int) -> No
             rows["conf"].append(softmax_conf(q_small))
             rows["agree"].append(float((q_small.argmax(0) == t_small.argmax(0)).mean()))
             rows["top1"].append(a.neighbours[0].similarity)
-            s = eng._template(a, False).dense()
+            s = eng.template(a, False).dense()
             union = fu.union_mask(a_q, fu.argmax_labels(s), [eng.road])
             lq, ls = log_softmax(q), log_softmax(s)
             lq_small, ls_small = log_softmax(q_small), log_softmax(t_small)

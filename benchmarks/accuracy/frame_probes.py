@@ -211,9 +211,9 @@ def union_columns(
 ) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32]]:
     """The road union's flat pixel indices and the query's and template's logits there, (C, n) each."""
     q = a.query_logits
-    idx = np.flatnonzero(fu.union_mask(base, eng._template_labels(a, False), eng.targets))
+    idx = np.flatnonzero(fu.union_mask(base, eng.template_labels(a, False), eng.targets))
     qm = np.take(q.reshape(q.shape[0], -1), idx, axis=1).astype(np.float32)
-    return idx, qm, fu.logit_columns(eng._template(a, False), idx)
+    return idx, qm, fu.logit_columns(eng.template(a, False), idx)
 
 
 def pooled(
@@ -244,11 +244,11 @@ def guard(work: Path, assets: Path) -> None:
         score = PooledRoad(4, eng.road)
         acts = kept = pulled = 0
         for a, valid, t_road in cell_frames(eng, data, col):
-            r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
+            r, base = eng.apply(a, "prior+query"), eng.query_labels(a)
             ev, guarded, by_pull = r.extra, r.labels, r.labels
             if step6_acts(ev):
                 acts += 1
-                _, cl = eng._coverages(a, False)
+                _, cl = eng.neighbour_coverages(a, False)
                 p0, p1 = (p_value(coverage_deviation(fu.coverage(x, eng.n_classes), cl), eng.index.calibration)
                           for x in (base, r.labels))  # fmt: skip
                 if p1 < p0:
@@ -303,7 +303,7 @@ def weights(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None
         score = PooledRoad(n, eng.road)
         acts = 0
         for a, valid, t_road in cell_frames(eng, data, col):
-            r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
+            r, base = eng.apply(a, "prior+query"), eng.query_labels(a)
             answers = [base, r.labels] + [r.labels] * len(WEIGHT_RULES)
             if step6_acts(r.extra):
                 acts += 1
@@ -333,7 +333,7 @@ def decision(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> Non
         score = PooledRoad(3, eng.road)
         acts, worse = 0, np.zeros(2, dtype=int)
         for a, valid, t_road in cell_frames(eng, data, col):
-            r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
+            r, base = eng.apply(a, "prior+query"), eng.query_labels(a)
             by_decision = r.labels
             if step6_acts(r.extra):
                 acts += 1
@@ -353,15 +353,15 @@ def local(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
         score = PooledRoad(3, eng.road)
         left = fires_global = fires_local = 0
         for a, valid, t_road in cell_frames(eng, data, col):
-            r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
+            r, base = eng.apply(a, "prior+query"), eng.query_labels(a)
             by_local = r.labels
             if r.extra.get("correction_p_value", 1.0) >= DEFAULT_ALPHA:
                 left += 1
                 fires_global += step6_acts(r.extra)
                 if eng.query_confidence(a) < eng.index.confidence[[n.id for n in a.neighbours]].min():
                     fires_local += 1
-                    inside = fu.union_mask(base, eng._template_labels(a, False), eng.targets)
-                    by_local = uncertainty_labels(a.query_logits, eng._template(a, False), inside, base)[0]
+                    inside = fu.union_mask(base, eng.template_labels(a, False), eng.targets)
+                    by_local = uncertainty_labels(a.query_logits, eng.template(a, False), inside, base)[0]
                 else:
                     by_local = base
             score.add((base, r.labels, by_local), valid, t_road)
@@ -379,7 +379,7 @@ def gate(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
         score = PooledRoad(4, eng.road)
         differs = through = 0
         for a, valid, t_road in cell_frames(eng, data, col):
-            base, default = eng._query_labels(a), eng.apply(a, "prior+query").labels
+            base, default = eng.query_labels(a), eng.apply(a, "prior+query").labels
             variant = eng.apply(a, "prior+query-both-tests").labels
             gated = default
             if not np.array_equal(variant, default):
@@ -416,7 +416,7 @@ def union(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
         score = PooledRoad(4, eng.road)
         left = fires_image = fires_union = fires_both = 0
         for a, valid, t_road in cell_frames(eng, data, col):
-            r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
+            r, base = eng.apply(a, "prior+query"), eng.query_labels(a)
             by_union = by_both = r.labels
             if r.extra.get("correction_p_value", 1.0) >= DEFAULT_ALPHA:
                 left += 1
@@ -428,8 +428,8 @@ def union(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
                                                         fires_both + (image and in_union))  # fmt: skip
                 by_union = by_both = base
                 if in_union:  # step 6's answer, built only where a test asks for it
-                    inside = fu.union_mask(base, eng._template_labels(a, False), eng.targets)
-                    by_union = uncertainty_labels(a.query_logits, eng._template(a, False), inside, base)[0]
+                    inside = fu.union_mask(base, eng.template_labels(a, False), eng.targets)
+                    by_union = uncertainty_labels(a.query_logits, eng.template(a, False), inside, base)[0]
                     by_both = by_union if image else base
             score.add((base, r.labels, by_union, by_both), valid, t_road)
         print(f"| {protocol} | {net} | {col} | {left} | {fires_image} | {fires_union} | {fires_both} | "
@@ -444,7 +444,7 @@ def floor(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
         score = PooledRoad(3, eng.road)
         fires = 0
         for a, valid, t_road in cell_frames(eng, data, col):
-            r, base = eng.apply(a, "prior+query"), eng._query_labels(a)
+            r, base = eng.apply(a, "prior+query"), eng.query_labels(a)
             floored = r.labels
             beta = r.extra.get("prior_weight", 0.0)
             if r.extra.get("correction_p_value", 1.0) < DEFAULT_ALPHA and beta > 0:
@@ -471,7 +471,7 @@ def errors(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None:
         n = np.zeros(9)  # true road, false road: all, sure, template too; missed: the same; sure: t right, q right
         false_truth = np.zeros(len(CAMVID_CLASSES))  # the CamVid label under the false road
         for a, truth, valid, t_road in labelled_frames(eng, data, *cell_of(col)):
-            base = eng._query_labels(a)
+            base = eng.query_labels(a)
             idx, _, sm = union_columns(eng, a, base)
             tl = fu.argmax_labels(sm)  # the template's labels in the union
             road_in = t_road.reshape(-1)[idx]
@@ -524,13 +524,13 @@ def classes(work: Path, assets: Path, cells: list[tuple[str, str, str]]) -> None
         score = PooledRoad(1, eng.road)
         fired, most, ious = [], np.zeros(eng.n_classes), []
         for a, valid, t_road in cell_frames(eng, data, col):
-            _, cl = eng._coverages(a, False)
+            _, cl = eng.neighbour_coverages(a, False)
             dev = np.abs(eng.query_coverage(a) - cl)
             p = np.array([p_value(dev[c], ref[:, c]) for c in range(eng.n_classes)])
             fires = p.min() * eng.n_classes < DEFAULT_ALPHA
             fired.append(fires)
             most[np.argmin(p)] += fires
-            ious.append(score.add((eng._query_labels(a),), valid, t_road)[0])
+            ious.append(score.add((eng.query_labels(a),), valid, t_road)[0])
         f, iou = np.array(fired), np.array(ious)
         top = int(np.argmax(most))
         fired_iou = f"{np.median(iou[f]):.1f}" if f.any() else "-"

@@ -52,10 +52,10 @@ def main() -> None:
             answers = [r.road_mask] * (len(scales) + 1)
             if r.extra["prior_weight"] == 0:  # left as it is by the default: the gentle rule applies
                 left += 1
-                lq, ls = log_softmax(a.query_logits), log_softmax(eng._template(a, False).dense())
+                lq, ls = log_softmax(a.query_logits), log_softmax(eng.template(a, False).dense())
                 unsure = 1.0 - np.exp(lq.max(0))
                 a_q = fu.argmax_labels(a.query_logits)
-                inside = fu.union_mask(a_q, eng._template_labels(a, False), [eng.road])
+                inside = fu.union_mask(a_q, eng.template_labels(a, False), [eng.road])
                 for j, b in enumerate(scales, 1):
                     w = (b * unsure)[None]
                     answers[j] = np.where(inside, ((1 - w) * lq + w * ls).argmax(0), a_q) == eng.road

@@ -56,7 +56,7 @@ def main() -> None:
             name = f.relative_to(data / folder).as_posix()
             a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, L, place=_place_of(eng, name))
             cq = fu.coverage(fu.argmax_labels(a.query_logits), eng.n_classes)
-            dev.append(cq[road] - eng._coverages(a, False)[1][road])
+            dev.append(cq[road] - eng.neighbour_coverages(a, False)[1][road])
         d = np.asarray(dev)
         two = float(np.mean(p_high(np.abs(d), np.abs(ref)) < DEFAULT_ALPHA))
         low = float(np.mean(p_low(d, ref) < DEFAULT_ALPHA))

@@ -150,8 +150,8 @@ def main() -> None:
             name = f.relative_to(data / folder).as_posix()
             a = eng.analyse(apply_condition(imaging.decode(f), cond, 3, 0, name), 5, 20, place=_place_of(eng, name))
             labels = eng.apply(a, "prior+query").labels
-            _, cl = eng._coverages(a, False)
-            s, a_s, q = eng._template(a, False), eng._template_labels(a, False), a.query_logits
+            _, cl = eng.neighbour_coverages(a, False)
+            s, a_s, q = eng.template(a, False), eng.template_labels(a, False), a.query_logits
             dev, corr, u = sky_statistics(labels, a_s, cl, sky, road)
             ix = np.flatnonzero(u)
             qh = np.take(q.reshape(q.shape[0], -1), ix, axis=1)
@@ -166,7 +166,7 @@ def main() -> None:
             truth = imaging.load_label(lab)
             valid = truth != void
             t_sky = (truth == table[sky]) & valid
-            base = eng._query_labels(a)
+            base = eng.query_labels(a)
             sky_in_road += int((t_sky & fu.union_mask(base, a_s, [road])).sum())
             sky_total += int(t_sky.sum())
             for j, answer in enumerate((base, labels, by_corr, by_cov, closest)):

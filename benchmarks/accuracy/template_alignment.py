@@ -73,13 +73,13 @@ def main() -> None:
         folder, cond = COLUMNS[col]
         score = PooledRoad(5, eng.road)
         for a, valid, t_road in road_frames(eng, data, folder, cond):
-            base, prior = eng._query_labels(a), eng._template_labels(a, False)
+            base, prior = eng.query_labels(a), eng.template_labels(a, False)
             default = eng.apply(a, "prior+query").labels
             small = downsample_logits(a.query_logits[None], hw)[0].astype(np.float32)
             rows = eng.index.stored_logits([n.id for n in a.top_k], float32=True)
             b = Analysis(a.image_size, a.query_logits, a.descriptor, a.neighbours, a.k, a.l)  # fresh caches
-            b._templates[False] = fu.ResizedLogits(aligned_template(rows, small, args.radius), b.image_size)
-            score.add((base, prior, eng._template_labels(b, False), default, eng.apply(b, "prior+query").labels),
+            b.use_template(fu.ResizedLogits(aligned_template(rows, small, args.radius), b.image_size))
+            score.add((base, prior, eng.template_labels(b, False), default, eng.apply(b, "prior+query").labels),
                       valid, t_road)  # fmt: skip
         print(f"| {net} | {col} | " + score.cells() + " |", flush=True)
 
