@@ -437,6 +437,8 @@ def test_any_image_the_limits_accept_costs_bounded_memory(index: Path, mode: str
 
 
 def test_no_5xx_anywhere_in_the_suite() -> None:
-    # runs last in this module: every status the hostile clients saw
+    # runs last in this module: every status the hostile clients saw (none when run on its own)
+    if not STATUSES:
+        pytest.skip("collects the statuses of the module's other tests: run it with them")
     bad = {s: n for s, n in STATUSES.items() if s.startswith("5")}
-    assert STATUSES and not bad, STATUSES
+    assert not bad, STATUSES
