@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
 from app.core import fusion as fu
-from app.core import kernels
+from app.core import kernels, methods
 from app.core.baselines import dataset_average_labels
 from app.core.calibrated import (
     CONFIDENCE_STRIDE,
@@ -29,54 +29,13 @@ from app.core.calibrated import (
     confidence_p_value,
     mean_confidence,
 )
+from app.core.checks import CoreInputError
+from app.core.methods import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, DEFAULT_METHOD, Method
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import ENTRIES, get_segmenter
 from app.models.segmenter import Image, Segmenter
 from app.store.index import Neighbour, ReferenceIndex, StoreError
-
-#: Method names. "prior+query" is the product's default; the paper's variants are kept for comparison.
-METHODS: dict[str, str] = {
-    "base": "the segmentation network alone (argmax of the query's logits)",
-    "dataset-avg": "argmax of the mean logits over all references (query-independent prior)",
-    "prior": "similar place prior: argmax of the template (mean logits of the top-k references)",
-    "paper": "the paper's Prior+Query, Gaussian product corrected (METHOD.md, variant bayes)",
-    "paper-literal": "the paper's Prior+Query formula as printed (for comparison only)",
-    "prior+query": "the product's fusion: where the prior corrects the query's class coverage more than it "
-    "corrects a working segmentation's (the reference-calibrated correction test), the least prior weight whose "
-    "fused answer passes the coverage test, log-linear pooling; where only the confidence test fires, a "
-    "per-pixel weight from the network's own uncertainty (README)",
-    "prior+query-both-tests": "the product's fusion with the least weight whose answer passes the correction test "
-    "as well as the coverage test (a variant)",
-    "prior+query-coverage-trigger": "the product's fusion with the coverage test as the trigger instead of the "
-    "correction test (the previous default; ablation)",
-    "prior+query-coverage": "the coverage test as the trigger and no confidence test (an earlier default; ablation)",
-    "prior+query-evidence": "the product's fusion with the prior weight taken straight from the query's p-value "
-    "(an earlier default; ablation)",
-    "prior+query-product": "the evidence weight with the query at full weight (a product of experts; ablation)",
-    "gt-prior": "template from ground-truth pseudo-logits of the top-k references (index built with --gt-priors)",
-    "gt-prior+query": "the product's fusion with ground-truth pseudo-logit templates",
-}
-DEFAULT_METHOD = "prior+query"
-CALIBRATED = (
-    "prior+query",
-    "gt-prior+query",
-    "prior+query-both-tests",
-    "prior+query-coverage-trigger",
-    "prior+query-coverage",
-    "prior+query-evidence",
-    "prior+query-product",
-)
-#: The calibrated methods whose trigger is the correction test (they always build the template).
-CORRECTION_TRIGGER = ("prior+query", "gt-prior+query", "prior+query-both-tests")
-#: The calibrated methods with the least-weight rule that also run the confidence test.
-LEAST_RULE = (*CORRECTION_TRIGGER, "prior+query-coverage-trigger")
-#: The core's weight rule of each calibrated method that does not use ``"least"``.
-WEIGHT_RULE = {"prior+query-evidence": "evidence", "prior+query-product": "evidence", "prior+query-both-tests": "both"}
-DEFAULT_K = 5
-DEFAULT_L = 20
-#: GPS exclusion radius around the query's position, in metres.
-DEFAULT_EXCLUSION_RADIUS_M = 100.0
 
 
 class EngineError(UserError):
@@ -300,15 +259,15 @@ class Engine:
             )
         return a._coverage_tests[gt]
 
-    def _tests_confidence(self, method: str, a: Analysis, gt: bool) -> bool:
+    def _tests_confidence(self, m: Method, a: Analysis) -> bool:
         """Whether the confidence test may run: the least-weight methods, on a query their trigger leaves.
 
         The correction test needs the template, so for those methods the fusion decides (the confidence
         costs 0.25 ms); the coverage trigger is known here already.
         """
-        if not (self.confidence_test and method in LEAST_RULE):
+        if not (self.confidence_test and m.tests_confidence):
             return False
-        return method in CORRECTION_TRIGGER or self.coverage_test(a, gt)[1] == 0.0
+        return m.triggers_on_correction or self.coverage_test(a, m.uses_gt)[1] == 0.0
 
     def neighbour_coverages(self, a: Analysis, gt: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(C_k, C_l): the mean class coverage of the top-k and of the top-l (computed once per query)."""
@@ -323,37 +282,43 @@ class Engine:
         return a._coverages[gt]
 
     # ------------------------------------------------------------------ methods
-    def apply(self, a: Analysis, method: str = DEFAULT_METHOD) -> MethodResult:
-        if method not in METHODS:
-            raise EngineError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
-        q = a.query_logits
-        if method == "base":
+    def method(self, method: Method | str) -> Method:
+        """The method value for a name (any registered one) or the value itself."""
+        if isinstance(method, Method):
+            return method
+        try:
+            return methods.get(method)
+        except CoreInputError as e:
+            raise EngineError(str(e)) from e
+
+    def apply(self, a: Analysis, method: Method | str = DEFAULT_METHOD) -> MethodResult:
+        """One method's answer for an analysed query, dispatched on the method's parts."""
+        m = self.method(method)
+        if m.prior == "none":
             lab = self.query_labels(a)
-            return MethodResult(method, lab, lab == self.road)
-        if method == "dataset-avg":
+            return MethodResult(m.name, lab, lab == self.road)
+        if m.prior == "dataset":
             lab = dataset_average_labels(self.index.mean_logits, a.image_size)
-            return MethodResult(method, lab, lab == self.road)
-        gt = method.startswith("gt-")
+            return MethodResult(m.name, lab, lab == self.road)
+        gt = m.uses_gt
         if gt and self.index.gt_logits is None:
-            raise EngineError(f"method {method} needs an index built with --labels and --gt-priors")
+            raise EngineError(f"method {m.name} needs an index built with --labels and --gt-priors")
         ck, cl = self.neighbour_coverages(a, gt)
-        if method in CALIBRATED and method not in CORRECTION_TRIGGER:
-            quick = self._unchanged_if_normal(a, method, ck, cl, gt)
+        if m.fusion == "calibrated" and not m.triggers_on_correction:
+            quick = self._unchanged_if_normal(a, m, ck, cl)
             if quick is not None:
                 return quick
         s = self.template(a, gt)
-        if method in ("prior", "gt-prior"):
+        if m.fusion == "none":
             lab = self.template_labels(a, gt)
             return MethodResult(
-                method, lab, lab == self.road, coverage_k=ck, coverage_l=cl, template_road=lab == self.road
+                m.name, lab, lab == self.road, coverage_k=ck, coverage_l=cl, template_road=lab == self.road
             )
         t0 = time.perf_counter()
-        if method in CALIBRATED:
-            pooling = "product" if method == "prior+query-product" else "log-linear"
-            rule = WEIGHT_RULE.get(method, "least")
-            conf_test = self._tests_confidence(method, a, gt)
+        if m.fusion == "calibrated":
+            conf_test = self._tests_confidence(m, a)
             r = calibrated_fusion(
-                q,
+                a.query_logits,
                 s,
                 ck,
                 cl,
@@ -361,24 +326,23 @@ class Engine:
                 self.index.calibration,
                 self.alpha,
                 self.index.sigma_ref,
-                pooling,
+                m.pooling,
                 query_labels=self.query_labels(a),
                 template_labels=self.template_labels(a, gt),
                 query_coverage=self.query_coverage(a),
                 with_logits=False,
-                rule=rule,
+                rule=m.rule,
                 # the query's confidence is measured only where its trigger may leave it (step 6)
                 reference_confidences=self.index.confidence if conf_test else None,
                 query_confidence=self.query_confidence(a) if conf_test else None,
-                reference_corrections=self.index.corrections if method in CORRECTION_TRIGGER else None,
+                reference_corrections=self.index.corrections if m.triggers_on_correction else None,
             )
         else:
-            variant: fu.Variant = "paper-literal" if method == "paper-literal" else "bayes"
-            r = fu.similar_place_fusion(q, s, ck, cl, self.targets, sigma_fallback=self.index.sigma_ref,
-                                        variant=variant)  # fmt: skip
+            r = fu.similar_place_fusion(a.query_logits, s, ck, cl, self.targets, sigma_fallback=self.index.sigma_ref,
+                                        variant=m.paper_form)  # fmt: skip
         a.spent("fusion", t0)
         return MethodResult(
-            method,
+            m.name,
             r.labels,
             r.road_mask,
             omega=r.omega,
@@ -391,15 +355,16 @@ class Engine:
             weight_map_later=None if r.prior_weight is None else _weight_map(r),
         )
 
-    def _unchanged_if_normal(self, a: Analysis, method: str, ck: NDArray[np.float64], cl: NDArray[np.float64],
-                             gt: bool) -> MethodResult | None:  # fmt: skip
+    def _unchanged_if_normal(self, a: Analysis, m: Method, ck: NDArray[np.float64],
+                             cl: NDArray[np.float64]) -> MethodResult | None:  # fmt: skip
         """The calibrated methods leave a normal-looking query as it is: answer without building the template."""
         t0 = time.perf_counter()
+        gt = m.uses_gt
         a_q = self.query_labels(a)
         cov_q = self.query_coverage(a)
         p, beta = self.coverage_test(a, gt)
         p_conf = None
-        if self._tests_confidence(method, a, gt):
+        if self._tests_confidence(m, a):
             p_conf = confidence_p_value(self.query_confidence(a), self.index.confidence)
         if beta > 0 or (p_conf is not None and confidence_fails(p_conf, self.index.confidence.size)):
             a.spent("fusion", t0)  # the tests are part of the fusion that follows
@@ -407,7 +372,7 @@ class Engine:
         ones = np.ones(self.n_classes)
         omega, _ = fu.omega_and_gain(cov_q, ck, cl, ones, ones, a_q.size)  # the paper's omega, for reporting
         a.spent("fusion", t0)
-        return MethodResult(method, a_q, a_q == self.road, omega=omega, gain=np.zeros(self.n_classes),
+        return MethodResult(m.name, a_q, a_q == self.road, omega=omega, gain=np.zeros(self.n_classes),
                             coverage_query=cov_q, coverage_k=ck, coverage_l=cl,
                             template_road_later=lambda: self._coarse_template_road(a, gt),
                             weight_map_later=lambda: np.zeros(a_q.shape, np.float32),
@@ -446,7 +411,7 @@ class Engine:
     def query(
         self,
         image: Image,
-        method: str = DEFAULT_METHOD,
+        method: Method | str = DEFAULT_METHOD,
         k: int = DEFAULT_K,
         l: int = DEFAULT_L,
         place: str | None = None,

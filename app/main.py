@@ -25,7 +25,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api import errors
 from app.api.protocol import PROTOCOL
-from app.api.routes import PRODUCT, VERSION, build_router
+from app.api.routes import PRODUCT, ROUTERS, VERSION
 from app.api.service import EngineFactory, Service
 from app.engine import Engine
 from app.settings import Settings
@@ -132,7 +132,9 @@ def create_app(settings: Settings | None = None, engine_factory: EngineFactory |
         redoc_url="/redoc" if s.docs else None,
     )
     errors.install(app)
-    app.include_router(build_router(s))
+    app.state.settings = s
+    for router in ROUTERS:
+        app.include_router(router)
 
     app.add_middleware(RequestContext)
     return app

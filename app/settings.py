@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import importlib
+from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from app.core import methods
 from app.core.calibrated import DEFAULT_ALPHA
-from app.engine import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, DEFAULT_METHOD, METHODS
+from app.core.methods import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, DEFAULT_METHOD
 from app.imaging import MAX_PIXELS, WORK_PIXELS
 
 
@@ -51,6 +54,11 @@ class Settings(BaseSettings):
     k_max: int = Field(50, ge=1, description="largest k a request may ask for")
     l_max: int = Field(200, ge=2, description="largest l a request may ask for")
     method: str = Field(DEFAULT_METHOD, description="default fusion method")
+    method_modules: str = Field(
+        "",
+        description="comma-separated Python modules whose METHODS (app.core.methods.Method values) the API offers "
+        "besides the product's, e.g. research.variants (the ablations; importable from the repository root)",
+    )
     exclusion_radius_m: float = Field(DEFAULT_EXCLUSION_RADIUS_M, ge=0, description="GPS exclusion radius")
     alpha: float = Field(
         DEFAULT_ALPHA,
@@ -107,13 +115,6 @@ class Settings(BaseSettings):
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
     drain_timeout_s: float = Field(25.0, ge=0, description="longest wait for in-flight requests on SIGTERM")
 
-    @field_validator("method")
-    @classmethod
-    def _method_known(cls, v: str) -> str:
-        if v not in METHODS:
-            raise ValueError(f"unknown method {v!r}; valid: {', '.join(METHODS)}")
-        return v
-
     @field_validator("public_url")
     @classmethod
     def _public_url(cls, v: str | None) -> str | None:
@@ -134,6 +135,9 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _consistent(self) -> Settings:
+        offered = self.offered_methods
+        if self.method not in offered:
+            raise ValueError(f"unknown method {self.method!r}; valid: {', '.join(offered)}")
         if not 1 <= self.k < self.l:
             raise ValueError(f"need 1 <= k < l, got k={self.k}, l={self.l}")
         if self.max_buffered_bytes < self.max_body_bytes:
@@ -151,6 +155,11 @@ class Settings(BaseSettings):
         return self
 
     @property
+    def offered_methods(self) -> tuple[str, ...]:
+        """The methods the API offers: the product's, and those of ``method_modules``."""
+        return offered_methods(self.method_modules)
+
+    @property
     def format_list(self) -> tuple[str, ...]:
         return tuple(self.formats.split(","))
 
@@ -164,3 +173,18 @@ class Settings(BaseSettings):
                 raise ValueError(f"SIMPLACE_API_KEYS_FILE {self.api_keys_file} is unreadable: {e.strerror}") from e
             keys += [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
         return keys
+
+
+@lru_cache
+def offered_methods(modules: str) -> tuple[str, ...]:
+    """The product's method names, then each listed module's ``METHODS`` (registered so the engine knows them)."""
+    names = list(methods.product_names())
+    for mod in (m.strip() for m in modules.split(",") if m.strip()):
+        try:
+            found = importlib.import_module(mod).METHODS
+        except (ImportError, AttributeError) as e:
+            raise ValueError(
+                f"method module {mod!r} could not be loaded ({e}): name an importable module that defines METHODS"
+            ) from e
+        names += [methods.register(m).name for m in found if m.name not in names]
+    return tuple(names)

@@ -19,16 +19,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app import imaging
+from app.core import methods as registry
+from app.core.checks import CoreInputError
+from app.core.methods import DEFAULT_METHOD, Method
 from app.core.metrics import IoUAccumulator, binary_iou
-from app.engine import DEFAULT_METHOD, METHODS, Engine
+from app.engine import Engine
 from app.errors import UserError
 from app.progress import Progress
 from index_builder.conditions import apply_condition
 
 #: A frame counts as "made worse" when its road IoU drops by more than this many points.
 WORSE_BY = 5.0
-#: Methods that read ground-truth priors (only with an index built with --gt-priors).
-GT_METHODS = ("gt-prior", "gt-prior+query")
 
 
 class EvaluationError(UserError):
@@ -97,7 +98,7 @@ def evaluate(
     queries: Path,
     labels: Path,
     out: Path,
-    methods: list[str] | None = None,
+    methods: list[str | Method] | None = None,
     condition: str = "none",
     severity: int = 3,
     seed: int = 0,
@@ -120,14 +121,18 @@ def evaluate(
     road = int(table[seg.road_class])
     n_scored = n_labels - 1 if void == n_labels - 1 else n_labels
     have_gt = engine.index.gt_logits is not None
-    chosen = methods or [m for m in METHODS if have_gt or m not in GT_METHODS]
-    for m in chosen:
-        if m not in METHODS:
-            raise EvaluationError(f"unknown method {m!r}; valid: {', '.join(METHODS)}")
-        if m in GT_METHODS and not have_gt:
-            raise EvaluationError(f"method {m} needs an index built with --labels and --gt-priors")
-    if "base" not in chosen:
-        chosen = ["base", *chosen]
+    try:  # names or values; by default the product's methods (those with GT priors where the index has them)
+        values = [registry.get(m) if isinstance(m, str) else m for m in methods or []]
+    except CoreInputError as e:
+        raise EvaluationError(str(e)) from e
+    values = values or [m for m in registry.PRODUCT if have_gt or not m.uses_gt]
+    for m in values:
+        if m.uses_gt and not have_gt:
+            raise EvaluationError(f"method {m.name} needs an index built with --labels and --gt-priors")
+    if registry.BASE not in values:
+        values = [registry.BASE, *values]
+    chosen = [m.name for m in values]
+    descriptions = {m.name: m.description for m in values}
     if figures:  # before any frame is run: the figures' library is the eval extra's
         try:
             import matplotlib  # noqa: F401
@@ -152,15 +157,15 @@ def evaluate(
         a = engine.analyse(img, k, l, place=_place_of(engine, name))
         row: dict[str, Any] = {"name": name, "neighbours": [n.id for n in a.neighbours[:k]],
                                "top1_similarity": round(a.neighbours[0].similarity, 4)}  # fmt: skip
-        for m in chosen:
-            r = engine.apply(a, m)
+        for name_, value in zip(chosen, values, strict=True):
+            r = engine.apply(a, value)
             pred = table[r.labels]
             if void is not None:
                 pred = np.where(pred == void, -1, pred)  # a void prediction counts as wrong
-            row[m] = _finite(100.0 * scores[m].add(pred, truth))
-            if m == DEFAULT_METHOD and r.omega is not None:
+            row[name_] = _finite(100.0 * scores[name_].add(pred, truth))
+            if name_ == DEFAULT_METHOD and r.omega is not None:
                 omegas.append(r.omega[[seg.road_class]])
-            if m == DEFAULT_METHOD and r.extra:  # why the default did what it did with this frame
+            if name_ == DEFAULT_METHOD and r.extra:  # why the default did what it did with this frame
                 row["evidence"] = {key: round(float(v), 6) for key, v in r.extra.items()}
         for key, v in a.timings_ms.items():
             timings[key] = timings.get(key, 0.0) + v
@@ -170,7 +175,7 @@ def evaluate(
     elapsed = time.perf_counter() - t_start
     # the multi-class extension: every class the fusion updates besides road, by its label value
     extra_classes = {engine.index.class_names[c]: int(table[c]) for c in engine.targets[1:]}
-    results = _summarise(engine, chosen, scores, frames, omegas, timings, elapsed, extra_classes,
+    results = _summarise(engine, descriptions, scores, frames, omegas, timings, elapsed, extra_classes,
                          dict(condition=condition, severity=severity, seed=seed, k=k, l=l, label_map=label_map,
                               queries=str(queries), labels=str(labels), n_queries=len(pairs), limit=limit))  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
@@ -185,12 +190,12 @@ def evaluate(
     return results
 
 
-def _summarise(engine: Engine, chosen: list[str], scores: dict[str, Scores], frames: list[dict[str, Any]],
+def _summarise(engine: Engine, descriptions: dict[str, str], scores: dict[str, Scores], frames: list[dict[str, Any]],
                omegas: list[NDArray[np.float64]], timings: dict[str, float], elapsed: float,
                extra_classes: dict[str, int], settings: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
     base = np.array([np.nan if fr["base"] is None else fr["base"] for fr in frames], dtype=np.float64)
     methods: dict[str, Any] = {}
-    for m in chosen:
+    for m, description in descriptions.items():
         s = scores[m]
         vals = np.array([np.nan if fr[m] is None else fr[m] for fr in frames], dtype=np.float64)
         delta = vals - base
@@ -202,7 +207,7 @@ def _summarise(engine: Engine, chosen: list[str], scores: dict[str, Scores], fra
             "frames_worse_by_5": round(float((delta[ok] < -WORSE_BY).mean()) if ok.any() else 0.0, 4),
             "frames_better_by_5": round(float((delta[ok] > WORSE_BY).mean()) if ok.any() else 0.0, 4),
             "mean_frame_road_iou": _finite(float(np.nanmean(vals))) if ok.any() else None,
-            "description": METHODS[m],
+            "description": description,
         }
         if extra_classes:  # pooled IoU of the other classes the fusion updates (NaN: absent from the set)
             iou = s.acc.iou()

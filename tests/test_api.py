@@ -18,7 +18,7 @@ from PIL import Image
 
 from app import imaging
 from app.api import rle
-from app.engine import METHODS
+from app.core.methods import PRODUCT
 from app.main import create_app
 from app.settings import Settings
 from index_builder.build import build_index
@@ -148,13 +148,27 @@ def test_the_pictures_of_a_request_are_its_masks(client: TestClient) -> None:
 
 
 def test_every_method_answers(client: TestClient) -> None:
-    for method in (m for m in METHODS if not m.startswith("gt-")):  # the variants and ablations too
+    for method in (m.name for m in PRODUCT if not m.uses_gt):
         r = post(client, png(QUERY), method=method)
         assert r.status_code == 200, (method, r.text)
         assert r.json()["method"] == method
     r = post(client, png(QUERY), method="gt-prior")
     assert r.status_code == 422  # this index has no GT priors
     assert "gt-priors" in r.json()["error"]["message"]
+
+
+def test_research_variants_are_offered_only_where_a_setting_names_them(syn_index: Path) -> None:
+    import research.variants  # registered with the engine: still not the API's unless asked for
+
+    with make_client(syn_index) as c:
+        r = post(c, png(QUERY), method="prior+query-coverage")
+        assert r.status_code == 422 and "prior+query-coverage" in r.json()["error"]["message"]
+    with make_client(syn_index, method_modules="research.variants") as c:
+        for m in research.variants.METHODS:
+            r = post(c, png(QUERY), method=m.name)
+            assert r.status_code == 200 and r.json()["method"] == m.name, r.text
+    with pytest.raises(ValueError, match="could not be loaded"):
+        Settings(index=syn_index, api_keys=KEY, method_modules="research.nothing_here")
 
 
 def test_include_trims_the_answer(client: TestClient) -> None:
@@ -202,7 +216,9 @@ def test_bad_parameters_are_422_with_the_allowed_range(
 
 
 def test_k_range_is_in_the_message(client: TestClient) -> None:
-    assert "less than or equal to 50" in post(client, png(QUERY), k=51).json()["error"]["message"]
+    assert "k may be at most 50, l at most 200" in post(client, png(QUERY), k=51).json()["error"]["message"]
+    r = client.get("/neighbours", params={"reference_id": 0, "l": 201}, headers=AUTH)
+    assert r.status_code == 422 and "got k=3, l=201" in r.json()["error"]["message"]
     assert "k in 1..50" in post(client, png(QUERY), k=6, l=6).json()["error"]["message"]
     r = client.get("/neighbours", params={"reference_id": 0, "k": 6, "l": 6}, headers=AUTH)
     assert r.status_code == 422 and "need k < l, got k=6, l=6 (k in 1..50" in r.json()["error"]["message"]

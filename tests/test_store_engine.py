@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from PIL import Image
 from app import imaging
 from app.core import fusion as fu
 from app.core.calibrated import mean_confidence, normalised_entropy, prior_correction
+from app.core.methods import DEFAULT
 from app.engine import Engine, EngineError
 from app.models.descriptors import ThumbnailDescriptor, get_descriptor
 from app.models.registry import get_segmenter
@@ -27,6 +29,11 @@ from index_builder.build import BuildError, build_index
 from tests.conftest import REPO, needs_assets
 from tests.helpers import link_frames, synthetic_scene, synthetic_segmenter, synthetic_torchscript, write_scenes
 from tests.reliability.report import record
+
+# Variants of the default as values (the engine dispatches on their parts, not their names).
+COVERAGE_TRIGGER = replace(DEFAULT, name="coverage-trigger", trigger="coverage")
+COVERAGE_ONLY = replace(COVERAGE_TRIGGER, name="coverage-only", confidence_step=False)
+EVIDENCE = replace(COVERAGE_TRIGGER, name="evidence", rule="evidence")
 
 SEG = "espnetv2-s0.5-cityscapes"
 
@@ -298,7 +305,7 @@ def test_synthetic_engine_end_to_end(syn_refs: Path, tmp_path: Path) -> None:
 def test_a_normal_querys_template_road_is_formed_only_when_asked(syn_refs: Path, tmp_path: Path) -> None:
     eng = Engine(ReferenceIndex(_syn_build(syn_refs, tmp_path / "idx")), synthetic_segmenter(), ThumbnailDescriptor())
     img = imaging.decode(sorted(syn_refs.iterdir())[0])
-    a, r = eng.query(img, "prior+query-coverage-trigger", k=2, l=4, place="placeA")
+    a, r = eng.query(img, COVERAGE_TRIGGER, k=2, l=4, place="placeA")
     assert r.extra["prior_weight"] == 0.0 and "template" not in a.timings_ms  # the answer built no template
     assert r.template_road is None and r.template_road_later is not None
     road = r.template_road_mask()
@@ -343,8 +350,8 @@ def test_the_confidence_test_fuses_a_passing_query_per_pixel(syn_refs: Path, tmp
     assert kept is not None and not kept.any()  # a query left as it is: weight 0 everywhere
     assert eng.apply(a2, "paper").prior_weight_map() is None
     # the ablations run no confidence test: the previous default leaves the query as it is
-    assert "confidence_p_value" not in eng.apply(a2, "prior+query-evidence").extra
-    prev = eng.apply(a2, "prior+query-coverage")
+    assert "confidence_p_value" not in eng.apply(a2, EVIDENCE).extra
+    prev = eng.apply(a2, COVERAGE_ONLY)
     assert "confidence_p_value" not in prev.extra and prev.extra["prior_weight"] == 0.0
     assert np.array_equal(prev.labels, r.labels)
     off = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), confidence_test=False)  # SIMPLACE_CONFIDENCE_TEST
@@ -355,7 +362,7 @@ def test_the_confidence_test_fuses_a_passing_query_per_pixel(syn_refs: Path, tmp
     # weight: its confidence is never measured
     idx.calibration = np.zeros_like(idx.calibration)  # every reference matched its neighbours exactly
     loose = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), alpha=0.1)  # 12 references reach 1/13
-    a4, r4 = loose.query(img, "prior+query-coverage-trigger", k=2, l=4, place="placeA")
+    a4, r4 = loose.query(img, COVERAGE_TRIGGER, k=2, l=4, place="placeA")
     assert r4.extra["p_value"] < 0.1 and r4.extra["prior_weight"] > 0.0
     assert "confidence_p_value" not in r4.extra and a4._query_confidence is None
     # the default asks whether the prior explains the deviation: it does no more than for the references,

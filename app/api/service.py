@@ -23,6 +23,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Proc
 
 from app.api.access import Admission, BodyHold, Keys
 from app.api.errors import ApiError
+from app.api.schemas import SegmentResponse
 from app.engine import Engine
 from app.settings import Settings
 
@@ -70,7 +71,7 @@ class Record:
     request_id: str
     key_id: str
     created: float
-    payload: dict[str, Any]
+    answer: SegmentResponse  # in full, whatever the request's include
     # the query JPEG and the mask PNGs, encoded in the pool once the answer has gone out
     pictures: Future[dict[str, bytes]]
 

@@ -56,6 +56,7 @@ from app.core.fusion import (
     class_sigma,
     coverage,
     dense_logits,
+    fusion_inputs,
     logit_columns,
     omega_and_gain,
     union_mask,
@@ -448,7 +449,7 @@ def calibrated_fusion(
         paper's tempering factor (for comparison), ``p_value``/``prior_weight`` set, and ``logits`` and
         the spreads None unless ``with_logits``.
     """
-    q, s, ck, cl, targets, fallback = checks.fusion_inputs(
+    q, s, ck, cl, targets, fallback = fusion_inputs(
         query_logits, template_logits, coverage_k, coverage_l, road_class, sigma_fallback
     )
     n_classes, h, w = q.shape

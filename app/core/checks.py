@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -11,8 +11,12 @@ from numpy.typing import NDArray
 from app.core import kernels
 from app.errors import UserError
 
-if TYPE_CHECKING:
-    from app.core.fusion import Logits
+
+class HasShape(Protocol):
+    """An array, or a template evaluated where needed (``fusion.ResizedLogits``)."""
+
+    @property
+    def shape(self) -> tuple[int, ...]: ...
 
 
 class CoreInputError(UserError, ValueError):
@@ -70,7 +74,7 @@ def target_classes(road_class: int | Sequence[int], n_classes: int) -> tuple[int
     return tuple(out)
 
 
-def same_shape(a: NDArray[np.generic], b: NDArray[np.generic] | Logits, name_a: str, name_b: str) -> None:
+def same_shape(a: NDArray[np.generic], b: HasShape, name_a: str, name_b: str) -> None:
     if a.shape != b.shape:
         raise CoreInputError(
             f"{name_a} {a.shape} and {name_b} {b.shape} must have the same (C, H, W); "
@@ -81,35 +85,3 @@ def same_shape(a: NDArray[np.generic], b: NDArray[np.generic] | Logits, name_a: 
 def k_and_l(k: int, l: int) -> None:
     if not 1 <= k < l:
         raise CoreInputError(f"need 1 <= k < l, got k={k}, l={l}")
-
-
-def fusion_inputs(
-    query_logits: NDArray[np.floating],
-    template_logits: Logits,
-    coverage_k: NDArray[np.floating] | Sequence[float],
-    coverage_l: NDArray[np.floating] | Sequence[float],
-    road_class: int | Sequence[int],
-    sigma_fallback: NDArray[np.floating] | Sequence[float] | None,
-) -> tuple[
-    NDArray[np.floating],
-    Logits,
-    NDArray[np.float64],
-    NDArray[np.float64],
-    tuple[int, ...],
-    NDArray[np.float64] | None,
-]:
-    """The checks every fusion entry point makes: (Q, S, C_k, C_l, targets, sigma fallback)."""
-    from app.core.fusion import ResizedLogits  # here: the fusion module imports this one
-
-    q = logits_chw(query_logits, "query_logits")
-    s: Logits
-    if isinstance(template_logits, ResizedLogits):  # finite where stored, so finite once resized
-        logits_chw(template_logits.small, "template_logits")
-        s = template_logits
-    else:
-        s = logits_chw(template_logits, "template_logits")
-    same_shape(q, s, "query_logits", "template_logits")
-    n = q.shape[0]
-    fb = None if sigma_fallback is None else class_vector(sigma_fallback, n, "sigma_fallback")
-    return (q, s, coverage_vector(coverage_k, n, "coverage_k"), coverage_vector(coverage_l, n, "coverage_l"),
-            target_classes(road_class, n), fb)  # fmt: skip

@@ -218,6 +218,37 @@ def logit_columns(x: Logits, idx: NDArray[np.integer]) -> NDArray[np.float32]:
     return np.take(arr.reshape(arr.shape[0], -1), idx, axis=1)
 
 
+def fusion_inputs(
+    query_logits: NDArray[np.floating],
+    template_logits: Logits,
+    coverage_k: NDArray[np.floating] | Sequence[float],
+    coverage_l: NDArray[np.floating] | Sequence[float],
+    road_class: int | Sequence[int],
+    sigma_fallback: NDArray[np.floating] | Sequence[float] | None,
+) -> tuple[
+    NDArray[np.floating],
+    Logits,
+    NDArray[np.float64],
+    NDArray[np.float64],
+    tuple[int, ...],
+    NDArray[np.float64] | None,
+]:
+    """The checks every fusion entry point makes: (Q, S, C_k, C_l, targets, sigma fallback)."""
+    q = checks.logits_chw(query_logits, "query_logits")
+    s: Logits
+    if isinstance(template_logits, ResizedLogits):  # finite where stored, so finite once resized
+        checks.logits_chw(template_logits.small, "template_logits")
+        s = template_logits
+    else:
+        s = checks.logits_chw(template_logits, "template_logits")
+    checks.same_shape(q, s, "query_logits", "template_logits")
+    n = q.shape[0]
+    fb = None if sigma_fallback is None else checks.class_vector(sigma_fallback, n, "sigma_fallback")
+    ck = checks.coverage_vector(coverage_k, n, "coverage_k")
+    cl = checks.coverage_vector(coverage_l, n, "coverage_l")
+    return q, s, ck, cl, checks.target_classes(road_class, n), fb
+
+
 def resize_logits(logits: NDArray[np.floating], size: tuple[int, int]) -> NDArray[np.float32]:
     """Bilinearly resize (C, h, w) logits to (C, H, W) (``ResizedLogits(logits, size).dense()``).
 
@@ -455,7 +486,7 @@ def similar_place_fusion(
         >>> bool(r.road_mask.all()), bool(np.array_equal(r.logits, q))
         (True, True)
     """
-    q, s_in, ck, cl, targets, fallback = checks.fusion_inputs(
+    q, s_in, ck, cl, targets, fallback = fusion_inputs(
         query_logits, template_logits, coverage_k, coverage_l, road_class, sigma_fallback
     )
     s = dense_logits(s_in)

@@ -1,0 +1,107 @@
+"""What every resource's routes share: typed dependencies (service, settings, key), the error table, k and l."""
+
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from app.api.errors import ApiError
+from app.api.schemas import ErrorResponse, NeighbourOut
+from app.api.service import Service
+from app.engine import Engine
+from app.settings import Settings
+from app.store.index import Neighbour
+
+
+def get_service(request: Request) -> Service:
+    return request.app.state.service
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+ServiceDep = Annotated[Service, Depends(get_service)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+#: Declares the bearer scheme in the OpenAPI document (so that generated clients send the key); the check
+#: and its 401 answers stay the service's own.
+BEARER = HTTPBearer(auto_error=False, description="an API key: `Authorization: Bearer <key>`")
+
+
+def require_key(
+    service: ServiceDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)]
+) -> str:
+    return service.key_id(credentials.credentials.strip() if credentials is not None else None)
+
+
+KeyDep = Annotated[str, Depends(require_key)]
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    s: {"model": ErrorResponse, "description": d}
+    for s, d in {
+        400: "corrupt image",
+        401: "missing or unknown API key",
+        404: "unknown id",
+        408: "the body did not arrive within BODY_TIMEOUT_S",
+        413: "body or image too large",
+        415: "not an accepted image type",
+        422: "a parameter is out of range",
+        429: "overloaded (the compute queue or the body budget is full): retry after Retry-After seconds",
+        503: "not ready or draining",
+    }.items()
+}
+K_HELP = "references averaged into the template (1..K_MAX, 50 unless set; default K)"
+L_HELP = (
+    "references retrieved (2..L_MAX, 200 unless set; default L); at most the index's size (a larger l is "
+    "clamped to it: the answer's l is the one used)"
+)
+
+
+def k_and_l(settings: Settings, k: int | None, l: int | None, references: int) -> tuple[int, int]:
+    """The request's k and l, the settings' where it gives none; l at most the index's size (the answer says
+    which l was used). omega compares top-k with top-l, so k < l."""
+    kk = k if k is not None else settings.k
+    ll = l if l is not None else settings.l
+    if kk > settings.k_max or ll > settings.l_max:
+        raise ApiError(
+            422,
+            "invalid_parameter",
+            f"k may be at most {settings.k_max}, l at most {settings.l_max} (K_MAX, L_MAX); got k={kk}, l={ll}",
+        )
+    ll = min(ll, references)
+    if not kk < ll:
+        raise ApiError(
+            422,
+            "invalid_parameter",
+            f"need k < l, got k={kk}, l={ll} (k in 1..{settings.k_max}, l in 2..{settings.l_max}, "
+            f"and l at most the {references} references of the index)",
+        )
+    return kk, ll
+
+
+def by_name(names: list[str], values: np.ndarray | None) -> dict[str, float] | None:
+    """A per-class vector as the API shows it, by class name."""
+    if values is None:
+        return None
+    return {n: round(float(v), 6) for n, v in zip(names, values, strict=True)}
+
+
+def neighbour_out(engine: Engine, ns: list[Neighbour], k: int, base_url: str) -> list[NeighbourOut]:
+    """The neighbours as the API shows them; links start with ``base_url`` ("" for relative paths)."""
+    road = engine.road
+    thumbs = engine.index.thumbnails is not None
+    return [
+        NeighbourOut(
+            rank=i + 1,
+            id=n.id,
+            name=n.name,
+            place=n.place,
+            similarity=round(n.similarity, 6),
+            in_template=i < k,
+            road_coverage=round(float(engine.index.coverage[n.id, road]), 6),
+            thumbnail=f"{base_url}/references/{n.id}/thumbnail" if thumbs else None,
+        )
+        for i, n in enumerate(ns)
+    ]
