@@ -47,7 +47,7 @@ def _cmd_models(args: argparse.Namespace) -> int:
 
 
 def _cmd_segment(args: argparse.Namespace) -> int:
-    from index_builder.segment import segment_paths
+    from app.batch import segment_paths
 
     return segment_paths(args)
 
@@ -59,7 +59,7 @@ def _cmd_index(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from index_builder import evaluate
+    from app.evaluation import evaluate
 
     return evaluate.main(args)
 

@@ -20,15 +20,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from numpy.typing import NDArray
-from PIL import Image as PILImage
-from torch.nn import functional as F
 
 from app import imaging
 from app.core.baselines import class_mean_logits, gt_pseudo_logits
-from app.core.calibrated import CONFIDENCE_STRIDE, coverage_deviation, mean_confidence, prior_correction
-from app.core.fusion import argmax_labels, coverage, resize_logits, template_mean, union_mask
+from app.core.calibrated import coverage_deviation, prior_correction
+from app.core.fusion import argmax_labels, resize_logits, template_mean, union_mask
+from app.core.methods import DEFAULT_K, DEFAULT_L
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import get_segmenter
@@ -44,6 +42,7 @@ from app.store.index import (
     read_manifest,
     verify_files,
 )
+from index_builder.rows import downsample_logits, process_batch
 
 #: Default place id: the file name up to its first underscore (CamVid's sequence prefix).
 DEFAULT_PLACE_PATTERN = r"^(.+?)_"
@@ -51,10 +50,10 @@ DEFAULT_PLACE_PATTERN = r"^(.+?)_"
 DEFAULT_STORE_DIVISOR = 4
 #: Width of the stored reference thumbnails (height follows the first image's aspect).
 THUMBNAIL_WIDTH = 96
-#: Neighbours per reference when calibrating the product's fusion (the service's default l).
-CALIBRATION_L = 20
-#: ... and references averaged into each one's template for its prior correction (the service's default k).
-CALIBRATION_K = 5
+#: Neighbours per reference when calibrating the product's fusion (the service's default l), and references
+#: averaged into each one's template for its prior correction (the service's default k).
+CALIBRATION_L = DEFAULT_L
+CALIBRATION_K = DEFAULT_K
 #: At most this many references are calibrated (evenly spaced over the set).
 CALIBRATION_SAMPLE = 10_000
 #: Build engines: the in-process loop, or a Ray Data actor pool (``index_builder.distributed``).
@@ -191,19 +190,6 @@ def _label_map(seg: Segmenter, name: str | None) -> tuple[str | None, NDArray[np
         raise BuildError(f"{seg.name} has no label map {name!r}; it has: {', '.join(seg.label_maps) or 'none'}")
     table = np.asarray(seg.label_maps[name], dtype=np.int64)
     return name, table, int(table.max()) + 1
-
-
-def downsample_logits(logits: NDArray[np.float32], size: tuple[int, int]) -> NDArray[np.float16]:
-    """(N, C, H, W) -> (N, C, h, w) float16 by area averaging (linear, so means are preserved)."""
-    t = torch.from_numpy(np.ascontiguousarray(logits))
-    if tuple(t.shape[2:]) != size:
-        t = F.interpolate(t, size=size, mode="area")
-    return t.numpy().astype(np.float16)
-
-
-def thumbnail(image: NDArray[np.uint8], size: tuple[int, int]) -> NDArray[np.uint8]:
-    h, w = size
-    return np.asarray(PILImage.fromarray(image).resize((w, h), PILImage.Resampling.BILINEAR), dtype=np.uint8)
 
 
 def fusion_targets(class_names: Sequence[str], road_class: int, names: Sequence[str] | None) -> list[int]:
@@ -391,37 +377,6 @@ def _finish(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg: Se
         },
     }
     return writer.finish(extra, manifest, search, skipped)
-
-
-def process_batch(imgs: list[NDArray[np.uint8]], seg: Segmenter, desc: Descriptor, plan: BuildPlan) -> dict[str, Any]:
-    """One batch through the network and the descriptor -> the rows the store keeps."""
-    n_classes = len(plan.class_names)
-    logits_rows, cov_rows, desc_rows, conf_rows, thumb_rows = [], [], [], [], []
-    groups: dict[tuple[int, int], list[int]] = {}
-    for i, im in enumerate(imgs):
-        groups.setdefault((im.shape[0], im.shape[1]), []).append(i)
-    order: list[int] = []
-    for idx in groups.values():
-        group = [imgs[i] for i in idx]
-        out = seg.run(group)
-        d = desc.describe_batch(group, out.features if desc.needs_features else None)
-        logits_rows.append(downsample_logits(out.logits, plan.store_resolution))
-        cov_rows.append(np.stack([coverage(argmax_labels(lg), n_classes) for lg in out.logits]))
-        conf_rows.append(np.array([mean_confidence(lg, CONFIDENCE_STRIDE) for lg in out.logits], np.float32))
-        desc_rows.append(d)
-        if plan.thumbnail_size is not None:
-            thumb_rows.append(np.stack([thumbnail(im, plan.thumbnail_size) for im in group]))
-        order.extend(idx)
-    inv = np.argsort(np.asarray(order))
-    rows: dict[str, Any] = {
-        "logits": np.concatenate(logits_rows)[inv],
-        "coverage": np.concatenate(cov_rows).astype(np.float32)[inv],
-        "descriptors": np.concatenate(desc_rows)[inv],
-        "confidence": np.concatenate(conf_rows)[inv],
-    }
-    if plan.thumbnail_size is not None:
-        rows["thumbnails"] = np.concatenate(thumb_rows)[inv]
-    return rows
 
 
 def _derive(

@@ -23,7 +23,7 @@ if [ ! -f "$INDEX/manifest.json" ]; then
     echo "No reference images: set SIMPLACE_ASSETS_DIR to a folder with camvid/ and weights/ (see README)." >&2
     exit 2
   fi
-  .venv/bin/python benchmarks/accuracy/prepare.py "$ASSETS" .cache/data
+  .venv/bin/python -m benchmarks.accuracy.prepare "$ASSETS" .cache/data
   .venv/bin/simplace index build --images .cache/data/refs --segmenter espnetv2-s2.0-cityscapes \
     --descriptor encoder-grid --weights-dir "$ASSETS/weights" --out "$INDEX"
 fi

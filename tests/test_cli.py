@@ -71,7 +71,7 @@ def test_models_lists_every_builtin() -> None:
 
 
 def test_evaluate_help_names_every_condition() -> None:
-    from index_builder.conditions import CONDITIONS
+    from app.evaluation.conditions import CONDITIONS
 
     r = run("evaluate", "--help")
     assert r.returncode == 0, r.stderr

@@ -13,9 +13,9 @@ import pytest
 from PIL import Image
 
 from app.engine import Engine
+from app.evaluation.conditions import CONDITIONS, UNSEEDED, ConditionError, apply_condition
+from app.evaluation.evaluate import Scores, evaluate
 from index_builder.build import build_index
-from index_builder.conditions import CONDITIONS, UNSEEDED, ConditionError, apply_condition
-from index_builder.evaluate import Scores, evaluate
 from tests.conftest import needs_assets
 from tests.helpers import link_frames, scene_and_truth, synthetic_scene, synthetic_torchscript, write_scenes
 

@@ -13,7 +13,7 @@ queries are another drive and the references are the day frames of the other two
 0016E5: its 204 train frames, spread over the whole drive (its val frames are one 7 s burst inside it);
 references 0006R0 and Seq05VD, 272. The dusk queries stay 0001TP.
 
-Usage: python benchmarks/accuracy/prepare.py ASSETS_DIR OUT_DIR [PROTOCOL]
+Usage: python -m benchmarks.accuracy.prepare ASSETS_DIR OUT_DIR [PROTOCOL]
 """
 
 from __future__ import annotations
@@ -44,6 +44,10 @@ PROTOCOLS: dict[str, dict[str, Callable[[Row], bool]]] = {
 }
 
 
+#: Where the Table I command keeps each run's summary.json and table.md (the runs TABLE.md or NOTES.md cite).
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
 def _suffix(protocol: str) -> str:
     return "" if protocol == "main" else f"-{protocol}"
 
@@ -59,7 +63,9 @@ def index_dir(work: Path, network: str, descriptor: str, protocol: str = "main",
     return work / f"index-{network}-{descriptor}{classes}{_suffix(protocol)}"
 
 
-def main(assets: Path, out: Path, protocol: str = "main") -> None:
+def main(assets: Path, out: Path, protocol: str = "main", every: int = 1, every_ref: int = 1) -> None:
+    """Lay out a protocol's folders; ``every``, ``every_ref`` > 1 keep every n-th query and reference frame (a
+    small copy for smoke runs)."""
     camvid = assets / "camvid"
     with (camvid / "index.csv").open(newline="") as f:
         rows = list(csv.DictReader(f))
@@ -68,9 +74,7 @@ def main(assets: Path, out: Path, protocol: str = "main") -> None:
         img_dir.mkdir(parents=True, exist_ok=True)
         lab_dir.mkdir(parents=True, exist_ok=True)
         n = 0
-        for r in rows:
-            if not keep(r):
-                continue
+        for r in [r for r in rows if keep(r)][:: every_ref if group == "refs" else every]:
             name = Path(r["image"]).name
             for src, dst in ((camvid / r["image"], img_dir / name), (camvid / r["label"], lab_dir / name)):
                 if not dst.exists():

@@ -1,11 +1,11 @@
 """The product's Table I on the real CamVid data (protocol: the end of docs/METHOD.md).
 
-    python benchmarks/accuracy/run_table.py --assets ../shared/assets --work /tmp/simplace-eval
+    python -m benchmarks.accuracy.run_table --assets ../shared/assets --work /tmp/simplace-eval
 
 Builds one index per network from the 406 day references (0006R0 + 0016E5, with GT priors), runs
-`simplace evaluate`'s engine on every query set and condition, and writes TABLE.md and summary.json
-beside this script. Query sequences never retrieve from themselves (0001TP and Seq05VD are not
-indexed at all). Figures and per-frame files stay in --work: they show the licensed images.
+`simplace evaluate`'s engine on every query set and condition, and writes results/<tag>/summary.json and
+table.md beside this script (TABLE.md quotes them). Query sequences never retrieve from themselves (0001TP
+and Seq05VD are not indexed at all). Figures and per-frame files stay in --work: they show the licensed images.
 
 ``--protocol queries-0006R0`` and ``queries-0016E5`` are held-out checks on other real frames
 (prepare.py): the day queries come from another drive, the references from the other two day drives.
@@ -22,16 +22,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parents[1]))
+import research.variants
+from app.core.methods import PRODUCT
+from app.engine import Engine
+from app.evaluation.evaluate import evaluate
+from benchmarks.accuracy import prepare
+from index_builder.build import build_index
 
-from app.engine import Engine  # noqa: E402
-from index_builder.build import build_index  # noqa: E402
-from index_builder.evaluate import evaluate  # noqa: E402
-
-sys.path.insert(0, str(HERE))
-import prepare  # noqa: E402
-
+#: Table I's methods: the product's and the research variants it is compared with.
+METHODS = [m.name for m in (*PRODUCT, *research.variants.METHODS)]
 NETWORKS = ("espnetv2-s2.0-cityscapes", "espnet-cityscapes", "espnet-camvid")
 #: (column, query folder, condition)
 COLUMNS = (
@@ -80,9 +79,10 @@ ROWS = (
 
 def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity: int, columns: list[str],
         descriptor: str, tag: str, methods: list[str] | None = None,
-        protocol: str = "main", fusion: str | None = None) -> dict[str, Any]:  # fmt: skip
+        protocol: str = "main", fusion: str | None = None, every: int = 1,
+        every_ref: int = 1) -> dict[str, Any]:  # fmt: skip
     data = prepare.data_dir(work, protocol)
-    prepare.main(assets, data, protocol)
+    prepare.main(assets, data, protocol, every, every_ref)
     summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor,
                                "protocol": protocol, "fusion_classes": fusion, "networks": {}}  # fmt: skip
     for net in networks:
@@ -100,7 +100,7 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
                 continue
             out = work / f"eval-{tag}" / net / col.replace(" ", "_")
             res = evaluate(eng, data / folder, data / f"{folder}_labels", out, condition=cond, severity=severity,
-                           seed=0, k=k, l=l, label_map="camvid", methods=methods,
+                           seed=0, k=k, l=l, label_map="camvid", methods=list(methods or METHODS),
                            figures=True)  # fmt: skip
             net_res[col] = {m: v for m, v in res["methods"].items()}
             net_res[col]["_timing_ms"] = res["timing_ms_per_query"]
@@ -149,15 +149,20 @@ def main() -> None:
     ap.add_argument(
         "--tag", default="main", help="name of this run (results go to <work>/eval-<tag>, summary-<tag>.json)"
     )
+    ap.add_argument("--every", type=int, default=1, help="every n-th query frame (a smoke run: not Table I)")
+    ap.add_argument("--every-ref", type=int, default=1, help="every n-th reference frame (a smoke run: not Table I)")
+    ap.add_argument("--results", type=Path, default=prepare.RESULTS, help="where results/<tag>/ goes")
     args = ap.parse_args()
     columns = args.columns.split(",")
     summary = run(args.assets, args.work, args.networks.split(","), args.k, args.l, args.severity, columns,
                   args.descriptor, args.tag, args.methods.split(",") if args.methods else None,
-                  args.protocol, args.fusion_classes)  # fmt: skip
+                  args.protocol, args.fusion_classes, args.every, args.every_ref)  # fmt: skip
     summary["command"] = " ".join(sys.argv)
-    (HERE / f"summary-{args.tag}.json").write_text(json.dumps(summary, indent=2))
+    out = args.results / args.tag
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     md = table(summary, columns)
-    (HERE / f"table-{args.tag}.md").write_text(md)
+    (out / "table.md").write_text(md)
     print(md)
 
 

@@ -38,8 +38,8 @@ from app.core import fusion as fu  # noqa: E402
 from app.core import kernels  # noqa: E402
 from app.core.calibrated import CONFIDENCE_STRIDE, mean_confidence  # noqa: E402
 from app.engine import Engine  # noqa: E402
-from index_builder.build import downsample_logits  # noqa: E402
-from index_builder.conditions import apply_condition  # noqa: E402
+from app.evaluation.conditions import apply_condition  # noqa: E402
+from index_builder.rows import downsample_logits  # noqa: E402
 
 REPEATS = 5
 

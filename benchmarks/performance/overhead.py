@@ -31,7 +31,7 @@ from PIL import Image  # noqa: E402
 
 from app import imaging  # noqa: E402
 from app.engine import Engine  # noqa: E402
-from index_builder.conditions import apply_condition  # noqa: E402
+from app.evaluation.conditions import apply_condition  # noqa: E402
 
 sys.path.insert(0, str(HERE))
 import local_server  # noqa: E402

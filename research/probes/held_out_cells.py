@@ -1,0 +1,69 @@
+"""TABLE.md's held-out cells from run_table.py's summaries: base -> default (change, share of the paper's gain).
+
+    python -m research.probes.held_out_cells --tag sev1-v2 [--prev prior+query-coverage-trigger] [--label prev.]
+        [--work /tmp/simplace-eval]
+
+Each cell: the base network's road IoU -> the default's (its change and, where the paper's method gains,
+the share of that gain it keeps); the paper's Prior+Query; the ``--prev`` method (the previous default, or
+another method named by ``--label``); the share of frames the default made worse by more than 5 IoU.
+With ``--work`` (run_table.py's, holding the per-frame records) it also counts, per cell, the frames the
+default's correction test fires on and those step 6 acts on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from app.core.calibrated import DEFAULT_ALPHA
+from benchmarks.accuracy.prepare import RESULTS
+
+
+def cell(res: dict[str, Any], prev: str | None, label: str = "prev.") -> str:
+    base, default, paper = (res[m]["road_iou"] for m in ("base", "prior+query", "paper"))
+    change = default - base
+    gain = paper - base
+    share = f", {100 * change / gain:.0f} %" if gain > 0.5 else ""
+    out = f"{base:.1f} -> **{default:.1f}** ({change:+.1f}{share}); paper {paper:.1f}"
+    if prev and prev in res:
+        out += f"; {label} {res[prev]['road_iou']:.1f}"
+    return out + f"; {100 * res['prior+query']['frames_worse_by_5']:.0f} %"
+
+
+def acts(work: Path, tag: str, net: str, col: str) -> str:
+    """``frames, correction test fires, step 6 acts`` from a cell's per-frame records."""
+    from research.common import step6_acts
+
+    frames = json.loads((work / f"eval-{tag}" / net / col.replace(" ", "_") / "results.json").read_text())["per_frame"]
+    fired = sum(f["evidence"].get("correction_p_value", 1.0) < DEFAULT_ALPHA for f in frames)
+    return f"{len(frames)} | {fired} | {sum(step6_acts(f['evidence']) for f in frames)}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--tag", required=True, help="run_table.py's --tag (reads results/<tag>/summary.json beside it)")
+    ap.add_argument("--prev", default="prior+query-coverage-trigger", help="the method shown as '--label'")
+    ap.add_argument("--label", default="prev.", help="what the --prev method is called in the cells")
+    ap.add_argument(
+        "--work", type=Path, default=None, help="run_table.py's --work: also count the frames each test acts on"
+    )
+    ap.add_argument("--results", type=Path, default=RESULTS, help="run_table.py's --results")
+    args = ap.parse_args()
+    summary = json.loads((args.results / args.tag / "summary.json").read_text())
+    nets = summary["networks"]
+    columns = list(next(iter(nets.values())))
+    print("| network | " + " | ".join(columns) + " |")
+    print("|---|" + "---|" * len(columns))
+    for net, res in nets.items():
+        print(f"| {net} | " + " | ".join(cell(res[c], args.prev, args.label) for c in columns) + " |")
+    if args.work is not None:
+        print("\n| network | column | frames | correction test fires | step 6 acts |\n|---|---|---|---|---|")
+        for net in nets:
+            for c in columns:
+                print(f"| {net} | {c} | {acts(args.work, args.tag, net, c)} |")
+
+
+if __name__ == "__main__":
+    main()

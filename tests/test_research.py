@@ -1,0 +1,84 @@
+"""Every research script runs, on a small copy of the Table I protocol, so that a change to the product's
+public API cannot break one unseen (research/README.md). Each is run as its README says, as a module from
+the repository root; the figures it prints are not checked here (NOTES.md cites the full runs)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO
+
+NET = "espnet-camvid"  # the smallest network; every script takes it
+#: Every 12th query frame and every 3rd reference (136 references: 34 of 0006R0, so that l = 20 neighbours
+#: from another place exist for each); 6 dusk and 15 day queries.
+SMALL = ["--every", "12", "--every-ref", "3", "--networks", NET, "--tag", "smoke"]
+
+
+def _run(module: str, *args: str | Path, timeout: float = 300) -> str:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    done = subprocess.run([sys.executable, "-m", module, *map(str, args)], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=timeout)  # fmt: skip
+    assert done.returncode == 0, f"{module} failed:\n{done.stdout[-2000:]}\n{done.stderr[-3000:]}"
+    return done.stdout
+
+
+@pytest.fixture(scope="module")
+def work(assets: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The Table I command's --work on the small copy: the protocol's folders, the index, per-frame results."""
+    w = tmp_path_factory.mktemp("research-work")
+    out = _run("benchmarks.accuracy.run_table", "--assets", assets, "--work", w, "--results", w / "results", *SMALL)
+    assert "**Prior+Query (this product's default)**" in out and "coverage test as the trigger" in out
+    return w
+
+
+@pytest.fixture(scope="module")
+def explore(work: Path, assets: Path) -> Path:
+    _run("research.probes.explore_evidence", "--work", work, "--assets", assets, "--out", work / "explore",
+         "--networks", NET)  # fmt: skip
+    return work / "explore"
+
+
+def _args(name: str, work: Path, assets: Path, explore: Path) -> list[str | Path]:
+    w, a, e, idx = ["--work", work], ["--assets", assets], ["--explore", explore], work / f"index-{NET}-thumbnail"
+    # fmt: off
+    return {
+        "agreement": e,
+        "confidence_calibration": [*e, "--index", idx, *a],
+        "confidence_rules": [*w, *a, "--network", NET],
+        "default_paths": [*w, "--tag", "smoke"],
+        "diverse_template": ["--index", idx, "--data", work / "data", "--weights-dir", assets / "weights",
+                             "--limit", "2", "--pool", "40"],
+        "drive_shift": [*w, *a, "--explore", f"main={explore}", "--networks", NET],
+        "flip": [*w, *a, "--network", NET],
+        "frame_probes": [*w, *a, "--probe", "weights", "--cells", f"main/{NET}/clean_day"],
+        "gentle_fusion": [*w, *a, "--network", NET],
+        "held_out_cells": ["--tag", "smoke", "--results", work / "results", *w],
+        "layout": [*w, *a, "--network", NET],
+        "road_coverage": [*w, *a, "--network", NET],
+        "score_rules": e,
+        "sky_stage": [*w, *a, "--network", NET],
+        "template_alignment": [*w, *a, "--cells", f"{NET}/clean_day"],
+    }[name]
+    # fmt: on
+
+
+SCRIPTS = sorted(p.stem for p in (REPO / "research" / "probes").glob("*.py") if p.stem != "__init__")
+
+
+def test_every_script_has_a_smoke_run() -> None:
+    """A new script comes with its arguments here (explore_evidence runs as the fixture)."""
+    names = {"agreement", "confidence_calibration", "confidence_rules", "default_paths", "diverse_template",
+             "drive_shift", "flip", "frame_probes", "gentle_fusion", "held_out_cells", "layout", "road_coverage",
+             "score_rules", "sky_stage", "template_alignment"}  # fmt: skip
+    assert set(SCRIPTS) == names | {"explore_evidence"}
+
+
+@pytest.mark.parametrize("name", [s for s in SCRIPTS if s != "explore_evidence"])
+def test_the_script_runs(name: str, work: Path, assets: Path, explore: Path) -> None:
+    out = _run(f"research.probes.{name}", *_args(name, work, assets, explore))
+    assert out.strip(), f"{name} printed nothing"
