@@ -63,10 +63,6 @@ class Method:
         return self.prior == "gt"
 
     @property
-    def uses_template(self) -> bool:
-        return self.prior in ("references", "gt")
-
-    @property
     def tests_confidence(self) -> bool:
         """Whether the confidence step can run (the calibrated rules that search a weight)."""
         return self.fusion == "calibrated" and self.confidence_step and self.rule in ("least", "both")
@@ -135,11 +131,6 @@ def get(name: str) -> Method:
         return _REGISTRY[name]
     except KeyError:
         raise CoreInputError(f"unknown method {name!r}; valid: {', '.join(_REGISTRY)}") from None
-
-
-def registered() -> dict[str, Method]:
-    """Every method that can be asked for: the product's first, then those registered, in order."""
-    return dict(_REGISTRY)
 
 
 def product_names() -> tuple[str, ...]:
