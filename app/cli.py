@@ -136,6 +136,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--gt-priors", action="store_true", help="also store ground-truth pseudo-logits (needs --labels)")
     b.add_argument("--fusion-classes", default=None,
                    help="comma-separated classes the fusion updates (default: road; e.g. road,sky)")  # fmt: skip
+    b.add_argument(
+        "--input-short-side",
+        type=int,
+        default=None,
+        help="a built-in network's working scale: frames run at their own aspect with this shorter side "
+        "(default: the network's, 352 for ESPNetv2, 360 for ESPNet); queries run the same way",
+    )
     b.add_argument("--label-map", default=None, help="label set the --labels use (default: the segmenter's only map)")
     b.add_argument("--search", default="auto", help="FAISS index type: auto, flat, hnsw, ivf, ivfpq")
     b.add_argument("--no-thumbnails", action="store_true", help="do not keep reference thumbnails")

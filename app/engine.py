@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
 from app.core import fusion as fu
-from app.core import kernels, methods
+from app.core import geometry, kernels, methods
 from app.core.baselines import dataset_average_labels
 from app.core.calibrated import (
     CONFIDENCE_STRIDE,
@@ -60,6 +60,7 @@ class Analysis:
     _query_coverage: NDArray[np.float64] | None = None
     _query_confidence: float | None = None
     _coverage_tests: dict[bool, tuple[float, float]] = field(default_factory=dict)  # gt -> (p, beta)
+    _domain: ReferenceDomain | None = None
 
     def use_template(self, template: fu.ResizedLogits, gt: bool = False) -> None:
         """Answer this query with another template (an ablation's): every method then fuses with it."""
@@ -107,6 +108,36 @@ class MethodResult:
 
 
 @dataclass(frozen=True)
+class ReferenceDomain:
+    """Whether the references speak for a query: the evidence drawn from their statistics holds only then.
+
+    The calibrated methods' coverage and correction tests compare the query's class coverage with the
+    references'; a frame of another camera geometry has other class proportions (less sky, more road in a
+    wide frame) without being a failed segmentation, so for it only the network's own evidence (the
+    confidence test) may move the answer.
+    """
+
+    same: bool
+    query_aspect: float  # width / height
+    reference_aspect: float
+
+    @property
+    def reasons(self) -> list[str]:
+        if self.same:
+            return []
+        return [f"the query's aspect {self.query_aspect:.3g} is not the references' {self.reference_aspect:.3g}"]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "same": self.same,
+            "evidence": "references and network" if self.same else "network only",
+            "query_aspect": round(self.query_aspect, 4),
+            "reference_aspect": round(self.reference_aspect, 4),
+            "reasons": self.reasons,
+        }
+
+
+@dataclass(frozen=True)
 class ReferenceNeighbours:
     """An indexed reference's neighbours from other places, with the statistics a query would get."""
 
@@ -128,6 +159,7 @@ class Engine:
         exclusion_radius_m: float = DEFAULT_EXCLUSION_RADIUS_M,
         alpha: float = DEFAULT_ALPHA,
         confidence_test: bool = True,
+        reference_fit: geometry.Fit = geometry.DEFAULT_FIT,
     ) -> None:
         m = index.manifest
         if list(segmenter.class_names) != index.class_names:
@@ -151,6 +183,9 @@ class Engine:
         self.exclusion_radius_m = exclusion_radius_m
         self.alpha = alpha
         self.confidence_test = confidence_test
+        if reference_fit not in geometry.FITS:
+            raise EngineError(f"reference fit must be one of {', '.join(geometry.FITS)}, got {reference_fit!r}")
+        self.reference_fit: geometry.Fit = reference_fit
         self.road = index.road_class
         self.targets = index.fusion_classes  # road first; the road mask is always the road class's
         self.n_classes = len(index.class_names)
@@ -167,6 +202,7 @@ class Engine:
         alpha: float = DEFAULT_ALPHA,
         search_effort: int | None = None,
         confidence_test: bool = True,
+        reference_fit: geometry.Fit = geometry.DEFAULT_FIT,
     ) -> Engine:
         """Open an index and load the segmenter and descriptor it was built with.
 
@@ -181,9 +217,10 @@ class Engine:
             raise EngineError(
                 f"the index was built with segmenter {seg_src!r}, which is neither a registry name nor an existing file"
             )
-        seg = get_segmenter(seg_src, weights_dir, threads)
+        # queries run at the working scale the references were built at
+        seg = get_segmenter(seg_src, weights_dir, threads, settings.get("input_short_side"))
         desc = get_descriptor(str(settings.get("descriptor") or index.manifest["descriptor"]["name"]), seg)
-        return cls(index, seg, desc, exclusion_radius_m, alpha, confidence_test)
+        return cls(index, seg, desc, exclusion_radius_m, alpha, confidence_test, reference_fit)
 
     # ------------------------------------------------------------------ the expensive part
     def analyse(
@@ -217,12 +254,26 @@ class Engine:
         h, w = image.shape[:2]
         return Analysis((h, w), out.logits[0], desc, neigh, k, l, t)
 
+    def reference_domain(self, a: Analysis) -> ReferenceDomain:
+        """Whether the query has the references' geometry (``geometry`` module; computed once per query)."""
+        if a._domain is None:
+            grid = tuple(self.index.manifest["store_resolution"])
+            ref_aspect = self.index.reference_aspect
+            same = geometry.same_geometry((int(grid[0]), int(grid[1])), ref_aspect, a.image_size)
+            a._domain = ReferenceDomain(same, a.image_size[1] / a.image_size[0], ref_aspect)
+        return a._domain
+
+    def _small_template(self, a: Analysis, gt: bool) -> NDArray[np.float32]:
+        """The top-k's mean stored logits, laid onto the query's aspect by the engine's reference fit."""
+        small = fu.template_mean(self.index.stored_logits([n.id for n in a.top_k], gt=gt, float32=True))
+        fitted = geometry.fit_reference(small, self.index.reference_aspect, a.image_size, self.reference_fit)
+        return np.ascontiguousarray(fitted, dtype=np.float32)
+
     def template(self, a: Analysis, gt: bool = False) -> fu.ResizedLogits:
         """The mean logits of the query's top-k, at the image's size (formed once per query)."""
         if gt not in a._templates:
             t0 = time.perf_counter()
-            small = fu.template_mean(self.index.stored_logits([n.id for n in a.top_k], gt=gt, float32=True))
-            a._templates[gt] = fu.ResizedLogits(small, a.image_size)
+            a._templates[gt] = fu.ResizedLogits(self._small_template(a, gt), a.image_size)
             a.spent("template", t0)
         return a._templates[gt]
 
@@ -267,7 +318,13 @@ class Engine:
         """
         if not (self.confidence_test and m.tests_confidence):
             return False
+        if not self._coverage_evidence(m, a):  # no coverage trigger: the confidence test decides alone
+            return True
         return m.triggers_on_correction or self.coverage_test(a, m.uses_gt)[1] == 0.0
+
+    def _coverage_evidence(self, m: Method, a: Analysis) -> bool:
+        """Whether the references' coverage statistics may trigger the prior for this query (``ReferenceDomain``)."""
+        return not m.checks_domain or self.reference_domain(a).same
 
     def neighbour_coverages(self, a: Analysis, gt: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(C_k, C_l): the mean class coverage of the top-k and of the top-l (computed once per query)."""
@@ -336,6 +393,7 @@ class Engine:
                 reference_confidences=self.index.confidence if conf_test else None,
                 query_confidence=self.query_confidence(a) if conf_test else None,
                 reference_corrections=self.index.corrections if m.triggers_on_correction else None,
+                coverage_evidence=self._coverage_evidence(m, a),
             )
         else:
             r = fu.similar_place_fusion(a.query_logits, s, ck, cl, self.targets, sigma_fallback=self.index.sigma_ref,
@@ -366,7 +424,8 @@ class Engine:
         p_conf = None
         if self._tests_confidence(m, a):
             p_conf = confidence_p_value(self.query_confidence(a), self.index.confidence)
-        if beta > 0 or (p_conf is not None and confidence_fails(p_conf, self.index.confidence.size)):
+        triggered = beta > 0 and self._coverage_evidence(m, a)
+        if triggered or (p_conf is not None and confidence_fails(p_conf, self.index.confidence.size)):
             a.spent("fusion", t0)  # the tests are part of the fusion that follows
             return None
         ones = np.ones(self.n_classes)
@@ -380,8 +439,7 @@ class Engine:
 
     def _coarse_template_road(self, a: Analysis, gt: bool) -> NDArray[np.bool_]:
         """The template's road at the stored resolution, enlarged (for pictures; the fusion never uses it)."""
-        rows = self.index.stored_logits([n.id for n in a.top_k], gt=gt, float32=True)
-        lab = fu.argmax_labels(fu.template_mean(rows))
+        lab = fu.argmax_labels(self._small_template(a, gt))
         h, w = a.image_size
         yi = np.minimum((np.arange(h) * lab.shape[0]) // h, lab.shape[0] - 1)
         xi = np.minimum((np.arange(w) * lab.shape[1]) // w, lab.shape[1] - 1)

@@ -70,6 +70,7 @@ def default_engine_factory(settings: Settings) -> EngineFactory:
             exclusion_radius_m=settings.exclusion_radius_m,
             alpha=settings.alpha,
             confidence_test=settings.confidence_test,
+            reference_fit=settings.reference_fit,
             search_effort=settings.search_effort or None,
         )
 

@@ -12,6 +12,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from app.core import methods
 from app.core.calibrated import DEFAULT_ALPHA
+from app.core.geometry import DEFAULT_FIT, Fit
 from app.core.methods import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, DEFAULT_METHOD
 from app.imaging import MAX_PIXELS, WORK_PIXELS
 
@@ -71,6 +72,11 @@ class Settings(BaseSettings):
         True,
         description="prior+query also fuses, per pixel by the network's own uncertainty, a query that passes the "
         "coverage test but is less confident than every reference",
+    )
+    reference_fit: Fit = Field(
+        DEFAULT_FIT,
+        description="how a reference is laid onto a query of another aspect: crop (its centred window of the "
+        "query's aspect) or stretch (resized whole)",
     )
 
     # connections (the server's own limits: app/api/protocol.py)

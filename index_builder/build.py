@@ -230,6 +230,7 @@ def build_index(
     workers: int = DEFAULT_RAY_WORKERS,
     ray_address: str | None = None,
     fusion_classes: Sequence[str] | None = None,
+    input_short_side: int | None = None,
 ) -> Path:
     """Build (or resume building) an index at ``out``; returns its path.
 
@@ -246,7 +247,7 @@ def build_index(
         raise BuildError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if gt_priors and labels is None:
         raise BuildError("--gt-priors needs --labels (the reference label folder)")
-    seg = seg or get_segmenter(segmenter, weights_dir, threads)
+    seg = seg or get_segmenter(segmenter, weights_dir, threads, input_short_side)
     targets = fusion_targets(seg.class_names, seg.road_class, fusion_classes)
     desc = desc or get_descriptor(descriptor, seg)
     map_name, table, n_label = _label_map(seg, label_map) if labels is not None else (None, None, seg.num_classes)
@@ -265,6 +266,7 @@ def build_index(
         "place_pattern": None if meta else (place_pattern or DEFAULT_PLACE_PATTERN),
         "meta": str(meta) if meta else None,
         "weights_sha256": seg.weights_sha256,
+        "input_short_side": input_short_side,
     }
     plan = BuildPlan(
         references=[Reference(i, s.name, s.place, s.lat, s.lon) for i, s in enumerate(sources)],
@@ -277,6 +279,7 @@ def build_index(
         thumbnail_size=thumb,
         settings=settings,
         fusion_classes=targets,
+        reference_size=(h0, w0),
     )
     writer = IndexWriter(out, plan)
     engine_opts = EngineOptions(engine, workers, ray_address, weights_dir, threads)
@@ -551,6 +554,7 @@ def main(args: argparse.Namespace) -> int:
             workers=args.workers or DEFAULT_RAY_WORKERS,
             ray_address=args.ray_address,
             fusion_classes=args.fusion_classes.split(",") if args.fusion_classes else None,
+            input_short_side=args.input_short_side,
         )
         summary = info(out)
         print(

@@ -51,7 +51,8 @@ class _ShardWorker:
 
     def __init__(self, segmenter: str, descriptor: str, weights_dir: str | None, threads: int | None,
                  plan: BuildPlan, shard_dir: str) -> None:  # fmt: skip
-        self.seg = get_segmenter(segmenter, Path(weights_dir) if weights_dir else None, threads)
+        short_side = plan.settings.get("input_short_side")  # the working scale the local loop runs at
+        self.seg = get_segmenter(segmenter, Path(weights_dir) if weights_dir else None, threads, short_side)
         self.desc = get_descriptor(descriptor, self.seg)
         self.plan = plan
         self.shard_dir = Path(shard_dir)

@@ -38,6 +38,20 @@ class NeighbourOut(BaseModel):
     thumbnail: str | None = Field(None, description="URL of the reference's thumbnail, where the index keeps one")
 
 
+class ReferenceDomainOut(BaseModel):
+    same: bool = Field(
+        description="whether the references speak for this query: its camera geometry (aspect) is theirs, so "
+        "the tests that compare its class coverage with the references' hold"
+    )
+    evidence: str = Field(
+        description="'references and network', or 'network only': prior+query then uses the prior only where "
+        "the network itself is unsure (the confidence test), never on coverage evidence"
+    )
+    query_aspect: float = Field(description="the query's width / height")
+    reference_aspect: float = Field(description="the reference images' width / height")
+    reasons: list[str] = Field(description="why the references do not speak for the query (empty where they do)")
+
+
 class SegmentResponse(BaseModel):
     request_id: str
     road_class: str = Field(description="name of the class the mask shows")
@@ -69,6 +83,9 @@ class SegmentResponse(BaseModel):
         "query's (the prior is used below alpha), prior_weight (beta), the weight given to the template (its "
         "mean over the union where the weight is per pixel), and confidence_p_value, the share of references "
         "at most as confident as the query (where the confidence test ran)",
+    )
+    reference_domain: ReferenceDomainOut = Field(
+        description="whether the query is like the references (a wide camera is not CamVid's); see evidence"
     )
 
 

@@ -421,6 +421,7 @@ def calibrated_fusion(
     reference_confidences: NDArray[np.floating] | None = None,
     query_confidence: float | None = None,
     reference_corrections: NDArray[np.floating] | None = None,
+    coverage_evidence: bool = True,
 ) -> FusionResult:
     """The product's Prior+Query (module docstring). Shapes as in ``similar_place_fusion``.
 
@@ -443,6 +444,9 @@ def calibrated_fusion(
         reference_corrections: the references' ``prior_correction`` values (stored in the index). With
             them, rules ``"least"`` and ``"both"`` use the prior where the correction test fires (step 7) instead of
             where the coverage test does.
+        coverage_evidence: False where the references' coverage statistics do not speak for this query
+            (another camera geometry): neither the coverage nor the correction test may use the prior, so
+            only the confidence test (step 6) can; ``p_value`` is still reported.
 
     Returns:
         FusionResult whose ``gain`` holds ``beta`` for every class (the prior's weight), ``omega`` the
@@ -471,8 +475,12 @@ def calibrated_fusion(
     passes = beta == 0.0  # the coverage test
     union = union_mask(a_q, a_s, targets)
     p_conf, pixel_weights, p_corr = None, None, None
+    if not coverage_evidence:  # the tests' null does not hold for this query: no coverage trigger
+        passes, beta, labels = True, 0.0, a_q.copy()
     if rule in ("least", "both"):
-        if reference_corrections is None:  # the coverage test is the trigger
+        if not coverage_evidence:
+            pass  # straight to the confidence test
+        elif reference_corrections is None:  # the coverage test is the trigger
             beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q)
         else:  # step 7: the prior is used where it explains the anomaly
             corr = np.asarray(reference_corrections, dtype=np.float64)
@@ -504,7 +512,7 @@ def calibrated_fusion(
             if confidence_fails(p_conf, np.asarray(reference_confidences).size):
                 labels, pixel_weights = uncertainty_labels(q, s, union, a_q)
                 beta = float(pixel_weights[union].mean()) if union.any() else 0.0
-    else:
+    elif coverage_evidence:  # rule "evidence": beta from the p-value
         labels = fused_labels(q, s, beta, union, pooling, a_q)
     if not with_logits:
         fused = None

@@ -50,6 +50,9 @@ class Method:
     #: Calibrated fusion: a query the trigger leaves is fused per pixel where it is less confident than
     #: every reference (``calibrated`` step 6; only with the rules that search a weight).
     confidence_step: bool = True
+    #: Calibrated fusion: a query whose camera geometry is not the references' is moved by the network's own
+    #: evidence only (the confidence step), never by the coverage tests (``engine.ReferenceDomain``).
+    checks_domain: bool = True
 
     def __post_init__(self) -> None:
         if self.prior in ("none", "dataset") and self.fusion != "none":

@@ -156,7 +156,8 @@ def evaluate(
         truth = np.where(truth >= n_labels, void if void is not None else -1, truth)
         a = engine.analyse(img, k, l, place=place_of(engine, name))
         row: dict[str, Any] = {"name": name, "neighbours": [n.id for n in a.neighbours[:k]],
-                               "top1_similarity": round(a.neighbours[0].similarity, 4)}  # fmt: skip
+                               "top1_similarity": round(a.neighbours[0].similarity, 4),
+                               "same_geometry": engine.reference_domain(a).same}  # fmt: skip
         for name_, value in zip(chosen, values, strict=True):
             r = engine.apply(a, value)
             pred = table[r.labels]

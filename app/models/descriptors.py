@@ -156,7 +156,7 @@ class TorchScriptDescriptor(Descriptor):
 def feature_channels(segmenter: Segmenter) -> int:
     """Channels of the segmenter's encoder features, from one probe forward."""
     pre = segmenter.preprocessing
-    h, w = pre.resize_to or (pre.stride * 2, pre.stride * 2)
+    h, w = pre.input_size(pre.stride * 2, pre.stride * 2)
     out = segmenter.run([np.zeros((h, w, 3), np.uint8)])
     if out.features is None:
         raise ModelError(f"{segmenter.name} exposes no encoder features; use the 'thumbnail' descriptor")

@@ -33,8 +33,11 @@ _ESPNET_REPO = "https://github.com/sacmehta/ESPNet/raw/afe71c38edaee3514ca44e0ad
 _EDGENETS_REPO = "https://github.com/sacmehta/EdgeNets/raw/2b232d3f7fb60658755dad1ebca0ffc895cc795e"
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
-#: ESPNetv2's default input size on CamVid's 480x360 frames: the nearest multiple of 32 (H, W).
-ESPNETV2_CAMVID_SIZE = (352, 480)
+#: The working scale of the built-in networks (``Preprocessing.short_side``): a frame of any size and aspect
+#: is run with its shorter side at this many pixels. ESPNetv2's 352 gives CamVid's 480x360 frames the
+#: 480x352 input its accuracy was measured at; ESPNet's 360 runs them at their own size, as it was trained.
+ESPNETV2_SHORT_SIDE = 352
+ESPNET_SHORT_SIDE = 360
 
 
 @dataclass(frozen=True)
@@ -59,7 +62,7 @@ class ModelEntry:
             "name": self.name,
             "classes": list(self.class_names),
             "road_class": self.class_names[self.road_class],
-            "input_size": self.preprocessing.resize_to or f"image size padded to x{self.preprocessing.stride}",
+            "input_size": _input_size_text(self.preprocessing),
             "preprocessing": self.preprocessing.to_dict(),
             "weights": {
                 "file": self.weights.filename,
@@ -73,10 +76,19 @@ class ModelEntry:
 
 def _espnet_pre(mean: tuple[float, float, float], std: tuple[float, float, float]) -> Preprocessing:
     # BGR, ((x - mean) / std) / 255: what the authors' loader does (assets README)
-    return Preprocessing(mean=mean, std=std, channel_order="BGR", input_scale=1.0, output_scale=1 / 255, stride=8)
+    return Preprocessing(mean=mean, std=std, channel_order="BGR", input_scale=1.0, output_scale=1 / 255, stride=8,
+                         short_side=ESPNET_SHORT_SIDE)  # fmt: skip
 
 
-_V2_PRE = Preprocessing(mean=_IMAGENET_MEAN, std=_IMAGENET_STD, resize_to=ESPNETV2_CAMVID_SIZE)
+def _input_size_text(pre: Preprocessing) -> str | tuple[int, int]:
+    if pre.resize_to is not None:
+        return pre.resize_to
+    if pre.short_side is not None:
+        return f"shorter side {pre.short_side}, the image's aspect, sides rounded to x{pre.stride}"
+    return f"image size padded to x{pre.stride}"
+
+
+_V2_PRE = Preprocessing(mean=_IMAGENET_MEAN, std=_IMAGENET_STD, short_side=ESPNETV2_SHORT_SIDE)
 _V2_SHA = {
     0.5: "9412a86a30f137540ef945d08da3cb7191448956c56c41a64210dab443a9f65f",
     2.0: "a72d59699801c7ce8e8b89a53af9097eaaa60dc12180ecde86fd700ba1222fe8",
@@ -104,7 +116,7 @@ def _v2(scale: float) -> ModelEntry:
         label_maps=_CITY_MAP,
         reference_accuracy=_V2_ACC.get(scale, {}),
         feature_info=f"base_net level4, {SCALE_CHANNELS[scale][3]} channels at 1/16",
-        notes="Cityscapes-trained (never saw CamVid); run at 480x352 on CamVid frames."
+        notes="Cityscapes-trained (never saw CamVid); run at 480x352 on CamVid's 480x360 frames."
         + ("" if scale in _V2_SHA else " Weight hash not pinned here: supply the file locally."),
     )
 
@@ -174,7 +186,10 @@ def _load_state_dict(path: Path) -> dict[str, torch.Tensor]:
     return sd
 
 
-def build_builtin(name: str, weights_dir: Path | str | None = None, threads: int | None = None) -> Segmenter:
+def build_builtin(
+    name: str, weights_dir: Path | str | None = None, threads: int | None = None, short_side: int | None = None
+) -> Segmenter:
+    """A built-in network; ``short_side`` sets its working scale (None: the entry's)."""
     entry = get_entry(name)
     if threads:
         torch.set_num_threads(threads)
@@ -189,7 +204,7 @@ def build_builtin(name: str, weights_dir: Path | str | None = None, threads: int
         class_names=entry.class_names,
         road_class=entry.road_class,
         void_class=entry.void_class,
-        preprocessing=entry.preprocessing,
+        preprocessing=entry.preprocessing.with_short_side(short_side),
         weights_sha256=entry.weights.sha256 or sha256_of(path),
         forward_fn=module_forward(module),
         label_maps=dict(entry.label_maps),
@@ -260,10 +275,17 @@ def load_onnx(path: Path | str, threads: int | None = None) -> Segmenter:
     return probe_classes(seg)
 
 
-def get_segmenter(name_or_path: str, weights_dir: Path | str | None = None, threads: int | None = None) -> Segmenter:
-    """A segmenter by registry name, or from a TorchScript (.pt, .ts) / ONNX (.onnx) file with a sidecar."""
+def get_segmenter(
+    name_or_path: str, weights_dir: Path | str | None = None, threads: int | None = None, short_side: int | None = None
+) -> Segmenter:
+    """A segmenter by registry name, or from a TorchScript (.pt, .ts) / ONNX (.onnx) file with a sidecar.
+
+    ``short_side``: the built-in networks' working scale (None: the registry's); a file's sidecar sets its own.
+    """
     if name_or_path in ENTRIES:
-        return build_builtin(name_or_path, weights_dir, threads)
+        return build_builtin(name_or_path, weights_dir, threads, short_side)
+    if short_side is not None:
+        raise ModelError(f"--input-short-side is for the built-in networks; set short_side in {name_or_path}'s sidecar")
     p = Path(name_or_path)
     if p.suffix in (".pt", ".ts", ".torchscript"):
         return load_torchscript(p, threads)

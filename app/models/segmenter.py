@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -39,7 +39,11 @@ class Preprocessing:
     ESPNetv2 divides by 255 first and uses ImageNet statistics (input_scale 1/255, output_scale 1).
 
     Attributes:
-        resize_to: (H, W) the network runs at; None to run at the image's size padded to ``stride``.
+        resize_to: (H, W) the network runs at, whatever the image's aspect (a fixed-size network).
+        short_side: run at the image's own aspect with its shorter side scaled to this many pixels, each
+            side rounded to the nearest multiple of ``stride`` (so the aspect is kept to within half a
+            stride per side, and a frame of any resolution is seen at the scale the network works at).
+        With neither, the network runs at the image's own size padded to ``stride``.
     """
 
     mean: tuple[float, float, float]
@@ -49,6 +53,7 @@ class Preprocessing:
     output_scale: float = 1.0
     stride: int = 32
     resize_to: tuple[int, int] | None = None
+    short_side: int | None = None
 
     def __post_init__(self) -> None:
         if self.channel_order not in ("RGB", "BGR"):
@@ -61,15 +66,36 @@ class Preprocessing:
             len(self.resize_to) != 2 or any(v < 1 or v % self.stride for v in self.resize_to)
         ):
             raise ModelError(f"resize_to must be (H, W), multiples of the stride {self.stride}; got {self.resize_to}")
+        if self.short_side is not None and (self.resize_to is not None or self.short_side < self.stride):
+            raise ModelError(
+                f"short_side needs no resize_to and at least the stride {self.stride}; got {self.short_side}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    @property
+    def resizes(self) -> bool:
+        """Whether the input is resampled (and the logits resampled back), not padded and cropped."""
+        return self.resize_to is not None or self.short_side is not None
+
     def input_size(self, h: int, w: int) -> tuple[int, int]:
+        """(H', W') the network runs at for an (h, w) image."""
         if self.resize_to is not None:
             return self.resize_to
         s = self.stride
+        if self.short_side is not None:
+            scale = self.short_side / min(h, w)
+            return (max(s, round(h * scale / s) * s), max(s, round(w * scale / s) * s))
         return (-(-h // s) * s, -(-w // s) * s)
+
+    def with_short_side(self, short_side: int | None) -> Preprocessing:
+        """The same preprocessing at another working scale (None: unchanged); refused for a fixed size."""
+        if short_side is None or short_side == self.short_side:
+            return self
+        if self.resize_to is not None:
+            raise ModelError(f"this network runs at a fixed {self.resize_to}; it takes no short side")
+        return replace(self, short_side=int(short_side))
 
     def to_tensor(self, images: Sequence[Image]) -> Tensor:
         """(N, H, W, 3) uint8 RGB of one size -> (N, 3, H', W') float32 network input."""
@@ -82,7 +108,7 @@ class Preprocessing:
         x = (x * self.input_scale - mean) / std * self.output_scale
         h, w = arr.shape[1:3]
         th, tw = self.input_size(h, w)
-        if self.resize_to is not None and (th, tw) != (h, w):
+        if self.resizes and (th, tw) != (h, w):
             x = F.interpolate(x, size=(th, tw), mode="bilinear", align_corners=False)
         elif (th, tw) != (h, w):
             x = F.pad(x, (0, tw - w, 0, th - h))  # zero = the mean colour after standardising
@@ -90,7 +116,7 @@ class Preprocessing:
 
     def restore(self, logits: Tensor, h: int, w: int) -> Tensor:
         """Undo ``to_tensor``'s geometry on (N, C, H', W') logits -> (N, C, h, w)."""
-        if self.resize_to is not None:
+        if self.resizes:
             if logits.shape[2:] != (h, w):
                 logits = F.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
             return logits
@@ -256,6 +282,7 @@ def sidecar_preprocessing(meta: dict[str, Any], where: str) -> tuple[tuple[str, 
             output_scale=float(meta.get("output_scale", 1.0)),
             stride=int(meta.get("stride", 32)),
             resize_to=None if size is None else (int(size[0]), int(size[1])),
+            short_side=None if meta.get("short_side") is None else int(meta["short_side"]),
         )
     except ModelError as e:
         raise ModelError(f"sidecar {where}: {e}") from e

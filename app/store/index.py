@@ -195,6 +195,8 @@ class BuildPlan:
     settings: dict[str, Any]
     #: The classes the fusion updates, road first (METHOD.md's multi-class extension); None: road only.
     fusion_classes: list[int] | None = None
+    #: (H, W) of the reference images, whose geometry the stored grid keeps (the first image's).
+    reference_size: tuple[int, int] | None = None
 
     @property
     def targets(self) -> list[int]:
@@ -352,6 +354,7 @@ class IndexWriter:
             "fusion_classes": p.targets,
             "void_class": p.void_class,
             "store_resolution": list(p.store_resolution),
+            "reference_size": list(p.reference_size) if p.reference_size else None,
             "counts": {
                 "references": n,
                 "places": len({r.place for r in p.references}),
@@ -585,6 +588,12 @@ class ReferenceIndex:
     def fusion_classes(self) -> tuple[int, ...]:
         """The classes the fusion updates, road first (the calibration's corrections were made with them)."""
         return tuple(int(c) for c in self.manifest["fusion_classes"])
+
+    @property
+    def reference_aspect(self) -> float:
+        """Width / height of the reference images (of the stored grid, for an index that does not record them)."""
+        h, w = self.manifest.get("reference_size") or self.manifest["store_resolution"]
+        return float(w) / float(h)
 
     @property
     def fusion_class_names(self) -> list[str]:

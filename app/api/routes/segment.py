@@ -173,6 +173,7 @@ async def segment(
                 },
                 "debug_url": f"{links}/debug/{rid}",
                 "evidence": {k_: round(float(v), 6) for k_, v in r.extra.items()} or None,
+                "reference_domain": engine.reference_domain(a).to_dict(),
             }
 
             def pictures() -> dict[str, bytes]:

@@ -1,0 +1,63 @@
+"""How a reference's stored grid is laid onto a query of another camera geometry.
+
+The references' logits are kept on one grid with the references' aspect. A query of the same aspect
+takes the whole grid, resized. A query of another aspect (a wide camera's 3.3:1 frame against CamVid's
+4:3) would take it stretched, so that the road of a 4:3 frame lands where a wide frame shows sky or
+bonnet. The rule here instead takes the grid's centred window of the query's aspect (fit ``"crop"``):
+the reference's scene at the query's field of view, under the assumption that both cameras look straight
+ahead with the horizon near the middle. ``"stretch"`` keeps the old mapping for comparison.
+
+The same window defines the geometry test: a query is of the references' geometry when the crop keeps
+the whole stored grid (the aspects agree to within one stored row or column, the precision at which the
+references are kept), and of another geometry otherwise.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.core.checks import CoreInputError
+
+Fit = Literal["crop", "stretch"]
+FITS: tuple[Fit, ...] = ("crop", "stretch")
+#: How references are laid onto a query of another aspect (module docstring).
+DEFAULT_FIT: Fit = "crop"
+
+
+def aspect_window(grid: tuple[int, int], reference_aspect: float, query_size: tuple[int, int]) -> tuple[slice, slice]:
+    """(rows, cols) of the centred window of an (h, w) grid, made from images of ``reference_aspect``
+    (width / height), that has the aspect of a ``query_size`` (H, W) image; the whole grid where they agree."""
+    h, w = int(grid[0]), int(grid[1])
+    qh, qw = int(query_size[0]), int(query_size[1])
+    if min(h, w, qh, qw) < 1 or not reference_aspect > 0:
+        raise CoreInputError(f"need positive sizes and aspect: grid {grid}, aspect {reference_aspect}, {query_size}")
+    query_aspect = qw / qh
+    if query_aspect > reference_aspect:  # a wider query sees a band of the reference's rows
+        rows = min(h, max(1, round(h * reference_aspect / query_aspect)))
+        top = (h - rows) // 2
+        return slice(top, top + rows), slice(0, w)
+    cols = min(w, max(1, round(w * query_aspect / reference_aspect)))
+    left = (w - cols) // 2
+    return slice(0, h), slice(left, left + cols)
+
+
+def same_geometry(grid: tuple[int, int], reference_aspect: float, query_size: tuple[int, int]) -> bool:
+    """Whether a query of ``query_size`` has the references' geometry: its window is the whole grid."""
+    rows, cols = aspect_window(grid, reference_aspect, query_size)
+    return (rows.stop - rows.start, cols.stop - cols.start) == (int(grid[0]), int(grid[1]))
+
+
+def fit_reference(
+    logits: NDArray[np.floating], reference_aspect: float, query_size: tuple[int, int], fit: Fit = DEFAULT_FIT
+) -> NDArray[np.floating]:
+    """(..., h, w) stored logits -> the part laid onto the query (a view; resizing is the caller's)."""
+    if fit not in FITS:
+        raise CoreInputError(f"fit must be one of {FITS}, got {fit!r}")
+    arr = np.asarray(logits)
+    if fit == "stretch":
+        return arr
+    rows, cols = aspect_window(arr.shape[-2:], reference_aspect, query_size)
+    return arr[..., rows, cols]
