@@ -172,6 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "contrast, jpeg_compression, pixelate, defocus_blur, elastic_transform, brightness, zoom_blur, "
                    "shot_noise, speckle_noise, saturate, gaussian_blur, glass_blur (slow); synthetic, "
                    "seeded")  # fmt: skip
+    e.add_argument("--camera", default="none",
+                   help="the queries as another camera takes them, before the condition: none, wide, narrow, half, "
+                   "double, colour, mirror (app/evaluation/cameras.py)")  # fmt: skip
     e.add_argument("--severity", type=int, default=3, help="condition severity, 1..5")
     e.add_argument("--seed", type=int, default=0, help="seed of the condition's random draws")
     e.add_argument("--k", type=int, default=5, help="references averaged into the template")

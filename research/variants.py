@@ -42,8 +42,15 @@ PRODUCT_OF_EXPERTS = replace(
     description="the evidence weight with the query at full weight (a product of experts; ablation)",
     pooling="product",
 )
+DOMAIN_BLIND = replace(
+    DEFAULT,
+    name="prior+query-domain-blind",
+    description="the product's fusion with the coverage tests trusted on a query of another camera geometry too "
+    "(the default before the reference-domain rule; ablation, NOTES.md section 14)",
+    checks_domain=False,
+)
 
 #: What ``SIMPLACE_METHOD_MODULES`` reads from this module.
 METHODS: tuple[Method, ...] = tuple(
-    register(m) for m in (BOTH_TESTS, COVERAGE_TRIGGER, COVERAGE_ONLY, EVIDENCE, PRODUCT_OF_EXPERTS)
+    register(m) for m in (BOTH_TESTS, COVERAGE_TRIGGER, COVERAGE_ONLY, EVIDENCE, PRODUCT_OF_EXPERTS, DOMAIN_BLIND)
 )

@@ -101,6 +101,19 @@ def test_segment_returns_a_mask_of_the_image_size(client: TestClient) -> None:
     assert "template" in paper["timings_ms"] and paper["evidence"] is None
     assert body["model"]["segmenter"] == "colournet" and body["index"]["references"] == 24
     assert r.headers["X-Request-Id"] == body["request_id"]
+    # the references' 4:3 geometry (80 x 60 against 64 x 48): their statistics speak for this query
+    assert body["reference_domain"] == {"same": True, "evidence": "references and network", "query_aspect": 1.3333,
+                                        "reference_aspect": 1.3333, "reasons": []}  # fmt: skip
+
+
+def test_a_wide_query_is_answered_on_the_networks_evidence_and_says_so(client: TestClient) -> None:
+    wide = np.ascontiguousarray(synthetic_scene(999, 96, 128)[36:60])  # a 5.3:1 band of a scene
+    body = post(client, png(wide), place="placeA").json()
+    dom = body["reference_domain"]
+    assert dom["same"] is False and dom["evidence"] == "network only"
+    assert dom["query_aspect"] == pytest.approx(128 / 24, abs=1e-4) and "is not the references'" in dom["reasons"][0]
+    assert "correction_p_value" not in body["evidence"]  # the coverage tests do not decide for it
+    assert rle.decode(body["mask"]).shape == (24, 128)
 
 
 def test_png_format_and_multipart_upload(client: TestClient) -> None:

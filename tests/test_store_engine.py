@@ -24,8 +24,10 @@ from app.core.methods import DEFAULT
 from app.engine import Engine, EngineError
 from app.models.descriptors import ThumbnailDescriptor, get_descriptor
 from app.models.registry import get_segmenter
+from app.models.segmenter import ModelError
 from app.store.index import ReferenceIndex, StoreError, verify_files
 from index_builder.build import BuildError, build_index
+from research.variants import DOMAIN_BLIND
 from tests.conftest import REPO, needs_assets
 from tests.helpers import link_frames, synthetic_scene, synthetic_segmenter, synthetic_torchscript, write_scenes
 from tests.reliability.report import record
@@ -595,3 +597,61 @@ def test_from_index_loads_what_the_index_names_and_passes_each_setting_on(tmp_pa
     (index / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(EngineError, match="built with segmenter 'colournet', which is neither a registry name"):
         Engine.from_index(index)
+
+
+def test_a_query_of_another_geometry_is_not_fused_on_coverage_evidence_alone(syn_refs: Path, tmp_path: Path) -> None:
+    idx = ReferenceIndex(_syn_build(syn_refs, tmp_path / "idx"))
+    m = idx.manifest
+    assert m["reference_size"] == [48, 64] and idx.reference_aspect == pytest.approx(64 / 48)
+    eng = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), alpha=0.1)  # 12 references reach 1/13
+    idx.corrections = np.full_like(idx.corrections, -1.0)  # the prior never corrects a reference: it explains any query
+    scene = imaging.decode(sorted(syn_refs.iterdir())[0])
+    same, r_same = eng.query(scene, k=2, l=4, place="placeA")
+    assert eng.reference_domain(same).same and r_same.extra["correction_p_value"] < 0.1
+    assert r_same.extra["prior_weight"] > 0.0  # the references' geometry: the correction test uses the prior
+    wide = np.ascontiguousarray(scene[16:32])  # a 4:1 band of the same scene: another camera's geometry
+    idx.confidence = np.zeros_like(idx.confidence)  # every reference less sure: the confidence test cannot fire
+    a, r = eng.query(wide, k=2, l=4, place="placeA")
+    dom = eng.reference_domain(a)
+    assert not dom.same and dom.query_aspect == pytest.approx(4.0) and dom.to_dict()["evidence"] == "network only"
+    assert "aspect 4" in dom.reasons[0]
+    # the same evidence that fused the scene above is there, and is not used: the query is the network's own
+    blind = eng.apply(a, DOMAIN_BLIND)
+    assert blind.extra["correction_p_value"] < 0.1 and blind.extra["prior_weight"] > 0.0
+    assert r.extra["prior_weight"] == 0.0 and "correction_p_value" not in r.extra
+    assert np.array_equal(r.labels, eng.query_labels(a))
+    assert r.extra["confidence_p_value"] == 1.0
+    # the network's own evidence still holds: less confident than every reference, it is fused per pixel
+    idx.confidence = np.ones_like(idx.confidence)
+    a2, r2 = eng.query(wide, k=2, l=4, place="placeA")
+    assert r2.extra["confidence_p_value"] == pytest.approx(1 / (idx.confidence.size + 1))
+    assert 0.0 < r2.extra["prior_weight"] <= 1.0 and r2.prior_weight_map() is not None
+    # the template is the references' centred band of the query's aspect (12 x 16 stored: rows 4..7), resized
+    mean = fu.template_mean(idx.stored_logits([n.id for n in a2.top_k], float32=True))
+    assert idx.manifest["store_resolution"] == [12, 16]
+    np.testing.assert_array_equal(eng.template(a2).dense(), fu.ResizedLogits(mean[:, 4:8], (16, 64)).dense())
+    stretch = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), alpha=0.1, reference_fit="stretch")
+    a3 = stretch.analyse(wide, k=2, l=4, place="placeA")
+    np.testing.assert_array_equal(stretch.template(a3).dense(), fu.ResizedLogits(mean, (16, 64)).dense())
+    with pytest.raises(EngineError, match="reference fit must be one of crop, stretch"):
+        Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), reference_fit="squash")  # type: ignore[arg-type]
+
+
+def test_a_network_file_takes_its_working_scale_from_its_sidecar(tmp_path: Path) -> None:
+    net = synthetic_torchscript(tmp_path / "net")
+    with pytest.raises(ModelError, match=r"set short_side in .*colournet\.pt.s sidecar"):
+        get_segmenter(str(net), short_side=352)
+
+
+@needs_assets
+def test_queries_run_at_the_working_scale_the_index_was_built_at(real_index: Path, weights_dir: Path,
+                                                                 tmp_path: Path) -> None:  # fmt: skip
+    m = json.loads((real_index / "manifest.json").read_text())
+    assert m["build_settings"]["input_short_side"] is None and m["reference_size"] == [360, 480]
+    assert Engine.from_index(real_index, weights_dir).segmenter.preprocessing.short_side == 352  # the network's
+    copy = tmp_path / "index"
+    shutil.copytree(real_index, copy)
+    m["build_settings"]["input_short_side"] = 384  # as `index build --input-short-side 384` records it
+    (copy / "manifest.json").write_text(json.dumps(m))
+    eng = Engine.from_index(copy, weights_dir, verify=False)
+    assert eng.segmenter.preprocessing.input_size(375, 1242) == (384, 1280)

@@ -25,7 +25,7 @@ from app.core.methods import DEFAULT_METHOD, Method
 from app.core.metrics import IoUAccumulator, binary_iou
 from app.engine import Engine
 from app.errors import UserError
-from app.evaluation.conditions import apply_condition
+from app.evaluation.cameras import query_frame
 from app.progress import Progress
 
 #: A frame counts as "made worse" when its road IoU drops by more than this many points.
@@ -108,8 +108,12 @@ def evaluate(
     limit: int | None = None,
     figures: bool = True,
     progress: bool = True,
+    camera: str = "none",
 ) -> dict[str, Any]:
-    """Score ``methods`` on the labelled ``queries``; write results.json, results.md and figures to ``out``."""
+    """Score ``methods`` on the labelled ``queries``; write results.json, results.md and figures to ``out``.
+
+    ``camera``: the queries as another camera would take them (``cameras``), before the condition.
+    """
     seg = engine.segmenter
     if label_map not in seg.label_maps:
         raise EvaluationError(
@@ -149,10 +153,7 @@ def evaluate(
     bar = Progress(len(pairs), f"evaluating {condition}", enabled=progress)
     for f, lab_path in pairs:
         name = f.relative_to(queries).as_posix()
-        img = apply_condition(imaging.decode(f), condition, severity, seed, name)
-        truth = imaging.load_label(lab_path)
-        if truth.shape != img.shape[:2]:
-            raise EvaluationError(f"label {lab_path} is {truth.shape}, its image {img.shape[:2]}")
+        img, truth = query_frame(f, lab_path, name, camera, condition, severity, seed)
         truth = np.where(truth >= n_labels, void if void is not None else -1, truth)
         a = engine.analyse(img, k, l, place=place_of(engine, name))
         row: dict[str, Any] = {"name": name, "neighbours": [n.id for n in a.neighbours[:k]],
@@ -177,8 +178,9 @@ def evaluate(
     # the multi-class extension: every class the fusion updates besides road, by its label value
     extra_classes = {engine.index.class_names[c]: int(table[c]) for c in engine.targets[1:]}
     results = _summarise(engine, descriptions, scores, frames, omegas, timings, elapsed, extra_classes,
-                         dict(condition=condition, severity=severity, seed=seed, k=k, l=l, label_map=label_map,
-                              queries=str(queries), labels=str(labels), n_queries=len(pairs), limit=limit))  # fmt: skip
+                         dict(camera=camera, condition=condition, severity=severity, seed=seed, k=k, l=l,
+                              label_map=label_map, queries=str(queries), labels=str(labels), n_queries=len(pairs),
+                              limit=limit))  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     (out / "results.md").write_text(results_markdown(results))
@@ -187,7 +189,7 @@ def evaluate(
 
         scatter_figure(results, out / "scatter.png")
         example_grid(engine, results, pairs, queries, out / "examples.png", condition, severity, seed, k, l,
-                     table, void, place_of)  # fmt: skip
+                     table, void, place_of, camera)  # fmt: skip
     return results
 
 
@@ -282,7 +284,7 @@ def main(args: argparse.Namespace) -> int:
     engine = Engine.from_index(args.index, args.weights_dir, args.threads)
     methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
     res = evaluate(engine, args.queries, args.labels, args.out, methods, args.condition, args.severity, args.seed,
-                   args.k, args.l, args.label_map, args.limit, not args.no_figures)  # fmt: skip
+                   args.k, args.l, args.label_map, args.limit, not args.no_figures, camera=args.camera)  # fmt: skip
     print(results_markdown(res))
     print(f"wrote {args.out}/results.json, results.md" + ("" if args.no_figures else ", scatter.png, examples.png"))
     return 0

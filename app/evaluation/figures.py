@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from app import imaging
 from app.engine import DEFAULT_METHOD, Engine
-from app.evaluation.conditions import apply_condition
+from app.evaluation.cameras import query_frame
 
 GRID_EXAMPLES = 3
 
@@ -57,6 +57,7 @@ def example_grid(
     table: NDArray[np.int64],
     void: int | None,
     place_of: Callable[[Engine, str], str | None],
+    camera: str = "none",
 ) -> None:
     """Rows: the best and worst frames by change; columns: query, base, template, fused, ground truth."""
     frames = results["per_frame"]
@@ -76,11 +77,10 @@ def example_grid(
     for row, i in enumerate(pick):
         f, lab_path = pairs[i]
         name = f.relative_to(queries).as_posix()
-        img = apply_condition(imaging.decode(f), condition, severity, seed, name)
+        img, truth = query_frame(f, lab_path, name, camera, condition, severity, seed)
         a = engine.analyse(img, k, l, place=place_of(engine, name))
         base = engine.apply(a, "base")
         fused = engine.apply(a, DEFAULT_METHOD)
-        truth = imaging.load_label(lab_path)
         panels = [
             (img, f"{Path(name).stem}"),
             (imaging.overlay(img, base.road_mask), f"base {frames[i]['base']:.1f}"),

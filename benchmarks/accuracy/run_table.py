@@ -23,8 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import research.variants
+from app.core.geometry import DEFAULT_FIT, FITS, Fit
 from app.core.methods import PRODUCT
 from app.engine import Engine
+from app.evaluation.cameras import CAMERAS
 from app.evaluation.evaluate import evaluate
 from benchmarks.accuracy import prepare
 from index_builder.build import build_index
@@ -72,6 +74,7 @@ ROWS = (
     ("prior+query-coverage", "Prior+Query, coverage test only (an earlier default)"),
     ("prior+query-evidence", "Prior+Query, weight from the p-value (an earlier default)"),
     ("prior+query-product", "Prior+Query, query at full weight (first design)"),
+    ("prior+query-domain-blind", "Prior+Query, coverage tests trusted on another camera geometry (ablation)"),
     ("gt-prior", "GT Similar Place Prior"),
     ("gt-prior+query", "GT Prior+Query (this product's fusion)"),
 )
@@ -80,11 +83,13 @@ ROWS = (
 def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity: int, columns: list[str],
         descriptor: str, tag: str, methods: list[str] | None = None,
         protocol: str = "main", fusion: str | None = None, every: int = 1,
-        every_ref: int = 1) -> dict[str, Any]:  # fmt: skip
+        every_ref: int = 1, camera: str = "none", reference_fit: Fit = DEFAULT_FIT) -> dict[str, Any]:  # fmt: skip
     data = prepare.data_dir(work, protocol)
     prepare.main(assets, data, protocol, every, every_ref)
     summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor,
-                               "protocol": protocol, "fusion_classes": fusion, "networks": {}}  # fmt: skip
+                               "protocol": protocol, "fusion_classes": fusion, "camera": camera,
+                               "reference_fit": reference_fit, "every": every, "every_ref": every_ref,
+                               "networks": {}}  # fmt: skip
     for net in networks:
         idx = prepare.index_dir(work, net, descriptor, protocol, fusion)
         if not (idx / "manifest.json").is_file():
@@ -93,7 +98,7 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
                         weights_dir=assets / "weights", label_map="camvid",
                         fusion_classes=fusion.split(",") if fusion else None)  # fmt: skip
             print(f"built {idx} in {time.perf_counter() - t0:.0f} s", flush=True)
-        eng = Engine.from_index(idx, assets / "weights", verify=False)
+        eng = Engine.from_index(idx, assets / "weights", verify=False, reference_fit=reference_fit)
         net_res: dict[str, Any] = {}
         for col, folder, cond in COLUMNS + HELD_OUT_COLUMNS:
             if col not in columns:
@@ -101,9 +106,11 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
             out = work / f"eval-{tag}" / net / col.replace(" ", "_")
             res = evaluate(eng, data / folder, data / f"{folder}_labels", out, condition=cond, severity=severity,
                            seed=0, k=k, l=l, label_map="camvid", methods=list(methods or METHODS),
-                           figures=True)  # fmt: skip
+                           figures=True, camera=camera)  # fmt: skip
             net_res[col] = {m: v for m, v in res["methods"].items()}
             net_res[col]["_timing_ms"] = res["timing_ms_per_query"]
+            frames = res["per_frame"]
+            net_res[col]["_same_geometry"] = sum(f["same_geometry"] for f in frames) / max(1, len(frames))
             print(net, col, {m: v["road_iou"] for m, v in res["methods"].items()}, flush=True)
         summary["networks"][net] = net_res
     return summary
@@ -149,14 +156,21 @@ def main() -> None:
     ap.add_argument(
         "--tag", default="main", help="name of this run (results go to <work>/eval-<tag>, summary-<tag>.json)"
     )
+    ap.add_argument("--camera", default="none", choices=sorted(CAMERAS),
+                    help="the queries as another camera takes them (app/evaluation/cameras.py)")  # fmt: skip
+    ap.add_argument("--reference-fit", default=DEFAULT_FIT, choices=FITS,
+                    help="how references are laid onto a query of another aspect (app/core/geometry.py)")  # fmt: skip
     ap.add_argument("--every", type=int, default=1, help="every n-th query frame (a smoke run: not Table I)")
-    ap.add_argument("--every-ref", type=int, default=1, help="every n-th reference frame (a smoke run: not Table I)")
+    ap.add_argument("--every-ref", type=int, default=1,
+                    help="every n-th reference frame (a smoke run, or a small reference set; give it its own --work: "
+                    "the folders and indexes under --work are reused as they are)")  # fmt: skip
     ap.add_argument("--results", type=Path, default=prepare.RESULTS, help="where results/<tag>/ goes")
     args = ap.parse_args()
     columns = args.columns.split(",")
     summary = run(args.assets, args.work, args.networks.split(","), args.k, args.l, args.severity, columns,
                   args.descriptor, args.tag, args.methods.split(",") if args.methods else None,
-                  args.protocol, args.fusion_classes, args.every, args.every_ref)  # fmt: skip
+                  args.protocol, args.fusion_classes, args.every, args.every_ref, args.camera,
+                  args.reference_fit)  # fmt: skip
     summary["command"] = " ".join(sys.argv)
     out = args.results / args.tag
     out.mkdir(parents=True, exist_ok=True)
