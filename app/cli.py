@@ -58,6 +58,12 @@ def _cmd_index(args: argparse.Namespace) -> int:
     return build.main(args)
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from index_builder import calibrate
+
+    return calibrate.main(args)
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from app.evaluation import evaluate
 
@@ -161,6 +167,18 @@ def build_parser() -> argparse.ArgumentParser:
     v = isub.add_parser("verify", help="recompute every checksum and check shapes against the manifest")
     v.add_argument("index", type=Path, help="the index folder")
     v.set_defaults(func=_cmd_index)
+    cal = isub.add_parser("calibrate", help="measure the default's tests on your own camera's ordinary frames")
+    cal.add_argument("--index", required=True, type=Path, help="the index to calibrate (changed in place)")
+    cal.add_argument("--images", type=Path, default=None,
+                     help="ordinary, unlabelled frames of the fleet's camera, one size, 20 or more")  # fmt: skip
+    cal.add_argument("--meta", type=Path, default=None, help="CSV name,place[,lat,lon]: frames of an indexed place "
+                     "do not retrieve it (default: the place from the file name, as the build)")  # fmt: skip
+    cal.add_argument("--place-pattern", default=None, help="regex whose first group is the place (as the build)")
+    cal.add_argument("--name", default=None, help="what /version calls this calibration (default: the folder name)")
+    cal.add_argument("--clear", action="store_true", help="remove the camera calibration: back to the references'")
+    cal.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
+    cal.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
+    cal.set_defaults(func=_cmd_calibrate)
 
     e = sub.add_parser("evaluate", help="score methods on labelled queries (road IoU, per frame)")
     e.add_argument("--index", required=True, type=Path, help="the index to evaluate against")

@@ -109,23 +109,26 @@ class MethodResult:
 
 @dataclass(frozen=True)
 class ReferenceDomain:
-    """Whether the references speak for a query: the evidence drawn from their statistics holds only then.
+    """Whether the tests' null statistics speak for a query: the evidence drawn from them holds only then.
 
-    The calibrated methods' coverage and correction tests compare the query's class coverage with the
-    references'; a frame of another camera geometry has other class proportions (less sky, more road in a
-    wide frame) without being a failed segmentation, so for it only the network's own evidence (the
-    confidence test) may move the answer.
+    The calibrated methods' coverage and correction tests compare the query with statistics measured on
+    the references (or, after ``simplace index calibrate``, on the deployment camera's own frames). A frame
+    of another camera geometry has other class proportions (less sky, more road in a wide frame) without
+    being a failed segmentation, so for it only the network's own evidence (the confidence test) may
+    move the answer.
     """
 
     same: bool
     query_aspect: float  # width / height
-    reference_aspect: float
+    reference_aspect: float  # of the frames the statistics were measured on
+    calibration: str  # "references" or the camera calibration's name
 
     @property
     def reasons(self) -> list[str]:
         if self.same:
             return []
-        return [f"the query's aspect {self.query_aspect:.3g} is not the references' {self.reference_aspect:.3g}"]
+        return [f"the query's aspect {self.query_aspect:.3g} is not that of the frames the tests were calibrated "
+                f"on ({self.calibration}: {self.reference_aspect:.3g})"]  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -133,6 +136,7 @@ class ReferenceDomain:
             "evidence": "references and network" if self.same else "network only",
             "query_aspect": round(self.query_aspect, 4),
             "reference_aspect": round(self.reference_aspect, 4),
+            "calibration": self.calibration,
             "reasons": self.reasons,
         }
 
@@ -255,12 +259,21 @@ class Engine:
         return Analysis((h, w), out.logits[0], desc, neigh, k, l, t)
 
     def reference_domain(self, a: Analysis) -> ReferenceDomain:
-        """Whether the query has the references' geometry (``geometry`` module; computed once per query)."""
+        """Whether the query sees the references through the same window as the frames the tests were
+        calibrated on (``geometry`` module): the references themselves, or a camera calibration's frames."""
         if a._domain is None:
-            grid = tuple(self.index.manifest["store_resolution"])
-            ref_aspect = self.index.reference_aspect
-            same = geometry.same_geometry((int(grid[0]), int(grid[1])), ref_aspect, a.image_size)
-            a._domain = ReferenceDomain(same, a.image_size[1] / a.image_size[0], ref_aspect)
+            h, w = self.index.manifest["store_resolution"]
+            grid, ref_aspect, cam = (int(h), int(w)), self.index.reference_aspect, self.index.camera_calibration
+            q_aspect = a.image_size[1] / a.image_size[0]
+            if cam is None:
+                a._domain = ReferenceDomain(geometry.same_geometry(grid, ref_aspect, a.image_size), q_aspect,
+                                            ref_aspect, "references")  # fmt: skip
+            else:  # the frames the tests were calibrated on saw the references through their own window
+                home = (int(cam["image_size"][0]), int(cam["image_size"][1]))
+                same = geometry.aspect_window(grid, ref_aspect, a.image_size) == geometry.aspect_window(
+                    grid, ref_aspect, home
+                )
+                a._domain = ReferenceDomain(same, q_aspect, home[1] / home[0], str(cam["name"]))
         return a._domain
 
     def _small_template(self, a: Analysis, gt: bool) -> NDArray[np.float32]:

@@ -102,8 +102,11 @@ def test_segment_returns_a_mask_of_the_image_size(client: TestClient) -> None:
     assert body["model"]["segmenter"] == "colournet" and body["index"]["references"] == 24
     assert r.headers["X-Request-Id"] == body["request_id"]
     # the references' 4:3 geometry (80 x 60 against 64 x 48): their statistics speak for this query
-    assert body["reference_domain"] == {"same": True, "evidence": "references and network", "query_aspect": 1.3333,
-                                        "reference_aspect": 1.3333, "reasons": []}  # fmt: skip
+    dom = body["reference_domain"]
+    assert (dom["same"], dom["evidence"], dom["calibration"], dom["reasons"]) == (
+        True, "references and network", "references", []
+    )  # fmt: skip
+    assert dom["query_aspect"] == dom["reference_aspect"] == 1.3333
 
 
 def test_a_wide_query_is_answered_on_the_networks_evidence_and_says_so(client: TestClient) -> None:
@@ -111,7 +114,10 @@ def test_a_wide_query_is_answered_on_the_networks_evidence_and_says_so(client: T
     body = post(client, png(wide), place="placeA").json()
     dom = body["reference_domain"]
     assert dom["same"] is False and dom["evidence"] == "network only"
-    assert dom["query_aspect"] == pytest.approx(128 / 24, abs=1e-4) and "is not the references'" in dom["reasons"][0]
+    assert (
+        dom["query_aspect"] == pytest.approx(128 / 24, abs=1e-4)
+        and "calibrated on (references: 1.33)" in dom["reasons"][0]
+    )
     assert "correction_p_value" not in body["evidence"]  # the coverage tests do not decide for it
     assert rle.decode(body["mask"]).shape == (24, 128)
 
@@ -299,8 +305,8 @@ def test_probes_metrics_version(client: TestClient) -> None:
     assert rss == pytest.approx(actual, rel=0.10)
     v = client.get("/version", headers=AUTH).json()
     assert v["product"] == "simplace" and v["index"]["references"] == 24
-    assert v["fusion"] == {"alpha": 0.05, "confidence_test": True, "classes": ["road"]}
-    assert v["index"]["manifest"]["format_version"] == 3
+    assert v["fusion"] == {"alpha": 0.05, "confidence_test": True, "classes": ["road"], "reference_fit": "crop"}
+    assert v["index"]["manifest"]["format_version"] == 3 and v["index"]["calibration"] == "references"
 
 
 def test_neighbours_needs_exactly_one_id(client: TestClient) -> None:

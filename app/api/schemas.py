@@ -48,7 +48,11 @@ class ReferenceDomainOut(BaseModel):
         "the network itself is unsure (the confidence test), never on coverage evidence"
     )
     query_aspect: float = Field(description="the query's width / height")
-    reference_aspect: float = Field(description="the reference images' width / height")
+    reference_aspect: float = Field(description="width / height of the frames the tests were calibrated on")
+    calibration: str = Field(
+        description="those frames: 'references' (the index's own), or the name of the camera calibration the index "
+        "carries (simplace index calibrate)"
+    )
     reasons: list[str] = Field(description="why the references do not speak for the query (empty where they do)")
 
 
@@ -109,7 +113,8 @@ class VersionResponse(BaseModel):
     index: dict[str, object]
     fusion: dict[str, object] = Field(
         description="prior+query's settings: alpha (the coverage test's level), whether the confidence test runs, "
-        "and the classes the fusion updates (road first; the index fixes them)"
+        "the classes the fusion updates (road first; the index fixes them) and how references are laid onto a "
+        "query of another aspect (reference_fit); index.calibration names the frames the tests were calibrated on"
     )
 
 

@@ -15,6 +15,10 @@ Layout of an index folder (format version 3)::
     confidence.npy     (N,) float32 each reference's mean max-softmax (full resolution, the confidence test)
     gt_logits.npy      optional (N, C, h, w) float16 ground-truth pseudo-logits
     thumbnails.npy     optional (N, th, tw, 3) uint8 small copies of the reference images
+    camera_calibration.npy, camera_corrections.npy, camera_confidence.npy
+                       optional: the same three null statistics measured on a deployment's own camera
+                       (``simplace index calibrate``; the manifest's ``camera_calibration`` says from what);
+                       where present, the tests use them instead of the references' own
 
 Arrays are plain ``.npy`` files read with ``allow_pickle=False``; the large ones are memory-mapped, so
 an index may be larger than RAM. A build writes into ``<out>.partial/`` (with ``progress.json`` for
@@ -504,6 +508,10 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
         expect["gt_logits.npy"] = (n, c, h, w)
     if m.get("thumbnail_size"):
         expect["thumbnails.npy"] = (n, *m["thumbnail_size"], 3)
+    if m.get("camera_calibration"):
+        cam = m["camera_calibration"]
+        expect.update({CAMERA_FILES[0]: (cam["tested"],), CAMERA_FILES[1]: (cam["tested"],),
+                       CAMERA_FILES[2]: (cam["images"],)})  # fmt: skip
     for name, shape in expect.items():
         try:
             arr = np.load(root / name, mmap_mode="r", allow_pickle=False)
@@ -524,6 +532,45 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
     except RuntimeError as e:
         problems.append(f"search.faiss: unreadable ({str(e).splitlines()[0]})")
     return problems
+
+
+#: A camera calibration's files: coverage deviations, prior corrections (both sorted) and confidences.
+CAMERA_FILES = ("camera_calibration.npy", "camera_corrections.npy", "camera_confidence.npy")
+
+
+def write_camera_calibration(path: Path | str, arrays: Sequence[NDArray[Any]] | None, info: dict[str, Any]) -> None:
+    """Give an index a camera calibration (``arrays`` in ``CAMERA_FILES`` order), or remove it (None).
+
+    The files are written beside the index under temporary names, then the manifest, which lists them with
+    their sha256 and describes the calibration, replaces the old one in one rename: a reader sees the old
+    manifest or the new one, and the service's reload picks the new one up like a rebuilt index.
+    """
+    root = Path(path)
+    m = read_manifest(root)
+    files = dict(m["files"])
+    staged: list[tuple[Path, Path]] = []
+    for name in CAMERA_FILES:
+        files.pop(name, None)
+    if arrays is not None:
+        for name, values in zip(CAMERA_FILES, arrays, strict=True):
+            tmp = root / f".{name}.tmp"
+            with tmp.open("wb") as f:
+                np.save(f, np.ascontiguousarray(values), allow_pickle=False)
+                f.flush()
+                os.fsync(f.fileno())
+            staged.append((tmp, root / name))
+            files[name] = sha256_file(tmp)
+    manifest = {k: v for k, v in m.items() if k != "camera_calibration"}
+    if arrays is not None:
+        manifest["camera_calibration"] = info
+    manifest["files"] = files
+    for tmp, final in staged:
+        tmp.replace(final)
+    _write_json_atomic(root / MANIFEST, manifest)
+    if arrays is None:
+        for name in CAMERA_FILES:
+            (root / name).unlink(missing_ok=True)
+    _fsync_dir(root)
 
 
 class ReferenceIndex:
@@ -547,6 +594,12 @@ class ReferenceIndex:
         self.calibration = np.load(root / "calibration.npy", allow_pickle=False)
         self.corrections = np.load(root / "corrections.npy", allow_pickle=False)
         self.confidence = np.load(root / "confidence.npy", allow_pickle=False)
+        #: where the tests' null statistics come from: None (the references themselves) or a camera calibration
+        self.camera_calibration: dict[str, Any] | None = self.manifest.get("camera_calibration")
+        if self.camera_calibration:  # the deployment's own camera: the tests compare a query with its frames
+            self.calibration, self.corrections, self.confidence = (
+                np.load(root / name, allow_pickle=False) for name in CAMERA_FILES
+            )
         self.gt_logits = (
             np.load(root / "gt_logits.npy", mmap_mode="r", allow_pickle=False)
             if self.manifest.get("gt_priors")
@@ -612,6 +665,9 @@ class ReferenceIndex:
             "descriptor": m.get("descriptor", {}).get("name"),
             "search": m["search"]["type"],
             "search_effort": search_effort(self.search_index),
+            "calibration": "references"
+            if not self.camera_calibration
+            else {key: self.camera_calibration[key] for key in ("name", "images", "created", "image_size")},
         }
 
     def search(

@@ -57,6 +57,7 @@ async def version(service: ServiceDep, key: KeyDep) -> VersionResponse:
             "alpha": engine.alpha,
             "confidence_test": engine.confidence_test,
             "classes": engine.index.fusion_class_names,
+            "reference_fit": engine.reference_fit,
         },
     )
 

@@ -1,0 +1,109 @@
+"""`simplace index calibrate`: the default's null statistics from a deployment camera's own frames."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from app import imaging
+from app.engine import Engine
+from app.store.index import CAMERA_FILES, ReferenceIndex, StoreError, verify_files
+from index_builder.build import build_index
+from index_builder.calibrate import CalibrationError, calibrate
+from tests.conftest import REPO
+from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
+
+
+@pytest.fixture()
+def refs(tmp_path: Path) -> Path:
+    root = tmp_path / "refs"
+    for i, place in enumerate(("placeA", "placeB", "placeC", "placeD")):
+        write_scenes(root, 8, place, 100 * i)
+    return root
+
+
+@pytest.fixture()
+def index(refs: Path, tmp_path: Path) -> Path:
+    net = synthetic_torchscript(tmp_path / "net")
+    return build_index(refs, tmp_path / "index", str(net), "thumbnail", batch_size=4, progress=False)
+
+
+def _cli(*args: str | Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "app.cli", "index", "calibrate", *map(str, args)],
+                          capture_output=True, text=True, cwd=REPO, timeout=300)  # fmt: skip
+
+
+def test_calibrating_on_the_references_reproduces_their_statistics_and_answers(index: Path, refs: Path) -> None:
+    before = ReferenceIndex(index)
+    queries = [synthetic_scene(900 + i) for i in range(4)]
+    eng = Engine(before, Engine.from_index(index).segmenter, Engine.from_index(index).descriptor, alpha=0.1)
+    answers = [eng.query(q, k=3, l=8) for q in queries]
+    rc = _cli("--index", index, "--images", refs, "--name", "the references")
+    assert rc.returncode == 0, rc.stderr
+    assert "calibrated on 32 frames of 64x48" in rc.stdout
+    after = ReferenceIndex(index)  # verified: the new files are listed and hashed in the manifest
+    assert verify_files(index) == [] and set(CAMERA_FILES) <= set(after.manifest["files"])
+    cam = after.manifest["camera_calibration"]
+    assert (cam["name"], cam["images"], cam["image_size"]) == ("the references", 32, [48, 64])
+    np.testing.assert_array_equal(after.calibration, before.calibration)
+    np.testing.assert_array_equal(after.corrections, before.corrections)
+    np.testing.assert_array_equal(after.confidence, before.confidence)
+    assert after.identity["calibration"]["name"] == "the references"
+    assert after.identity["manifest_sha256"] != before.identity["manifest_sha256"]  # a reload sees the change
+    eng2 = Engine(after, eng.segmenter, eng.descriptor, alpha=0.1)
+    for q, (_, r) in zip(queries, answers, strict=True):
+        a2, r2 = eng2.query(q, k=3, l=8)
+        assert np.array_equal(r2.labels, r.labels) and r2.extra == r.extra
+        assert eng2.reference_domain(a2).to_dict()["calibration"] == "the references"
+    # --clear returns the index to the references' own statistics, and to a verified index
+    rc = _cli("--index", index, "--clear")
+    assert rc.returncode == 0, rc.stderr
+    cleared = ReferenceIndex(index)
+    assert cleared.camera_calibration is None and cleared.identity["calibration"] == "references"
+    assert not any((index / f).exists() for f in CAMERA_FILES) and verify_files(index) == []
+
+
+def test_a_wide_cameras_calibration_makes_its_frames_the_home_geometry(index: Path, tmp_path: Path) -> None:
+    fleet = tmp_path / "fleet"
+    fleet.mkdir()
+    for i in range(24):  # a wide camera's ordinary frames: 4:1 bands of daylight scenes
+        Image.fromarray(np.ascontiguousarray(synthetic_scene(500 + i, 96, 128)[36:68])).save(fleet / f"f{i:03d}.png")
+    info = calibrate(index, fleet, progress=False)
+    assert info["image_size"] == [32, 128] and info["tested"] == 24
+    idx = ReferenceIndex(index)
+    assert idx.calibration.shape == (24,) and idx.confidence.shape == (24,)
+    assert np.all(np.diff(idx.calibration) >= 0)
+    eng = Engine.from_index(index)
+    wide = np.ascontiguousarray(synthetic_scene(999, 96, 128)[36:68])
+    a, _ = eng.query(wide, k=3, l=8)
+    dom = eng.reference_domain(a).to_dict()
+    assert dom["same"] is True and dom["calibration"] == "fleet" and dom["reference_aspect"] == 4.0
+    # and now the references' own 4:3 frames are the other geometry
+    a2, r2 = eng.query(synthetic_scene(999), k=3, l=8)
+    assert eng.reference_domain(a2).same is False and "fleet: 4" in eng.reference_domain(a2).reasons[0]
+    assert "correction_p_value" not in r2.extra
+    # a file changed after calibrating is caught like any other of the index
+    f = index / "camera_confidence.npy"
+    f.write_bytes(f.read_bytes()[:-1] + b"\x00")
+    with pytest.raises(StoreError, match=r"camera_confidence\.npy: sha256 differs"):
+        ReferenceIndex(index)
+
+
+def test_calibration_refuses_what_cannot_calibrate(index: Path, tmp_path: Path) -> None:
+    few = write_scenes(tmp_path / "few", 5, "x", 700)
+    with pytest.raises(CalibrationError, match="5 usable frames; a calibration needs at least 20"):
+        calibrate(index, few, progress=False)
+    mixed = write_scenes(tmp_path / "mixed", 12, "x", 700)
+    write_scenes(mixed, 12, "y", 800, h=60, w=80)
+    with pytest.raises(CalibrationError, match="2 sizes"):
+        calibrate(index, mixed, progress=False)
+    rc = _cli("--index", index)
+    assert rc.returncode != 0 and "give --images" in rc.stderr
+    assert json.loads((index / "manifest.json").read_text()).get("camera_calibration") is None
+    assert imaging.list_images(few)  # the frames are left as they were
