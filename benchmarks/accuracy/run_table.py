@@ -17,19 +17,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from PIL import Image as PILImage
+
 import research.variants
 from app.core.geometry import DEFAULT_FIT, FITS, Fit
 from app.core.methods import PRODUCT
 from app.engine import Engine
-from app.evaluation.cameras import CAMERAS
+from app.evaluation.cameras import CAMERAS, query_frame
 from app.evaluation.evaluate import evaluate
 from benchmarks.accuracy import prepare
 from index_builder.build import build_index
+from index_builder.calibrate import calibrate
 
 #: Table I's methods: the product's and the research variants it is compared with.
 METHODS = [m.name for m in (*PRODUCT, *research.variants.METHODS)]
@@ -83,13 +87,14 @@ ROWS = (
 def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity: int, columns: list[str],
         descriptor: str, tag: str, methods: list[str] | None = None,
         protocol: str = "main", fusion: str | None = None, every: int = 1,
-        every_ref: int = 1, camera: str = "none", reference_fit: Fit = DEFAULT_FIT) -> dict[str, Any]:  # fmt: skip
+        every_ref: int = 1, camera: str = "none", reference_fit: Fit = DEFAULT_FIT,
+        calibrate_camera: bool = False) -> dict[str, Any]:  # fmt: skip
     data = prepare.data_dir(work, protocol)
     prepare.main(assets, data, protocol, every, every_ref)
     summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor,
                                "protocol": protocol, "fusion_classes": fusion, "camera": camera,
                                "reference_fit": reference_fit, "every": every, "every_ref": every_ref,
-                               "networks": {}}  # fmt: skip
+                               "calibrate_camera": calibrate_camera, "networks": {}}  # fmt: skip
     for net in networks:
         idx = prepare.index_dir(work, net, descriptor, protocol, fusion)
         if not (idx / "manifest.json").is_file():
@@ -98,6 +103,8 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
                         weights_dir=assets / "weights", label_map="camvid",
                         fusion_classes=fusion.split(",") if fusion else None)  # fmt: skip
             print(f"built {idx} in {time.perf_counter() - t0:.0f} s", flush=True)
+        if calibrate_camera:
+            idx = _camera_calibrated(idx, data, work, camera, assets)
         eng = Engine.from_index(idx, assets / "weights", verify=False, reference_fit=reference_fit)
         net_res: dict[str, Any] = {}
         for col, folder, cond in COLUMNS + HELD_OUT_COLUMNS:
@@ -114,6 +121,25 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
             print(net, col, {m: v["road_iou"] for m, v in res["methods"].items()}, flush=True)
         summary["networks"][net] = net_res
     return summary
+
+
+def _camera_calibrated(idx: Path, data: Path, work: Path, camera: str, assets: Path) -> Path:
+    """A copy of ``idx`` calibrated on the references' own frames as ``camera`` takes them (NOTES section 14):
+    the fleet's camera driven where the references were, each frame kept from retrieving its own drive."""
+    cal_idx = idx.with_name(f"{idx.name}-calibrated-{camera}")
+    if (cal_idx / "manifest.json").is_file():
+        return cal_idx
+    frames = work / f"calibration-frames-{camera}"
+    frames.mkdir(parents=True, exist_ok=True)
+    for f in sorted((data / "refs").iterdir()):
+        if not (frames / f.name).exists():
+            img, _ = query_frame(f, data / "refs_labels" / f.name, f.name, camera)
+            PILImage.fromarray(img).save(frames / f.name)
+    shutil.copytree(idx, cal_idx)
+    t0 = time.perf_counter()
+    calibrate(cal_idx, frames, name=f"camera-{camera}", weights_dir=assets / "weights")
+    print(f"calibrated {cal_idx} in {time.perf_counter() - t0:.0f} s", flush=True)
+    return cal_idx
 
 
 def table(summary: dict[str, Any], columns: list[str]) -> str:
@@ -160,6 +186,8 @@ def main() -> None:
                     help="the queries as another camera takes them (app/evaluation/cameras.py)")  # fmt: skip
     ap.add_argument("--reference-fit", default=DEFAULT_FIT, choices=FITS,
                     help="how references are laid onto a query of another aspect (app/core/geometry.py)")  # fmt: skip
+    ap.add_argument("--calibrate-camera", action="store_true",
+                    help="use a copy of the index calibrated on the references as --camera takes them")  # fmt: skip
     ap.add_argument("--every", type=int, default=1, help="every n-th query frame (a smoke run: not Table I)")
     ap.add_argument("--every-ref", type=int, default=1,
                     help="every n-th reference frame (a smoke run, or a small reference set; give it its own --work: "
@@ -170,7 +198,7 @@ def main() -> None:
     summary = run(args.assets, args.work, args.networks.split(","), args.k, args.l, args.severity, columns,
                   args.descriptor, args.tag, args.methods.split(",") if args.methods else None,
                   args.protocol, args.fusion_classes, args.every, args.every_ref, args.camera,
-                  args.reference_fit)  # fmt: skip
+                  args.reference_fit, args.calibrate_camera)  # fmt: skip
     summary["command"] = " ".join(sys.argv)
     out = args.results / args.tag
     out.mkdir(parents=True, exist_ok=True)
