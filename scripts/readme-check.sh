@@ -54,5 +54,11 @@ done
   --out "$W/my-index" --weights-dir "$ASSETS/weights" || fail "simplace index build"
 .venv/bin/simplace index info "$W/my-index" >/dev/null || fail "simplace index info"
 .venv/bin/simplace index verify "$W/my-index" || fail "simplace index verify"
+# your own camera: 20 of its ordinary frames calibrate the index's tests
+mkdir -p "$W/fleet-frames"
+for f in "${FRAMES[@]:0:20}"; do ln -s "$f" "$W/fleet-frames/"; done
+.venv/bin/simplace index calibrate --index "$W/my-index" --images "$W/fleet-frames" --weights-dir "$ASSETS/weights" \
+  || fail "simplace index calibrate"
+.venv/bin/simplace index verify "$W/my-index" || fail "simplace index verify after calibrate"
 .venv/bin/simplace models >/dev/null || fail "simplace models"
 echo "README CHECK PASSED"
