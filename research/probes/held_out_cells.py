@@ -43,7 +43,9 @@ def acts(work: Path, tag: str, net: str, col: str) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--tag", required=True, help="run_table.py's --tag (reads results/<tag>/summary.json beside it)")
+    ap.add_argument("--tag", required=True,
+                    help="run_table.py's --tag (reads results/<tag>/summary.json beside it); comma-separated: one "
+                    "row per run and network")  # fmt: skip
     ap.add_argument("--prev", default="prior+query-coverage-trigger", help="the method shown as '--label'")
     ap.add_argument("--label", default="prev.", help="what the --prev method is called in the cells")
     ap.add_argument(
@@ -51,18 +53,22 @@ def main() -> None:
     )
     ap.add_argument("--results", type=Path, default=RESULTS, help="run_table.py's --results")
     args = ap.parse_args()
-    summary = json.loads((args.results / args.tag / "summary.json").read_text())
-    nets = summary["networks"]
-    columns = list(next(iter(nets.values())))
-    print("| network | " + " | ".join(columns) + " |")
+    tags = args.tag.split(",")
+    runs = {tag: json.loads((args.results / tag / "summary.json").read_text())["networks"] for tag in tags}
+    columns = list(next(iter(next(iter(runs.values())).values())))
+    first = "run / network" if len(tags) > 1 else "network"
+    print(f"| {first} | " + " | ".join(columns) + " |")
     print("|---|" + "---|" * len(columns))
-    for net, res in nets.items():
-        print(f"| {net} | " + " | ".join(cell(res[c], args.prev, args.label) for c in columns) + " |")
+    for tag, nets in runs.items():
+        for net, res in nets.items():
+            name = f"{tag} / {net}" if len(tags) > 1 else net
+            print(f"| {name} | " + " | ".join(cell(res[c], args.prev, args.label) for c in columns) + " |")
     if args.work is not None:
-        print("\n| network | column | frames | correction test fires | step 6 acts |\n|---|---|---|---|---|")
-        for net in nets:
-            for c in columns:
-                print(f"| {net} | {c} | {acts(args.work, args.tag, net, c)} |")
+        print("\n| run | network | column | frames | correction test fires | step 6 acts |\n|---|---|---|---|---|---|")
+        for tag, nets in runs.items():
+            for net in nets:
+                for c in columns:
+                    print(f"| {tag} | {net} | {c} | {acts(args.work, tag, net, c)} |")
 
 
 if __name__ == "__main__":
