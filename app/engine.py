@@ -276,6 +276,15 @@ class Engine:
                 a._domain = ReferenceDomain(same, q_aspect, home[1] / home[0], str(cam["name"]))
         return a._domain
 
+    def reference_window(self, a: Analysis) -> tuple[slice, slice] | None:
+        """The part of the stored grid laid onto this query (``geometry``), or None where it is all of it."""
+        if self.reference_fit != "crop":
+            return None
+        h, w = self.index.manifest["store_resolution"]
+        rows, cols = geometry.aspect_window((int(h), int(w)), self.index.reference_aspect, a.image_size)
+        full = (rows.stop - rows.start, cols.stop - cols.start) == (int(h), int(w))
+        return None if full else (rows, cols)
+
     def _small_template(self, a: Analysis, gt: bool) -> NDArray[np.float32]:
         """The top-k's mean stored logits, laid onto the query's aspect by the engine's reference fit."""
         small = fu.template_mean(self.index.stored_logits([n.id for n in a.top_k], gt=gt, float32=True))
@@ -343,7 +352,10 @@ class Engine:
         """(C_k, C_l): the mean class coverage of the top-k and of the top-l (computed once per query)."""
         if gt not in a._coverages:
             ids = [n.id for n in a.neighbours]
-            if gt:
+            window = self.reference_window(a)
+            if window is not None:  # another aspect: the references' proportions inside the query's window
+                cov = geometry.window_coverages(self.index.stored_logits(ids, gt=gt), window, self.n_classes)
+            elif gt:
                 rows = self.index.stored_logits(ids, gt=True)
                 cov = np.stack([fu.coverage(fu.argmax_labels(r), self.n_classes) for r in rows])
             else:

@@ -61,9 +61,12 @@ def frame_statistics(eng: Engine, image: NDArray[np.uint8], place: str | None) -
     except StoreError as e:
         raise CalibrationError(str(e)) from e
     keep = np.asarray([n.id for n in ns], dtype=np.int64)
-    cl = np.asarray(idx.coverage[keep], dtype=np.float64).mean(0)
     grid = tuple(idx.manifest["store_resolution"])
     rows, cols = geometry.aspect_window((int(grid[0]), int(grid[1])), idx.reference_aspect, image.shape[:2])
+    if (rows.stop - rows.start, cols.stop - cols.start) == grid:  # the references' aspect: as the build does
+        cl = np.asarray(idx.coverage[keep], dtype=np.float64).mean(0)
+    else:  # another aspect: the neighbours' proportions inside the frame's window, as a query's are read
+        cl = geometry.window_coverages(idx.stored_logits(keep.tolist()), (rows, cols), n_classes).mean(0)
     small = downsample_logits(logits[None], (rows.stop - rows.start, cols.stop - cols.start))[0]
     a_i = argmax_labels(np.asarray(small, dtype=np.float32))
     tmpl = template_mean(idx.stored_logits(sorted(keep[:CALIBRATION_K].tolist()), float32=True))

@@ -630,9 +630,19 @@ def test_a_query_of_another_geometry_is_not_fused_on_coverage_evidence_alone(syn
     mean = fu.template_mean(idx.stored_logits([n.id for n in a2.top_k], float32=True))
     assert idx.manifest["store_resolution"] == [12, 16]
     np.testing.assert_array_equal(eng.template(a2).dense(), fu.ResizedLogits(mean[:, 4:8], (16, 64)).dense())
+    # and the neighbours' class coverages are read in the same band: a band is compared with bands
+    ids = [n.id for n in a2.neighbours]
+    band = np.stack(
+        [fu.coverage(fu.argmax_labels(np.asarray(x[:, 4:8], np.float32)), 4) for x in idx.stored_logits(ids)]
+    )
+    ck, cl = eng.neighbour_coverages(a2)
+    np.testing.assert_allclose(ck, band[:2].mean(0))
+    np.testing.assert_allclose(cl, band.mean(0))
+    assert not np.allclose(cl, idx.coverage[ids].mean(0))  # the whole frames' proportions differ
     stretch = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), alpha=0.1, reference_fit="stretch")
     a3 = stretch.analyse(wide, k=2, l=4, place="placeA")
     np.testing.assert_array_equal(stretch.template(a3).dense(), fu.ResizedLogits(mean, (16, 64)).dense())
+    np.testing.assert_allclose(stretch.neighbour_coverages(a3)[1], idx.coverage[ids].mean(0))
     with pytest.raises(EngineError, match="reference fit must be one of crop, stretch"):
         Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), reference_fit="squash")  # type: ignore[arg-type]
 

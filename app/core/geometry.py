@@ -7,7 +7,8 @@ bonnet. The rule here instead takes the grid's centred window of the query's asp
 the reference's scene at the query's field of view, under the assumption that both cameras look straight
 ahead with the horizon near the middle. ``"stretch"`` keeps the old mapping for comparison.
 
-The same window defines the geometry test: a query is of the references' geometry when the crop keeps
+The references' class coverages are read through the same window (``window_coverages``): a band's
+proportions are compared with bands', never with whole frames'. The same window defines the geometry test: a query is of the references' geometry when the crop keeps
 the whole stored grid (the aspects agree to within one stored row or column, the precision at which the
 references are kept), and of another geometry otherwise.
 """
@@ -20,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.core.checks import CoreInputError
+from app.core.fusion import argmax_labels, coverage
 
 Fit = Literal["crop", "stretch"]
 FITS: tuple[Fit, ...] = ("crop", "stretch")
@@ -61,3 +63,9 @@ def fit_reference(
         return arr
     rows, cols = aspect_window(arr.shape[-2:], reference_aspect, query_size)
     return arr[..., rows, cols]
+
+
+def window_coverages(logits: NDArray[np.floating], window: tuple[slice, slice], n_classes: int) -> NDArray[np.float64]:
+    """(k, C, h, w) stored logits -> (k, C) the class coverage of each one's argmax inside ``window``."""
+    rows, cols = window
+    return np.stack([coverage(argmax_labels(np.asarray(x[:, rows, cols], np.float32)), n_classes) for x in logits])
