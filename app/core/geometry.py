@@ -8,9 +8,10 @@ the reference's scene at the query's field of view, under the assumption that bo
 ahead with the horizon near the middle. ``"stretch"`` keeps the old mapping for comparison.
 
 The references' class coverages are read through the same window (``window_coverages``): a band's
-proportions are compared with bands', never with whole frames'. The same window defines the geometry test: a query is of the references' geometry when the crop keeps
-the whole stored grid (the aspects agree to within one stored row or column, the precision at which the
-references are kept), and of another geometry otherwise.
+proportions are compared with bands', never with whole frames'. The same window defines the geometry
+test: a query is of the references' geometry when the crop keeps the whole stored grid (the aspects
+agree to within one stored row or column, the precision at which the references are kept), and of
+another geometry otherwise.
 """
 
 from __future__ import annotations
