@@ -281,9 +281,7 @@ class Engine:
         if self.reference_fit != "crop":
             return None
         h, w = self.index.manifest["store_resolution"]
-        rows, cols = geometry.aspect_window((int(h), int(w)), self.index.reference_aspect, a.image_size)
-        full = (rows.stop - rows.start, cols.stop - cols.start) == (int(h), int(w))
-        return None if full else (rows, cols)
+        return geometry.partial_window((int(h), int(w)), self.index.reference_aspect, a.image_size)
 
     def _small_template(self, a: Analysis, gt: bool) -> NDArray[np.float32]:
         """The top-k's mean stored logits, laid onto the query's aspect by the engine's reference fit."""

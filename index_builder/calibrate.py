@@ -9,7 +9,7 @@ A build measures them on the references themselves, so they describe the referen
 unlabelled frames from the fleet's camera (daylight, the network working) measure them for that camera
 instead: each frame is segmented, described and searched against the index like a query, and its three
 statistics are computed exactly as the build computes a reference's (at the stored resolution, on the
-part of the grid its aspect sees, ``app.core.geometry``). Run on the references themselves it reproduces
+part of the grid its aspect sees, ``Engine.reference_window``). Run on the references themselves it reproduces
 the build's statistics, so the answers do not change. The index then carries the calibration (manifest
 ``camera_calibration``, ``/version``), queries of that camera's geometry are tested against it, and
 ``--clear`` returns to the references' own.
@@ -27,13 +27,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app import imaging
-from app.core import geometry
-from app.core.calibrated import CONFIDENCE_STRIDE, coverage_deviation, mean_confidence, prior_correction
-from app.core.fusion import argmax_labels, coverage, template_mean, union_mask
+from app.core.calibrated import coverage_deviation, prior_correction
+from app.core.fusion import argmax_labels, template_mean, union_mask
 from app.engine import Engine
 from app.errors import UserError
 from app.progress import Progress
-from app.store.index import StoreError, write_camera_calibration
+from app.store.index import write_camera_calibration
 from index_builder.build import CALIBRATION_K, CALIBRATION_L, CALIBRATION_SAMPLE, scan_sources
 from index_builder.rows import downsample_logits
 
@@ -48,29 +47,20 @@ class CalibrationError(UserError):
 def frame_statistics(eng: Engine, image: NDArray[np.uint8], place: str | None) -> tuple[float, float, float]:
     """(coverage deviation, prior correction, mean confidence) of one frame, as the build measures a reference's."""
     idx = eng.index
-    out = eng.segmenter.run([image])
-    logits = out.logits[0]
-    desc = eng.descriptor.describe_batch([image], out.features if eng.descriptor.needs_features else None)[0]
-    n_classes = logits.shape[0]
-    own = coverage(argmax_labels(logits), n_classes).astype(np.float32).astype(np.float64)  # as stored
-    confidence = float(np.float32(mean_confidence(logits, CONFIDENCE_STRIDE)))
     l = min(CALIBRATION_L, len(idx) - 1)
     others = len(idx) - int(np.count_nonzero(idx.places == place)) if place is not None else len(idx)
-    try:  # the frame's own place is left out where enough others remain, as the build leaves a reference's
-        ns = idx.search(desc, l, exclude_place=place if others >= l else None)
-    except StoreError as e:
-        raise CalibrationError(str(e)) from e
-    keep = np.asarray([n.id for n in ns], dtype=np.int64)
-    grid = tuple(idx.manifest["store_resolution"])
-    rows, cols = geometry.aspect_window((int(grid[0]), int(grid[1])), idx.reference_aspect, image.shape[:2])
-    if (rows.stop - rows.start, cols.stop - cols.start) == grid:  # the references' aspect: as the build does
-        cl = np.asarray(idx.coverage[keep], dtype=np.float64).mean(0)
-    else:  # another aspect: the neighbours' proportions inside the frame's window, as a query's are read
-        cl = geometry.window_coverages(idx.stored_logits(keep.tolist()), (rows, cols), n_classes).mean(0)
-    small = downsample_logits(logits[None], (rows.stop - rows.start, cols.stop - cols.start))[0]
+    # the frame's own place is left out where enough others remain, as the build leaves a reference's
+    a = eng.analyse(image, max(1, min(CALIBRATION_K, l - 1)), l, place=place if others >= l else None)
+    n_classes = a.query_logits.shape[0]
+    own = eng.query_coverage(a).astype(np.float32).astype(np.float64)  # as the build stores it
+    confidence = float(np.float32(eng.query_confidence(a)))
+    cl = eng.neighbour_coverages(a)[1]  # through the frame's window where its aspect is not the references'
+    window = eng.reference_window(a) or (slice(None), slice(None))
+    keep = [n.id for n in a.neighbours]
+    tmpl = template_mean(idx.stored_logits(sorted(keep[:CALIBRATION_K]), float32=True))[:, window[0], window[1]]
+    small = downsample_logits(a.query_logits[None], tmpl.shape[1:])[0]  # the frame at the stored resolution
     a_i = argmax_labels(np.asarray(small, dtype=np.float32))
-    tmpl = template_mean(idx.stored_logits(sorted(keep[:CALIBRATION_K].tolist()), float32=True))
-    a_s = argmax_labels(np.ascontiguousarray(tmpl[:, rows, cols]))
+    a_s = argmax_labels(np.ascontiguousarray(tmpl))
     union = union_mask(a_i, a_s, idx.fusion_classes)
     return coverage_deviation(own, cl), prior_correction(a_i, a_s, union, cl, n_classes), confidence
 

@@ -475,12 +475,11 @@ def calibrated_fusion(
     passes = beta == 0.0  # the coverage test
     union = union_mask(a_q, a_s, targets)
     p_conf, pixel_weights, p_corr = None, None, None
+    searches = rule in ("least", "both")
     if not coverage_evidence:  # the tests' null does not hold for this query: no coverage trigger
         passes, beta, labels = True, 0.0, a_q.copy()
-    if rule in ("least", "both"):
-        if not coverage_evidence:
-            pass  # straight to the confidence test
-        elif reference_corrections is None:  # the coverage test is the trigger
+    elif searches:
+        if reference_corrections is None:  # the coverage test is the trigger
             beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q)
         else:  # step 7: the prior is used where it explains the anomaly
             corr = np.asarray(reference_corrections, dtype=np.float64)
@@ -507,13 +506,13 @@ def calibrated_fusion(
                     template_deviation=coverage_deviation(cov_q, cl) - c if both else None,
                 )
             )
-        if passes and reference_confidences is not None and query_confidence is not None:
-            p_conf = confidence_p_value(query_confidence, reference_confidences)
-            if confidence_fails(p_conf, np.asarray(reference_confidences).size):
-                labels, pixel_weights = uncertainty_labels(q, s, union, a_q)
-                beta = float(pixel_weights[union].mean()) if union.any() else 0.0
-    elif coverage_evidence:  # rule "evidence": beta from the p-value
+    else:  # rule "evidence": beta from the p-value
         labels = fused_labels(q, s, beta, union, pooling, a_q)
+    if searches and passes and reference_confidences is not None and query_confidence is not None:
+        p_conf = confidence_p_value(query_confidence, reference_confidences)
+        if confidence_fails(p_conf, np.asarray(reference_confidences).size):
+            labels, pixel_weights = uncertainty_labels(q, s, union, a_q)
+            beta = float(pixel_weights[union].mean()) if union.any() else 0.0
     if not with_logits:
         fused = None
     elif pixel_weights is not None:

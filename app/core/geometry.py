@@ -47,10 +47,18 @@ def aspect_window(grid: tuple[int, int], reference_aspect: float, query_size: tu
     return slice(0, h), slice(left, left + cols)
 
 
+def partial_window(
+    grid: tuple[int, int], reference_aspect: float, query_size: tuple[int, int]
+) -> tuple[slice, slice] | None:
+    """``aspect_window``, or None where it is the whole grid (a query of the references' geometry)."""
+    rows, cols = aspect_window(grid, reference_aspect, query_size)
+    whole = (rows.stop - rows.start, cols.stop - cols.start) == (int(grid[0]), int(grid[1]))
+    return None if whole else (rows, cols)
+
+
 def same_geometry(grid: tuple[int, int], reference_aspect: float, query_size: tuple[int, int]) -> bool:
     """Whether a query of ``query_size`` has the references' geometry: its window is the whole grid."""
-    rows, cols = aspect_window(grid, reference_aspect, query_size)
-    return (rows.stop - rows.start, cols.stop - cols.start) == (int(grid[0]), int(grid[1]))
+    return partial_window(grid, reference_aspect, query_size) is None
 
 
 def fit_reference(
