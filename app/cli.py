@@ -58,6 +58,12 @@ def _cmd_index(args: argparse.Namespace) -> int:
     return build.main(args)
 
 
+def _cmd_versions(args: argparse.Namespace) -> int:
+    from index_builder import grow
+
+    return grow.main(args)
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from index_builder import calibrate
 
@@ -80,6 +86,12 @@ WEIGHTS_HELP = (
     "local folder of weight files, checked before the cache and any download (default: $SIMPLACE_WEIGHTS_DIR; "
     "a file found there once is found again without it)"
 )
+
+
+def _keep_versions(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--keep-versions", type=int, default=None,
+                        help="versions kept once this one is written, newest first; 0 keeps all (default: "
+                        "$SIMPLACE_INDEX_KEEP_VERSIONS, else 5)")  # fmt: skip
 
 
 class _Help(argparse.HelpFormatter):
@@ -159,7 +171,43 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--engine", default="local", help="local (this process) or ray (a Ray Data actor pool; extra [ray])")
     b.add_argument("--workers", type=int, default=None, help="Ray actors, each with the network loaded (default 2)")
     b.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local instance)")
+    _keep_versions(b)
     b.set_defaults(func=_cmd_index)
+    add = isub.add_parser("add", help="a new version with more references: only the new images run the network")
+    add.add_argument("--index", required=True, type=Path, help="the versioned index (the folder build wrote)")
+    add.add_argument("--images", required=True, type=Path, help="folder of the new daytime reference images")
+    add.add_argument("--meta", type=Path, help="CSV with image,place[,lat,lon] per new reference")
+    add.add_argument(
+        "--place-pattern", default=None, help="regex whose first group is the place (default: the build's)"
+    )
+    add.add_argument("--prefix", default="", help="put before each new name (names must stay unique; e.g. drive7/)")
+    add.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
+    add.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
+    add.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
+    add.add_argument("--checkpoint-every", type=int, default=32, help="images between resumable checkpoints")
+    add.add_argument("--engine", default="local", help="local (this process) or ray (a Ray Data actor pool)")
+    add.add_argument("--workers", type=int, default=None, help="Ray actors, each with the network loaded (default 2)")
+    add.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local instance)")
+    _keep_versions(add)
+    add.set_defaults(func=_cmd_versions)
+    rm = isub.add_parser("remove", help="a new version without some references (no network runs)")
+    rm.add_argument("--index", required=True, type=Path, help="the versioned index")
+    rm.add_argument("--places", nargs="+", default=None, help="remove every reference of these places")
+    rm.add_argument("--references", nargs="+", default=None, help="remove these references (ids or names)")
+    _keep_versions(rm)
+    rm.set_defaults(func=_cmd_versions)
+    ver = isub.add_parser("versions", help="list an index's versions (* marks the current one)")
+    ver.add_argument("index", type=Path, help="the versioned index")
+    ver.add_argument("--json", action="store_true", help="machine-readable output")
+    ver.set_defaults(func=_cmd_versions)
+    rb = isub.add_parser("rollback", help="make an earlier (or later) version current, after verifying it")
+    rb.add_argument("--index", required=True, type=Path, help="the versioned index")
+    rb.add_argument("--to", required=True, type=int, help="the version to serve")
+    rb.set_defaults(func=_cmd_versions)
+    pr = isub.add_parser("prune", help="delete old versions (never the current one or one a server holds)")
+    pr.add_argument("index", type=Path, help="the versioned index")
+    _keep_versions(pr)
+    pr.set_defaults(func=_cmd_versions)
     inf = isub.add_parser("info", help="summarise an index")
     inf.add_argument("index", type=Path, help="the index folder")
     inf.add_argument("--json", action="store_true", help="machine-readable output")

@@ -26,9 +26,10 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app.api import errors
 from app.api.protocol import PROTOCOL
 from app.api.routes import PRODUCT, ROUTERS, VERSION
-from app.api.service import EngineFactory, Service
+from app.api.service import ANSWER_INFO, EngineFactory, Service
 from app.engine import Engine
 from app.settings import Settings
+from app.store.index import MANIFEST, resolve_index
 
 log = logging.getLogger("simplace")
 
@@ -156,6 +157,8 @@ class RequestContext:
             await self.app(scope, receive, send)
             return
         rid = Service.new_request_id()
+        answer: dict[str, Any] = {}
+        ANSWER_INFO.set(answer)  # this request's task (and the threads it hands work to) fill it in
         state = scope.setdefault("state", {})
         state["request_id"] = rid
         status = 500
@@ -168,6 +171,8 @@ class RequestContext:
                 headers = MutableHeaders(scope=message)
                 headers["X-Request-Id"] = rid
                 headers["X-Content-Type-Options"] = "nosniff"  # every answer is what its type says
+                if answer.get("index_version") is not None:  # the version of the index that answered
+                    headers["X-Simplace-Index-Version"] = str(answer["index_version"])
             await send(message)
 
         try:
@@ -228,9 +233,9 @@ def serve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    if not (s.index / "manifest.json").is_file():
+    if not (resolve_index(s.index) / MANIFEST).is_file():
         print(
-            f"simplace: {s.index} is not an index (no manifest.json); build it with `simplace index build`",
+            f"simplace: {s.index} is not an index (no manifest.json, no CURRENT); build it with `simplace index build`",
             file=sys.stderr,
         )
         return 2

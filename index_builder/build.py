@@ -24,25 +24,30 @@ from numpy.typing import NDArray
 
 from app import imaging
 from app.core.baselines import class_mean_logits, gt_pseudo_logits
-from app.core.calibrated import coverage_deviation, prior_correction
-from app.core.fusion import argmax_labels, resize_logits, template_mean, union_mask
-from app.core.methods import DEFAULT_K, DEFAULT_L
+from app.core.fusion import resize_logits
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import get_segmenter
 from app.models.segmenter import Segmenter
 from app.progress import Progress
 from app.store.index import (
+    MANIFEST,
     BuildPlan,
     IndexWriter,
     Reference,
     StoreError,
-    build_search_index,
-    choose_search,
+    descriptor_sha256,
+    is_versioned,
+    keep_versions_setting,
+    next_version_dir,
+    prune_versions,
     read_manifest,
+    resolve_index,
+    set_current,
     verify_files,
 )
 from index_builder.rows import downsample_logits, process_batch
+from index_builder.statistics import CALIBRATION_K, CALIBRATION_L, Calibration, LogitSums, calibrate_all
 
 #: Default place id: the file name up to its first underscore (CamVid's sequence prefix).
 DEFAULT_PLACE_PATTERN = r"^(.+?)_"
@@ -50,12 +55,6 @@ DEFAULT_PLACE_PATTERN = r"^(.+?)_"
 DEFAULT_STORE_DIVISOR = 4
 #: Width of the stored reference thumbnails (height follows the first image's aspect).
 THUMBNAIL_WIDTH = 96
-#: Neighbours per reference when calibrating the product's fusion (the service's default l), and references
-#: averaged into each one's template for its prior correction (the service's default k).
-CALIBRATION_L = DEFAULT_L
-CALIBRATION_K = DEFAULT_K
-#: At most this many references are calibrated (evenly spaced over the set).
-CALIBRATION_SAMPLE = 10_000
 #: Build engines: the in-process loop, or a Ray Data actor pool (``index_builder.distributed``).
 ENGINES = ("local", "ray")
 #: Ray actors (each loads the network once) when ``--engine ray`` is given without ``--workers``.
@@ -231,8 +230,12 @@ def build_index(
     ray_address: str | None = None,
     fusion_classes: Sequence[str] | None = None,
     input_short_side: int | None = None,
+    keep_versions: int | None = None,
 ) -> Path:
     """Build (or resume building) an index at ``out``; returns its path.
+
+    ``out`` becomes a versioned index whose version 1 this is; where it already is one, the build is its
+    next version (a rebuild that the service's reload picks up, and that ``index rollback`` can undo).
 
     ``fusion_classes``: the segmenter's class names the fusion updates (METHOD.md's multi-class extension,
     for example ``["road", "sky"]``); the road class is always one of them and comes first. The index's
@@ -281,7 +284,7 @@ def build_index(
         fusion_classes=targets,
         reference_size=(h0, w0),
     )
-    writer = IndexWriter(out, plan)
+    writer = IndexWriter(versioned_target(out), plan)
     engine_opts = EngineOptions(engine, workers, ray_address, weights_dir, threads)
     try:
         return _run(
@@ -299,6 +302,7 @@ def build_index(
             map_name,
             search,
             engine_opts,
+            keep_versions,
         )
     except OSError as e:
         if e.errno in (errno.ENOSPC, errno.EDQUOT):
@@ -324,6 +328,7 @@ def _run(
     map_name: str | None,
     search: str,
     engine: EngineOptions,
+    keep_versions: int | None,
 ) -> Path:
     done = writer.open()
     started = time.perf_counter()
@@ -334,18 +339,19 @@ def _run(
                 str(plan.settings["descriptor"]), engine.weights_dir, engine.threads, batch_size,
                 engine.workers, engine.address, progress=progress)  # fmt: skip
     else:
-        _run_local(writer, plan, sources, seg, desc, batch_size, every, progress, done)
+        run_local(writer, plan, sources, seg, desc, batch_size, every, progress, done)
     return _finish(writer, plan, sources, seg, desc, skipped, table, n_label, map_name, search,
-                   time.perf_counter() - started, done, engine)  # fmt: skip
+                   time.perf_counter() - started, done, engine, keep_versions, progress)  # fmt: skip
 
 
-def _run_local(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg: Segmenter, desc: Descriptor,
-               batch_size: int, every: int, progress: bool, done: int) -> None:  # fmt: skip
-    n = len(sources)
-    bar = Progress(n, "indexing", initial=done, enabled=progress)
+def run_local(writer: IndexWriter, plan: BuildPlan, sources: Sequence[Source], seg: Segmenter, desc: Descriptor,
+              batch_size: int, every: int, progress: bool, done: int, first: int = 0) -> None:  # fmt: skip
+    """Rows ``first + j`` from ``sources[j]``, from row ``done`` on, checkpointed every ``every`` rows."""
+    n = first + len(sources)
+    bar = Progress(len(sources), "indexing", initial=max(0, done - first), enabled=progress)
     since_ckpt = 0
-    for start in range(done, n, batch_size):
-        batch = sources[start : start + batch_size]
+    for start in range(max(done, first), n, batch_size):
+        batch = sources[start - first : start - first + batch_size]
         imgs = [imaging.decode(s.path) for s in batch]
         rows = process_batch(imgs, seg, desc, plan)
         writer.write(start, rows)
@@ -360,104 +366,96 @@ def _run_local(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg:
 
 def _finish(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg: Segmenter, desc: Descriptor,
             skipped: list[dict[str, str]], table: NDArray[np.int64] | None, n_label: int, map_name: str | None,
-            search: str, forward_s: float, done: int, engine: EngineOptions) -> Path:  # fmt: skip
+            search: str, forward_s: float, done: int, engine: EngineOptions, keep_versions: int | None,
+            progress: bool) -> Path:  # fmt: skip
     n = len(sources)
-    extra = _derive(writer, plan, sources, table, n_label)
-    manifest = {
-        "segmenter": seg.describe(),
-        "descriptor": desc.info(),
+    extra = _derive(writer, plan, sources, table, n_label, progress)
+    manifest = manifest_extra(seg.describe(), desc.info(), extra, map_name, forward_s, n - done, engine.manifest())
+    return publish(writer, extra, manifest, search, skipped, None, keep_versions)
+
+
+def manifest_extra(segmenter: dict[str, Any], descriptor: dict[str, Any], extra: dict[str, NDArray[Any]],
+                   label_map: str | None, forward_s: float, images_run: int, engine: dict[str, Any],
+                   recalibrated: dict[str, int] | None = None) -> dict[str, Any]:  # fmt: skip
+    """What a build, an add and a remove record of the networks, the calibration and this run."""
+    return {
+        "segmenter": segmenter,
+        "descriptor": {**descriptor, "sha256": descriptor_sha256(descriptor)},
         "calibration": {
             "l": CALIBRATION_L,
             "k": CALIBRATION_K,
             "references": int(extra["calibration"].size),
             "excludes": "the reference's own place",
+            **({"recomputed": recalibrated} if recalibrated else {}),
         },
-        "label_map": map_name,
-        "build": {
-            "seconds_last_run": round(forward_s, 2),
-            "images_last_run": n - done,
-            **engine.manifest(),
-        },
+        "label_map": label_map,
+        "build": {"seconds_last_run": round(forward_s, 2), "images_last_run": images_run, **engine},
     }
-    return writer.finish(extra, manifest, search, skipped)
+
+
+def publish(writer: IndexWriter, extra: dict[str, NDArray[Any]], manifest: dict[str, Any], search: str,
+            skipped: Sequence[dict[str, str]], changes: dict[str, list[str]] | None,
+            keep_versions: int | None = None) -> Path:  # fmt: skip
+    """Finish a version, point CURRENT at it and prune old versions; returns the versioned root."""
+    out = writer.finish(extra, manifest, search, skipped, changes)
+    root = out.parent.parent
+    set_current(root, int(out.name))
+    gone = prune_versions(root, keep_versions)
+    if gone:
+        kept = keep_versions_setting(keep_versions)
+        print(f"pruned versions {', '.join(map(str, gone))} (keeping the newest {kept})", file=sys.stderr)
+    return root
+
+
+def versioned_target(out: Path) -> Path:
+    """The version folder a build of ``out`` writes: the next version of a versioned index, or version 1."""
+    if (out / MANIFEST).is_file():
+        raise BuildError(
+            f"{out} holds an index from before versions; build into a new folder (or remove it) to get a "
+            "versioned index that `simplace index add|remove|rollback` can change"
+        )
+    if out.exists() and not out.is_dir():
+        raise BuildError(f"--out {out} is a file, not a folder")
+    if out.is_dir() and not is_versioned(out) and any(p.name != "versions" for p in out.iterdir()):
+        raise BuildError(f"--out {out} is a folder that holds other files; name a new or empty folder")
+    return next_version_dir(out)
 
 
 def _derive(
-    writer: IndexWriter, plan: BuildPlan, sources: list[Source], table: NDArray[np.int64] | None, n_label: int
+    writer: IndexWriter,
+    plan: BuildPlan,
+    sources: list[Source],
+    table: NDArray[np.int64] | None,
+    n_label: int,
+    progress: bool = True,
 ) -> dict[str, NDArray[Any]]:
-    """Set-wide statistics from the stored rows: sigma fallback, dataset mean, GT pseudo-logits."""
+    """Set-wide statistics from the stored rows: sigma fallback, dataset mean, calibration, GT pseudo-logits."""
     logits = writer.read("logits")
     n, c, h, w = logits.shape
-    counts = np.zeros(c)
-    sums = np.zeros(c)
-    sq = np.zeros(c)
-    total = np.zeros((c, h, w), dtype=np.float64)
-    for i in range(n):
-        x = np.asarray(logits[i], dtype=np.float32)
-        total += x
-        lab = x.argmax(0).ravel()
-        v = np.take_along_axis(x.reshape(c, -1), lab[None], 0)[0].astype(np.float64)
-        counts += np.bincount(lab, minlength=c)[:c]
-        sums += np.bincount(lab, weights=v, minlength=c)[:c]
-        sq += np.bincount(lab, weights=v * v, minlength=c)[:c]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        var = (sq - sums**2 / np.maximum(counts, 1)) / np.maximum(counts - 1, 1)
-    sigma_ref = np.where(counts >= 2, np.sqrt(np.maximum(var, 0)), 1.0)
-    extra: dict[str, NDArray[Any]] = {
-        "sigma_ref": sigma_ref.astype(np.float64),
-        "mean_logits": (total / n).astype(np.float32),
-    }
-    extra["calibration"], extra["corrections"] = calibration_statistics(
-        writer.read("descriptors"), writer.read("coverage"), logits, [r.place for r in plan.references],
-        plan.targets, CALIBRATION_L,
-    )  # fmt: skip
+    sums = LogitSums.empty(c, h, w)
+    sums.add(logits, 0, n)
+    cal = calibrate_all(writer.read("descriptors"), writer.read("coverage"), logits, [r.name for r in plan.references],
+                        [r.place for r in plan.references], plan.targets, progress)  # fmt: skip
+    extra = statistics_arrays(sums, cal, n)
     if plan.gt_priors:
         extra["gt_logits"] = _gt_priors(logits, sources, table, n_label, _void_label(plan, table))
     return extra
 
 
-def calibration_statistics(
-    descriptors: NDArray[np.float32],
-    cov: NDArray[np.float32],
-    logits: NDArray[np.floating],
-    places: list[str],
-    targets: Sequence[int],
-    l: int,
-    k: int = CALIBRATION_K,
-    sample: int = CALIBRATION_SAMPLE,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Each reference's coverage deviation from its own top-l neighbours (other places where possible),
-    and the prior's correction of it (``prior_correction`` with the mean of its top-k's stored logits).
-
-    The null distributions of the product's Prior+Query: how far a correctly segmented image's class
-    coverage lies from its look-alikes', and how far their template would pull it towards them. At most
-    ``sample`` references (evenly spaced) are used; both come back sorted.
-    """
-    n = len(places)
-    if n < 2:
-        return np.zeros(0, dtype=np.float64), np.zeros(0, dtype=np.float64)
-    ll = min(l, n - 1)
-    desc = np.ascontiguousarray(descriptors, dtype=np.float32)
-    index = build_search_index(desc, choose_search(n, dim=desc.shape[1]))
-    pl = np.asarray(places)
-    counts = {p: int((pl == p).sum()) for p in set(places)}
-    rows = np.unique(np.linspace(0, n - 1, min(n, sample)).astype(np.int64))
-    deviations, corrections = [], []
-    c64 = np.asarray(cov, dtype=np.float64)
-    n_classes = c64.shape[1]
-    for i in rows:
-        own = counts[str(pl[i])] if n - counts[str(pl[i])] >= ll else 1  # too few other places: skip itself only
-        _, ids = index.search(desc[i : i + 1], min(n, ll + own))
-        ids = ids[0][ids[0] >= 0]
-        keep = ids[(pl[ids] != pl[i]) if own > 1 else (ids != i)][:ll]
-        if len(keep):
-            cl = c64[keep].mean(0)
-            deviations.append(coverage_deviation(c64[i], cl))
-            a_i = argmax_labels(np.asarray(logits[i], dtype=np.float32))
-            a_s = argmax_labels(template_mean(np.asarray(logits[np.sort(keep[:k])], dtype=np.float32)))
-            union = union_mask(a_i, a_s, targets)
-            corrections.append(prior_correction(a_i, a_s, union, cl, n_classes))
-    return np.sort(np.asarray(deviations, dtype=np.float64)), np.sort(np.asarray(corrections, dtype=np.float64))
+def statistics_arrays(sums: LogitSums, cal: Calibration, n: int) -> dict[str, NDArray[Any]]:
+    """The files an index keeps of its set-wide statistics (app.store.index: the derived and the per-reference)."""
+    calibration, corrections = cal.sorted_values()
+    return {
+        "sigma_ref": sums.sigma_ref(),
+        "mean_logits": sums.mean(n),
+        "calibration": calibration,
+        "corrections": corrections,
+        "logit_sums": sums.total,
+        "logit_moments": sums.moments,
+        "calibration_rows": cal.rows,
+        "calibration_neighbours": cal.neighbours,
+        "calibration_coverages": cal.coverages,
+    }
 
 
 def _gt_priors(
@@ -504,10 +502,12 @@ def _void_label(plan: BuildPlan, table: NDArray[np.int64] | None) -> int | None:
 
 def info(path: Path) -> dict[str, Any]:
     m = read_manifest(path)
-    size = sum(f.stat().st_size for f in path.iterdir() if f.is_file())
+    folder = resolve_index(path)
+    size = sum(f.stat().st_size for f in folder.iterdir() if f.is_file())
     n = m["counts"]["references"]
     return {
         "path": str(path),
+        "version": m.get("version", {}).get("number"),
         "created": m["created"],
         "references": n,
         "places": m["counts"]["places"],
@@ -530,7 +530,7 @@ def info(path: Path) -> dict[str, Any]:
 def main(args: argparse.Namespace) -> int:
     cmd = args.index_command
     if cmd == "build":
-        if args.if_missing and (args.out / "manifest.json").is_file() and not verify_files(args.out):
+        if args.if_missing and (resolve_index(args.out) / MANIFEST).is_file() and not verify_files(args.out):
             print(f"an index is already at {args.out} and verifies; nothing to do")
             return 0
         out = build_index(
@@ -555,6 +555,7 @@ def main(args: argparse.Namespace) -> int:
             ray_address=args.ray_address,
             fusion_classes=args.fusion_classes.split(",") if args.fusion_classes else None,
             input_short_side=args.input_short_side,
+            keep_versions=args.keep_versions,
         )
         summary = info(out)
         print(

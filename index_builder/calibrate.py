@@ -33,8 +33,9 @@ from app.engine import Engine
 from app.errors import UserError
 from app.progress import Progress
 from app.store.index import write_camera_calibration
-from index_builder.build import CALIBRATION_K, CALIBRATION_L, CALIBRATION_SAMPLE, scan_sources
+from index_builder.build import scan_sources
 from index_builder.rows import downsample_logits
+from index_builder.statistics import CALIBRATION_K, CALIBRATION_L, CALIBRATION_SAMPLE
 
 #: Fewer frames than this cannot reach the default's alpha = 0.05 (p-values start at 1 / (n + 1)).
 MIN_FRAMES = 20

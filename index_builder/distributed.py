@@ -84,21 +84,23 @@ def run_ray(
     address: str | None = None,
     chunks_per_shard: int = DEFAULT_CHUNKS_PER_SHARD,
     progress: bool = True,
+    first: int = 0,
 ) -> None:
-    """Write every reference's rows with a Ray actor pool, then merge the shards into ``writer``."""
+    """Write the rows ``first + j`` of ``paths[j]`` with a Ray actor pool, then merge the shards into ``writer``
+    (rows before ``first`` are already in it: an add's copied references)."""
     if workers < 1:
         raise DistributedBuildError("--workers must be at least 1")
     ray = _ray()
     n = len(paths)
-    if writer.done >= n:
+    if writer.done >= first + n:
         return
     done_ids = np.zeros(n, dtype=bool)
     shards = writer.finished_shards()
     for shard in shards:
         ids, _ = read_shard(shard, [])
-        done_ids[ids] = True
+        done_ids[ids - first] = True
     chunks = [
-        {"start": s, "paths": "\n".join(str(p) for p in paths[s : s + batch_size])}
+        {"start": first + s, "paths": "\n".join(str(p) for p in paths[s : s + batch_size])}
         for s in range(0, n, batch_size)
         if not done_ids[s : s + batch_size].all()
     ]
@@ -133,4 +135,4 @@ def run_ray(
     finally:
         if started_here:
             ray.shutdown()
-    writer.merge_shards(writer.finished_shards())
+    writer.merge_shards(writer.finished_shards(), first)

@@ -12,13 +12,14 @@ INDEX=${SIMPLACE_INDEX:-.cache/default-index}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --disable-pip-version-check -e .
 mkdir -p .cache
-# the default index, built by this script, is rebuilt when this version reads another index format
-if [ "$INDEX" = .cache/default-index ] && [ -f "$INDEX/manifest.json" ] &&
-  ! .venv/bin/python -c "import sys; from app.store.index import read_manifest; read_manifest(sys.argv[1])" "$INDEX" 2>/dev/null; then
+# the default index, built by this script, is rebuilt when this version reads another index format (or it
+# predates versioned indexes: a manifest at its top)
+if [ "$INDEX" = .cache/default-index ] && { [ -f "$INDEX/manifest.json" ] || { [ -f "$INDEX/CURRENT" ] &&
+  ! .venv/bin/python -c "import sys; from app.store.index import read_manifest; read_manifest(sys.argv[1])" "$INDEX" 2>/dev/null; }; }; then
   echo "Rebuilding $INDEX: it was written in an older index format." >&2
   rm -rf "$INDEX"
 fi
-if [ ! -f "$INDEX/manifest.json" ]; then
+if [ ! -f "$INDEX/CURRENT" ] && [ ! -f "$INDEX/manifest.json" ]; then
   if [ ! -d "$ASSETS/camvid" ]; then
     echo "No reference images: set SIMPLACE_ASSETS_DIR to a folder with camvid/ and weights/ (see README)." >&2
     exit 2

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +12,7 @@ from PIL import Image
 
 from app import imaging
 from app.engine import Engine
-from app.store.index import CAMERA_FILES, ReferenceIndex, StoreError, verify_files
+from app.store.index import CAMERA_FILES, ReferenceIndex, StoreError, read_manifest, resolve_index, verify_files
 from index_builder.build import build_index
 from index_builder.calibrate import CalibrationError, calibrate
 from tests.conftest import REPO
@@ -66,7 +65,10 @@ def test_calibrating_on_the_references_reproduces_their_statistics_and_answers(i
     assert rc.returncode == 0, rc.stderr
     cleared = ReferenceIndex(index)
     assert cleared.camera_calibration is None and cleared.identity["calibration"] == "references"
-    assert not any((index / f).exists() for f in CAMERA_FILES) and verify_files(index) == []
+    assert not any((resolve_index(index) / f).exists() for f in CAMERA_FILES) and verify_files(index) == []
+    # each is a version of its own: calibrated (2), then cleared (3), the built one (1) left as it was
+    assert (before.version, after.version, cleared.version) == (1, 2, 3)
+    assert ReferenceIndex(resolve_index(index).parent / "2").manifest["version"]["operation"] == "calibrate"
 
 
 def test_a_wide_cameras_calibration_makes_its_frames_the_home_geometry(index: Path, tmp_path: Path) -> None:
@@ -89,7 +91,7 @@ def test_a_wide_cameras_calibration_makes_its_frames_the_home_geometry(index: Pa
     assert eng.reference_domain(a2).same is False and "fleet: 4" in eng.reference_domain(a2).reasons[0]
     assert "correction_p_value" not in r2.extra
     # a file changed after calibrating is caught like any other of the index
-    f = index / "camera_confidence.npy"
+    f = resolve_index(index) / "camera_confidence.npy"  # in the version the calibration made
     f.write_bytes(f.read_bytes()[:-1] + b"\x00")
     with pytest.raises(StoreError, match=r"camera_confidence\.npy: sha256 differs"):
         ReferenceIndex(index)
@@ -105,5 +107,5 @@ def test_calibration_refuses_what_cannot_calibrate(index: Path, tmp_path: Path) 
         calibrate(index, mixed, progress=False)
     rc = _cli("--index", index)
     assert rc.returncode != 0 and "give --images" in rc.stderr
-    assert json.loads((index / "manifest.json").read_text()).get("camera_calibration") is None
+    assert read_manifest(index).get("camera_calibration") is None
     assert imaging.list_images(few)  # the frames are left as they were

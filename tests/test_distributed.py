@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.store.index import BuildPlan, IndexWriter, Reference, StoreError, write_shard
+from app.store.index import BuildPlan, IndexWriter, Reference, StoreError, resolve_index, write_shard
 from index_builder.build import build_index
+from index_builder.grow import add_references
 from tests.helpers import synthetic_torchscript, write_scenes
 
 ARRAYS = ("logits", "coverage", "descriptors", "thumbnails", "sigma_ref", "mean_logits", "calibration")
@@ -24,6 +25,7 @@ def test_ray_engine_builds_the_local_engines_index(tmp_path: Path) -> None:
     local = build_index(refs, tmp_path / "local", net, "thumbnail", batch_size=3, progress=False)
     ray_idx = build_index(refs, tmp_path / "ray", net, "thumbnail", batch_size=3, progress=False, engine="ray",
                           workers=2)  # fmt: skip
+    local, ray_idx = resolve_index(local), resolve_index(ray_idx)
     for name in ARRAYS:
         a = np.load(local / f"{name}.npy", allow_pickle=False)
         b = np.load(ray_idx / f"{name}.npy", allow_pickle=False)
@@ -32,6 +34,19 @@ def test_ray_engine_builds_the_local_engines_index(tmp_path: Path) -> None:
     assert not (ray_idx / "shards").exists()  # merged and removed
     build = json.loads((ray_idx / "manifest.json").read_text())["build"]
     assert build["engine"] == "ray" and build["workers"] == 2
+    # an add on Ray runs only the new images there, and writes the version a local add writes
+    new = write_scenes(tmp_path / "new", 5, "placeC", 300)
+    roots = [local.parent.parent, ray_idx.parent.parent]
+    add_references(roots[0], new, batch_size=2, progress=False)
+    add_references(roots[1], new, batch_size=2, progress=False, engine="ray", workers=2)
+    grown = [resolve_index(r) for r in roots]
+    assert [g.name for g in grown] == ["2", "2"]
+    for name in (*ARRAYS, "calibration_rows", "calibration_neighbours"):
+        a, b = (np.load(g / f"{name}.npy", allow_pickle=False) for g in grown)
+        assert a.shape == b.shape and a.tobytes() == b.tobytes(), name
+    version = json.loads((grown[1] / "manifest.json").read_text())
+    assert version["build"]["engine"] == "ray" and version["build"]["images_last_run"] == 5
+    assert version["version"]["added"] == 5 and not (grown[1] / "shards").exists()
 
 
 def _plan(n: int) -> BuildPlan:

@@ -183,7 +183,7 @@ def test_sighup_swaps_the_index_without_failing_a_request(
     # a corrupt index is refused and the current one keeps serving
     bad = link.parent / "bad"
     shutil.copytree(indexes[1], bad)
-    f = bad / "descriptors.npy"
+    f = bad / "versions" / "1" / "descriptors.npy"
     raw = bytearray(f.read_bytes())
     raw[-5] ^= 0xFF
     f.write_bytes(bytes(raw))
@@ -223,3 +223,68 @@ def test_keys_never_appear_in_logs(server: tuple[Server, Path]) -> None:
     log = srv.stop()
     assert '"status": 200' in log and '"status": 401' in log
     assert KEY not in log and "wrong-secret-123" not in log
+
+
+def test_a_served_index_switches_versions_under_load_without_failing_a_request(tmp_path: Path) -> None:
+    """``index add`` and ``index rollback`` while requests run: the watch picks each version up, none fails."""
+    from index_builder.grow import add_references, rollback
+
+    net = synthetic_torchscript(tmp_path / "net")
+    refs = write_scenes(tmp_path / "refs", 6, "placeA", 0, 240, 320)
+    write_scenes(refs, 6, "placeB", 50, 240, 320)
+    new = write_scenes(tmp_path / "new", 6, "placeC", 90, 240, 320)
+    root = build_index(refs, tmp_path / "index", str(net), "thumbnail", progress=False)
+    srv = Server(root, SIMPLACE_INDEX_WATCH_S="0.2")
+    hdr = {"Authorization": f"Bearer {KEY}"}
+    try:
+        data = body()
+        seen: list[tuple[int, str | None]] = []
+
+        def load(until: threading.Event) -> None:
+            while not until.is_set():
+                try:
+                    r = httpx.post(f"{srv.url}/segment", content=data, timeout=60,
+                                   headers={**hdr, "Content-Type": "image/png"})  # fmt: skip
+                    seen.append((r.status_code, r.headers.get("X-Simplace-Index-Version")))
+                    assert r.status_code != 200 or str(r.json()["index"]["version"]) == seen[-1][1]
+                except httpx.HTTPError:
+                    seen.append((-1, None))
+
+        def wait_for(version: int) -> None:
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                if httpx.get(f"{srv.url}/version", headers=hdr).json()["index"]["version"] == version:
+                    return
+                time.sleep(0.1)
+            raise AssertionError(f"version {version} not served in 30 s")
+
+        stop = threading.Event()
+        clients = [threading.Thread(target=load, args=(stop,)) for _ in range(3)]
+        for t in clients:
+            t.start()
+        time.sleep(0.5)
+        add_references(root, new, weights_dir=None, progress=False)  # version 2, written beside the served one
+        wait_for(2)
+        time.sleep(0.5)
+        rollback(root, 1)
+        wait_for(1)
+        time.sleep(0.5)
+        stop.set()
+        for t in clients:
+            t.join(60)
+        assert httpx.get(f"{srv.url}/version", headers=hdr).json()["index"]["references"] == 12
+        # the server holds a lease on the version it serves (what pruning never removes), moved with each swap
+        from app.store.index import served_versions
+
+        assert served_versions(root) == {1: 1}
+    finally:
+        log = srv.stop()
+    codes = [c for c, _ in seen]
+    assert codes and all(c == 200 for c in codes), (codes, log[-2000:])
+    versions = [v for _, v in seen]
+    assert "1" in versions and "2" in versions, versions
+    assert versions[0] == "1" and versions[-1] == "1"
+    record(
+        "faults: index version switched under load (index add, then rollback)",
+        {"requests": len(codes), "answered 200": codes.count(200), "by version": {v: versions.count(v) for v in "12"}},
+    )

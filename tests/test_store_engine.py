@@ -25,7 +25,7 @@ from app.engine import Engine, EngineError
 from app.models.descriptors import ThumbnailDescriptor, get_descriptor
 from app.models.registry import get_segmenter
 from app.models.segmenter import ModelError
-from app.store.index import ReferenceIndex, StoreError, verify_files
+from app.store.index import ReferenceIndex, StoreError, resolve_index, verify_files
 from index_builder.build import BuildError, build_index
 from research.variants import DOMAIN_BLIND
 from tests.conftest import REPO, needs_assets
@@ -53,6 +53,11 @@ INDEX_FILES = (
     "calibration.npy",
     "corrections.npy",
     "confidence.npy",
+    "logit_sums.npy",
+    "logit_moments.npy",
+    "calibration_rows.npy",
+    "calibration_neighbours.npy",
+    "calibration_coverages.npy",
 )
 
 
@@ -160,7 +165,7 @@ def test_build_resumes_after_kill_to_the_identical_index(
         "4",
     ]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    progress = out.with_name("killed.partial") / "progress.json"
+    progress = out / "versions" / "1.partial" / "progress.json"
     deadline = time.monotonic() + 120
     done = 0
     while time.monotonic() < deadline and proc.poll() is None:
@@ -174,7 +179,8 @@ def test_build_resumes_after_kill_to_the_identical_index(
     assert proc.poll() is None, "the build finished before it could be killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert not out.exists() and 8 <= done < 20  # no half index where a valid one is expected
+    # no half index where a valid one is expected: no version is finished, nothing is current
+    assert not (out / "CURRENT").exists() and not (out / "versions" / "1").exists() and 8 <= done < 20
     rc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     assert rc.returncode == 0, rc.stderr
     # the reference: the same command uninterrupted (same process settings, so the same float rounding)
@@ -195,7 +201,7 @@ def test_build_resumes_after_kill_to_the_identical_index(
 def test_verify_catches_a_flipped_byte(name: str, real_index: Path, tmp_path: Path) -> None:
     bad = tmp_path / "bad"
     shutil.copytree(real_index, bad)
-    f = bad / name
+    f = resolve_index(bad) / name
     data = bytearray(f.read_bytes())
     data[len(data) // 2] ^= 0x01
     f.write_bytes(bytes(data))
@@ -409,15 +415,16 @@ def test_fusion_classes_extend_the_update_to_sky(syn_refs: Path, tmp_path: Path)
     assert not np.array_equal(lab_both[sky_only], a_q[sky_only])  # road + sky: the prior reaches the sky
     with pytest.raises(BuildError, match="'sea' is not a class of the segmenter; it has road, building, sky, void"):
         _syn_build(syn_refs, tmp_path / "bad", fusion_classes=["sea"])
-    m = json.loads((tmp_path / "both" / "manifest.json").read_text())
+    both = resolve_index(tmp_path / "both")
+    m = json.loads((both / "manifest.json").read_text())
     m["fusion_classes"] = [2, 0]
-    (tmp_path / "both" / "manifest.json").write_text(json.dumps(m))
+    (both / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(StoreError, match=r"fusion_classes \[2, 0\] must list class indices with the road class first"):
         ReferenceIndex(tmp_path / "both", verify=False)
 
 
 def test_an_index_of_the_previous_format_asks_for_a_rebuild(syn_refs: Path, tmp_path: Path) -> None:
-    out = _syn_build(syn_refs, tmp_path / "idx")
+    out = resolve_index(_syn_build(syn_refs, tmp_path / "idx"))
     m = json.loads((out / "manifest.json").read_text())
     m["format_version"] = 1
     (out / "manifest.json").write_text(json.dumps(m))
@@ -426,9 +433,12 @@ def test_an_index_of_the_previous_format_asks_for_a_rebuild(syn_refs: Path, tmp_
 
 
 def test_partial_build_is_not_an_index(syn_refs: Path, tmp_path: Path) -> None:
-    (tmp_path / "idx.partial").mkdir()
-    with pytest.raises(StoreError, match="unfinished build"):
+    (tmp_path / "idx" / "versions" / "1.partial").mkdir(parents=True)
+    with pytest.raises(StoreError, match=r"unfinished build is in .*1\.partial: run the same build command again"):
         ReferenceIndex(tmp_path / "idx")
+    (tmp_path / "old.partial").mkdir()  # a build from before versions left its partial folder beside the index
+    with pytest.raises(StoreError, match="unfinished build"):
+        ReferenceIndex(tmp_path / "old")
 
 
 def test_full_disk_is_a_clear_error(syn_refs: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -442,7 +452,7 @@ def test_full_disk_is_a_clear_error(syn_refs: Path, tmp_path: Path, monkeypatch:
     monkeypatch.setattr(store.os, "posix_fallocate", full)
     with pytest.raises(BuildError, match=r"disk .* is full") as err:
         _syn_build(syn_refs, tmp_path / "idx")
-    assert not (tmp_path / "idx").exists()
+    assert not (tmp_path / "idx" / "CURRENT").exists() and not (tmp_path / "idx" / "versions" / "1").exists()
     record("faults: full disk during the build", {"outcome": str(err.value)[:160], "index left at --out": "none"})
 
 
@@ -506,7 +516,7 @@ def syn_index_once(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("syn-verify")
     refs = write_scenes(root / "refs", 6, "placeA", 0)
     write_scenes(refs, 6, "placeB", 100)
-    return _syn_build(refs, root / "idx")
+    return resolve_index(_syn_build(refs, root / "idx"))  # the version folder: an index folder of its own
 
 
 @pytest.mark.parametrize("name", INDEX_FILES)
@@ -581,7 +591,7 @@ def test_from_index_loads_what_the_index_names_and_passes_each_setting_on(tmp_pa
     assert eng.segmenter.name == "colournet" and eng.descriptor.name == "thumbnail"
     assert Engine.from_index(index).confidence_test is True  # the default runs the confidence test
     # verification is on unless turned off: a changed byte is refused, and opens when asked not to check
-    f = index / "coverage.npy"
+    f = resolve_index(index) / "coverage.npy"
     data = bytearray(f.read_bytes())
     data[-1] ^= 0x01
     f.write_bytes(bytes(data))
@@ -592,9 +602,9 @@ def test_from_index_loads_what_the_index_names_and_passes_each_setting_on(tmp_pa
     f.write_bytes(bytes(data))
     # without the build's own settings, the manifest's names are used: a TorchScript network's name is not
     # a registry entry nor a file, and the error says so
-    m = json.loads((index / "manifest.json").read_text())
+    m = json.loads((resolve_index(index) / "manifest.json").read_text())
     m["build_settings"].pop("segmenter")
-    (index / "manifest.json").write_text(json.dumps(m))
+    (resolve_index(index) / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(EngineError, match="built with segmenter 'colournet', which is neither a registry name"):
         Engine.from_index(index)
 
@@ -656,11 +666,11 @@ def test_a_network_file_takes_its_working_scale_from_its_sidecar(tmp_path: Path)
 @needs_assets
 def test_queries_run_at_the_working_scale_the_index_was_built_at(real_index: Path, weights_dir: Path,
                                                                  tmp_path: Path) -> None:  # fmt: skip
-    m = json.loads((real_index / "manifest.json").read_text())
+    m = json.loads((resolve_index(real_index) / "manifest.json").read_text())
     assert m["build_settings"]["input_short_side"] is None and m["reference_size"] == [360, 480]
     assert Engine.from_index(real_index, weights_dir).segmenter.preprocessing.short_side == 352  # the network's
     copy = tmp_path / "index"
-    shutil.copytree(real_index, copy)
+    shutil.copytree(resolve_index(real_index), copy)
     m["build_settings"]["input_short_side"] = 384  # as `index build --input-short-side 384` records it
     (copy / "manifest.json").write_text(json.dumps(m))
     eng = Engine.from_index(copy, weights_dir, verify=False)

@@ -95,6 +95,7 @@ class SegmentResponse(BaseModel):
 
 class NeighboursResponse(BaseModel):
     source: str = Field(description="request or reference")
+    index_version: int | None = Field(None, description="the index version the neighbours were found in")
     request_id: str | None = None
     reference_id: int | None = None
     k: int

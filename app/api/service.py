@@ -6,6 +6,7 @@ Built once in the lifespan and reached through typed dependencies; no globals.
 from __future__ import annotations
 
 import asyncio
+import contextvars
 import hmac
 import logging
 import os
@@ -26,8 +27,11 @@ from app.api.errors import ApiError
 from app.api.schemas import SegmentResponse
 from app.engine import Engine
 from app.settings import Settings
+from app.store.index import is_versioned, resolve_index, write_lease
 
 log = logging.getLogger("simplace.service")
+#: Per request (set by the middleware): what the answer was computed with, for its X-Simplace-Index-Version.
+ANSWER_INFO: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("answer_info", default=None)
 T = TypeVar("T")
 
 STAGE_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
@@ -79,6 +83,13 @@ class Record:
         return await asyncio.wrap_future(self.pictures)
 
 
+def note_index_version(version: int | None) -> None:
+    """Name the index version an answer came from (its X-Simplace-Index-Version), where not already named."""
+    info = ANSWER_INFO.get()
+    if info is not None and version is not None:
+        info.setdefault("index_version", version)
+
+
 class Service:
     def __init__(self, settings: Settings, engine_factory: EngineFactory) -> None:
         self.settings = settings
@@ -91,6 +102,7 @@ class Service:
         self._reload_again = False
         self.index_path: Path | None = settings.index
         self.index_real: str | None = None
+        self._lease_path: Path | None = None
         self.pool = ThreadPoolExecutor(max_workers=settings.max_concurrency, thread_name_prefix="simplace-work")
         self.admission = Admission(
             settings.max_concurrency + settings.max_queue,
@@ -110,6 +122,7 @@ class Service:
         eng = self._engine
         if eng is None:
             raise ApiError(503, "not_ready", self.ready_reason, {"Retry-After": str(self.settings.retry_after_s)})
+        note_index_version(eng.index.version)  # the first engine a request takes is the one its answer comes from
         return eng
 
     @property
@@ -138,10 +151,14 @@ class Service:
         eng = self.load(self.index_path)
         with self._engine_lock:
             self._engine = eng
-            self.index_real = os.path.realpath(self.index_path)
+            self.index_real = os.path.realpath(eng.index.path)
+        self._lease(eng)
         self.ready = True
         self.ready_reason = "ready"
-        log.info("index loaded", extra={"index": str(self.index_path), "references": len(eng.index)})
+        log.info(
+            "index loaded",
+            extra={"index": str(self.index_path), "version": eng.index.version, "references": len(eng.index)},
+        )
 
     def reload(self) -> bool:
         """Load the configured index path anew beside the old engine; swap only if it verifies and answers.
@@ -183,17 +200,44 @@ class Service:
             return False
         with self._engine_lock:
             self._engine = eng
-            self.index_real = os.path.realpath(self.index_path)
+            self.index_real = os.path.realpath(eng.index.path)
+        self._lease(eng)
         self.ready = True
         self.ready_reason = "ready"
         self.metrics.reloads.labels("swapped").inc()
-        log.info("index swapped", extra={"index": str(self.index_path), "references": len(eng.index)})
+        log.info(
+            "index swapped",
+            extra={"index": str(self.index_path), "version": eng.index.version, "references": len(eng.index)},
+        )
         return True
 
+    def _real_path(self) -> str | None:
+        """The folder the index path names now: a version folder for a versioned index (its CURRENT followed)."""
+        if self.index_path is None:
+            return None
+        try:
+            return os.path.realpath(resolve_index(self.index_path))
+        except Exception:  # a CURRENT being replaced or unreadable: the next poll sees it
+            return self.index_real
+
+    def _lease(self, eng: Engine) -> None:
+        """Tell the index which version this process serves, so that pruning keeps it."""
+        if self.index_path is None or eng.index.version is None or not is_versioned(self.index_path):
+            return
+        try:
+            self._lease_path = write_lease(self.index_path, eng.index.version)
+        except OSError as e:  # a read-only index volume: nothing prunes it from here either
+            log.warning("could not record the version served", extra={"reason": str(e)})
+
+    def drop_lease(self) -> None:
+        if self._lease_path is not None:
+            self._lease_path.unlink(missing_ok=True)
+
     def index_changed(self) -> bool:
+        """Whether the index path now names another folder (a new CURRENT, or a moved link)."""
         if self.index_path is None or self.index_real is None:
             return False
-        return os.path.realpath(self.index_path) != self.index_real
+        return self._real_path() != self.index_real
 
     # ------------------------------------------------------------------ auth
     def key_id(self, token: str | None) -> str:
@@ -269,3 +313,4 @@ class Service:
 
     def shutdown(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=False)
+        self.drop_lease()

@@ -116,6 +116,22 @@ def prior_correction(
     Positive where the template's labels bring the coverage closer to the top-l mean (step 7 of the
     module docstring); the references' own values are the index's ``corrections``.
     """
+    before, after = corrected_coverages(query_labels, template_labels, union, n_classes, query_coverage)
+    return correction_between(before, after, coverage_l)
+
+
+def corrected_coverages(
+    query_labels: NDArray[np.integer],
+    template_labels: NDArray[np.integer],
+    union: NDArray[np.bool_],
+    n_classes: int,
+    query_coverage: NDArray[np.floating] | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The query's class coverage, and the same with the template's labels inside ``union``.
+
+    ``prior_correction`` compares both with the top-l mean; an index keeps them per reference, so that a
+    change of a reference's top-l that leaves its top-k (its template) alone costs no pixel work.
+    """
     a_q = np.asarray(query_labels, dtype=np.int64)
     a_s = np.asarray(template_labels, dtype=np.int64)
     n_pix = a_q.size
@@ -123,14 +139,20 @@ def prior_correction(
         counts = np.bincount(a_q.reshape(-1), minlength=n_classes)[:n_classes].astype(np.float64)
     else:
         counts = np.asarray(query_coverage, dtype=np.float64) * n_pix
-    t0 = coverage_deviation(counts / n_pix, coverage_l)
     inside = union.reshape(-1)
     moved = (
         counts
         - np.bincount(a_q.reshape(-1)[inside], minlength=n_classes)[:n_classes]
         + np.bincount(a_s.reshape(-1)[inside], minlength=n_classes)[:n_classes]
     )
-    return t0 - coverage_deviation(moved / n_pix, coverage_l)
+    return counts / n_pix, moved / n_pix
+
+
+def correction_between(
+    before: NDArray[np.floating], after: NDArray[np.floating], coverage_l: NDArray[np.floating]
+) -> float:
+    """``t(before) - t(after)`` against the top-l mean coverage (``prior_correction`` from its two coverages)."""
+    return coverage_deviation(before, coverage_l) - coverage_deviation(after, coverage_l)
 
 
 def correction_explains(p: float, n_reference: int, alpha: float = DEFAULT_ALPHA) -> bool:

@@ -23,6 +23,27 @@ Layout of an index folder (format version 3)::
 Arrays are plain ``.npy`` files read with ``allow_pickle=False``; the large ones are memory-mapped, so
 an index may be larger than RAM. A build writes into ``<out>.partial/`` (with ``progress.json`` for
 resuming) and renames it to ``<out>`` only once everything is written and hashed.
+
+Per-reference rows behind the set-wide statistics, so that ``simplace index add|remove`` need not read
+every row again (optional: an index without them is recomputed in full)::
+
+    logit_sums.npy     (C, h, w) float64 sum of every reference's stored logits (mean_logits = sums / N)
+    logit_moments.npy  (3, C) float64 per argmax class: pixel count, sum and sum of squares of its logit
+    calibration_rows.npy        (N, 2) float64 each reference's coverage deviation and prior correction
+                                (NaN where it is not calibrated); calibration.npy / corrections.npy sort them
+    calibration_neighbours.npy  (N, l) int64 the neighbours each was calibrated against (-1: none)
+    calibration_coverages.npy   (N, 2, C) float64 its coverage before and after its template's labels
+    changes.json       what this version added and removed, by reference name
+
+A versioned index (what ``simplace index build`` writes) is a folder of numbered, immutable versions, each
+an index folder as above, and a pointer to the one in use::
+
+    CURRENT            the number of the version served (replaced in one rename: a switch is atomic)
+    versions/<N>/      version N; ``versions/<N>.partial/`` while it is being written
+    serving/<host>-<pid>.json  one per server, naming the version it serves (pruning never removes it)
+
+Every reader takes the root or a version folder alike (``resolve_index``). A version that adds or removes
+little hard-links the files it shares with its parent, so versions cost the disk only what changed.
 """
 
 from __future__ import annotations
@@ -33,6 +54,7 @@ import json
 import math
 import os
 import shutil
+import socket
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -61,6 +83,16 @@ AUTO_HNSW_MAX = 2_000_000
 #: descriptors of 3072 values are 1.2 GB, see benchmarks/performance/replica_memory.py).
 AUTO_RAW_VECTOR_MAX_BYTES = 4 * 2**30
 SEARCH_TYPES = ("auto", "flat", "hnsw", "ivf", "ivfpq")
+#: The versioned layout: the pointer to the version in use, the versions, and the servers' leases.
+CURRENT = "CURRENT"
+VERSIONS = "versions"
+SERVING = "serving"
+CHANGES = "changes.json"
+#: How many versions ``index build|add|remove|calibrate`` keep (newest first; 0: all); SIMPLACE_INDEX_KEEP_VERSIONS.
+DEFAULT_KEEP_VERSIONS = 5
+#: The per-reference statistics an add or remove updates instead of reading every row again.
+STATISTICS_FILES = ("logit_sums.npy", "logit_moments.npy", "calibration_rows.npy", "calibration_neighbours.npy",
+                    "calibration_coverages.npy")  # fmt: skip
 HNSW_M = 32
 #: Search-time recall knobs, from benchmarks/performance/scale.py --sweep: at 1e5 clustered references efSearch 512
 #: reaches recall@20 0.96 in 0.95 ms and nprobe 128 0.97 in 0.54 ms (128 / 16 gave 0.69 / 0.84).
@@ -201,6 +233,8 @@ class BuildPlan:
     fusion_classes: list[int] | None = None
     #: (H, W) of the reference images, whose geometry the stored grid keeps (the first image's).
     reference_size: tuple[int, int] | None = None
+    #: For a version made from another: its parent's number and manifest sha256, the operation and its counts.
+    lineage: dict[str, Any] | None = None
 
     @property
     def targets(self) -> list[int]:
@@ -303,14 +337,18 @@ class IndexWriter:
             return []
         return sorted(d for d in self.shard_dir.iterdir() if d.is_dir() and (d / SHARD_IDS).is_file())
 
-    def merge_shards(self, shards: Sequence[Path]) -> None:
-        """Copy every shard's rows to their ids; every reference must be covered exactly once. Then durable."""
+    def merge_shards(self, shards: Sequence[Path], first: int = 0) -> None:
+        """Copy every shard's rows to their ids; every reference from ``first`` on must be covered exactly once
+        (those before it were written here). Then durable."""
         n = len(self.plan.references)
         seen = np.zeros(n, dtype=bool)
+        seen[:first] = True
         for shard in shards:
             ids, rows = read_shard(shard, self._names())
             if ids.size and (ids.min() < 0 or ids.max() >= n):
                 raise StoreError(f"shard {shard} holds ids outside 0..{n - 1}")
+            if ids.size and ids.min() < first:
+                raise StoreError(f"shard {shard} holds ids below {first}, rows this index already has")
             if seen[ids].any():
                 raise StoreError(f"shard {shard} repeats rows another shard wrote")
             seen[ids] = True
@@ -320,7 +358,8 @@ class IndexWriter:
                     raise StoreError(f"shard {shard}: {name} is {values.shape}, expected {(ids.size, *want)}")
                 self._arrays[name][ids] = values
         if not seen.all():
-            raise StoreError(f"the shards cover {int(seen.sum())} of {n} references")
+            after = f" after the first {first}" if first else ""
+            raise StoreError(f"the shards cover {int(seen.sum()) - first} of {n - first} references{after}")
         self.checkpoint(n, {})
         shutil.rmtree(self.shard_dir, ignore_errors=True)
 
@@ -330,8 +369,11 @@ class IndexWriter:
         manifest_extra: dict[str, Any],
         search: str,
         skipped: Sequence[dict[str, str]],
+        changes: dict[str, list[str]] | None = None,
     ) -> Path:
-        """Write the derived files, the FAISS index and the manifest, then move the index into place."""
+        """Write the derived files, the FAISS index and the manifest, then move the index into place.
+
+        ``changes``: the reference names a version added and removed (written to changes.json)."""
         p = self.plan
         n = len(p.references)
         if self.done != n:
@@ -344,6 +386,8 @@ class IndexWriter:
         desc = np.asarray(self._arrays["descriptors"])
         faiss.write_index(build_search_index(desc, kind), str(self.partial / "search.faiss"))
         _write_json_atomic(self.partial / REFERENCES, [asdict(r) for r in p.references])
+        if changes is not None:
+            _write_json_atomic(self.partial / CHANGES, changes)
         self._arrays.clear()
         (self.partial / PROGRESS).unlink(missing_ok=True)
         shutil.rmtree(self.shard_dir, ignore_errors=True)  # an interrupted distributed run's leftovers
@@ -375,6 +419,10 @@ class IndexWriter:
                 "max": float(cov[:, p.road_class].max()),
             },
             "build_settings": p.settings,
+            "version": {
+                "number": int(self.out.name) if self.out.name.isdigit() else None,
+                **(p.lineage or {"parent": None, "operation": "build", "added": n, "removed": 0}),
+            },
             "skipped": list(skipped),
             "files": files,
         }
@@ -443,13 +491,16 @@ def _fsync_dir(path: Path) -> None:
 # ----------------------------------------------------------------------------- reading
 
 
-def read_manifest(path: Path) -> dict[str, Any]:
-    mpath = Path(path) / MANIFEST
+def read_manifest(path: Path | str) -> dict[str, Any]:
+    """The manifest of an index folder, or of the version a versioned root's CURRENT names."""
+    path = resolve_index(path)
+    mpath = path / MANIFEST
     if not mpath.is_file():
-        partial = Path(path).with_name(Path(path).name + PARTIAL_SUFFIX)
+        partials = [path.with_name(path.name + PARTIAL_SUFFIX), *sorted((path / VERSIONS).glob("*" + PARTIAL_SUFFIX))]
+        partial = next((q for q in partials if q.exists()), None)
         hint = (
             f" (an unfinished build is in {partial}: run the same build command again to resume)"
-            if partial.exists()
+            if partial is not None
             else ""
         )
         raise StoreError(f"{path} is not an index: {MANIFEST} is missing{hint}")
@@ -476,7 +527,7 @@ def read_manifest(path: Path) -> dict[str, Any]:
 
 def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str]:
     """Recompute every checksum and check shapes against the manifest; returns the problems found."""
-    root = Path(path)
+    root = resolve_index(path)
     m = manifest or read_manifest(root)
     problems: list[str] = []
     files: dict[str, str] = m.get("files", {})
@@ -508,6 +559,10 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
         expect["gt_logits.npy"] = (n, c, h, w)
     if m.get("thumbnail_size"):
         expect["thumbnails.npy"] = (n, *m["thumbnail_size"], 3)
+    if "calibration_rows.npy" in files:
+        ll = np.load(root / "calibration_neighbours.npy", mmap_mode="r", allow_pickle=False).shape[-1:]
+        expect.update({"logit_sums.npy": (c, h, w), "logit_moments.npy": (3, c), "calibration_rows.npy": (n, 2),
+                       "calibration_neighbours.npy": (n, *ll), "calibration_coverages.npy": (n, 2, c)})  # fmt: skip
     if m.get("camera_calibration"):
         cam = m["camera_calibration"]
         expect.update({CAMERA_FILES[0]: (cam["tested"],), CAMERA_FILES[1]: (cam["tested"],),
@@ -541,10 +596,17 @@ CAMERA_FILES = ("camera_calibration.npy", "camera_corrections.npy", "camera_conf
 def write_camera_calibration(path: Path | str, arrays: Sequence[NDArray[Any]] | None, info: dict[str, Any]) -> None:
     """Give an index a camera calibration (``arrays`` in ``CAMERA_FILES`` order), or remove it (None).
 
-    The files are written beside the index under temporary names, then the manifest, which lists them with
-    their sha256 and describes the calibration, replaces the old one in one rename: a reader sees the old
-    manifest or the new one, and the service's reload picks the new one up like a rebuilt index.
+    A versioned index gets a new version holding them (the other files hard-linked), made current in one
+    rename. An index folder from before versions is changed in place: the files are written under temporary
+    names, then the manifest, which lists them with their sha256, replaces the old one in one rename.
     """
+    if is_versioned(path):  # versions are immutable: the calibrated index is a new version
+        replace: dict[str, NDArray[Any] | None] = {name: None for name in CAMERA_FILES}
+        if arrays is not None:
+            replace.update(zip(CAMERA_FILES, arrays, strict=True))
+        derive_version(path, replace, {"camera_calibration": info} if arrays is not None else {},
+                       "calibrate" if arrays is not None else "calibrate --clear", ("camera_calibration",))  # fmt: skip
+        return
     root = Path(path)
     m = read_manifest(root)
     files = dict(m["files"])
@@ -573,12 +635,222 @@ def write_camera_calibration(path: Path | str, arrays: Sequence[NDArray[Any]] | 
     _fsync_dir(root)
 
 
+# ----------------------------------------------------------------------------- versions
+
+
+def is_versioned(root: Path | str) -> bool:
+    """Whether ``root`` is a versioned index (a CURRENT pointer over numbered versions)."""
+    return (Path(root) / CURRENT).is_file()
+
+
+def current_version(root: Path | str) -> int:
+    """The number CURRENT points at."""
+    path = Path(root) / CURRENT
+    try:
+        return int(path.read_text().strip())
+    except (OSError, ValueError) as e:
+        raise StoreError(f"{path} does not name a version ({e}); point it at one with `simplace index rollback`") from e
+
+
+def version_dir(root: Path | str, number: int) -> Path:
+    return Path(root) / VERSIONS / str(number)
+
+
+def resolve_index(path: Path | str) -> Path:
+    """The folder whose files are read: a version folder as given, or the version a root's CURRENT names."""
+    p = Path(path)
+    if not (p / MANIFEST).is_file() and is_versioned(p):
+        return version_dir(p, current_version(p))
+    return p
+
+
+def version_numbers(root: Path | str) -> list[int]:
+    """The finished versions of a versioned index, oldest first."""
+    folder = Path(root) / VERSIONS
+    if not folder.is_dir():
+        return []
+    return sorted(int(d.name) for d in folder.iterdir() if d.name.isdigit() and (d / MANIFEST).is_file())
+
+
+def next_version_dir(root: Path | str) -> Path:
+    """Where the next version is written (its ``.partial`` sibling is resumed if a run was interrupted)."""
+    return version_dir(root, max(version_numbers(root), default=0) + 1)
+
+
+def set_current(root: Path | str, number: int) -> None:
+    """Point CURRENT at version ``number`` in one rename (a server's reload sees the old or the new, never half)."""
+    root = Path(root)
+    if number not in version_numbers(root):
+        have = ", ".join(map(str, version_numbers(root))) or "none"
+        raise StoreError(f"{root} has no version {number}; it has: {have}")
+    tmp = root / f".{CURRENT}.tmp"
+    with tmp.open("w") as f:
+        f.write(f"{number}\n")
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(root / CURRENT)
+    _fsync_dir(root)
+
+
+def version_summary(root: Path | str) -> list[dict[str, Any]]:
+    """Each version's number, creation time, parent, operation, counts and whether it is current or served."""
+    root = Path(root)
+    current = current_version(root) if is_versioned(root) else None
+    served = served_versions(root)
+    out = []
+    for n in version_numbers(root):
+        m = json.loads((version_dir(root, n) / MANIFEST).read_text())
+        v = m.get("version", {})
+        out.append({
+            "version": n, "created": m.get("created"), "parent": v.get("parent"), "operation": v.get("operation"),
+            "added": v.get("added", 0), "removed": v.get("removed", 0), "references": m["counts"]["references"],
+            "current": n == current, "served_by": served.get(n, 0),
+        })  # fmt: skip
+    return out
+
+
+def _lease_alive(lease: dict[str, Any]) -> bool:
+    """A lease from this host whose process is gone is stale; one from another host is taken as live."""
+    if lease.get("host") != socket.gethostname():
+        return True
+    try:
+        os.kill(int(lease.get("pid", -1)), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, ValueError, OverflowError):
+        return True
+    return True
+
+
+def served_versions(root: Path | str) -> dict[int, int]:
+    """Version -> how many live servers hold a lease on it."""
+    folder = Path(root) / SERVING
+    counts: dict[int, int] = {}
+    if not folder.is_dir():
+        return counts
+    for f in folder.glob("*.json"):
+        try:
+            lease = json.loads(f.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        if _lease_alive(lease):
+            counts[int(lease["version"])] = counts.get(int(lease["version"]), 0) + 1
+    return counts
+
+
+def write_lease(root: Path | str, number: int) -> Path:
+    """Record that this process serves version ``number`` of ``root`` (replaced on every swap)."""
+    folder = Path(root) / SERVING
+    folder.mkdir(exist_ok=True)
+    path = folder / f"{socket.gethostname()}-{os.getpid()}.json"
+    _write_json_atomic(path, {"version": number, "host": socket.gethostname(), "pid": os.getpid(),
+                              "since": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")})  # fmt: skip
+    return path
+
+
+def keep_versions_setting(given: int | None = None) -> int:
+    """``given``, else $SIMPLACE_INDEX_KEEP_VERSIONS, else DEFAULT_KEEP_VERSIONS."""
+    if given is not None:
+        return given
+    raw = os.environ.get("SIMPLACE_INDEX_KEEP_VERSIONS", "")
+    try:
+        return int(raw) if raw.strip() else DEFAULT_KEEP_VERSIONS
+    except ValueError:
+        raise StoreError(f"SIMPLACE_INDEX_KEEP_VERSIONS must be a whole number, got {raw!r}") from None
+
+
+def prune_versions(root: Path | str, keep: int | None = None) -> list[int]:
+    """Delete all but the newest ``keep`` versions (0: none deleted; None: the setting); never the current
+    one or one a server holds a lease on. Returns the numbers deleted."""
+    keep = keep_versions_setting(keep)
+    if keep < 0:
+        raise StoreError(f"keep must be 0 (all) or more, got {keep}")
+    root = Path(root)
+    numbers = version_numbers(root)
+    if keep == 0 or len(numbers) <= keep:
+        return []
+    protected = set(numbers[-keep:]) | {current_version(root)} | set(served_versions(root))
+    gone = [n for n in numbers if n not in protected]
+    for n in gone:
+        folder = version_dir(root, n)
+        trash = folder.with_name(f".{n}.deleting")  # renamed first: a reader never sees half a version
+        folder.replace(trash)
+        shutil.rmtree(trash, ignore_errors=True)
+    return gone
+
+
+def derive_version(
+    root: Path | str,
+    replace: dict[str, NDArray[Any] | None],
+    manifest_changes: dict[str, Any],
+    operation: str,
+    drop_manifest_keys: Sequence[str] = (),
+) -> Path:
+    """A new version from the current one: every file hard-linked (copied where links fail) except those in
+    ``replace`` (written anew, or left out for None), the manifest updated; then CURRENT points at it."""
+    root = Path(root)
+    parent_no = current_version(root)
+    parent = version_dir(root, parent_no)
+    m = read_manifest(parent)
+    out = next_version_dir(root)
+    tmp = out.with_name(out.name + PARTIAL_SUFFIX)
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    files = dict(m["files"])
+    for name in m["files"]:
+        if name in replace or name == CHANGES:
+            files.pop(name)
+            continue
+        try:
+            os.link(parent / name, tmp / name)
+        except OSError:
+            shutil.copy2(parent / name, tmp / name)
+    for name, values in replace.items():
+        if values is None:
+            continue
+        with (tmp / name).open("wb") as f:
+            np.save(f, np.ascontiguousarray(values), allow_pickle=False)
+            f.flush()
+            os.fsync(f.fileno())
+        files[name] = sha256_file(tmp / name)
+    manifest = {k: v for k, v in m.items() if k not in drop_manifest_keys}
+    manifest.update(manifest_changes)
+    manifest["created"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    manifest["version"] = lineage(out, parent_no, m, operation, 0, 0)
+    manifest["files"] = files
+    _write_json_atomic(tmp / MANIFEST, manifest)
+    _fsync_dir(tmp)
+    tmp.replace(out)
+    set_current(root, int(out.name))
+    return out
+
+
+def lineage(out: Path, parent: int | None, parent_manifest: dict[str, Any] | None, operation: str, added: int,
+            removed: int) -> dict[str, Any]:  # fmt: skip
+    """The manifest's ``version`` record: number, parent (and its manifest's segmenter / descriptor) and change."""
+    return {
+        "number": int(out.name) if out.name.isdigit() else None,
+        "parent": parent,
+        "operation": operation,
+        "added": added,
+        "removed": removed,
+        "parent_created": parent_manifest.get("created") if parent_manifest else None,
+    }
+
+
+def descriptor_sha256(info: dict[str, Any]) -> str:
+    """The sha256 of a descriptor's configuration (its name, size and any weights it names)."""
+    return hashlib.sha256(json.dumps(info, sort_keys=True).encode()).hexdigest()
+
+
 class ReferenceIndex:
     """A read-only index: search, stored logits (memory-mapped), coverages and set-wide statistics."""
 
     def __init__(self, path: Path | str, verify: bool = True, search_effort: int | None = None) -> None:
-        """Open an index; ``search_effort`` overrides the approximate search's efSearch / nprobe."""
-        self.path = Path(path)
+        """Open an index (a versioned root's current version, or a version folder); ``search_effort``
+        overrides the approximate search's efSearch / nprobe."""
+        self.root = Path(path)
+        self.path = resolve_index(path)
         self.manifest = read_manifest(self.path)
         if verify:
             problems = verify_files(self.path, self.manifest)
@@ -634,6 +906,12 @@ class ReferenceIndex:
         return list(self.manifest["class_names"])
 
     @property
+    def version(self) -> int | None:
+        """The version number served (None for an index folder written before versions)."""
+        v = self.manifest.get("version", {}).get("number")
+        return None if v is None else int(v)
+
+    @property
     def road_class(self) -> int:
         return int(self.manifest["road_class"])
 
@@ -658,6 +936,7 @@ class ReferenceIndex:
         m = self.manifest
         return {
             "path": str(self.path),
+            "version": self.version,
             "created": m["created"],
             "manifest_sha256": self._manifest_sha256,
             "references": m["counts"]["references"],
@@ -742,6 +1021,13 @@ class ReferenceIndex:
         for i, row in zip(order, rows, strict=True):
             torch.from_numpy(decoded[i]).copy_(torch.from_numpy(row))
         return decoded
+
+    def statistics_rows(self) -> dict[str, NDArray[Any]] | None:
+        """The per-reference rows behind the set-wide statistics (``STATISTICS_FILES`` by stem), or None for
+        an index built without them (an add or remove then recomputes the statistics from every row)."""
+        if not all(name in self.manifest["files"] for name in STATISTICS_FILES):
+            return None
+        return {name[: -len(".npy")]: np.load(self.path / name, allow_pickle=False) for name in STATISTICS_FILES}
 
     def thumbnail(self, ref_id: int) -> NDArray[np.uint8]:
         if self.thumbnails is None:

@@ -31,6 +31,7 @@ from app.core.methods import PRODUCT
 from app.engine import Engine
 from app.evaluation.cameras import CAMERAS, query_frame
 from app.evaluation.evaluate import evaluate
+from app.store.index import MANIFEST, read_manifest, resolve_index
 from benchmarks.accuracy import prepare
 from index_builder.build import build_index
 from index_builder.calibrate import calibrate
@@ -97,7 +98,7 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
                                "calibrate_camera": calibrate_camera, "networks": {}}  # fmt: skip
     for net in networks:
         idx = prepare.index_dir(work, net, descriptor, protocol, fusion)
-        if not (idx / "manifest.json").is_file():
+        if not (resolve_index(idx) / MANIFEST).is_file():
             t0 = time.perf_counter()
             build_index(data / "refs", idx, net, descriptor, labels=data / "refs_labels", gt_priors=True,
                         weights_dir=assets / "weights", label_map="camvid",
@@ -127,8 +128,9 @@ def _camera_calibrated(idx: Path, data: Path, work: Path, camera: str, assets: P
     """A copy of ``idx`` calibrated on the references' own frames as ``camera`` takes them (NOTES section 14):
     the fleet's camera driven where the references were, each frame kept from retrieving its own drive."""
     cal_idx = idx.with_name(f"{idx.name}-calibrated-{camera}")
-    if (cal_idx / "manifest.json").is_file():
+    if (resolve_index(cal_idx) / MANIFEST).is_file() and read_manifest(cal_idx).get("camera_calibration"):
         return cal_idx
+    shutil.rmtree(cal_idx, ignore_errors=True)  # a copy an interrupted run left uncalibrated
     frames = work / f"calibration-frames-{camera}"
     frames.mkdir(parents=True, exist_ok=True)
     for f in sorted((data / "refs").iterdir()):

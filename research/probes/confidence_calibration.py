@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 from pathlib import Path
 
 import numpy as np
 
 from app.core.calibrated import DEFAULT_ALPHA
+from app.store.index import ReferenceIndex
 from research.common import CONDITIONS, p_low
 
 
@@ -31,7 +31,7 @@ def main() -> None:
     ap.add_argument("--assets", type=Path, required=True)
     args = ap.parse_args()
     split = {Path(r["image"]).name: r["split"] for r in csv.DictReader((args.assets / "camvid/index.csv").open())}
-    names = [r["name"] for r in json.loads((args.index / "references.json").read_text())]
+    names = [r.name for r in ReferenceIndex(args.index, verify=False).references]
     val = np.array([split.get(Path(n).name) == "val" for n in names])
     for net in sorted(d for d in args.explore.iterdir() if d.is_dir()):
         conf = np.load(net / "references.npz")["conf"]

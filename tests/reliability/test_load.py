@@ -244,9 +244,9 @@ def test_builder_killed_at_random_points_resumes_identically(tmp_path: Path) -> 
                 proc.send_signal(signal.SIGKILL)
                 proc.wait()
                 kills += 1
-            if (out / "manifest.json").is_file() or kills > 12:
+            if (out / "CURRENT").is_file() or kills > 12:
                 break
-        if not (out / "manifest.json").is_file():
+        if not (out / "CURRENT").is_file():
             assert subprocess.run(cmd(out), cwd=REPO, capture_output=True).returncode == 0
         got = ReferenceIndex(out)
         np.testing.assert_array_equal(got.logits, ref.logits)

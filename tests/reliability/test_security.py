@@ -12,7 +12,7 @@ import torch
 
 from app.models import registry
 from app.models.weights import WeightsError
-from app.store.index import ReferenceIndex, StoreError, sha256_file
+from app.store.index import ReferenceIndex, StoreError, resolve_index, sha256_file
 from index_builder.build import build_index
 from tests.helpers import synthetic_torchscript, write_scenes
 from tests.reliability.report import RESULTS, record
@@ -48,6 +48,7 @@ def test_an_object_array_in_an_index_is_refused_even_with_a_matching_manifest(tm
     refs = write_scenes(tmp_path / "refs", 4, "placeA", 0)
     write_scenes(refs, 4, "placeB", 50)
     index = build_index(refs, tmp_path / "idx", str(synthetic_torchscript(tmp_path / "net")), progress=False)
+    index = resolve_index(index)  # the version folder, whose files are read
     # an attacker with write access replaces an array AND fixes its checksum in the manifest
     bad = np.empty(8, dtype=object)
     bad[:] = [Exploit()] * 8

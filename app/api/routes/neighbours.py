@@ -17,6 +17,7 @@ from app.api.routes.common import (
     neighbour_out,
 )
 from app.api.schemas import NeighboursResponse
+from app.api.service import note_index_version
 
 router = APIRouter()
 
@@ -48,8 +49,10 @@ async def neighbours(
         )
     if request_id is not None:
         p = service.recall(request_id, key).answer
-        return NeighboursResponse(source="request", request_id=request_id, k=p.k, l=p.l,
-                                  neighbours=p.neighbours or [], omega=p.omega, coverage=p.coverage,
+        version = p.index.get("version")
+        note_index_version(version if isinstance(version, int) else None)
+        return NeighboursResponse(source="request", request_id=request_id, index_version=p.index.get("version"),
+                                  k=p.k, l=p.l, neighbours=p.neighbours or [], omega=p.omega, coverage=p.coverage,
                                   debug_url=p.debug_url)  # fmt: skip
     engine = service.engine
     assert reference_id is not None
@@ -64,6 +67,7 @@ async def neighbours(
         return NeighboursResponse(
             source="reference",
             reference_id=reference_id,
+            index_version=engine.index.version,
             k=kk,
             l=ll,
             neighbours=neighbour_out(engine, rn.neighbours, kk, links),

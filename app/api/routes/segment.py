@@ -167,6 +167,7 @@ async def segment(
                     "descriptor": engine.descriptor.name,
                 },
                 "index": {
+                    "version": engine.index.version,
                     "manifest_sha256": engine.index.identity["manifest_sha256"],
                     "references": len(engine.index),
                     "created": engine.index.manifest["created"],

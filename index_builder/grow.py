@@ -1,0 +1,408 @@
+"""``simplace index add|remove|versions|rollback``: change a versioned index without building it again.
+
+An add copies the current version's rows, runs the network on the new images only (locally or on Ray, as a
+build does) and updates the set-wide statistics from the rows the index keeps for them
+(``index_builder.statistics``): the sums take the new rows, and only references whose neighbours changed are
+calibrated again. A remove copies the rows that stay and needs no network at all. Either writes a new
+version, resumable and atomic like a build, and points CURRENT at it; the old one stays for ``rollback``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.models.descriptors import Descriptor, get_descriptor
+from app.models.registry import get_segmenter
+from app.models.segmenter import Segmenter
+from app.progress import Progress
+from app.store.index import (
+    MANIFEST,
+    BuildPlan,
+    IndexWriter,
+    Reference,
+    ReferenceIndex,
+    descriptor_sha256,
+    is_versioned,
+    next_version_dir,
+    prune_versions,
+    set_current,
+    version_dir,
+    version_numbers,
+    version_summary,
+)
+from index_builder.build import (
+    DEFAULT_RAY_WORKERS,
+    ENGINES,
+    BuildError,
+    EngineOptions,
+    manifest_extra,
+    publish,
+    run_local,
+    scan_sources,
+    statistics_arrays,
+)
+from index_builder.statistics import Calibration, LogitSums, calibrate_all, calibrate_grown, calibrate_shrunk
+
+#: Rows copied from the parent version between checkpoints.
+COPY_CHUNK = 256
+
+
+def _open_versioned(index: Path) -> ReferenceIndex:
+    if (index / MANIFEST).is_file():
+        raise BuildError(
+            f"{index} is an index from before versions (or a version folder): add and remove change a versioned "
+            "index, which `simplace index build` writes; build one, or name the versioned root"
+        )
+    if not is_versioned(index):
+        raise BuildError(f"{index} is not a versioned index (no CURRENT): build one with `simplace index build`")
+    return ReferenceIndex(index)  # verified: a change never starts from a damaged version
+
+
+def _plan(parent: ReferenceIndex, references: list[Reference], lineage: dict[str, Any]) -> BuildPlan:
+    m = parent.manifest
+    return BuildPlan(
+        references=references,
+        class_names=list(m["class_names"]),
+        road_class=int(m["road_class"]),
+        void_class=m.get("void_class"),
+        store_resolution=tuple(m["store_resolution"]),
+        descriptor_dim=int(m["counts"]["descriptor_dim"]),
+        gt_priors=False,
+        thumbnail_size=tuple(m["thumbnail_size"]) if m.get("thumbnail_size") else None,
+        settings=dict(m["build_settings"]),
+        fusion_classes=list(m["fusion_classes"]),
+        reference_size=tuple(m["reference_size"]) if m.get("reference_size") else None,
+        lineage=lineage,
+    )
+
+
+def _lineage(parent: ReferenceIndex, operation: str, added: int, removed: int, **what: Any) -> dict[str, Any]:
+    return {
+        "parent": parent.version,
+        "parent_manifest_sha256": parent.identity["manifest_sha256"],
+        "operation": operation,
+        "added": added,
+        "removed": removed,
+        **what,
+    }
+
+
+def _refuse_research_index(parent: ReferenceIndex, what: str) -> None:
+    if parent.manifest.get("gt_priors"):
+        raise BuildError(
+            f"{parent.root} keeps ground-truth priors, whose class means are taken over every reference's labels: "
+            f"{what} would change them all; build the changed set again instead"
+        )
+
+
+def _copy_rows(parent: ReferenceIndex, writer: IndexWriter, old_ids: NDArray[np.int64], progress: bool) -> None:
+    """Rows ``0..len(old_ids)`` of the new version from the parent's ``old_ids``, checkpointed as they go."""
+    n = len(old_ids)
+    names = ["logits", "coverage", "descriptors", "confidence"] + (
+        ["thumbnails"] if parent.thumbnails is not None else []
+    )
+    sources = {
+        "logits": parent.logits,
+        "coverage": parent.coverage,
+        "descriptors": parent.descriptors,
+        "confidence": parent.confidence,
+        "thumbnails": parent.thumbnails,
+    }
+    bar = Progress(n, "copying references", initial=min(writer.done, n), enabled=progress)
+    for start in range(writer.done, n, COPY_CHUNK):
+        ids = old_ids[start : start + COPY_CHUNK]
+        writer.write(start, {name: np.asarray(sources[name][ids]) for name in names})
+        writer.checkpoint(start + len(ids), {})
+        bar.update(len(ids))
+    bar.close()
+
+
+def _previous(parent: ReferenceIndex) -> tuple[LogitSums, Calibration] | None:
+    rows = parent.statistics_rows()
+    if rows is None:
+        return None
+    cal = Calibration(rows["calibration_rows"], rows["calibration_neighbours"], rows["calibration_coverages"])
+    return LogitSums(rows["logit_sums"], rows["logit_moments"]), cal
+
+
+def _check_networks(parent: ReferenceIndex, seg: Segmenter, desc: Descriptor) -> None:
+    """Refuse rows from another network or descriptor than the index's: they would not be comparable."""
+    m = parent.manifest
+    want_seg = m["segmenter"].get("weights_sha256")
+    if seg.weights_sha256 != want_seg:
+        raise BuildError(
+            f"the segmenter's weights (sha256 {seg.weights_sha256}) differ from the index's ({want_seg}): "
+            "an add must use the network the index was built with"
+        )
+    if json.loads(json.dumps(seg.describe()["preprocessing"])) != m["segmenter"].get("preprocessing"):
+        raise BuildError("the segmenter's preprocessing differs from the index's (another --input-short-side?)")
+    want = m["descriptor"].get("sha256") or descriptor_sha256(
+        {k: v for k, v in m["descriptor"].items() if k != "sha256"}
+    )
+    if descriptor_sha256(desc.info()) != want:
+        raise BuildError(f"the descriptor {desc.info()} differs from the index's {m['descriptor']}")
+
+
+def add_references(
+    index: Path,
+    images: Path,
+    meta: Path | None = None,
+    place_pattern: str | None = None,
+    prefix: str = "",
+    batch_size: int = 8,
+    weights_dir: Path | None = None,
+    threads: int | None = None,
+    checkpoint_every: int = 32,
+    progress: bool = True,
+    seg: Segmenter | None = None,
+    desc: Descriptor | None = None,
+    engine: str = "local",
+    workers: int = DEFAULT_RAY_WORKERS,
+    ray_address: str | None = None,
+    keep_versions: int | None = None,
+) -> Path:
+    """A new version of ``index`` with the images under ``images`` added (names ``prefix`` + relative path)."""
+    if batch_size < 1:
+        raise BuildError("--batch-size must be at least 1")
+    if engine not in ENGINES:
+        raise BuildError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    parent = _open_versioned(index)
+    _refuse_research_index(parent, "an add")
+    settings = parent.manifest["build_settings"]
+    seg = seg or get_segmenter(settings["segmenter"], weights_dir, threads, settings.get("input_short_side"))
+    desc = desc or get_descriptor(settings["descriptor"], seg)
+    _check_networks(parent, seg, desc)
+    sources, skipped = scan_sources(images, None, meta, place_pattern or settings.get("place_pattern"), None)
+    for s in sources:
+        s.name = prefix + s.name
+    taken = {r.name for r in parent.references}
+    clash = [s.name for s in sources if s.name in taken]
+    if clash:
+        raise BuildError(
+            f"{len(clash)} of the new images have names the index already holds (first: {clash[0]}); "
+            "give them a --prefix (for example the drive's name and a slash), or remove the old ones first"
+        )
+    n_old = len(parent)
+    refs = list(parent.references) + [
+        Reference(n_old + j, s.name, s.place, s.lat, s.lon) for j, s in enumerate(sources)
+    ]
+    plan = _plan(parent, refs, _lineage(parent, "add", len(sources), 0, images=str(images), prefix=prefix))
+    writer = IndexWriter(next_version_dir(index), plan)
+    done = writer.open()
+    started = time.perf_counter()
+    _copy_rows(parent, writer, np.arange(n_old), progress)
+    every = max(batch_size, (checkpoint_every // batch_size) * batch_size)
+    if engine == "ray":
+        from index_builder.distributed import run_ray
+
+        run_ray(
+            writer,
+            plan,
+            [s.path for s in sources],
+            str(settings["segmenter"]),
+            str(settings["descriptor"]),
+            weights_dir,
+            threads,
+            batch_size,
+            workers,
+            ray_address,
+            progress=progress,
+            first=n_old,
+        )
+    else:
+        run_local(writer, plan, sources, seg, desc, batch_size, every, progress, max(done, n_old), first=n_old)
+    forward_s = time.perf_counter() - started
+    extra = _grown_statistics(parent, writer, plan, n_old, progress)
+    manifest = manifest_extra(
+        seg.describe(),
+        desc.info(),
+        extra,
+        parent.manifest.get("label_map"),
+        forward_s,
+        len(sources),
+        EngineOptions(engine, workers).manifest(),
+        _report(extra),
+    )
+    _drop_camera_calibration_note(parent)
+    changes = {"added": [s.name for s in sources], "removed": []}
+    skipped_all = list(parent.manifest.get("skipped", [])) + skipped
+    return publish(writer, extra, manifest, parent.manifest["search"]["requested"], skipped_all, changes, keep_versions)
+
+
+def _report(extra: dict[str, Any]) -> dict[str, int]:
+    return dict(extra.pop("_report", {}))
+
+
+def _drop_camera_calibration_note(parent: ReferenceIndex) -> None:
+    if parent.camera_calibration:
+        print(
+            f"the camera calibration {parent.camera_calibration.get('name')!r} was measured against the old "
+            "references and is not carried over: run `simplace index calibrate` again",
+            file=sys.stderr,
+        )
+
+
+def _grown_statistics(
+    parent: ReferenceIndex, writer: IndexWriter, plan: BuildPlan, n_old: int, progress: bool
+) -> dict[str, Any]:
+    logits, cov, desc = writer.read("logits"), writer.read("coverage"), writer.read("descriptors")
+    n, c, h, w = logits.shape
+    names = [r.name for r in plan.references]
+    places = [r.place for r in plan.references]
+    previous = _previous(parent)
+    if previous is None:  # an index written without its statistics' rows: computed from every row once
+        sums = LogitSums.empty(c, h, w)
+        sums.add(logits, 0, n)
+        cal = calibrate_all(desc, cov, logits, names, places, plan.targets, progress)
+    else:
+        sums = LogitSums(previous[0].total.copy(), previous[0].moments.copy())
+        sums.add(logits, n_old, n)  # the same order of additions as a build over the whole set
+        cal = calibrate_grown(previous[1], n_old, desc, cov, logits, names, places, plan.targets, progress)
+    extra: dict[str, Any] = statistics_arrays(sums, cal, n)
+    extra["_report"] = cal.report
+    return extra
+
+
+def remove_references(
+    index: Path,
+    places: Sequence[str] = (),
+    references: Sequence[str] = (),
+    progress: bool = True,
+    keep_versions: int | None = None,
+) -> Path:
+    """A new version of ``index`` without the references of ``places`` and those named in ``references``
+    (ids or names). No network runs: the rows that stay are copied and the statistics updated from them."""
+    parent = _open_versioned(index)
+    _refuse_research_index(parent, "a remove")
+    if not places and not references:
+        raise BuildError("name what to remove: --places P [P ...] or --references ID|NAME [...]")
+    gone = np.zeros(len(parent), dtype=bool)
+    known_places = set(parent.places.tolist())
+    for p in places:
+        if p not in known_places:
+            raise BuildError(f"the index has no place {p!r}; it has {len(known_places)} (see `simplace index info`)")
+        gone |= parent.places == p
+    by_name = {r.name: r.id for r in parent.references}
+    for ref in references:
+        rid = int(ref) if ref.isdigit() and ref not in by_name else by_name.get(ref)
+        if rid is None or not 0 <= rid < len(parent):
+            raise BuildError(f"the index has no reference {ref!r} (give an id 0..{len(parent) - 1} or a name)")
+        gone[rid] = True
+    kept = np.flatnonzero(~gone)
+    if len(kept) < 2:
+        raise BuildError(f"removing {int(gone.sum())} of {len(parent)} references leaves {len(kept)}; an index needs 2")
+    refs = [Reference(j, r.name, r.place, r.lat, r.lon) for j, r in enumerate(parent.references[i] for i in kept)]
+    lineage = _lineage(parent, "remove", 0, int(gone.sum()), places=list(places), references=list(references))
+    plan = _plan(parent, refs, lineage)
+    writer = IndexWriter(next_version_dir(index), plan)
+    writer.open()
+    started = time.perf_counter()
+    _copy_rows(parent, writer, kept, progress)
+    logits, cov, desc = writer.read("logits"), writer.read("coverage"), writer.read("descriptors")
+    n, c, h, w = logits.shape
+    names, pl = [r.name for r in refs], [r.place for r in refs]
+    sums = LogitSums.empty(c, h, w)  # summed again over the rows that stay: exactly what a build of them sums
+    sums.add(logits, 0, n, Progress(n, "summing", enabled=progress))
+    previous = _previous(parent)
+    cal = (
+        calibrate_all(desc, cov, logits, names, pl, plan.targets, progress)
+        if previous is None
+        else calibrate_shrunk(
+            previous[1], parent.places.tolist(), kept, desc, cov, logits, names, pl, plan.targets, progress
+        )
+    )
+    extra = statistics_arrays(sums, cal, n)
+    m = parent.manifest
+    manifest = manifest_extra(
+        m["segmenter"],
+        {k: v for k, v in m["descriptor"].items() if k != "sha256"},
+        extra,
+        m.get("label_map"),
+        time.perf_counter() - started,
+        0,
+        {"engine": "local"},
+        cal.report,
+    )
+    _drop_camera_calibration_note(parent)
+    changes = {"added": [], "removed": [parent.references[i].name for i in np.flatnonzero(gone)]}
+    return publish(writer, extra, manifest, m["search"]["requested"], m.get("skipped", []), changes, keep_versions)
+
+
+def rollback(index: Path, to: int) -> int:
+    """Point CURRENT at version ``to`` (after verifying it); returns the version it pointed at before."""
+    if not is_versioned(index):
+        raise BuildError(f"{index} is not a versioned index (no CURRENT)")
+    if to not in version_numbers(index):
+        have = ", ".join(map(str, version_numbers(index))) or "none"
+        raise BuildError(f"{index} has no version {to}; it has: {have}")
+    ReferenceIndex(version_dir(index, to))  # verifies: never point the service at a damaged version
+    before = version_summary(index)
+    set_current(index, to)
+    return next(v["version"] for v in before if v["current"])
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def main(args: argparse.Namespace) -> int:
+    cmd = args.index_command
+    if cmd == "add":
+        root = add_references(
+            args.index,
+            args.images,
+            meta=args.meta,
+            place_pattern=args.place_pattern,
+            prefix=args.prefix,
+            batch_size=args.batch_size,
+            weights_dir=args.weights_dir,
+            threads=args.threads,
+            checkpoint_every=args.checkpoint_every,
+            engine=args.engine,
+            workers=args.workers or DEFAULT_RAY_WORKERS,
+            ray_address=args.ray_address,
+            keep_versions=args.keep_versions,
+        )
+        _print_current(root)
+        return 0
+    if cmd == "remove":
+        root = remove_references(args.index, args.places or (), args.references or (), keep_versions=args.keep_versions)
+        _print_current(root)
+        return 0
+    if cmd == "versions":
+        rows = version_summary(args.index)
+        if args.json:
+            print(json.dumps(rows, indent=2))
+            return 0
+        for v in rows:
+            mark = "*" if v["current"] else " "
+            served = f", served by {v['served_by']}" if v["served_by"] else ""
+            print(
+                f"{mark} {v['version']:>3}  {v['created']}  {v['operation']:<9} +{v['added']} -{v['removed']}  "
+                f"{v['references']} references, parent {v['parent']}{served}"
+            )
+        return 0
+    if cmd == "rollback":
+        before = rollback(args.index, args.to)
+        print(f"{args.index}: current version {args.to} (was {before}); a serving process picks it up on reload")
+        return 0
+    if cmd == "prune":
+        gone = prune_versions(args.index, args.keep_versions)
+        print(f"{args.index}: pruned {', '.join(map(str, gone)) or 'nothing'}")
+        return 0
+    raise BuildError(f"unknown index command {cmd!r}")
+
+
+def _print_current(root: Path) -> None:
+    v = next(v for v in version_summary(root) if v["current"])
+    print(
+        f"{root}: version {v['version']} ({v['operation']} +{v['added']} -{v['removed']}), {v['references']} references"
+    )

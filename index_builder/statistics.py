@@ -1,0 +1,319 @@
+"""An index's set-wide statistics from its stored rows: all of them for a build, what changed for an add or remove.
+
+The sigma fallback and the dataset mean come from running sums the index keeps, so an add only adds its
+own rows. The calibration keeps, per reference, its coverage deviation and prior correction, the neighbours
+they were measured against and the two coverages behind the correction; an add or a remove recomputes only
+the references whose neighbours changed, and the pixel work only where their top-k (the template) did.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import faiss
+import numpy as np
+from numpy.typing import NDArray
+
+from app.core.calibrated import corrected_coverages, correction_between, coverage_deviation
+from app.core.fusion import argmax_labels, template_mean, union_mask
+from app.core.methods import DEFAULT_K, DEFAULT_L
+from app.progress import Progress
+from app.store.index import build_search_index, choose_search
+
+#: Neighbours per reference when calibrating the product's fusion (the service's default l), and references
+#: averaged into each one's template for its prior correction (the service's default k).
+CALIBRATION_L = DEFAULT_L
+CALIBRATION_K = DEFAULT_K
+#: At most about this many references are calibrated: a stable random share of the set beyond it (a
+#: reference is in it by a hash of its name, so an add or remove changes the share only at its edge).
+CALIBRATION_SAMPLE = 10_000
+#: References searched together (one BLAS product over the descriptors instead of one scan each).
+SEARCH_CHUNK = 512
+#: A newcomer this close below a reference's last neighbour still counts as entering its top-l (float32
+#: similarities of the search and of NumPy differ by rounding; a spurious recompute costs time, never a value).
+SIMILARITY_MARGIN = 1e-5
+
+
+@dataclass
+class Calibration:
+    """Per reference: (deviation, correction) (NaN: not calibrated), its neighbours (-1: none), and the
+    coverages before and after its template's labels (``corrected_coverages``; NaN: not measured)."""
+
+    rows: NDArray[np.float64]
+    neighbours: NDArray[np.int64]
+    coverages: NDArray[np.float64]
+    #: how many were recomputed and why (an add or remove reports it in the manifest)
+    report: dict[str, int] = field(default_factory=dict)
+
+    @classmethod
+    def empty(cls, n: int, ll: int, n_classes: int) -> Calibration:
+        return cls(np.full((n, 2), np.nan), np.full((n, ll), -1, np.int64), np.full((n, 2, n_classes), np.nan))
+
+    def sorted_values(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The index's calibration and corrections: the calibrated references' values, each sorted."""
+        ok = ~np.isnan(self.rows[:, 0])
+        return np.sort(self.rows[ok, 0]), np.sort(self.rows[ok, 1])
+
+
+@dataclass
+class LogitSums:
+    """Running sums over the stored logits: per pixel (the mean) and per argmax class (the sigma fallback)."""
+
+    total: NDArray[np.float64]  # (C, h, w)
+    moments: NDArray[np.float64]  # (3, C): pixel count, sum and sum of squares of the argmax class's logit
+
+    @classmethod
+    def empty(cls, c: int, h: int, w: int) -> LogitSums:
+        return cls(np.zeros((c, h, w)), np.zeros((3, c)))
+
+    def add(self, logits: NDArray[np.floating], start: int, stop: int, bar: Progress | None = None) -> None:
+        c = self.total.shape[0]
+        for i in range(start, stop):
+            x = np.asarray(logits[i], dtype=np.float32)
+            self.total += x
+            lab = x.argmax(0).ravel()
+            v = np.take_along_axis(x.reshape(c, -1), lab[None], 0)[0].astype(np.float64)
+            self.moments[0] += np.bincount(lab, minlength=c)[:c]
+            self.moments[1] += np.bincount(lab, weights=v, minlength=c)[:c]
+            self.moments[2] += np.bincount(lab, weights=v * v, minlength=c)[:c]
+            if bar is not None:
+                bar.update(1)
+
+    def sigma_ref(self) -> NDArray[np.float64]:
+        counts, sums, sq = self.moments
+        with np.errstate(invalid="ignore", divide="ignore"):
+            var = (sq - sums**2 / np.maximum(counts, 1)) / np.maximum(counts - 1, 1)
+        return np.where(counts >= 2, np.sqrt(np.maximum(var, 0)), 1.0).astype(np.float64)
+
+    def mean(self, n: int) -> NDArray[np.float32]:
+        return (self.total / n).astype(np.float32)
+
+
+def calibrated_mask(names: Sequence[str], sample: int = CALIBRATION_SAMPLE) -> NDArray[np.bool_]:
+    """Which references are calibrated: all up to ``sample``, beyond it those whose name hashes below sample/n."""
+    n = len(names)
+    if n <= sample:
+        return np.ones(n, dtype=bool)
+    u = np.array([int.from_bytes(hashlib.sha256(nm.encode()).digest()[:8], "big") for nm in names], np.float64)
+    return u / 2.0**64 < sample / n
+
+
+def excludes_place(places: NDArray[np.str_], ll: int) -> NDArray[np.bool_]:
+    """Per reference: whether its neighbours exclude its whole place (enough other places to find l), or itself only."""
+    _, inv, cnt = np.unique(places, return_inverse=True, return_counts=True)
+    return np.asarray(len(places) - cnt[inv] >= ll)
+
+
+def calibration_depth(n: int) -> int:
+    return max(0, min(CALIBRATION_L, n - 1))
+
+
+def calibrate_rows(
+    rows: NDArray[np.int64],
+    descriptors: NDArray[np.float32],
+    cov: NDArray[np.floating],
+    logits: NDArray[np.floating],
+    places: NDArray[np.str_],
+    targets: Sequence[int],
+    cal: Calibration,
+    index: faiss.Index,
+    previous: Calibration | None = None,
+    progress: bool = False,
+) -> int:
+    """Fill ``cal`` for ``rows``: each reference's top-l of other places (itself only where too few), its
+    coverage deviation from their mean, and its template's correction of it. Where ``previous`` holds the
+    same top-k for a reference, its coverages are reused. Returns how many templates were computed."""
+    n = len(places)
+    ll = cal.neighbours.shape[1]
+    whole_place = excludes_place(places, ll)
+    _, inv, cnt = np.unique(places, return_inverse=True, return_counts=True)
+    own = np.where(whole_place, cnt[inv], 1)
+    c64 = np.asarray(cov, dtype=np.float64)
+    n_classes = c64.shape[1]
+    templates = 0
+    bar = Progress(len(rows), "calibrating", enabled=progress)
+    for start in range(0, len(rows), SEARCH_CHUNK):
+        chunk = rows[start : start + SEARCH_CHUNK]
+        q = np.ascontiguousarray(descriptors[chunk], dtype=np.float32)
+        _, found = index.search(q, min(n, ll + int(own[chunk].max())))
+        for i, ids in zip(chunk, found, strict=True):
+            ids = ids[ids >= 0]
+            keep = ids[(places[ids] != places[i]) if own[i] > 1 else (ids != i)][:ll]
+            cal.neighbours[i] = -1
+            cal.neighbours[i, : len(keep)] = keep
+            if not len(keep):
+                cal.rows[i] = np.nan
+                continue
+            cl = c64[keep].mean(0)
+            top_k = np.sort(keep[:CALIBRATION_K])
+            if (
+                previous is not None
+                and not np.isnan(previous.coverages[i, 0, 0])
+                and np.array_equal(np.sort(previous.neighbours[i, : len(top_k)]), top_k)
+            ):
+                before, after = previous.coverages[i]
+            else:
+                a_i = argmax_labels(np.asarray(logits[i], dtype=np.float32))
+                a_s = argmax_labels(template_mean(np.asarray(logits[top_k], dtype=np.float32)))
+                before, after = corrected_coverages(a_i, a_s, union_mask(a_i, a_s, targets), n_classes)
+                templates += 1
+            cal.coverages[i] = (before, after)
+            cal.rows[i] = (coverage_deviation(c64[i], cl), correction_between(before, after, cl))
+        bar.update(len(chunk))
+    bar.close()
+    return templates
+
+
+def search_over(descriptors: NDArray[np.float32]) -> faiss.Index:
+    """The search the calibration uses: the kind a build of this many references chooses."""
+    desc = np.ascontiguousarray(descriptors, dtype=np.float32)
+    return build_search_index(desc, choose_search(len(desc), dim=desc.shape[1]))
+
+
+def calibrate_all(
+    descriptors: NDArray[np.float32],
+    cov: NDArray[np.floating],
+    logits: NDArray[np.floating],
+    names: Sequence[str],
+    places: Sequence[str],
+    targets: Sequence[int],
+    progress: bool = False,
+) -> Calibration:
+    """The whole calibration of a set (what a build computes)."""
+    n = len(names)
+    cal = Calibration.empty(n, calibration_depth(n), np.asarray(cov).shape[1])
+    if n >= 2:
+        rows = np.flatnonzero(calibrated_mask(names))
+        templates = calibrate_rows(
+            rows,
+            descriptors,
+            cov,
+            logits,
+            np.asarray(places),
+            targets,
+            cal,
+            search_over(descriptors),
+            progress=progress,
+        )
+        cal.report = {"recalibrated": int(rows.size), "templates": templates}
+    return cal
+
+
+def calibrate_grown(
+    previous: Calibration,
+    n_old: int,
+    descriptors: NDArray[np.float32],
+    cov: NDArray[np.floating],
+    logits: NDArray[np.floating],
+    names: Sequence[str],
+    places: Sequence[str],
+    targets: Sequence[int],
+    progress: bool = False,
+) -> Calibration:
+    """The calibration after references ``n_old..`` were appended to a set calibrated as ``previous``.
+
+    Recomputed: the new references; old ones a newcomer (of another place, where places are excluded) enters
+    the top-l of; old ones whose exclusion changed (their place now has enough others, or not) or that had
+    no value. Everything else keeps its value, which is what a build over the whole set computes for it.
+    """
+    n = len(names)
+    ll = calibration_depth(n)
+    if ll != previous.neighbours.shape[1] or n < 2:
+        cal = calibrate_all(descriptors, cov, logits, names, places, targets, progress)
+        cal.report["why_all"] = 1  # fewer than l + 1 references before: every neighbourhood was short
+        return cal
+    pl = np.asarray(places)
+    cal = Calibration.empty(n, ll, previous.coverages.shape[2])
+    cal.rows[:n_old], cal.neighbours[:n_old], cal.coverages[:n_old] = (
+        previous.rows,
+        previous.neighbours,
+        previous.coverages,
+    )
+    sampled = calibrated_mask(names)
+    cal.rows[~sampled] = np.nan
+    whole_now = excludes_place(pl, ll)
+    mode_changed = whole_now[:n_old] != excludes_place(pl[:n_old], ll)
+    missing = np.isnan(previous.rows[:, 0]) | (previous.neighbours[:, -1] < 0)
+    desc = np.asarray(descriptors, dtype=np.float32)
+    new = np.arange(n_old, n)
+    entered = np.zeros(n_old, dtype=bool)
+    check = np.flatnonzero(sampled[:n_old] & ~mode_changed & ~missing)
+    for start in range(0, len(check), SEARCH_CHUNK):
+        rows = check[start : start + SEARCH_CHUNK]
+        sims = desc[rows] @ desc[new].T  # (rows, new)
+        last = np.einsum("ij,ij->i", desc[rows], desc[previous.neighbours[rows, -1]])
+        eligible = (pl[new][None, :] != pl[rows][:, None]) | ~whole_now[rows][:, None]
+        entered[rows] = ((sims >= last[:, None] - SIMILARITY_MARGIN) & eligible).any(1)
+    old_todo = sampled[:n_old] & (mode_changed | missing | entered)
+    todo = np.concatenate([np.flatnonzero(old_todo), new[sampled[n_old:]]])
+    previous_all = Calibration.empty(n, ll, previous.coverages.shape[2])
+    previous_all.neighbours[:n_old], previous_all.coverages[:n_old] = previous.neighbours, previous.coverages
+    templates = calibrate_rows(todo, desc, cov, logits, pl, targets, cal, search_over(desc), previous_all, progress)
+    cal.report = {
+        "recalibrated": int(todo.size),
+        "templates": templates,
+        "new": int(sampled[n_old:].sum()),
+        "newcomer_in_top_l": int(entered.sum()),
+        "exclusion_changed": int((sampled[:n_old] & mode_changed).sum()),
+        "had_no_value": int((sampled[:n_old] & missing).sum()),
+    }
+    return cal
+
+
+def calibrate_shrunk(
+    previous: Calibration,
+    previous_places: Sequence[str],
+    kept: NDArray[np.int64],
+    descriptors: NDArray[np.float32],
+    cov: NDArray[np.floating],
+    logits: NDArray[np.floating],
+    names: Sequence[str],
+    places: Sequence[str],
+    targets: Sequence[int],
+    progress: bool = False,
+) -> Calibration:
+    """The calibration after only the old references ``kept`` (in order) remain of a set calibrated as ``previous``.
+
+    Recomputed: references that lost a neighbour, whose exclusion changed, that had no value, or that the
+    sample now takes in; everything else keeps its value (removing never brings a reference closer)."""
+    n = len(names)
+    ll = calibration_depth(n)
+    if ll != previous.neighbours.shape[1] or n < 2:
+        cal = calibrate_all(descriptors, cov, logits, names, places, targets, progress)
+        cal.report["why_all"] = 1  # fewer than l + 1 references remain: every neighbourhood is short
+        return cal
+    pl = np.asarray(places)
+    remap = np.full(len(previous.rows) + 1, -1, np.int64)  # old id -> new id; the last slot maps -1 to -1
+    remap[kept] = np.arange(n)
+    cal = Calibration.empty(n, ll, previous.coverages.shape[2])
+    neighbours = remap[previous.neighbours[kept]]
+    cal.rows[:], cal.neighbours[:], cal.coverages[:] = previous.rows[kept], neighbours, previous.coverages[kept]
+    sampled = calibrated_mask(names)
+    cal.rows[~sampled] = np.nan
+    lost = ((neighbours < 0) & (previous.neighbours[kept] >= 0)).any(1)
+    missing = np.isnan(previous.rows[kept, 0]) | (previous.neighbours[kept, -1] < 0)
+    mode_changed = excludes_place(pl, ll) != excludes_place(np.asarray(previous_places), ll)[kept]
+    todo = np.flatnonzero(sampled & (lost | missing | mode_changed))
+    previous_kept = Calibration(cal.rows.copy(), neighbours, previous.coverages[kept].copy())
+    templates = calibrate_rows(
+        todo,
+        np.asarray(descriptors, np.float32),
+        cov,
+        logits,
+        pl,
+        targets,
+        cal,
+        search_over(descriptors),
+        previous_kept,
+        progress,
+    )
+    cal.report = {
+        "recalibrated": int(todo.size),
+        "templates": templates,
+        "lost_a_neighbour": int((sampled & lost).sum()),
+        "exclusion_changed": int((sampled & mode_changed).sum()),
+        "had_no_value": int((sampled & missing).sum()),
+    }
+    return cal
