@@ -816,7 +816,7 @@ def derive_version(
     manifest = {k: v for k, v in m.items() if k not in drop_manifest_keys}
     manifest.update(manifest_changes)
     manifest["created"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-    manifest["version"] = lineage(out, parent_no, m, operation, 0, 0)
+    manifest["version"] = lineage(out, parent_no, parent / MANIFEST, operation, 0, 0)
     manifest["files"] = files
     _write_json_atomic(tmp / MANIFEST, manifest)
     _fsync_dir(tmp)
@@ -825,16 +825,16 @@ def derive_version(
     return out
 
 
-def lineage(out: Path, parent: int | None, parent_manifest: dict[str, Any] | None, operation: str, added: int,
+def lineage(out: Path, parent: int | None, parent_manifest: Path | None, operation: str, added: int,
             removed: int) -> dict[str, Any]:  # fmt: skip
-    """The manifest's ``version`` record: number, parent (and its manifest's segmenter / descriptor) and change."""
+    """The manifest's ``version`` record of a version derived in place: number, parent and what changed."""
     return {
         "number": int(out.name) if out.name.isdigit() else None,
         "parent": parent,
+        "parent_manifest_sha256": sha256_file(parent_manifest) if parent_manifest else None,
         "operation": operation,
         "added": added,
         "removed": removed,
-        "parent_created": parent_manifest.get("created") if parent_manifest else None,
     }
 
 
