@@ -53,7 +53,7 @@ from index_builder.build import (
 from index_builder.statistics import Calibration, LogitSums, calibrate_all, calibrate_grown, calibrate_shrunk
 
 #: Rows copied from the parent version between checkpoints.
-COPY_CHUNK = 256
+COPY_CHUNK = 2048
 
 
 def _open_versioned(index: Path) -> ReferenceIndex:
@@ -120,7 +120,9 @@ def _copy_rows(parent: ReferenceIndex, writer: IndexWriter, old_ids: NDArray[np.
     bar = Progress(n, "copying references", initial=min(writer.done, n), enabled=progress)
     for start in range(writer.done, n, COPY_CHUNK):
         ids = old_ids[start : start + COPY_CHUNK]
-        writer.write(start, {name: np.asarray(sources[name][ids]) for name in names})
+        run = ids[-1] - ids[0] + 1 == len(ids)  # a contiguous run (every row of an add): read as a slice
+        rows = slice(int(ids[0]), int(ids[-1]) + 1) if run else ids
+        writer.write(start, {name: np.asarray(sources[name][rows]) for name in names})
         writer.checkpoint(start + len(ids), {})
         bar.update(len(ids))
     bar.close()

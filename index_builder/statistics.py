@@ -20,7 +20,7 @@ from app.core.calibrated import corrected_coverages, correction_between, coverag
 from app.core.fusion import argmax_labels, template_mean, union_mask
 from app.core.methods import DEFAULT_K, DEFAULT_L
 from app.progress import Progress
-from app.store.index import build_search_index, choose_search
+from app.store.index import AUTO_EXACT_MAX, build_search_index, choose_search
 
 #: Neighbours per reference when calibrating the product's fusion (the service's default l), and references
 #: averaged into each one's template for its prior correction (the service's default k).
@@ -29,8 +29,10 @@ CALIBRATION_K = DEFAULT_K
 #: At most about this many references are calibrated: a stable random share of the set beyond it (a
 #: reference is in it by a hash of its name, so an add or remove changes the share only at its edge).
 CALIBRATION_SAMPLE = 10_000
-#: References searched together (one BLAS product over the descriptors instead of one scan each).
-SEARCH_CHUNK = 512
+#: References searched together: one product of a block of this many descriptors (zero-padded to it) with
+#: all of them. The block's size never changes, so a reference's similarities are the same floats whichever
+#: others it is searched with: an add or remove finds the neighbours a build of the same set finds.
+SEARCH_CHUNK = 256
 #: A newcomer this close below a reference's last neighbour still counts as entering its top-l (float32
 #: similarities of the search and of NumPy differ by rounding; a spurious recompute costs time, never a value).
 SIMILARITY_MARGIN = 1e-5
@@ -118,13 +120,14 @@ def calibrate_rows(
     places: NDArray[np.str_],
     targets: Sequence[int],
     cal: Calibration,
-    index: faiss.Index,
+    index: faiss.Index | None,
     previous: Calibration | None = None,
     progress: bool = False,
 ) -> int:
     """Fill ``cal`` for ``rows``: each reference's top-l of other places (itself only where too few), its
     coverage deviation from their mean, and its template's correction of it. Where ``previous`` holds the
-    same top-k for a reference, its coverages are reused. Returns how many templates were computed."""
+    same top-k for a reference, its coverages are reused. ``index``: an approximate search over the set, or
+    None for the exact one (``search_over``). Returns how many templates were computed."""
     n = len(places)
     ll = cal.neighbours.shape[1]
     whole_place = excludes_place(places, ll)
@@ -133,11 +136,16 @@ def calibrate_rows(
     c64 = np.asarray(cov, dtype=np.float64)
     n_classes = c64.shape[1]
     templates = 0
+    desc = np.ascontiguousarray(descriptors, dtype=np.float32) if index is None else None
     bar = Progress(len(rows), "calibrating", enabled=progress)
     for start in range(0, len(rows), SEARCH_CHUNK):
         chunk = rows[start : start + SEARCH_CHUNK]
-        q = np.ascontiguousarray(descriptors[chunk], dtype=np.float32)
-        _, found = index.search(q, min(n, ll + int(own[chunk].max())))
+        depth = min(n, ll + int(own[chunk].max()))
+        if desc is None:
+            assert index is not None
+            found = list(index.search(np.ascontiguousarray(descriptors[chunk], dtype=np.float32), depth)[1])
+        else:
+            found = _exact_top(desc, chunk, depth)
         for i, ids in zip(chunk, found, strict=True):
             ids = ids[ids >= 0]
             keep = ids[(places[ids] != places[i]) if own[i] > 1 else (ids != i)][:ll]
@@ -166,10 +174,26 @@ def calibrate_rows(
     return templates
 
 
-def search_over(descriptors: NDArray[np.float32]) -> faiss.Index:
-    """The search the calibration uses: the kind a build of this many references chooses."""
-    desc = np.ascontiguousarray(descriptors, dtype=np.float32)
-    return build_search_index(desc, choose_search(len(desc), dim=desc.shape[1]))
+def _exact_top(desc: NDArray[np.float32], rows: NDArray[np.int64], depth: int) -> list[NDArray[np.int64]]:
+    """Each row's ``depth`` most similar references, best first, ties by id (exact)."""
+    block = np.zeros((SEARCH_CHUNK, desc.shape[1]), dtype=np.float32)
+    block[: len(rows)] = desc[rows]
+    sims = (block @ desc.T)[: len(rows)]
+    out = []
+    for s in sims:
+        kth = np.partition(s, len(s) - depth)[len(s) - depth]
+        cand = np.flatnonzero(s >= kth)
+        out.append(cand[np.lexsort((cand, -s[cand]))][:depth])
+    return out
+
+
+def search_over(descriptors: NDArray[np.float32]) -> faiss.Index | None:
+    """The search the calibration uses: exact (None: ``_exact_top``) up to ``AUTO_EXACT_MAX`` references, as a
+    build's own search is; above, the approximate kind a build of this many references chooses."""
+    n, d = np.shape(descriptors)
+    if n <= AUTO_EXACT_MAX:
+        return None
+    return build_search_index(np.ascontiguousarray(descriptors, dtype=np.float32), choose_search(n, dim=d))
 
 
 def calibrate_all(

@@ -254,11 +254,14 @@ class IndexWriter:
         self.partial = self.out.with_name(self.out.name + PARTIAL_SUFFIX)
         self.done = 0
         self._arrays: dict[str, np.memmap] = {}
+        # hashed once: the plan is fixed for the writer's life, and hashing 10^4 references' entries at every
+        # checkpoint cost a fast network's build three quarters of its time (benchmarks/performance/index_growth.py)
+        self.fingerprint = plan.fingerprint()
 
     # -- lifecycle
     def open(self) -> int:
         """Create the partial folder, or reopen a matching one; returns how many rows are already done."""
-        fp = self.plan.fingerprint()
+        fp = self.fingerprint
         prog_path = self.partial / PROGRESS
         if prog_path.is_file():
             try:
@@ -300,7 +303,7 @@ class IndexWriter:
     def _save_progress(self, accumulators: dict[str, Any]) -> None:
         _write_json_atomic(
             self.partial / PROGRESS,
-            {"fingerprint": self.plan.fingerprint(), "done": self.done, "accumulators": accumulators},
+            {"fingerprint": self.fingerprint, "done": self.done, "accumulators": accumulators},
         )
 
     def accumulators(self) -> dict[str, Any]:

@@ -99,11 +99,12 @@ def main() -> None:
     ap.add_argument("--per-place", type=int, default=50, help="synthetic frames per place")
     ap.add_argument("--size", default="240x320", help="synthetic frame HxW")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--work", type=Path, default=None, help="keep the indexes in this (new) folder")
     args = ap.parse_args()
     if bool(args.synthetic) == (args.images is not None):
         ap.error("give --synthetic N or --images DIR")
     with tempfile.TemporaryDirectory(prefix="index-growth-") as tmp:
-        t = Path(tmp)
+        t = args.work or Path(tmp)
         if args.synthetic:
             h, w = (int(v) for v in args.size.split("x"))
             segmenter = _synthetic(t / "all", args.synthetic, args.per_place, (h, w))
@@ -123,7 +124,7 @@ def main() -> None:
         _, build_ab_s = _timed(build_index, ab, t / "whole", segmenter, args.descriptor, **common)
         print("removing B ...", file=sys.stderr)
         _, remove_s = _timed(remove_references, t / "whole", references=[f.name for f in b_files], progress=False)
-        grown, whole = ReferenceIndex(t / "grown"), ReferenceIndex(t / "whole")
+        grown, whole = ReferenceIndex(t / "grown"), ReferenceIndex(t / "whole" / "versions" / "1")
         shrunk, built_a = ReferenceIndex(t / "whole"), ReferenceIndex(t / "grown" / "versions" / "1")
         result = {
             "references": len(files),
