@@ -47,7 +47,14 @@ from app.store.index import (
     verify_files,
 )
 from index_builder.rows import downsample_logits, process_batch
-from index_builder.statistics import CALIBRATION_K, CALIBRATION_L, Calibration, LogitSums, calibrate_all
+from index_builder.statistics import (
+    CALIBRATION_K,
+    CALIBRATION_L,
+    Calibration,
+    LogitSums,
+    StoredSet,
+    calibrate_all,
+)
 
 #: Default place id: the file name up to its first underscore (CamVid's sequence prefix).
 DEFAULT_PLACE_PATTERN = r"^(.+?)_"
@@ -434,8 +441,7 @@ def _derive(
     n, c, h, w = logits.shape
     sums = LogitSums.empty(c, h, w)
     sums.add(logits, 0, n)
-    cal = calibrate_all(writer.read("descriptors"), writer.read("coverage"), logits, [r.name for r in plan.references],
-                        [r.place for r in plan.references], plan.targets, progress)  # fmt: skip
+    cal = calibrate_all(StoredSet.of(writer, plan.references, plan.targets), progress)
     extra = statistics_arrays(sums, cal, n)
     if plan.gt_priors:
         extra["gt_logits"] = _gt_priors(logits, sources, table, n_label, _void_label(plan, table))

@@ -50,7 +50,14 @@ from index_builder.build import (
     scan_sources,
     statistics_arrays,
 )
-from index_builder.statistics import Calibration, LogitSums, calibrate_all, calibrate_grown, calibrate_shrunk
+from index_builder.statistics import (
+    Calibration,
+    LogitSums,
+    StoredSet,
+    calibrate_all,
+    calibrate_grown,
+    calibrate_shrunk,
+)
 
 #: Rows copied from the parent version between checkpoints.
 COPY_CHUNK = 2048
@@ -256,19 +263,18 @@ def _drop_camera_calibration_note(parent: ReferenceIndex) -> None:
 def _grown_statistics(
     parent: ReferenceIndex, writer: IndexWriter, plan: BuildPlan, n_old: int, progress: bool
 ) -> dict[str, Any]:
-    logits, cov, desc = writer.read("logits"), writer.read("coverage"), writer.read("descriptors")
+    logits = writer.read("logits")
     n, c, h, w = logits.shape
-    names = [r.name for r in plan.references]
-    places = [r.place for r in plan.references]
+    stored = StoredSet.of(writer, plan.references, plan.targets)
     previous = _previous(parent)
     if previous is None:  # an index written without its statistics' rows: computed from every row once
         sums = LogitSums.empty(c, h, w)
         sums.add(logits, 0, n)
-        cal = calibrate_all(desc, cov, logits, names, places, plan.targets, progress)
+        cal = calibrate_all(stored, progress)
     else:
         sums = LogitSums(previous[0].total.copy(), previous[0].moments.copy())
         sums.add(logits, n_old, n)  # the same order of additions as a build over the whole set
-        cal = calibrate_grown(previous[1], n_old, desc, cov, logits, names, places, plan.targets, progress)
+        cal = calibrate_grown(previous[1], n_old, stored, progress)
     extra: dict[str, Any] = statistics_arrays(sums, cal, n)
     extra["_report"] = cal.report
     return extra
@@ -309,18 +315,16 @@ def remove_references(
     writer.open()
     started = time.perf_counter()
     _copy_rows(parent, writer, kept, progress)
-    logits, cov, desc = writer.read("logits"), writer.read("coverage"), writer.read("descriptors")
+    logits = writer.read("logits")
     n, c, h, w = logits.shape
-    names, pl = [r.name for r in refs], [r.place for r in refs]
+    stored = StoredSet.of(writer, refs, plan.targets)
     sums = LogitSums.empty(c, h, w)  # summed again over the rows that stay: exactly what a build of them sums
     sums.add(logits, 0, n, Progress(n, "summing", enabled=progress))
     previous = _previous(parent)
     cal = (
-        calibrate_all(desc, cov, logits, names, pl, plan.targets, progress)
+        calibrate_all(stored, progress)
         if previous is None
-        else calibrate_shrunk(
-            previous[1], parent.places.tolist(), kept, desc, cov, logits, names, pl, plan.targets, progress
-        )
+        else calibrate_shrunk(previous[1], parent.places.tolist(), kept, stored, progress)
     )
     extra = statistics_arrays(sums, cal, n)
     m = parent.manifest

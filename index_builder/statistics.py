@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import faiss
 import numpy as np
@@ -57,6 +58,27 @@ class Calibration:
         """The index's calibration and corrections: the calibrated references' values, each sorted."""
         ok = ~np.isnan(self.rows[:, 0])
         return np.sort(self.rows[ok, 0]), np.sort(self.rows[ok, 1])
+
+
+@dataclass(frozen=True)
+class StoredSet:
+    """What the calibration reads of a set: its stored rows (memory-mapped is fine), names, places, fusion classes."""
+
+    descriptors: NDArray[np.float32]
+    coverage: NDArray[np.floating]
+    logits: NDArray[np.floating]
+    names: Sequence[str]
+    places: NDArray[np.str_]
+    targets: Sequence[int]
+
+    @classmethod
+    def of(cls, arrays: Any, references: Sequence[Any], targets: Sequence[int]) -> StoredSet:
+        """From anything with ``read(name)`` (an IndexWriter) and the references' names and places."""
+        return cls(arrays.read("descriptors"), arrays.read("coverage"), arrays.read("logits"),
+                   [r.name for r in references], np.asarray([r.place for r in references]), list(targets))  # fmt: skip
+
+    def __len__(self) -> int:
+        return len(self.names)
 
 
 @dataclass
@@ -114,11 +136,7 @@ def calibration_depth(n: int) -> int:
 
 def calibrate_rows(
     rows: NDArray[np.int64],
-    descriptors: NDArray[np.float32],
-    cov: NDArray[np.floating],
-    logits: NDArray[np.floating],
-    places: NDArray[np.str_],
-    targets: Sequence[int],
+    stored: StoredSet,
     cal: Calibration,
     index: faiss.Index | None,
     previous: Calibration | None = None,
@@ -128,12 +146,13 @@ def calibrate_rows(
     coverage deviation from their mean, and its template's correction of it. Where ``previous`` holds the
     same top-k for a reference, its coverages are reused. ``index``: an approximate search over the set, or
     None for the exact one (``search_over``). Returns how many templates were computed."""
+    descriptors, logits, places, targets = stored.descriptors, stored.logits, stored.places, stored.targets
     n = len(places)
     ll = cal.neighbours.shape[1]
     whole_place = excludes_place(places, ll)
     _, inv, cnt = np.unique(places, return_inverse=True, return_counts=True)
     own = np.where(whole_place, cnt[inv], 1)
-    c64 = np.asarray(cov, dtype=np.float64)
+    c64 = np.asarray(stored.coverage, dtype=np.float64)
     n_classes = c64.shape[1]
     templates = 0
     desc = np.ascontiguousarray(descriptors, dtype=np.float32) if index is None else None
@@ -196,71 +215,43 @@ def search_over(descriptors: NDArray[np.float32]) -> faiss.Index | None:
     return build_search_index(np.ascontiguousarray(descriptors, dtype=np.float32), choose_search(n, dim=d))
 
 
-def calibrate_all(
-    descriptors: NDArray[np.float32],
-    cov: NDArray[np.floating],
-    logits: NDArray[np.floating],
-    names: Sequence[str],
-    places: Sequence[str],
-    targets: Sequence[int],
-    progress: bool = False,
-) -> Calibration:
+def calibrate_all(stored: StoredSet, progress: bool = False) -> Calibration:
     """The whole calibration of a set (what a build computes)."""
-    n = len(names)
-    cal = Calibration.empty(n, calibration_depth(n), np.asarray(cov).shape[1])
+    n = len(stored)
+    cal = Calibration.empty(n, calibration_depth(n), np.shape(stored.coverage)[1])
     if n >= 2:
-        rows = np.flatnonzero(calibrated_mask(names))
-        templates = calibrate_rows(
-            rows,
-            descriptors,
-            cov,
-            logits,
-            np.asarray(places),
-            targets,
-            cal,
-            search_over(descriptors),
-            progress=progress,
-        )
+        rows = np.flatnonzero(calibrated_mask(stored.names))
+        templates = calibrate_rows(rows, stored, cal, search_over(stored.descriptors), progress=progress)
         cal.report = {"recalibrated": int(rows.size), "templates": templates}
     return cal
 
 
-def calibrate_grown(
-    previous: Calibration,
-    n_old: int,
-    descriptors: NDArray[np.float32],
-    cov: NDArray[np.floating],
-    logits: NDArray[np.floating],
-    names: Sequence[str],
-    places: Sequence[str],
-    targets: Sequence[int],
-    progress: bool = False,
-) -> Calibration:
+def calibrate_grown(previous: Calibration, n_old: int, stored: StoredSet, progress: bool = False) -> Calibration:
     """The calibration after references ``n_old..`` were appended to a set calibrated as ``previous``.
 
     Recomputed: the new references; old ones a newcomer (of another place, where places are excluded) enters
     the top-l of; old ones whose exclusion changed (their place now has enough others, or not) or that had
     no value. Everything else keeps its value, which is what a build over the whole set computes for it.
     """
-    n = len(names)
+    n = len(stored)
     ll = calibration_depth(n)
     if ll != previous.neighbours.shape[1] or n < 2:
-        cal = calibrate_all(descriptors, cov, logits, names, places, targets, progress)
+        cal = calibrate_all(stored, progress)
         cal.report["why_all"] = 1  # fewer than l + 1 references before: every neighbourhood was short
         return cal
-    pl = np.asarray(places)
+    pl = stored.places
     cal = Calibration.empty(n, ll, previous.coverages.shape[2])
     cal.rows[:n_old], cal.neighbours[:n_old], cal.coverages[:n_old] = (
         previous.rows,
         previous.neighbours,
         previous.coverages,
     )
-    sampled = calibrated_mask(names)
+    sampled = calibrated_mask(stored.names)
     cal.rows[~sampled] = np.nan
     whole_now = excludes_place(pl, ll)
     mode_changed = whole_now[:n_old] != excludes_place(pl[:n_old], ll)
     missing = np.isnan(previous.rows[:, 0]) | (previous.neighbours[:, -1] < 0)
-    desc = np.asarray(descriptors, dtype=np.float32)
+    desc = np.asarray(stored.descriptors, dtype=np.float32)
     new = np.arange(n_old, n)
     entered = np.zeros(n_old, dtype=bool)
     check = np.flatnonzero(sampled[:n_old] & ~mode_changed & ~missing)
@@ -274,7 +265,7 @@ def calibrate_grown(
     todo = np.concatenate([np.flatnonzero(old_todo), new[sampled[n_old:]]])
     previous_all = Calibration.empty(n, ll, previous.coverages.shape[2])
     previous_all.neighbours[:n_old], previous_all.coverages[:n_old] = previous.neighbours, previous.coverages
-    templates = calibrate_rows(todo, desc, cov, logits, pl, targets, cal, search_over(desc), previous_all, progress)
+    templates = calibrate_rows(todo, stored, cal, search_over(desc), previous_all, progress)
     cal.report = {
         "recalibrated": int(todo.size),
         "templates": templates,
@@ -290,49 +281,33 @@ def calibrate_shrunk(
     previous: Calibration,
     previous_places: Sequence[str],
     kept: NDArray[np.int64],
-    descriptors: NDArray[np.float32],
-    cov: NDArray[np.floating],
-    logits: NDArray[np.floating],
-    names: Sequence[str],
-    places: Sequence[str],
-    targets: Sequence[int],
+    stored: StoredSet,
     progress: bool = False,
 ) -> Calibration:
     """The calibration after only the old references ``kept`` (in order) remain of a set calibrated as ``previous``.
 
     Recomputed: references that lost a neighbour, whose exclusion changed, that had no value, or that the
     sample now takes in; everything else keeps its value (removing never brings a reference closer)."""
-    n = len(names)
+    n = len(stored)
     ll = calibration_depth(n)
     if ll != previous.neighbours.shape[1] or n < 2:
-        cal = calibrate_all(descriptors, cov, logits, names, places, targets, progress)
+        cal = calibrate_all(stored, progress)
         cal.report["why_all"] = 1  # fewer than l + 1 references remain: every neighbourhood is short
         return cal
-    pl = np.asarray(places)
+    pl = stored.places
     remap = np.full(len(previous.rows) + 1, -1, np.int64)  # old id -> new id; the last slot maps -1 to -1
     remap[kept] = np.arange(n)
     cal = Calibration.empty(n, ll, previous.coverages.shape[2])
     neighbours = remap[previous.neighbours[kept]]
     cal.rows[:], cal.neighbours[:], cal.coverages[:] = previous.rows[kept], neighbours, previous.coverages[kept]
-    sampled = calibrated_mask(names)
+    sampled = calibrated_mask(stored.names)
     cal.rows[~sampled] = np.nan
     lost = ((neighbours < 0) & (previous.neighbours[kept] >= 0)).any(1)
     missing = np.isnan(previous.rows[kept, 0]) | (previous.neighbours[kept, -1] < 0)
     mode_changed = excludes_place(pl, ll) != excludes_place(np.asarray(previous_places), ll)[kept]
     todo = np.flatnonzero(sampled & (lost | missing | mode_changed))
     previous_kept = Calibration(cal.rows.copy(), neighbours, previous.coverages[kept].copy())
-    templates = calibrate_rows(
-        todo,
-        np.asarray(descriptors, np.float32),
-        cov,
-        logits,
-        pl,
-        targets,
-        cal,
-        search_over(descriptors),
-        previous_kept,
-        progress,
-    )
+    templates = calibrate_rows(todo, stored, cal, search_over(stored.descriptors), previous_kept, progress)
     cal.report = {
         "recalibrated": int(todo.size),
         "templates": templates,

@@ -30,7 +30,7 @@ from app.store.index import (
 )
 from index_builder.build import BuildError, build_index
 from index_builder.grow import add_references, remove_references, rollback
-from index_builder.statistics import Calibration, calibrate_grown
+from index_builder.statistics import Calibration, StoredSet, calibrate_grown
 from tests.conftest import REPO
 from tests.helpers import synthetic_scene, synthetic_segmenter, write_scenes
 
@@ -155,8 +155,9 @@ def test_the_calibration_update_recomputes_exactly_the_changed_neighbourhoods(se
     old = ReferenceIndex(_build(sets["A"], sets["root"] / "oracle-a")).statistics_rows()
     assert old is not None
     previous = Calibration(old["calibration_rows"], old["calibration_neighbours"], old["calibration_coverages"])
-    cal = calibrate_grown(previous, n_old, idx.descriptors, idx.coverage, idx.logits, [r.name for r in idx.references],
-                          places.tolist(), list(idx.fusion_classes))  # fmt: skip
+    stored = StoredSet(idx.descriptors, idx.coverage, idx.logits, [r.name for r in idx.references], places,
+                       list(idx.fusion_classes))  # fmt: skip
+    cal = calibrate_grown(previous, n_old, stored)
     assert cal.report["newcomer_in_top_l"] == len(expect_changed) > 0
     np.testing.assert_array_equal(cal.rows, rows["calibration_rows"])
     np.testing.assert_array_equal(cal.neighbours, rows["calibration_neighbours"])

@@ -62,7 +62,7 @@ def _split(files: list[Path], share: float, per_place: int | None) -> tuple[list
 def _link(files: list[Path], folder: Path) -> Path:
     folder.mkdir(parents=True)
     for f in files:
-        os.symlink(f, folder / f.name)
+        os.symlink(f.resolve(), folder / f.name)
     return folder
 
 
