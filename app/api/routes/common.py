@@ -92,6 +92,8 @@ def neighbour_out(engine: Engine, ns: list[Neighbour], k: int, base_url: str) ->
     """The neighbours as the API shows them; links start with ``base_url`` ("" for relative paths)."""
     road = engine.road
     thumbs = engine.index.thumbnails is not None
+    # ids name this version's references: the link says which, so that it never shows another version's
+    pinned = "" if engine.index.version is None else f"?version={engine.index.version}"
     return [
         NeighbourOut(
             rank=i + 1,
@@ -101,7 +103,7 @@ def neighbour_out(engine: Engine, ns: list[Neighbour], k: int, base_url: str) ->
             similarity=round(n.similarity, 6),
             in_template=i < k,
             road_coverage=round(float(engine.index.coverage[n.id, road]), 6),
-            thumbnail=f"{base_url}/references/{n.id}/thumbnail" if thumbs else None,
+            thumbnail=f"{base_url}/references/{n.id}/thumbnail{pinned}" if thumbs else None,
         )
         for i, n in enumerate(ns)
     ]
