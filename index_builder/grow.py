@@ -114,22 +114,14 @@ def _refuse_research_index(parent: ReferenceIndex, what: str) -> None:
 def _copy_rows(parent: ReferenceIndex, writer: IndexWriter, old_ids: NDArray[np.int64], progress: bool) -> None:
     """Rows ``0..len(old_ids)`` of the new version from the parent's ``old_ids``, checkpointed as they go."""
     n = len(old_ids)
-    names = ["logits", "coverage", "descriptors", "confidence"] + (
-        ["thumbnails"] if parent.thumbnails is not None else []
-    )
-    sources = {
-        "logits": parent.logits,
-        "coverage": parent.coverage,
-        "descriptors": parent.descriptors,
-        "confidence": parent.confidence,
-        "thumbnails": parent.thumbnails,
-    }
+    sources = {"logits": parent.logits, "coverage": parent.coverage, "descriptors": parent.descriptors,
+               "confidence": parent.confidence}  # fmt: skip
+    if parent.thumbnails is not None:
+        sources["thumbnails"] = parent.thumbnails
     bar = Progress(n, "copying references", initial=min(writer.done, n), enabled=progress)
     for start in range(writer.done, n, COPY_CHUNK):
         ids = old_ids[start : start + COPY_CHUNK]
-        run = ids[-1] - ids[0] + 1 == len(ids)  # a contiguous run (every row of an add): read as a slice
-        rows = slice(int(ids[0]), int(ids[-1]) + 1) if run else ids
-        writer.write(start, {name: np.asarray(sources[name][rows]) for name in names})
+        writer.copy_rows(start, sources, ids)
         writer.checkpoint(start + len(ids), {})
         bar.update(len(ids))
     bar.close()

@@ -56,6 +56,7 @@ import os
 import shutil
 import socket
 from collections.abc import Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -134,6 +135,15 @@ def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def sha256_files(paths: Sequence[Path]) -> list[str]:
+    """``sha256_file`` of each, several at once: hashlib and file reads release the GIL, so verifying and
+    finishing an index use every core (the largest file still bounds the time)."""
+    if len(paths) < 2:
+        return [sha256_file(p) for p in paths]
+    with ThreadPoolExecutor(max_workers=min(len(paths), os.cpu_count() or 1)) as pool:
+        return list(pool.map(sha256_file, paths))
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
@@ -329,6 +339,17 @@ class IndexWriter:
     def read(self, name: str) -> NDArray[Any]:
         return self._arrays[name]
 
+    def copy_rows(self, start: int, sources: dict[str, NDArray[Any]], ids: NDArray[np.int64]) -> None:
+        """Rows ``start ..`` of each named array from ``sources[name][ids]`` (another index's arrays). A
+        contiguous run from a memory-mapped file is copied file to file by the kernel, not through memory."""
+        run = len(ids) > 0 and int(ids[-1]) - int(ids[0]) + 1 == len(ids)
+        for name, src in sources.items():
+            dst = self._arrays[name]
+            if run and not _copy_file_rows(src, dst, int(ids[0]), start, len(ids)):
+                dst[start : start + len(ids)] = src[int(ids[0]) : int(ids[-1]) + 1]
+            elif not run:
+                dst[start : start + len(ids)] = src[ids]
+
     # -- shards: rows written elsewhere (a distributed build's workers), merged here
     @property
     def shard_dir(self) -> Path:
@@ -394,7 +415,8 @@ class IndexWriter:
         self._arrays.clear()
         (self.partial / PROGRESS).unlink(missing_ok=True)
         shutil.rmtree(self.shard_dir, ignore_errors=True)  # an interrupted distributed run's leftovers
-        files = {f.name: sha256_file(f) for f in sorted(self.partial.iterdir()) if f.is_file()}
+        names = sorted(f for f in self.partial.iterdir() if f.is_file())
+        files = {f.name: digest for f, digest in zip(names, sha256_files(names), strict=True)}
         cov = np.load(self.partial / "coverage.npy", allow_pickle=False)
         manifest = {
             "format_version": FORMAT_VERSION,
@@ -469,6 +491,26 @@ def read_shard(shard: Path, names: Sequence[str]) -> tuple[NDArray[np.int64], di
     return ids, rows
 
 
+def _copy_file_rows(src: NDArray[Any], dst: np.memmap, src_row: int, dst_row: int, rows: int) -> bool:
+    """``dst[dst_row:+rows] = src[src_row:+rows]`` by ``os.copy_file_range`` where both are row-contiguous
+    memory maps of .npy files with the same row layout; False where that does not apply."""
+    if not (isinstance(src, np.memmap) and hasattr(os, "copy_file_range") and src.filename and dst.filename):
+        return False
+    same_rows = src.dtype == dst.dtype and src.shape[1:] == dst.shape[1:]
+    if not (same_rows and src.flags.c_contiguous and dst.flags.c_contiguous):
+        return False
+    dst.flush()  # the kernel's copy and the map share the page cache; nothing of ours may be pending over it
+    row = int(np.prod(src.shape[1:], dtype=np.int64)) * src.dtype.itemsize
+    with open(src.filename, "rb") as fin, open(dst.filename, "r+b") as fout:
+        left, src_off, dst_off = rows * row, src.offset + src_row * row, dst.offset + dst_row * row
+        while left:
+            done = os.copy_file_range(fin.fileno(), fout.fileno(), left, src_off, dst_off)
+            if done <= 0:
+                return False
+            left, src_off, dst_off = left - done, src_off + done, dst_off + done
+    return True
+
+
 def _reserve(path: Path) -> None:
     """Allocate a memory-mapped file's blocks now: a full disk is then an OSError here, not a SIGBUS later."""
     size = path.stat().st_size
@@ -534,11 +576,12 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
     m = manifest or read_manifest(root)
     problems: list[str] = []
     files: dict[str, str] = m.get("files", {})
+    there = [name for name in files if (root / name).is_file()]
+    digests = dict(zip(there, sha256_files([root / name for name in there]), strict=True))
     for name, want in files.items():
-        f = root / name
-        if not f.is_file():
+        if name not in digests:
             problems.append(f"{name}: missing")
-        elif sha256_file(f) != want:
+        elif digests[name] != want:
             problems.append(f"{name}: sha256 differs from the manifest (file changed or corrupt)")
     present = {f.name for f in root.iterdir() if f.is_file()} - {MANIFEST}
     for extra in sorted(present - set(files)):

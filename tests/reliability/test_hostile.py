@@ -299,7 +299,8 @@ def test_links_never_echo_the_host_header(server: Server, index: Path) -> None:
         body = r.json()
         assert seen(r.status_code) == 200
         assert body["debug_url"] == f"/debug/{body['request_id']}"
-        assert body["neighbours"][0]["thumbnail"] == f"/references/{body['neighbours'][0]['id']}/thumbnail"
+        n0, version = body["neighbours"][0], body["index"]["version"]
+        assert n0["thumbnail"] == f"/references/{n0['id']}/thumbnail?version={version}" and version == 1
         assert "evil.example" not in r.text
         v = c.get(f"{server.url}/version", headers=AUTH)
         assert seen(v.status_code) == 200 and "path" not in v.json()["index"]
