@@ -148,7 +148,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--segmenter", required=True, help="registry name or TorchScript/ONNX file")
     b.add_argument("--descriptor", default="thumbnail", help="thumbnail, encoder-grid or a TorchScript file")
-    b.add_argument("--out", required=True, type=Path, help="index folder to create")
+    b.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        help="versioned index folder: a new one (version 1) or an existing one (its next version)",
+    )
     b.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
     b.add_argument("--store-resolution", type=_size, default=None, help="HxW of stored logits (default 1/4)")
     b.add_argument("--gt-priors", action="store_true", help="also store ground-truth pseudo-logits (needs --labels)")
@@ -216,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("index", type=Path, help="the index folder")
     v.set_defaults(func=_cmd_index)
     cal = isub.add_parser("calibrate", help="measure the default's tests on your own camera's ordinary frames")
-    cal.add_argument("--index", required=True, type=Path, help="the index to calibrate (changed in place)")
+    cal.add_argument("--index", required=True, type=Path, help="the index to calibrate (a new version of it)")
     cal.add_argument("--images", type=Path, default=None,
                      help="ordinary, unlabelled frames of the fleet's camera, one size, 20 or more")  # fmt: skip
     cal.add_argument("--meta", type=Path, default=None, help="CSV name,place[,lat,lon]: frames of an indexed place "
