@@ -30,8 +30,10 @@ from app.store.index import (
     IndexWriter,
     Reference,
     ReferenceIndex,
+    current_version,
     descriptor_sha256,
     is_versioned,
+    lineage,
     next_version_dir,
     prune_versions,
     set_current,
@@ -90,17 +92,6 @@ def _plan(parent: ReferenceIndex, references: list[Reference], lineage: dict[str
         reference_size=tuple(m["reference_size"]) if m.get("reference_size") else None,
         lineage=lineage,
     )
-
-
-def _lineage(parent: ReferenceIndex, operation: str, added: int, removed: int, **what: Any) -> dict[str, Any]:
-    return {
-        "parent": parent.version,
-        "parent_manifest_sha256": parent.identity["manifest_sha256"],
-        "operation": operation,
-        "added": added,
-        "removed": removed,
-        **what,
-    }
 
 
 def _refuse_research_index(parent: ReferenceIndex, what: str) -> None:
@@ -196,7 +187,9 @@ def add_references(
     refs = list(parent.references) + [
         Reference(n_old + j, s.name, s.place, s.lat, s.lon) for j, s in enumerate(sources)
     ]
-    plan = _plan(parent, refs, _lineage(parent, "add", len(sources), 0, images=str(images), prefix=prefix))
+    origin = lineage(parent.version, parent.identity["manifest_sha256"], "add", len(sources), 0, images=str(images),
+                     prefix=prefix)  # fmt: skip
+    plan = _plan(parent, refs, origin)
     writer = IndexWriter(next_version_dir(index), plan)
     done = writer.open()
     started = time.perf_counter()
@@ -222,7 +215,7 @@ def add_references(
     else:
         run_local(writer, plan, sources, seg, desc, batch_size, every, progress, max(done, n_old), first=n_old)
     forward_s = time.perf_counter() - started
-    extra = _grown_statistics(parent, writer, plan, n_old, progress)
+    extra, report = _grown_statistics(parent, writer, plan, n_old, progress)
     manifest = manifest_extra(
         seg.describe(),
         desc.info(),
@@ -231,16 +224,12 @@ def add_references(
         forward_s,
         len(sources),
         EngineOptions(engine, workers).manifest(),
-        _report(extra),
+        report,
     )
     _drop_camera_calibration_note(parent)
     changes = {"added": [s.name for s in sources], "removed": []}
     skipped_all = list(parent.manifest.get("skipped", [])) + skipped
     return publish(writer, extra, manifest, parent.manifest["search"]["requested"], skipped_all, changes, keep_versions)
-
-
-def _report(extra: dict[str, Any]) -> dict[str, int]:
-    return dict(extra.pop("_report", {}))
 
 
 def _drop_camera_calibration_note(parent: ReferenceIndex) -> None:
@@ -254,7 +243,8 @@ def _drop_camera_calibration_note(parent: ReferenceIndex) -> None:
 
 def _grown_statistics(
     parent: ReferenceIndex, writer: IndexWriter, plan: BuildPlan, n_old: int, progress: bool
-) -> dict[str, Any]:
+) -> tuple[dict[str, NDArray[Any]], dict[str, int]]:
+    """The new version's statistics files, and what its calibration recomputed."""
     logits = writer.read("logits")
     n, c, h, w = logits.shape
     stored = StoredSet.of(writer, plan.references, plan.targets)
@@ -267,9 +257,7 @@ def _grown_statistics(
         sums = LogitSums(previous[0].total.copy(), previous[0].moments.copy())
         sums.add(logits, n_old, n)  # the same order of additions as a build over the whole set
         cal = calibrate_grown(previous[1], n_old, stored, progress)
-    extra: dict[str, Any] = statistics_arrays(sums, cal, n)
-    extra["_report"] = cal.report
-    return extra
+    return statistics_arrays(sums, cal, n), cal.report
 
 
 def remove_references(
@@ -301,8 +289,9 @@ def remove_references(
     if len(kept) < 2:
         raise BuildError(f"removing {int(gone.sum())} of {len(parent)} references leaves {len(kept)}; an index needs 2")
     refs = [Reference(j, r.name, r.place, r.lat, r.lon) for j, r in enumerate(parent.references[i] for i in kept)]
-    lineage = _lineage(parent, "remove", 0, int(gone.sum()), places=list(places), references=list(references))
-    plan = _plan(parent, refs, lineage)
+    origin = lineage(parent.version, parent.identity["manifest_sha256"], "remove", 0, int(gone.sum()),
+                     places=list(places), references=list(references))  # fmt: skip
+    plan = _plan(parent, refs, origin)
     writer = IndexWriter(next_version_dir(index), plan)
     writer.open()
     started = time.perf_counter()
@@ -343,9 +332,9 @@ def rollback(index: Path, to: int) -> int:
         have = ", ".join(map(str, version_numbers(index))) or "none"
         raise BuildError(f"{index} has no version {to}; it has: {have}")
     ReferenceIndex(version_dir(index, to))  # verifies: never point the service at a damaged version
-    before = version_summary(index)
+    before = current_version(index)
     set_current(index, to)
-    return next(v["version"] for v in before if v["current"])
+    return before
 
 
 # ----------------------------------------------------------------------------- CLI

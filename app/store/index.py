@@ -862,7 +862,7 @@ def derive_version(
     manifest = {k: v for k, v in m.items() if k not in drop_manifest_keys}
     manifest.update(manifest_changes)
     manifest["created"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-    manifest["version"] = lineage(out, parent_no, parent / MANIFEST, operation, 0, 0)
+    manifest["version"] = {"number": int(out.name), **lineage(parent_no, sha256_file(parent / MANIFEST), operation)}
     manifest["files"] = files
     _write_json_atomic(tmp / MANIFEST, manifest)
     _fsync_dir(tmp)
@@ -871,17 +871,11 @@ def derive_version(
     return out
 
 
-def lineage(out: Path, parent: int | None, parent_manifest: Path | None, operation: str, added: int,
-            removed: int) -> dict[str, Any]:  # fmt: skip
-    """The manifest's ``version`` record of a version derived in place: number, parent and what changed."""
-    return {
-        "number": int(out.name) if out.name.isdigit() else None,
-        "parent": parent,
-        "parent_manifest_sha256": sha256_file(parent_manifest) if parent_manifest else None,
-        "operation": operation,
-        "added": added,
-        "removed": removed,
-    }
+def lineage(parent: int | None, parent_manifest_sha256: str, operation: str, added: int = 0, removed: int = 0,
+            **what: Any) -> dict[str, Any]:  # fmt: skip
+    """The manifest's ``version`` record (less its number): the parent, its manifest's sha256 and what changed."""
+    return {"parent": parent, "parent_manifest_sha256": parent_manifest_sha256, "operation": operation,
+            "added": added, "removed": removed, **what}  # fmt: skip
 
 
 def descriptor_sha256(info: dict[str, Any]) -> str:
