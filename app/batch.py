@@ -10,6 +10,7 @@ import numpy as np
 
 from app import imaging
 from app.errors import UserError
+from app.models.runtime import Execution
 from app.progress import Progress
 
 
@@ -37,7 +38,7 @@ def segment_paths(args: argparse.Namespace) -> int:
     if args.index is not None:
         from app.engine import DEFAULT_K, DEFAULT_L, DEFAULT_METHOD, Engine
 
-        engine = Engine.from_index(args.index, args.weights_dir, args.threads)
+        engine = Engine.from_index(args.index, args.weights_dir, args.threads, execution=Execution.of(args))
         method = args.method or DEFAULT_METHOD
         k, l = args.k or DEFAULT_K, args.l or DEFAULT_L
     else:
@@ -45,7 +46,7 @@ def segment_paths(args: argparse.Namespace) -> int:
 
         if args.segmenter is None:
             raise UserError("give --segmenter NAME (see `simplace models`) or --index DIR")
-        seg = get_segmenter(args.segmenter, args.weights_dir, args.threads)
+        seg = get_segmenter(args.segmenter, args.weights_dir, args.threads, execution=Execution.of(args))
     failed = 0
     bs = max(1, args.batch_size)
     with Progress(len(files), "segmenting") as bar:

@@ -88,6 +88,15 @@ WEIGHTS_HELP = (
 )
 
 
+def _execution(parser: argparse.ArgumentParser, runtime: str) -> None:
+    """--device, --runtime, --precision: where and how a built-in network runs (app/models/runtime.py)."""
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default auto: a GPU if present)")
+    parser.add_argument("--runtime", default=runtime, choices=("auto", "eager", "onnx"),
+                        help=f"what runs a built-in network: eager PyTorch, ONNX Runtime (CPU), or auto (ONNX "
+                        f"Runtime on the CPU, eager on a GPU); default {runtime}")  # fmt: skip
+    parser.add_argument("--precision", default="fp32", choices=("fp32", "fp16"), help="fp16 on a CUDA device only")
+
+
 def _keep_versions(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keep-versions", type=int, default=None,
                         help="versions kept once this one is written, newest first; 0 keeps all (default: "
@@ -133,6 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--batch-size", type=int, default=4, help="images per forward pass")
     s.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
     s.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
+    _execution(s, "auto")  # segmenting is serving work: the service's runtime
     s.set_defaults(func=_cmd_segment)
 
     i = sub.add_parser("index", help="build, inspect and verify a reference index")
@@ -176,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--engine", default="local", help="local (this process) or ray (a Ray Data actor pool; extra [ray])")
     b.add_argument("--workers", type=int, default=None, help="Ray actors, each with the network loaded (default 2)")
     b.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local instance)")
+    _execution(b, "eager")  # the references' logits come from the reference runtime
     _keep_versions(b)
     b.set_defaults(func=_cmd_index)
     add = isub.add_parser("add", help="a new version with more references: only the new images run the network")
@@ -260,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
     e.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
     e.add_argument("--no-figures", action="store_true", help="skip scatter.png and examples.png (no matplotlib)")
+    _execution(e, "eager")  # Table I's reference; --runtime auto measures what the service runs
     e.set_defaults(func=_cmd_evaluate)
 
     sv = sub.add_parser("serve", help="run the REST service")

@@ -34,6 +34,7 @@ from app.core.methods import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, D
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import ENTRIES, get_segmenter
+from app.models.runtime import EAGER, Execution
 from app.models.segmenter import Image, Segmenter
 from app.store.index import Neighbour, ReferenceIndex, StoreError
 
@@ -207,10 +208,12 @@ class Engine:
         search_effort: int | None = None,
         confidence_test: bool = True,
         reference_fit: geometry.Fit = geometry.DEFAULT_FIT,
+        execution: Execution = EAGER,
     ) -> Engine:
         """Open an index and load the segmenter and descriptor it was built with.
 
         ``search_effort``: HNSW efSearch / IVF nprobe for an approximate index (None: as it was built).
+        ``execution``: the network's device, precision and runtime (eager PyTorch on the CPU by default).
         """
         if threads:  # one computation = this many threads, for the network and for NumPy's BLAS alike
             threadpool_limits(threads, user_api="blas")
@@ -222,9 +225,25 @@ class Engine:
                 f"the index was built with segmenter {seg_src!r}, which is neither a registry name nor an existing file"
             )
         # queries run at the working scale the references were built at
-        seg = get_segmenter(seg_src, weights_dir, threads, settings.get("input_short_side"))
+        seg = get_segmenter(seg_src, weights_dir, threads, settings.get("input_short_side"), execution)
         desc = get_descriptor(str(settings.get("descriptor") or index.manifest["descriptor"]["name"]), seg)
         return cls(index, seg, desc, exclusion_radius_m, alpha, confidence_test, reference_fit)
+
+    def expected_sizes(self) -> list[tuple[int, int]]:
+        """The frame sizes queries are expected at: the references' and a calibrated camera's."""
+        sizes = []
+        ref = self.index.manifest.get("reference_size")
+        if ref:
+            sizes.append((int(ref[0]), int(ref[1])))
+        cam = self.index.camera_calibration
+        if cam and cam.get("image_size"):
+            sizes.append((int(cam["image_size"][0]), int(cam["image_size"][1])))
+        return list(dict.fromkeys(sizes))
+
+    def prepare(self) -> None:
+        """Ready the network's runtime for the expected frame sizes (an export each, the first time)."""
+        for h, w in self.expected_sizes():
+            self.segmenter.prepare(h, w)
 
     # ------------------------------------------------------------------ the expensive part
     def analyse(

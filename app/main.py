@@ -73,6 +73,7 @@ def default_engine_factory(settings: Settings) -> EngineFactory:
             confidence_test=settings.confidence_test,
             reference_fit=settings.reference_fit,
             search_effort=settings.search_effort or None,
+            execution=settings.execution,
         )
 
     return make

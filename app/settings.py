@@ -15,6 +15,17 @@ from app.core.calibrated import DEFAULT_ALPHA
 from app.core.geometry import DEFAULT_FIT, Fit
 from app.core.methods import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, DEFAULT_METHOD
 from app.imaging import MAX_PIXELS, WORK_PIXELS
+from app.models.runtime import (
+    DEFAULT_DEVICE,
+    DEFAULT_PRECISION,
+    DEFAULT_RUNTIME,
+    Execution,
+    Precision,
+    RuntimeName,
+    resolve_device,
+    resolve_runtime,
+)
+from app.models.segmenter import ModelError
 
 
 class Settings(BaseSettings):
@@ -100,6 +111,22 @@ class Settings(BaseSettings):
     )
     docs: bool = Field(True, description="serve the interactive API docs at /docs and /redoc (the schema is public)")
 
+    # where and how the network runs (app/models/runtime.py)
+    device: str = Field(
+        DEFAULT_DEVICE, description="auto | cpu | cuda | cuda:N: where the network runs (auto: a GPU if present)"
+    )
+    runtime: RuntimeName = Field(
+        DEFAULT_RUNTIME,
+        description="auto | eager | onnx: what runs the built-in networks (auto: ONNX Runtime on the CPU, measured "
+        "faster with the same labels, and eager PyTorch on a GPU)",
+    )
+    precision: Precision = Field(DEFAULT_PRECISION, description="fp32 | fp16 (fp16 on a CUDA device only)")
+    export_dir: Path | None = Field(
+        None,
+        description="where ONNX exports are cached, keyed by network, weights sha256 and input shape "
+        "(unset: $SIMPLACE_EXPORT_DIR or ~/.cache/simplace/exports)",
+    )
+
     # capacity
     max_concurrency: int = Field(2, ge=1, description="requests computed at once (a bounded thread pool)")
     max_queue: int = Field(4, ge=0, description="requests waiting for the pool; beyond it 429 with Retry-After")
@@ -153,12 +180,20 @@ class Settings(BaseSettings):
             )
         if self.k > self.k_max or self.l > self.l_max:
             raise ValueError(f"defaults k={self.k}, l={self.l} exceed k_max={self.k_max}, l_max={self.l_max}")
+        try:  # a device this machine lacks, or a runtime it cannot run, stops the start, not the first request
+            resolve_runtime(self.runtime, resolve_device(self.device), self.precision)
+        except ModelError as e:
+            raise ValueError(str(e)) from None
         if self.auth == "on" and not self.api_key_list():
             raise ValueError(
                 "authentication is on but no API key is configured: set SIMPLACE_API_KEYS or SIMPLACE_API_KEYS_FILE, "
                 "or SIMPLACE_AUTH=off to serve without keys"
             )
         return self
+
+    @property
+    def execution(self) -> Execution:
+        return Execution(self.device, self.runtime, self.precision, self.export_dir)
 
     @property
     def offered_methods(self) -> tuple[str, ...]:

@@ -40,6 +40,7 @@ ENV PATH=/opt/simplace/bin:$PATH \
     SIMPLACE_INDEX=/index \
     SIMPLACE_WEIGHTS_DIR=/weights \
     SIMPLACE_CACHE_DIR=/home/simplace/.cache/simplace \
+    SIMPLACE_EXPORT_DIR=/home/simplace/.cache/simplace/exports \
     NUMBA_CACHE_DIR=/home/simplace/.cache/numba
 USER simplace
 WORKDIR /home/simplace

@@ -28,6 +28,7 @@ from app.core.fusion import resize_logits
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import get_segmenter
+from app.models.runtime import EAGER, Execution
 from app.models.segmenter import Segmenter
 from app.progress import Progress
 from app.store.index import (
@@ -238,6 +239,7 @@ def build_index(
     fusion_classes: Sequence[str] | None = None,
     input_short_side: int | None = None,
     keep_versions: int | None = None,
+    execution: Execution = EAGER,
 ) -> Path:
     """Build (or resume building) an index at ``out``; returns its path.
 
@@ -249,7 +251,8 @@ def build_index(
     calibration is made with the same classes, so they are fixed at build time.
 
     ``engine="ray"`` runs the network batches on a Ray Data actor pool of ``workers`` (``index_builder.distributed``);
-    the index is identical to the local engine's.
+    the index is identical to the local engine's. ``execution``: the local engine's device and runtime (the
+    batches run there); Ray's actors run eager PyTorch on their CPUs.
     """
     if batch_size < 1:
         raise BuildError("--batch-size must be at least 1")
@@ -257,7 +260,9 @@ def build_index(
         raise BuildError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if gt_priors and labels is None:
         raise BuildError("--gt-priors needs --labels (the reference label folder)")
-    seg = seg or get_segmenter(segmenter, weights_dir, threads, input_short_side)
+    if engine == "ray" and execution != EAGER:
+        raise BuildError("--device, --runtime and --precision apply to --engine local; Ray's actors run eager on CPUs")
+    seg = seg or get_segmenter(segmenter, weights_dir, threads, input_short_side, execution)
     targets = fusion_targets(seg.class_names, seg.road_class, fusion_classes)
     desc = desc or get_descriptor(descriptor, seg)
     map_name, table, n_label = _label_map(seg, label_map) if labels is not None else (None, None, seg.num_classes)
@@ -562,6 +567,7 @@ def main(args: argparse.Namespace) -> int:
             fusion_classes=args.fusion_classes.split(",") if args.fusion_classes else None,
             input_short_side=args.input_short_side,
             keep_versions=args.keep_versions,
+            execution=Execution.of(args),
         )
         summary = info(out)
         print(

@@ -27,8 +27,9 @@ needs_assets = pytest.mark.skipif(
 
 @pytest.fixture(scope="session", autouse=True)
 def _own_weights_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """The weights cache of this test session (and of the servers it starts), not the user's."""
+    """The weights and ONNX export caches of this test session (and of the servers it starts), not the user's."""
     os.environ["SIMPLACE_CACHE_DIR"] = str(tmp_path_factory.mktemp("weights-cache"))
+    os.environ["SIMPLACE_EXPORT_DIR"] = str(tmp_path_factory.mktemp("export-cache"))
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -17,6 +17,7 @@ from app.imaging import decode
 from app.models import registry
 from app.models.descriptors import ThumbnailDescriptor, get_descriptor
 from app.models.espnetv2 import SCALE_CHANNELS, ESPNetv2Seg
+from app.models.runtime import Execution
 from app.models.segmenter import ModelError
 from app.models.weights import WeightsError
 
@@ -207,8 +208,6 @@ def test_thumbnail_ignores_global_brightness() -> None:
 
 
 def test_onnx_export_gives_the_same_logits(weights_dir: Path, camvid: Path, tmp_path: Path) -> None:
-    pytest.importorskip("onnxruntime", reason="the onnx extra is not installed (pip install 'simplace[onnx]')")
-    pytest.importorskip("onnx", reason="exporting needs the onnx package")
     seg = registry.get_segmenter("espnet-camvid", weights_dir)
     net = registry.ENTRIES["espnet-camvid"].build()
     sd = torch.load(weights_dir / "espnet_p2q8_camvid12.pth", map_location="cpu", weights_only=True)
@@ -234,6 +233,27 @@ def test_onnx_export_gives_the_same_logits(weights_dir: Path, camvid: Path, tmp_
     mine = registry.get_segmenter(str(path))
     img = decode(_seq05(camvid)[5])
     np.testing.assert_allclose(mine.logits(img), seg.logits(img), atol=1e-3)
+
+
+@pytest.mark.parametrize("name", ["espnetv2-s2.0-cityscapes", "espnet-camvid"])
+def test_the_onnx_runtime_gives_eager_pytorchs_labels_and_descriptors_on_camvid(
+    name: str, weights_dir: Path, camvid: Path, tmp_path: Path
+) -> None:
+    """The default CPU runtime runs the built-in network's own export: same labels, same descriptor."""
+    eager = registry.get_segmenter(name, weights_dir, threads=1)
+    onnx_ex = Execution(runtime="onnx", export_dir=tmp_path)
+    onnx = registry.get_segmenter(name, weights_dir, threads=1, execution=onnx_ex)
+    assert onnx.runtime == "onnx" and eager.runtime == "eager"
+    assert onnx.prepare(360, 480) and "ONNX Runtime" in onnx.runtime_info()
+    desc_e, desc_o = get_descriptor("encoder-grid", eager), get_descriptor("encoder-grid", onnx)
+    for f in _seq05(camvid)[:3]:
+        img = decode(f)
+        a, b = eager.run([img]), onnx.run([img])
+        # measured: 1.9e-4 (ESPNetv2) and 3.4e-5 (ESPNet) at most on logits spanning tens, no label changed
+        np.testing.assert_allclose(b.logits, a.logits, atol=2e-3)
+        assert (b.logits.argmax(0) != a.logits.argmax(0)).mean() <= 1e-4
+        np.testing.assert_allclose(desc_o.describe_batch([img], b.features)[0],
+                                   desc_e.describe_batch([img], a.features)[0], atol=1e-5)  # fmt: skip
 
 
 def test_a_local_weight_file_is_found_again_without_its_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -134,8 +134,10 @@ class Service:
     def load(self, path: Path) -> Engine:
         """Load, verify and probe an engine for ``path`` (does not swap it in)."""
         eng = self.engine_factory(path)
-        probe = np.zeros((64, 96, 3), np.uint8)
-        probe[32:] = 100
+        eng.prepare()  # the network's runtime readied for the frames expected (an ONNX export, the first time)
+        h, w = (eng.expected_sizes() or [(64, 96)])[0]
+        probe = np.zeros((h, w, 3), np.uint8)
+        probe[h // 2 :] = 100
         eng.query(
             probe,
             method=self.settings.method,

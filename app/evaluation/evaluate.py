@@ -26,6 +26,7 @@ from app.core.metrics import IoUAccumulator, binary_iou
 from app.engine import Engine
 from app.errors import UserError
 from app.evaluation.cameras import query_frame
+from app.models.runtime import Execution
 from app.progress import Progress
 
 #: A frame counts as "made worse" when its road IoU drops by more than this many points.
@@ -281,7 +282,7 @@ def _cell(x: float | None) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    engine = Engine.from_index(args.index, args.weights_dir, args.threads)
+    engine = Engine.from_index(args.index, args.weights_dir, args.threads, execution=Execution.of(args))
     methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
     res = evaluate(engine, args.queries, args.labels, args.out, methods, args.condition, args.severity, args.seed,
                    args.k, args.l, args.label_map, args.limit, not args.no_figures, camera=args.camera)  # fmt: skip

@@ -18,6 +18,7 @@ from torch import nn
 from app.models import classes as cls
 from app.models.espnet import ESPNet
 from app.models.espnetv2 import SCALE_CHANNELS, ESPNetv2Seg
+from app.models.runtime import EAGER, Execution, make_forward
 from app.models.segmenter import (
     ModelError,
     Preprocessing,
@@ -187,9 +188,14 @@ def _load_state_dict(path: Path) -> dict[str, torch.Tensor]:
 
 
 def build_builtin(
-    name: str, weights_dir: Path | str | None = None, threads: int | None = None, short_side: int | None = None
+    name: str,
+    weights_dir: Path | str | None = None,
+    threads: int | None = None,
+    short_side: int | None = None,
+    execution: Execution = EAGER,
 ) -> Segmenter:
-    """A built-in network; ``short_side`` sets its working scale (None: the entry's)."""
+    """A built-in network; ``short_side`` sets its working scale (None: the entry's), ``execution`` where and
+    how it runs (eager PyTorch on the CPU unless told otherwise)."""
     entry = get_entry(name)
     if threads:
         torch.set_num_threads(threads)
@@ -199,16 +205,20 @@ def build_builtin(
         module.load_state_dict(_load_state_dict(path), strict=True)
     except RuntimeError as e:
         raise WeightsError(f"{path} does not fit {name}: {str(e).splitlines()[0]}") from e
+    sha = entry.weights.sha256 or sha256_of(path)
+    forward, runtime, prepare = make_forward(module, name, sha, threads, execution)
     return Segmenter(
         name=name,
         class_names=entry.class_names,
         road_class=entry.road_class,
         void_class=entry.void_class,
         preprocessing=entry.preprocessing.with_short_side(short_side),
-        weights_sha256=entry.weights.sha256 or sha256_of(path),
-        forward_fn=module_forward(module),
+        weights_sha256=sha,
+        forward_fn=forward,
         label_maps=dict(entry.label_maps),
         feature_info=entry.feature_info,
+        runtime=runtime,
+        prepare_fn=prepare,
     )
 
 
@@ -235,17 +245,18 @@ def load_torchscript(path: Path | str, threads: int | None = None) -> Segmenter:
         forward_fn=module_forward(module),
         label_maps={k: tuple(v) for k, v in meta.get("label_maps", {}).items()},
         feature_info=meta.get("features"),
+        runtime="torchscript",
     )
     return probe_classes(seg)
 
 
 def load_onnx(path: Path | str, threads: int | None = None) -> Segmenter:
-    """A user's ONNX network (needs the ``onnx`` extra: onnxruntime) with its sidecar."""
+    """A user's ONNX network, run by ONNX Runtime on the CPU, with its sidecar."""
     p = Path(path)
     try:
         import onnxruntime as ort
     except ImportError as e:
-        raise ModelError("ONNX models need onnxruntime: pip install 'simplace[onnx]'") from e
+        raise ModelError("ONNX models need onnxruntime (a dependency of simplace): pip install onnxruntime") from e
     meta = load_sidecar(p)
     names_, road, void, pre = _sidecar(meta, str(p))
     opts = ort.SessionOptions()
@@ -271,21 +282,29 @@ def load_onnx(path: Path | str, threads: int | None = None) -> Segmenter:
         forward_fn=fwd,
         label_maps={k: tuple(v) for k, v in meta.get("label_maps", {}).items()},
         feature_info=meta.get("features"),
+        runtime="onnx",
     )
     return probe_classes(seg)
 
 
 def get_segmenter(
-    name_or_path: str, weights_dir: Path | str | None = None, threads: int | None = None, short_side: int | None = None
+    name_or_path: str,
+    weights_dir: Path | str | None = None,
+    threads: int | None = None,
+    short_side: int | None = None,
+    execution: Execution = EAGER,
 ) -> Segmenter:
     """A segmenter by registry name, or from a TorchScript (.pt, .ts) / ONNX (.onnx) file with a sidecar.
 
     ``short_side``: the built-in networks' working scale (None: the registry's); a file's sidecar sets its own.
+    ``execution``: the built-in networks' device, precision and runtime; a file runs as it is, on the CPU.
     """
     if name_or_path in ENTRIES:
-        return build_builtin(name_or_path, weights_dir, threads, short_side)
+        return build_builtin(name_or_path, weights_dir, threads, short_side, execution)
     if short_side is not None:
         raise ModelError(f"--input-short-side is for the built-in networks; set short_side in {name_or_path}'s sidecar")
+    if execution.device.strip().lower() not in ("auto", "cpu") or execution.precision != "fp32":
+        raise ModelError(f"a network from a file ({name_or_path}) runs on the CPU in fp32; use device auto or cpu")
     p = Path(name_or_path)
     if p.suffix in (".pt", ".ts", ".torchscript"):
         return load_torchscript(p, threads)

@@ -159,6 +159,8 @@ class Segmenter:
         forward_fn: (N, 3, H', W') -> (logits (N, C, H', W'), features or None).
         label_maps: optional maps from these classes to a dataset's label ids (e.g. "camvid").
         feature_info: what ``features`` are (for descriptors and manifests).
+        runtime: what runs ``forward_fn`` (``eager``, ``onnx``, or ``file`` for a user's network).
+        prepare_fn: readies the runtime for one network input shape before it is needed (None: nothing to do).
     """
 
     name: str
@@ -170,6 +172,8 @@ class Segmenter:
     forward_fn: Callable[[Tensor], tuple[Tensor, Tensor | None]]
     label_maps: dict[str, tuple[int, ...]] = field(default_factory=dict)
     feature_info: str | None = None
+    runtime: str = "eager"
+    prepare_fn: Callable[[tuple[int, int]], bool] | None = None
 
     @property
     def num_classes(self) -> int:
@@ -208,6 +212,15 @@ class Segmenter:
             for j, i in enumerate(idx):
                 out[i] = res[j]
         return [o for o in out if o is not None]
+
+    def prepare(self, h: int, w: int) -> bool:
+        """Ready the runtime for images of ``h`` x ``w`` (an export, say) now rather than at the first one."""
+        return self.prepare_fn(self.preprocessing.input_size(h, w)) if self.prepare_fn else True
+
+    def runtime_info(self) -> str:
+        """What runs the network, for /version and logs (not part of an index's identity)."""
+        describe = getattr(self.forward_fn, "describe", None)
+        return str(describe()) if callable(describe) else self.runtime
 
     def describe(self) -> dict[str, Any]:
         """What a manifest or /version says about this network."""

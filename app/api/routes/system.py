@@ -49,7 +49,7 @@ async def version(service: ServiceDep, key: KeyDep) -> VersionResponse:
     return VersionResponse(
         product=PRODUCT,
         version=VERSION,
-        segmenter=ident["segmenter"],
+        segmenter=ident["segmenter"] | {"runtime": engine.segmenter.runtime_info()},
         descriptor=ident["descriptor"],
         # no filesystem path: where the server keeps its files is none of a client's business
         index={k: v for k, v in ident["index"].items() if k != "path"} | {"manifest": _manifest_summary(engine)},

@@ -1,0 +1,314 @@
+"""Where and how a built-in network runs: its device, its precision and its runtime.
+
+Two runtimes run the same weights. Eager PyTorch is the reference every accuracy table was measured with.
+ONNX Runtime runs the network exported from those weights (``torch.onnx.export(dynamo=True)``; the
+TorchScript exporter fails on ESPNetv2's adaptive pooling) with its graph optimisations, on the CPU. On
+this project's 2-core machine it runs ESPNetv2 s2.0 at 480x352 in about 0.7x the eager time on one
+thread and ESPNet in about 0.6x (benchmarks/performance/runtimes.py), with the same labels
+(TABLE.md, "Runtimes"), so ``auto`` picks it on the CPU and eager PyTorch on a GPU.
+
+An export is made for one input shape (a dynamic-shape export takes minutes and fails on other shapes at
+run time) and cached on disk, keyed by the network's name, its weights' sha256 and the shape, so a
+process exports a shape once per machine. ``prepare`` exports the shapes a service expects before its
+first request; another shape runs eagerly, and once it has come ``EXPORT_AFTER`` times its export is made
+in the background.
+Every export is checked against the eager network on a probe input before it is used.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import io
+import logging
+import os
+import tempfile
+import threading
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from app.models.segmenter import ModelError
+
+log = logging.getLogger("simplace.runtime")
+
+RuntimeName = Literal["auto", "eager", "onnx"]
+Precision = Literal["fp32", "fp16"]
+#: ``auto``: a GPU where one is present, else the CPU.
+DEFAULT_DEVICE = "auto"
+#: ``auto``: ONNX Runtime on the CPU (measured faster, same labels), eager PyTorch on a GPU.
+DEFAULT_RUNTIME: RuntimeName = "auto"
+DEFAULT_PRECISION: Precision = "fp32"
+#: Environment variable naming the export cache (default ~/.cache/simplace/exports).
+EXPORT_DIR_ENV = "SIMPLACE_EXPORT_DIR"
+#: Input shapes one network keeps exported sessions for; a shape beyond them runs eagerly.
+MAX_SHAPES = 8
+#: An export is used only where it agrees with the eager network this closely on the probe input: the
+#: largest logit difference, relative to the logits' range, and the share of probe pixels whose label
+#: differs. Measured: 1.6e-4 absolute (ESPNetv2) and 2e-3 (ESPNet) on logits of range ~30-60, no label.
+EXPORT_TOLERANCE = 1e-3
+EXPORT_LABEL_TOLERANCE = 1e-3
+#: Bumped when the exported graph's inputs or outputs change, so old cache files are not read.
+EXPORT_FORMAT = 1
+#: A shape not prepared is exported in the background once it has run this many times: a frame size a
+#: client keeps sending, not a one-off probe (each export costs 10-20 s of one core).
+EXPORT_AFTER = 3
+#: One export at a time per process: torch.export's tracing modes are process-wide state, and two exports
+#: in two threads break each other.
+_EXPORTING = threading.Lock()
+
+Forward = Callable[[Tensor], tuple[Tensor, Tensor | None]]
+
+
+@dataclass(frozen=True)
+class Execution:
+    """Where and how a network runs (``SIMPLACE_DEVICE``, ``SIMPLACE_RUNTIME``, ``SIMPLACE_PRECISION``)."""
+
+    device: str = DEFAULT_DEVICE
+    runtime: RuntimeName = DEFAULT_RUNTIME
+    precision: Precision = DEFAULT_PRECISION
+    export_dir: Path | None = None
+
+    @classmethod
+    def of(cls, args: Any) -> Execution:
+        """From a command's ``--device``, ``--runtime`` and ``--precision`` (app/cli.py)."""
+        return cls(str(args.device), args.runtime, args.precision)
+
+
+#: What offline work (building, evaluating) uses unless told otherwise: eager PyTorch, the reference.
+EAGER = Execution(runtime="eager")
+
+
+def resolve_device(spec: str) -> torch.device:
+    """``auto`` | ``cpu`` | ``cuda`` | ``cuda:N`` -> a device that exists here, or a ModelError saying why not."""
+    s = spec.strip().lower()
+    if s == "auto":
+        return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+    try:
+        dev = torch.device(s)
+    except RuntimeError:
+        raise ModelError(f"unknown device {spec!r}; use auto, cpu, cuda or cuda:N") from None
+    if dev.type == "cpu":
+        return dev
+    if dev.type != "cuda":
+        raise ModelError(f"device {spec!r} is not supported; use auto, cpu, cuda or cuda:N")
+    if not torch.cuda.is_available():
+        raise ModelError(f"device {spec!r} was asked for but this machine has no usable CUDA GPU; use auto or cpu")
+    if dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ModelError(f"device {spec!r} does not exist: this machine has {torch.cuda.device_count()} CUDA GPU(s)")
+    return dev
+
+
+def onnx_available() -> bool:
+    try:
+        import onnxruntime  # noqa: F401
+        import onnxscript  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def resolve_runtime(runtime: RuntimeName, device: torch.device, precision: Precision) -> Literal["eager", "onnx"]:
+    """The runtime that ``runtime`` means on ``device``, or a ModelError for a combination that cannot run."""
+    if precision == "fp16" and device.type != "cuda":
+        raise ModelError("precision fp16 needs a CUDA device (SIMPLACE_DEVICE=cuda); the CPU runs fp32")
+    if runtime == "auto":
+        return "onnx" if device.type == "cpu" and precision == "fp32" and onnx_available() else "eager"
+    if runtime == "onnx":
+        if device.type != "cpu":
+            raise ModelError("runtime onnx runs on the CPU here; on a GPU use runtime eager (or auto)")
+        if not onnx_available():
+            raise ModelError("runtime onnx needs onnxruntime and onnxscript: pip install onnxruntime onnxscript")
+    if runtime not in ("eager", "onnx"):
+        raise ModelError(f"unknown runtime {runtime!r}; use auto, eager or onnx")
+    return runtime
+
+
+def default_export_dir() -> Path:
+    env = os.environ.get(EXPORT_DIR_ENV)
+    return Path(env) if env else Path.home() / ".cache" / "simplace" / "exports"
+
+
+class EagerForward:
+    """The module on a device in a precision; inputs come from and outputs go back to the CPU as float32."""
+
+    def __init__(self, module: nn.Module, device: torch.device, precision: Precision = "fp32") -> None:
+        self.device = device
+        self.dtype = torch.float16 if precision == "fp16" else torch.float32
+        self.module = module.eval().to(device=device, dtype=self.dtype)
+        self._fwf = getattr(self.module, "forward_with_features", None)
+
+    @torch.inference_mode()
+    def __call__(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
+        x = x.to(self.device, self.dtype, non_blocking=True)
+        out = self._fwf(x) if callable(self._fwf) else self.module(x)
+        logits, feats = (out[0], out[1]) if isinstance(out, tuple | list) else (out, None)
+        if self.device.type == "cpu" and self.dtype == torch.float32:
+            return logits, feats
+        return logits.float().cpu(), (None if feats is None else feats.float().cpu())
+
+    def describe(self) -> str:
+        return f"eager PyTorch {torch.__version__} on {self.device}" + (", fp16" if self.dtype == torch.float16 else "")
+
+
+class _WithFeatures(nn.Module):
+    """The graph an export holds: image in, (logits, features) out."""
+
+    def __init__(self, module: nn.Module) -> None:
+        super().__init__()
+        self.module = module
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        return self.module.forward_with_features(x)  # type: ignore[operator]
+
+
+class OnnxForward:
+    """A built-in network run by ONNX Runtime, one exported session per input shape, eager where none is ready."""
+
+    def __init__(self, module: nn.Module, name: str, weights_sha256: str, threads: int | None,
+                 export_dir: Path | None = None) -> None:  # fmt: skip
+        self.module = module.eval()
+        self.eager = EagerForward(self.module, torch.device("cpu"))
+        self.name = name
+        self.sha = weights_sha256
+        self.threads = threads
+        self.export_dir = export_dir or default_export_dir()
+        self._sessions: dict[tuple[int, int], Any] = {}
+        self._pending: set[tuple[int, int]] = set()
+        self._seen: dict[tuple[int, int], int] = {}
+        self._failed: set[tuple[int, int]] = set()
+        self._lock = threading.Lock()
+        import onnxruntime as ort
+
+        self._ort = ort
+
+    # ------------------------------------------------------------------ running
+    def __call__(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
+        shape = (int(x.shape[2]), int(x.shape[3]))
+        sess = self._sessions.get(shape)
+        if sess is None:
+            self._export_later(shape)
+            return self.eager(x)
+        outs = [sess.run(None, {"x": x[i : i + 1].numpy()}) for i in range(x.shape[0])]  # exported for batch 1
+        logits = torch.from_numpy(np.concatenate([o[0] for o in outs]))
+        return logits, torch.from_numpy(np.concatenate([o[1] for o in outs]))
+
+    def describe(self) -> str:
+        import onnxruntime
+
+        ready = ", ".join(f"{h}x{w}" for h, w in sorted(self._sessions)) or "none yet"
+        return f"ONNX Runtime {onnxruntime.__version__} on the CPU (exported input shapes: {ready})"
+
+    # ------------------------------------------------------------------ exporting
+    def path_for(self, shape: tuple[int, int]) -> Path:
+        h, w = shape
+        return self.export_dir / f"{self.name}-{self.sha[:16]}-{h}x{w}-b1-v{EXPORT_FORMAT}.onnx"
+
+    def prepare(self, shape: tuple[int, int]) -> bool:
+        """Export (or load the cached export of) one input shape now; False where it could not be used."""
+        if shape in self._sessions:
+            return True
+        if len(self._sessions) >= MAX_SHAPES or shape in self._failed:
+            return False
+        try:
+            sess = self._load_or_export(shape)
+        except Exception as e:  # an export that fails leaves the shape eager, never the request failed
+            where = {"network": self.name, "shape": f"{shape[0]}x{shape[1]}", "error": str(e)[:300]}
+            log.warning("ONNX export failed; this shape runs eagerly", extra=where)
+            with self._lock:
+                self._failed.add(shape)
+            return False
+        with self._lock:
+            self._sessions[shape] = sess
+        return True
+
+    def _export_later(self, shape: tuple[int, int]) -> None:
+        with self._lock:
+            self._seen[shape] = seen = self._seen.get(shape, 0) + 1
+            if seen < EXPORT_AFTER or shape in self._pending or shape in self._failed:
+                return
+            if len(self._sessions) >= MAX_SHAPES:
+                return
+            self._pending.add(shape)
+
+        def work() -> None:
+            try:
+                self.prepare(shape)
+            finally:
+                with self._lock:
+                    self._pending.discard(shape)
+
+        threading.Thread(target=work, name=f"onnx-export-{shape[0]}x{shape[1]}", daemon=True).start()
+
+    def _session(self, path: Path) -> Any:
+        ort = self._ort
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if self.threads:
+            opts.intra_op_num_threads = self.threads
+            opts.inter_op_num_threads = 1
+        return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+
+    def _load_or_export(self, shape: tuple[int, int]) -> Any:
+        path = self.path_for(shape)
+        if path.is_file():
+            try:
+                sess = self._session(path)
+                self._check(sess, shape)
+                return sess
+            except Exception as e:  # a truncated or foreign file: made again
+                where = {"path": str(path), "error": str(e)[:200]}
+                log.warning("cached ONNX export unusable; exporting again", extra=where)
+        where = {"network": self.name, "shape": f"{shape[0]}x{shape[1]}", "path": str(path)}
+        log.info("exporting to ONNX (once per network, weights and input shape)", extra=where)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+        os.close(fd)
+        try:
+            # a copy: tracing must not share the module a serving thread is running
+            graph = _WithFeatures(copy.deepcopy(self.module))
+            with _EXPORTING, torch.no_grad(), contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the exporter's progress lines and deprecation notes
+                torch.onnx.export(graph, (torch.zeros(1, 3, *shape),), tmp, dynamo=True, optimize=True,
+                                  external_data=False, input_names=["x"], output_names=["logits", "features"],
+                                  verbose=False)  # fmt: skip
+            sess = self._session(Path(tmp))
+            self._check(sess, shape)
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, path)  # a partial export never looks like a finished one
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+        return sess
+
+    def _check(self, sess: Any, shape: tuple[int, int]) -> None:
+        """The session must give the eager network's logits and labels on a fixed probe input."""
+        x = torch.from_numpy(np.random.default_rng(0).standard_normal((1, 3, *shape)).astype(np.float32))
+        with torch.inference_mode():
+            ref, _ = self.eager(x)
+        got = sess.run(None, {"x": x.numpy()})[0]
+        r = ref.numpy()
+        if got.shape != r.shape:
+            raise ModelError(f"export gives logits of shape {got.shape}, the network {r.shape}")
+        span = float(r.max() - r.min()) or 1.0
+        diff = float(np.abs(got - r).max()) / span
+        flips = float((got.argmax(1) != r.argmax(1)).mean())
+        if diff > EXPORT_TOLERANCE or flips > EXPORT_LABEL_TOLERANCE:
+            raise ModelError(f"export disagrees with the network: logits {diff:.2e} of their range, {flips:.2e} labels")
+
+
+def make_forward(module: nn.Module, name: str, weights_sha256: str, threads: int | None,
+                 execution: Execution) -> tuple[Forward, str, Callable[[tuple[int, int]], bool] | None]:  # fmt: skip
+    """The forward a built-in network runs with, what to call it, and how to prepare an input shape."""
+    device = resolve_device(execution.device)
+    runtime = resolve_runtime(execution.runtime, device, execution.precision)
+    if runtime == "onnx":
+        fwd = OnnxForward(module, name, weights_sha256, threads, execution.export_dir)
+        return fwd, "onnx", fwd.prepare
+    eager = EagerForward(module, device, execution.precision)
+    return eager, "eager", None

@@ -1,0 +1,126 @@
+"""Where and how a network runs: devices, the ONNX Runtime export cache, and the eager fallback."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from pydantic import ValidationError
+from torch import Tensor, nn
+
+from app.models import runtime
+from app.models.runtime import EagerForward, Execution, OnnxForward, resolve_device, resolve_runtime
+from app.models.segmenter import ModelError
+from app.settings import Settings
+
+SHA = "ab" * 32
+
+
+class Tiny(nn.Module):
+    """A network of the built-in ones' shape: logits at the input's size and encoder features at 1/2."""
+
+    def __init__(self, seed: int = 0) -> None:
+        super().__init__()
+        torch.manual_seed(seed)
+        self.enc = nn.Sequential(nn.Conv2d(3, 8, 3, stride=2, padding=1), nn.PReLU(8))
+        self.head = nn.Conv2d(8, 4, 1)
+
+    def forward_with_features(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        f = self.enc(x)
+        logits = nn.functional.interpolate(self.head(f), size=x.shape[2:], mode="bilinear", align_corners=False)
+        return logits, f
+
+
+def _x(h: int, w: int, seed: int = 1) -> Tensor:
+    return torch.from_numpy(np.random.default_rng(seed).standard_normal((1, 3, h, w)).astype(np.float32))
+
+
+def test_an_export_gives_the_eager_networks_outputs_and_is_cached_by_weights_and_shape(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    fwd = OnnxForward(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path)
+    assert fwd.prepare((32, 48))
+    path = tmp_path / f"tiny-{SHA[:16]}-32x48-b1-v{runtime.EXPORT_FORMAT}.onnx"
+    assert path.is_file() and list(tmp_path.iterdir()) == [path]  # no partial file left beside it
+    x = _x(32, 48)
+    with torch.inference_mode():
+        want, want_f = EagerForward(Tiny(), torch.device("cpu"))(x)
+    got, got_f = fwd(x)
+    np.testing.assert_allclose(got.numpy(), want.numpy(), atol=1e-5)
+    assert got_f is not None and want_f is not None
+    np.testing.assert_allclose(got_f.numpy(), want_f.numpy(), atol=1e-5)
+    two = torch.cat([x, _x(32, 48, seed=2)])  # a batch runs image by image through the batch-1 export
+    assert fwd(two)[0].shape == (2, 4, 32, 48)
+    np.testing.assert_allclose(fwd(two)[0][:1].numpy(), got.numpy(), atol=1e-6)
+
+    def no_export(*a: object, **k: object) -> None:
+        raise AssertionError("exported again")
+
+    monkeypatch.setattr(torch.onnx, "export", no_export)
+    again = OnnxForward(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path)
+    assert again.prepare((32, 48))  # read from the cache: no export
+    other = OnnxForward(Tiny(), "tiny", "cd" * 32, threads=1, export_dir=tmp_path)
+    assert not other.prepare((32, 48))  # other weights are another key: an export, which fails here
+    assert torch.equal(other(x)[0], want)  # and the shape runs eagerly, exactly
+
+
+def test_a_damaged_or_stale_export_is_made_again(tmp_path: Path) -> None:
+    assert OnnxForward(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path).prepare((16, 16))
+    path = next(tmp_path.iterdir())
+    path.write_bytes(path.read_bytes()[:1000])  # truncated
+    fwd = OnnxForward(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path)
+    assert fwd.prepare((16, 16))
+    x = _x(16, 16)
+    np.testing.assert_allclose(fwd(x)[0].numpy(), fwd.eager(x)[0].numpy(), atol=1e-5)
+    # an export from other weights under the same key (a weights file replaced without its hash changing)
+    # fails the check against the network it is loaded for, and is made again from that network
+    stale = OnnxForward(Tiny(seed=7), "tiny", SHA, threads=1, export_dir=tmp_path)
+    assert stale.prepare((16, 16))
+    np.testing.assert_allclose(stale(x)[0].numpy(), stale.eager(x)[0].numpy(), atol=1e-5)
+    assert not np.allclose(stale(x)[0].numpy(), fwd(x)[0].numpy(), atol=1e-3)
+
+
+def test_a_new_shape_runs_eagerly_and_is_exported_in_the_background_once_it_recurs(tmp_path: Path) -> None:
+    fwd = OnnxForward(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path)
+    x = _x(24, 40)
+    with torch.inference_mode():
+        for i in range(runtime.EXPORT_AFTER):
+            first, _ = fwd(x)
+            assert torch.equal(first, fwd.eager(x)[0])  # answered at once, eagerly
+            if i < runtime.EXPORT_AFTER - 1:  # a one-off size (a probe) is not worth an export
+                time.sleep(0.2)
+                assert not fwd._pending and not list(tmp_path.iterdir())
+    deadline = time.monotonic() + 120
+    while (24, 40) not in fwd._sessions and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert (24, 40) in fwd._sessions, "the background export did not finish in 120 s"
+    assert "24x40" in fwd.describe()
+    np.testing.assert_allclose(fwd(x)[0].numpy(), first.numpy(), atol=1e-5)
+
+
+def test_devices_and_runtimes_that_cannot_run_here_are_refused_with_what_to_use() -> None:
+    cpu = torch.device("cpu")
+    assert resolve_device("cpu") == cpu and resolve_device(" CPU ") == cpu
+    assert resolve_runtime("auto", cpu, "fp32") == "onnx"  # measured faster on the CPU, same labels
+    assert resolve_runtime("eager", cpu, "fp32") == "eager"
+    with pytest.raises(ModelError, match="fp16 needs a CUDA device"):
+        resolve_runtime("auto", cpu, "fp16")
+    with pytest.raises(ModelError, match="unknown device 'tpu:0'"):
+        resolve_device("tpu:0")
+    with pytest.raises(ModelError, match="runtime onnx runs on the CPU"):
+        resolve_runtime("onnx", torch.device("cuda"), "fp32")
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU: the no-GPU errors cannot be shown here")
+    assert resolve_device("auto") == cpu
+    for spec in ("cuda", "cuda:1"):
+        with pytest.raises(ModelError, match="no usable CUDA GPU; use auto or cpu"):
+            resolve_device(spec)
+    with pytest.raises(ValidationError, match="no usable CUDA GPU"):  # the service refuses to start
+        Settings(auth="off", device="cuda")
+    ex = Settings(auth="off").execution
+    assert (ex.device, ex.runtime, ex.precision) == ("auto", "auto", "fp32")
+    args = type("Args", (), {"device": "cpu", "runtime": "eager", "precision": "fp32"})
+    assert Execution.of(args) == Execution("cpu", "eager")
