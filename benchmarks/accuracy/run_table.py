@@ -31,6 +31,7 @@ from app.core.methods import PRODUCT
 from app.engine import Engine
 from app.evaluation.cameras import CAMERAS, query_frame
 from app.evaluation.evaluate import evaluate
+from app.models.runtime import Execution, RuntimeName
 from app.store.index import MANIFEST, read_manifest, resolve_index
 from benchmarks.accuracy import prepare
 from index_builder.build import build_index
@@ -89,13 +90,14 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
         descriptor: str, tag: str, methods: list[str] | None = None,
         protocol: str = "main", fusion: str | None = None, every: int = 1,
         every_ref: int = 1, camera: str = "none", reference_fit: Fit = DEFAULT_FIT,
-        calibrate_camera: bool = False) -> dict[str, Any]:  # fmt: skip
+        calibrate_camera: bool = False, runtime: RuntimeName = "eager") -> dict[str, Any]:  # fmt: skip
     data = prepare.data_dir(work, protocol)
     prepare.main(assets, data, protocol, every, every_ref)
     summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor,
                                "protocol": protocol, "fusion_classes": fusion, "camera": camera,
                                "reference_fit": reference_fit, "every": every, "every_ref": every_ref,
-                               "calibrate_camera": calibrate_camera, "networks": {}}  # fmt: skip
+                               "calibrate_camera": calibrate_camera, "runtime": runtime,
+                               "networks": {}}  # fmt: skip
     for net in networks:
         idx = prepare.index_dir(work, net, descriptor, protocol, fusion)
         if not (resolve_index(idx) / MANIFEST).is_file():
@@ -106,7 +108,8 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
             print(f"built {idx} in {time.perf_counter() - t0:.0f} s", flush=True)
         if calibrate_camera:
             idx = _camera_calibrated(idx, data, work, camera, assets)
-        eng = Engine.from_index(idx, assets / "weights", verify=False, reference_fit=reference_fit)
+        eng = Engine.from_index(idx, assets / "weights", verify=False, reference_fit=reference_fit,
+                                execution=Execution(runtime=runtime))  # fmt: skip
         net_res: dict[str, Any] = {}
         for col, folder, cond in COLUMNS + HELD_OUT_COLUMNS:
             if col not in columns:
@@ -195,12 +198,14 @@ def main() -> None:
                     help="every n-th reference frame (a smoke run, or a small reference set; give it its own --work: "
                     "the folders and indexes under --work are reused as they are)")  # fmt: skip
     ap.add_argument("--results", type=Path, default=prepare.RESULTS, help="where results/<tag>/ goes")
+    ap.add_argument("--runtime", default="eager", choices=("eager", "onnx", "auto"),
+                    help="what runs the network on the queries (the indexes are built eagerly)")  # fmt: skip
     args = ap.parse_args()
     columns = args.columns.split(",")
     summary = run(args.assets, args.work, args.networks.split(","), args.k, args.l, args.severity, columns,
                   args.descriptor, args.tag, args.methods.split(",") if args.methods else None,
                   args.protocol, args.fusion_classes, args.every, args.every_ref, args.camera,
-                  args.reference_fit, args.calibrate_camera)  # fmt: skip
+                  args.reference_fit, args.calibrate_camera, args.runtime)  # fmt: skip
     summary["command"] = " ".join(sys.argv)
     out = args.results / args.tag
     out.mkdir(parents=True, exist_ok=True)

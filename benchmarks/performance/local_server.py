@@ -15,11 +15,17 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def start(
-    index: Path, weights: Path | None, workers: int = 1, ready_s: float = 90.0, computations: int = 1
+    index: Path,
+    weights: Path | None,
+    workers: int = 1,
+    ready_s: float = 180.0,
+    computations: int = 1,
+    runtime: str | None = None,
 ) -> tuple[subprocess.Popen[bytes], str]:
     """Start the server in its own process group and wait for /readyz; returns (process, base URL).
 
-    ``workers`` uvicorn processes, each computing ``computations`` requests at once on one torch thread.
+    ``workers`` uvicorn processes, each computing ``computations`` requests at once on one torch thread;
+    ``runtime``: SIMPLACE_RUNTIME (None: the service's default).
     """
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -30,6 +36,8 @@ def start(
            "SIMPLACE_WORKERS": str(workers)}  # fmt: skip
     if weights:
         env["SIMPLACE_WEIGHTS_DIR"] = str(weights)
+    if runtime:
+        env["SIMPLACE_RUNTIME"] = runtime
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--index", str(index), "--port", str(port)],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)  # fmt: skip

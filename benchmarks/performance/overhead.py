@@ -124,11 +124,13 @@ def service(index: Path, images: list[Path], weights: Path | None, condition: st
                     assert r.status_code == 200, r.text
                     block_fwd.append(r.json()["timings_ms"]["forward"])
             metrics = c.get(f"{url}/metrics").text
+            served_by = c.get(f"{url}/version").json()["segmenter"]["runtime"]
         rss = next((float(line.split()[1]) for line in metrics.splitlines()
                     if line.startswith("process_resident_memory_bytes")), float("nan"))  # fmt: skip
         pictures = {line.split("{")[0]: float(line.split()[1]) for line in metrics.splitlines()
                     if line.startswith("simplace_stage_seconds_") and '{stage="pictures"}' in line}  # fmt: skip
-        return {"p50_ms": round(_p(lat, 50), 1), "p95_ms": round(_p(lat, 95), 1), "rss_mb": round(rss / 2**20, 1),
+        return {"runtime": served_by, "bare_runtime": seg.runtime_info(),
+                "p50_ms": round(_p(lat, 50), 1), "p95_ms": round(_p(lat, 95), 1), "rss_mb": round(rss / 2**20, 1),
                 "bare_p50_ms_interleaved": round(_p(bare, 50), 1),
                 "over_bare_p50": round(_p(lat, 50) / _p(bare, 50), 3),
                 # each request over the bare forward of the same frame just before it: drift cancels

@@ -1,10 +1,11 @@
 """Requests per second of the service for several layouts of two cores, and several client concurrencies.
 
-    python benchmarks/performance/throughput.py --index INDEX --images DIR [--seconds 15]
+    python benchmarks/performance/throughput.py --index INDEX --images DIR [--seconds 15] [--runtimes eager,onnx]
 
 One torch thread per computation. Layouts: one worker computing one request at a time; two uvicorn
 workers of one computation each; one worker computing two requests at once (the defaults, and the
-Kubernetes manifest's). The clients keep their connections alive. Writes throughput.json beside this file.
+Kubernetes manifest's). Each layout is run under each runtime (SIMPLACE_RUNTIME) at 1, 2, 4 and 8 clients,
+which keep their connections alive. Writes throughput.json beside this file.
 """
 
 from __future__ import annotations
@@ -69,6 +70,9 @@ def main() -> None:
     ap.add_argument("--weights-dir", type=Path, default=None)
     ap.add_argument("--seconds", type=float, default=15.0)
     ap.add_argument("--out", type=Path, default=HERE / "throughput.json")
+    ap.add_argument("--runtimes", default="eager,onnx", help="SIMPLACE_RUNTIME values to compare")
+    ap.add_argument("--layouts", default="1x1,2x1,1x2", help="workers x computations per worker")
+    ap.add_argument("--clients", default="1,2,4,8", help="client concurrencies")
     args = ap.parse_args()
     bodies = []
     for f in imaging.list_images(args.images)[:20]:
@@ -76,16 +80,19 @@ def main() -> None:
         Image.fromarray(imaging.decode(f)).save(buf, format="PNG")
         bodies.append(buf.getvalue())
     result: dict[str, Any] = {"cores": os.cpu_count(), "command": " ".join(sys.argv), "runs": {}}
-    for workers, computations in ((1, 1), (2, 1), (1, 2)):
-        proc, url = local_server.start(args.index, args.weights_dir, workers, computations=computations)
-        try:
-            asyncio.run(drive(url, bodies, 2, 3.0))  # warm-up of every worker
-            for conc in (1, 2, 4):
-                r = asyncio.run(drive(url, bodies, conc, args.seconds))
-                result["runs"][f"workers={workers} computations={computations} clients={conc}"] = r
-                print(workers, computations, conc, r, flush=True)
-        finally:
-            local_server.stop(proc)
+    layouts = [tuple(int(v) for v in lay.split("x")) for lay in args.layouts.split(",")]
+    for workers, computations in layouts:
+        for rt in args.runtimes.split(","):
+            proc, url = local_server.start(args.index, args.weights_dir, workers, computations=computations,
+                                           runtime=rt)  # fmt: skip
+            try:
+                asyncio.run(drive(url, bodies, 2 * workers * computations, 5.0))  # warm-up of every worker
+                for conc in (int(c) for c in args.clients.split(",")):
+                    r = asyncio.run(drive(url, bodies, conc, args.seconds))
+                    result["runs"][f"runtime={rt} workers={workers} computations={computations} clients={conc}"] = r
+                    print(rt, workers, computations, conc, r, flush=True)
+            finally:
+                local_server.stop(proc)
     args.out.write_text(json.dumps(result, indent=2))
 
 

@@ -1,0 +1,140 @@
+"""Every method's answer from its own parts: which prior, which coverages, which fusion, and what it returns.
+
+The oracles are built here from the index's stored arrays and torch's own resize, not from the engine: a
+method wired to another prior, to the network's coverages instead of the ground truth's, or returning
+another class's mask gives other numbers. Synthetic index (always runs).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from torch.nn import functional as F
+
+from app import imaging
+from app.core import fusion as fu
+from app.core.methods import PRODUCT
+from app.engine import Engine, EngineError
+from app.models.descriptors import ThumbnailDescriptor
+from app.store.index import ReferenceIndex
+from index_builder.build import build_index
+from tests.helpers import synthetic_scene, synthetic_segmenter, write_scenes
+
+K, L = 3, 9
+SIZE = (60, 80)
+
+
+@pytest.fixture(scope="module")
+def engine(tmp_path_factory: pytest.TempPathFactory) -> Engine:
+    root = tmp_path_factory.mktemp("methods")
+    refs = write_scenes(root / "refs", 8, "placeA", 0)
+    write_scenes(refs, 8, "placeB", 300)
+    write_scenes(refs, 8, "placeC", 600)
+    seg = synthetic_segmenter()
+    labels = root / "labels"
+    labels.mkdir()
+    for i, f in enumerate(sorted(refs.iterdir())):
+        # ground truth that is not the network's argmax: the lower rows are class 0 (in every other frame
+        # more of them), so the ground truth's coverages and pseudo-logits differ from the network's
+        lab = seg.logits(imaging.decode(f)).argmax(0).astype(np.uint8)
+        lab[-(20 if i % 2 else 10) :] = 0
+        Image.fromarray(lab).save(labels / f.name)
+    out = build_index(refs, root / "idx", "synthetic", seg=seg, desc=ThumbnailDescriptor(), progress=False,
+                      labels=labels, gt_priors=True)  # fmt: skip
+    return Engine(ReferenceIndex(out), seg, ThumbnailDescriptor())
+
+
+def _resized_mean(rows: np.ndarray) -> torch.Tensor:
+    mean = torch.from_numpy(np.asarray(rows, dtype=np.float32)).mean(0, keepdim=True)
+    return F.interpolate(mean, size=SIZE, mode="bilinear", align_corners=False)[0]
+
+
+def _coverages(rows: np.ndarray, n: int) -> np.ndarray:
+    return np.stack([np.bincount(np.asarray(r, np.float32).argmax(0).ravel(), minlength=n) / r[0].size for r in rows])
+
+
+def test_each_method_answers_from_its_own_prior_and_coverages(engine: Engine) -> None:
+    idx = engine.index
+    img = synthetic_scene(4242, *SIZE)
+    a = engine.analyse(img, K, L, place="placeA")
+    ids = [n.id for n in a.neighbours]
+    road = engine.road
+    n = engine.n_classes
+    q = engine.segmenter.logits(img)
+    assert idx.gt_logits is not None and idx.mean_logits is not None
+    want = {
+        "base": q.argmax(0),
+        "dataset-avg": F.interpolate(
+            torch.from_numpy(np.asarray(idx.mean_logits, np.float32))[None],
+            size=SIZE,
+            mode="bilinear",
+            align_corners=False,
+        )[0]
+        .argmax(0)
+        .numpy(),
+        "prior": _resized_mean(idx.logits[sorted(ids[:K])]).argmax(0).numpy(),
+        "gt-prior": _resized_mean(idx.gt_logits[sorted(ids[:K])]).argmax(0).numpy(),
+    }
+    cov = {False: idx.coverage[ids].astype(np.float64), True: _coverages(idx.gt_logits[ids], n)}
+    # the choices a wiring slip would make give other answers here, so the checks below can fail
+    assert (want["gt-prior"] != want["prior"]).mean() > 0.01 and (want["prior"] != want["base"]).mean() > 0.01
+    assert (want["dataset-avg"] != want["base"]).mean() > 0.01
+    assert np.abs(cov[True][:K].mean(0) - cov[False][:K].mean(0)).max() > 1e-3
+    for name in (m.name for m in PRODUCT):
+        r = engine.apply(a, name)
+        assert r.method == name
+        assert r.labels.shape == SIZE and r.road_mask.dtype == bool
+        np.testing.assert_array_equal(r.road_mask, r.labels == road, err_msg=name)
+        if name in want:
+            assert (r.labels == want[name]).mean() >= 0.999, name  # float ties aside
+        m = engine.method(name)
+        if m.prior in ("none", "dataset"):
+            assert r.coverage_k is None and r.template_road_mask() is None
+            continue
+        gt = m.uses_gt
+        assert r.coverage_k is not None and r.coverage_l is not None, name
+        np.testing.assert_allclose(r.coverage_k, cov[gt][:K].mean(0), atol=1e-7, err_msg=name)
+        np.testing.assert_allclose(r.coverage_l, cov[gt].mean(0), atol=1e-7, err_msg=name)
+        template = (want["gt-prior"] if gt else want["prior"]) == road
+        t_road = r.template_road_mask()
+        assert t_road is not None and (t_road == template).mean() >= 0.999, name
+
+
+def test_the_papers_update_is_fed_the_template_and_coverages_of_its_neighbours(engine: Engine) -> None:
+    idx = engine.index
+    img = synthetic_scene(77, *SIZE)
+    a = engine.analyse(img, K, L, place="placeB")
+    ids = [n.id for n in a.neighbours]
+    q = engine.segmenter.logits(img)
+    small = np.asarray(idx.logits[sorted(ids[:K])], np.float32).mean(0)
+    cov = idx.coverage[ids].astype(np.float64)
+    for name, variant in (("paper", "bayes"), ("paper-literal", "paper-literal")):
+        r = engine.apply(a, name)
+        want = fu.similar_place_fusion(q, fu.ResizedLogits(small, SIZE), cov[:K].mean(0), cov.mean(0), engine.targets,
+                                       sigma_fallback=idx.sigma_ref, variant=variant)  # fmt: skip
+        assert (r.labels == want.labels).mean() >= 0.999, name
+        assert r.omega is not None and r.gain is not None
+        np.testing.assert_allclose(r.omega, want.omega, atol=1e-6, err_msg=name)
+        np.testing.assert_allclose(r.gain, want.gain, atol=1e-6, err_msg=name)
+        np.testing.assert_allclose(r.coverage_query, fu.coverage(q.argmax(0), engine.n_classes), atol=1e-9)
+    lit, cor = engine.apply(a, "paper-literal"), engine.apply(a, "paper")
+    assert (lit.labels != cor.labels).mean() > 0.01  # the two forms are told apart here
+
+
+def test_a_ground_truth_method_on_an_index_without_them_is_refused(engine: Engine, tmp_path: Path) -> None:
+    refs = write_scenes(tmp_path / "refs", 6, "placeA", 0)
+    write_scenes(refs, 6, "placeB", 100)
+    seg = synthetic_segmenter()
+    plain = Engine(ReferenceIndex(build_index(refs, tmp_path / "idx", "synthetic", seg=seg, desc=ThumbnailDescriptor(),
+                                              progress=False)), seg, ThumbnailDescriptor())  # fmt: skip
+    a = plain.analyse(synthetic_scene(5, *SIZE), 2, 4, place="placeA")
+    for name in ("gt-prior", "gt-prior+query"):
+        with pytest.raises(
+            EngineError, match=re.escape(f"method {name} needs an index built with --labels and --gt-priors")
+        ):
+            plain.apply(a, name)
