@@ -8,6 +8,7 @@ another class's mask gives other numbers. Synthetic index (always runs).
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -138,3 +139,51 @@ def test_a_ground_truth_method_on_an_index_without_them_is_refused(engine: Engin
             EngineError, match=re.escape(f"method {name} needs an index built with --labels and --gt-priors")
         ):
             plain.apply(a, name)
+
+
+def test_an_index_and_a_network_that_do_not_belong_together_are_refused_with_what_differs(engine: Engine) -> None:
+    idx, seg = engine.index, engine.segmenter
+    other = replace(seg, class_names=(*seg.class_names[:-1], "lamp"))
+    said = f"segmenter {seg.name} has classes {other.class_names}, the index has {idx.class_names}: use the segmenter"
+    with pytest.raises(EngineError, match=re.escape(said)):
+        Engine(idx, other, ThumbnailDescriptor())
+    want = idx.manifest["segmenter"]["weights_sha256"]
+    with pytest.raises(EngineError, match=f"segmenter weights 0123456789ab differ from the index's {want[:12]}: "):
+        Engine(idx, replace(seg, weights_sha256="0123456789abcdef"), ThumbnailDescriptor())
+    small = ThumbnailDescriptor(size=(16, 16), patch=4)
+    dim = idx.manifest["counts"]["descriptor_dim"]
+    with pytest.raises(EngineError, match=f"descriptor thumbnail has {small.dim} dims, the index {dim}"):
+        Engine(idx, seg, small)
+
+
+def test_k_and_l_are_bounded_by_the_index_and_the_stages_are_timed_in_milliseconds(
+    engine: Engine, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    img = synthetic_scene(9, *SIZE)
+    n = len(engine.index)
+    assert len(engine.analyse(img, 1, 2).neighbours) == 2  # the smallest k and l
+    assert len(engine.analyse(img, 1, n).neighbours) == n  # every reference
+    with pytest.raises(EngineError, match=f"l={n + 1} exceeds the {n} references in the index"):
+        engine.analyse(img, 1, n + 1)
+    for k, l in ((0, 4), (4, 4), (5, 4)):
+        with pytest.raises(EngineError, match=f"need 1 <= k < l, got k={k}, l={l}"):
+            engine.analyse(img, k, l)
+    # each stage made to take at least 30 ms: its timing is that many milliseconds, and no more than the call
+    import time as _time
+
+    def slow(f):  # type: ignore[no-untyped-def]
+        def run(*a, **kw):  # type: ignore[no-untyped-def]
+            _time.sleep(0.03)
+            return f(*a, **kw)
+
+        return run
+
+    monkeypatch.setattr(engine.segmenter, "forward_fn", slow(engine.segmenter.forward_fn))
+    monkeypatch.setattr(engine.descriptor, "describe_batch", slow(engine.descriptor.describe_batch))
+    monkeypatch.setattr(engine.index, "search", slow(engine.index.search))
+    t0 = _time.perf_counter()
+    a = engine.analyse(img, K, L)
+    wall = (_time.perf_counter() - t0) * 1e3
+    for stage in ("forward", "descriptor", "search"):
+        assert 30 <= a.timings_ms[stage] <= wall, (stage, a.timings_ms)
+    assert sum(a.timings_ms[s] for s in ("forward", "descriptor", "search")) <= wall
