@@ -52,7 +52,8 @@ def test_the_registry_names_every_product_method_and_refuses_a_different_one_und
     variant = replace(DEFAULT, name="prior+query-test-variant", pooling="product")
     assert methods.register(variant) is variant
     assert methods.get("prior+query-test-variant") == variant
-    valid = ", ".join([m.name for m in PRODUCT] + ["prior+query-test-variant"])
+    valid = ", ".join(methods._REGISTRY)  # the product's, any research variants imported, and this one
+    assert valid.endswith("prior+query-test-variant") and valid.startswith(", ".join(m.name for m in PRODUCT))
     with pytest.raises(CoreInputError, match=re.escape(f"unknown method 'magic'; valid: {valid}")):
         methods.get("magic")
 

@@ -124,3 +124,24 @@ def test_devices_and_runtimes_that_cannot_run_here_are_refused_with_what_to_use(
     assert (ex.device, ex.runtime, ex.precision) == ("auto", "auto", "fp32")
     args = type("Args", (), {"device": "cpu", "runtime": "eager", "precision": "fp32"})
     assert Execution.of(args) == Execution("cpu", "eager")
+
+
+def test_the_compiled_runtime_runs_prepared_shapes_compiled_and_others_eagerly_from_two_threads() -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from app.models.runtime import CompiledForward
+
+    fwd = CompiledForward(Tiny(), torch.device("cpu"))
+    x, other = _x(32, 48), _x(16, 24)
+    assert "none yet" in fwd.describe()
+    assert torch.equal(fwd(x)[0], fwd.eager(x)[0])  # not prepared: eager, exactly
+    assert fwd.prepare((32, 48)) and "32x48" in fwd.describe()
+    want = fwd.eager(x)[0]
+    # the service computes two requests at once: both threads take the compiled code and agree with eager
+    with ThreadPoolExecutor(2) as pool:
+        outs = list(pool.map(lambda _: fwd(x), range(8)))
+    for logits, feats in outs:
+        np.testing.assert_allclose(logits.numpy(), want.numpy(), atol=1e-4)
+        assert feats is not None and feats.shape == (1, 8, 16, 24)
+    assert torch.equal(fwd(other)[0], fwd.eager(other)[0])  # another shape is never compiled by a request
+    assert fwd(torch.cat([x, x]))[0].shape == (2, 4, 32, 48)

@@ -38,7 +38,7 @@ from app.models.segmenter import ModelError
 
 log = logging.getLogger("simplace.runtime")
 
-RuntimeName = Literal["auto", "eager", "onnx"]
+RuntimeName = Literal["auto", "eager", "onnx", "compile"]
 Precision = Literal["fp32", "fp16"]
 #: ``auto``: a GPU where one is present, else the CPU.
 DEFAULT_DEVICE = "auto"
@@ -114,7 +114,9 @@ def onnx_available() -> bool:
     return True
 
 
-def resolve_runtime(runtime: RuntimeName, device: torch.device, precision: Precision) -> Literal["eager", "onnx"]:
+def resolve_runtime(
+    runtime: RuntimeName, device: torch.device, precision: Precision
+) -> Literal["eager", "onnx", "compile"]:
     """The runtime that ``runtime`` means on ``device``, or a ModelError for a combination that cannot run."""
     if precision == "fp16" and device.type != "cuda":
         raise ModelError("precision fp16 needs a CUDA device (SIMPLACE_DEVICE=cuda); the CPU runs fp32")
@@ -125,8 +127,8 @@ def resolve_runtime(runtime: RuntimeName, device: torch.device, precision: Preci
             raise ModelError("runtime onnx runs on the CPU here; on a GPU use runtime eager (or auto)")
         if not onnx_available():
             raise ModelError("runtime onnx needs onnxruntime and onnxscript: pip install onnxruntime onnxscript")
-    if runtime not in ("eager", "onnx"):
-        raise ModelError(f"unknown runtime {runtime!r}; use auto, eager or onnx")
+    if runtime not in ("eager", "onnx", "compile"):
+        raise ModelError(f"unknown runtime {runtime!r}; use auto, eager, onnx or compile")
     return runtime
 
 
@@ -302,6 +304,54 @@ class OnnxForward:
             raise ModelError(f"export disagrees with the network: logits {diff:.2e} of their range, {flips:.2e} labels")
 
 
+class CompiledForward:
+    """The module compiled by ``torch.compile`` (inductor) for each prepared input shape; others run eagerly.
+
+    Only shapes compiled by ``prepare`` (before the first request) take the compiled code: a compile takes
+    seconds to minutes, and is never started by a request. Inductor keeps its compiled kernels on disk
+    (``TORCHINDUCTOR_CACHE_DIR``), so a later start of the same network and shape compiles in seconds.
+    """
+
+    def __init__(self, module: nn.Module, device: torch.device) -> None:
+        self.eager = EagerForward(module, device)
+        fwf = getattr(self.eager.module, "forward_with_features", None)
+        self._compiled = torch.compile(fwf if callable(fwf) else self.eager.module, dynamic=False)
+        self._ready: set[tuple[int, int]] = set()
+
+    @torch.inference_mode()
+    def __call__(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
+        if (int(x.shape[2]), int(x.shape[3])) not in self._ready:
+            return self.eager(x)
+        xd = x.to(self.eager.device)
+        outs = [self._compiled(xd[i : i + 1]) for i in range(x.shape[0])]  # compiled for batch 1
+        return torch.cat([o[0] for o in outs]).cpu(), torch.cat([o[1] for o in outs]).cpu()
+
+    def prepare(self, shape: tuple[int, int]) -> bool:
+        """Compile one input shape now (checked against eager); False where it could not be used."""
+        if shape in self._ready:
+            return True
+        if len(self._ready) >= MAX_SHAPES:
+            return False
+        x = torch.from_numpy(np.random.default_rng(0).standard_normal((1, 3, *shape)).astype(np.float32))
+        try:
+            with _EXPORTING, torch.inference_mode():  # one compile at a time, as for exports
+                got = self._compiled(x.to(self.eager.device))[0].cpu().numpy()
+                ref = self.eager(x)[0].cpu().numpy()
+            span = float(ref.max() - ref.min()) or 1.0
+            if float(np.abs(got - ref).max()) / span > EXPORT_TOLERANCE:
+                raise ModelError("the compiled network disagrees with the eager one")
+        except Exception as e:
+            where = {"shape": f"{shape[0]}x{shape[1]}", "error": str(e)[:300]}
+            log.warning("torch.compile failed; this shape runs eagerly", extra=where)
+            return False
+        self._ready.add(shape)
+        return True
+
+    def describe(self) -> str:
+        ready = ", ".join(f"{h}x{w}" for h, w in sorted(self._ready)) or "none yet"
+        return f"torch.compile (inductor) {torch.__version__} on {self.eager.device} (compiled input shapes: {ready})"
+
+
 def make_forward(module: nn.Module, name: str, weights_sha256: str, threads: int | None,
                  execution: Execution) -> tuple[Forward, str, Callable[[tuple[int, int]], bool] | None]:  # fmt: skip
     """The forward a built-in network runs with, what to call it, and how to prepare an input shape."""
@@ -310,5 +360,8 @@ def make_forward(module: nn.Module, name: str, weights_sha256: str, threads: int
     if runtime == "onnx":
         fwd = OnnxForward(module, name, weights_sha256, threads, execution.export_dir)
         return fwd, "onnx", fwd.prepare
+    if runtime == "compile":
+        comp = CompiledForward(module, device)
+        return comp, "compile", comp.prepare
     eager = EagerForward(module, device, execution.precision)
     return eager, "eager", None

@@ -198,7 +198,7 @@ def main() -> None:
                     help="every n-th reference frame (a smoke run, or a small reference set; give it its own --work: "
                     "the folders and indexes under --work are reused as they are)")  # fmt: skip
     ap.add_argument("--results", type=Path, default=prepare.RESULTS, help="where results/<tag>/ goes")
-    ap.add_argument("--runtime", default="eager", choices=("eager", "onnx", "auto"),
+    ap.add_argument("--runtime", default="eager", choices=("eager", "onnx", "compile", "auto"),
                     help="what runs the network on the queries (the indexes are built eagerly)")  # fmt: skip
     args = ap.parse_args()
     columns = args.columns.split(",")
