@@ -39,6 +39,7 @@ def segment_paths(args: argparse.Namespace) -> int:
         from app.engine import DEFAULT_K, DEFAULT_L, DEFAULT_METHOD, Engine
 
         engine = Engine.from_index(args.index, args.weights_dir, args.threads, execution=Execution.of(args))
+        engine.prepare()
         method = args.method or DEFAULT_METHOD
         k, l = args.k or DEFAULT_K, args.l or DEFAULT_L
     else:

@@ -187,3 +187,74 @@ def test_k_and_l_are_bounded_by_the_index_and_the_stages_are_timed_in_millisecon
     for stage in ("forward", "descriptor", "search"):
         assert 30 <= a.timings_ms[stage] <= wall, (stage, a.timings_ms)
     assert sum(a.timings_ms[s] for s in ("forward", "descriptor", "search")) <= wall
+
+
+def test_the_engine_readies_the_network_for_the_references_frame_size(engine: Engine) -> None:
+    asked: list[tuple[int, int]] = []
+    seg = replace(engine.segmenter, prepare_fn=lambda shape: asked.append(shape) or True)
+    eng = Engine(engine.index, seg, ThumbnailDescriptor())
+    assert eng.expected_sizes() == [(48, 64)]  # the references' frames (write_scenes' size)
+    eng.prepare()
+    assert asked == [seg.preprocessing.input_size(48, 64)]  # the network's input for that frame
+
+
+def test_a_reference_as_a_query_gets_its_neighbours_coverages_and_omega(engine: Engine) -> None:
+    """What /neighbours shows for an indexed reference, against an oracle from the stored coverages."""
+    idx = engine.index
+    rid = 3
+    r = engine.reference_neighbours(rid, K, L)
+    ids = [n.id for n in r.neighbours]
+    assert len(ids) == L and all(n.place != idx.references[rid].place for n in r.neighbours)
+    cov = idx.coverage.astype(np.float64)
+    np.testing.assert_allclose(r.coverage_query, cov[rid], atol=1e-12)
+    np.testing.assert_allclose(r.coverage_k, cov[ids[:K]].mean(0), atol=1e-6)
+    np.testing.assert_allclose(r.coverage_l, cov[ids].mean(0), atol=1e-6)
+    h, w = idx.manifest["store_resolution"]
+    ones = np.ones(engine.n_classes)
+    want, _ = fu.omega_and_gain(cov[rid], cov[ids[:K]].mean(0), cov[ids].mean(0), ones, ones, h * w)
+    np.testing.assert_allclose(r.omega, want, rtol=1e-5)  # the stored coverages are float32
+    slip, _ = fu.omega_and_gain(cov[rid], cov[ids].mean(0), cov[ids].mean(0), ones, ones, h * w)  # C_l for C_k
+    assert np.abs(r.omega - slip).max() > 1e-3
+    assert len(engine.reference_neighbours(rid, 1, 2).neighbours) == 2  # the smallest k and l
+    n = len(idx)
+    with pytest.raises(EngineError, match=f"no reference {n}; ids run 0..{n - 1}"):
+        engine.reference_neighbours(n, K, L)
+    assert engine.reference_neighbours(n - 1, K, L).coverage_query.shape == (engine.n_classes,)
+    for k, l in ((0, 4), (4, 4)):
+        with pytest.raises(EngineError, match=f"need 1 <= k < l, got k={k}, l={l}"):
+            engine.reference_neighbours(rid, k, l)
+
+
+@pytest.mark.parametrize(
+    ("bad", "said"),
+    [
+        ("query", "query_logits must be a (C, H, W) logit array"),
+        ("template", "template_logits must be a (C, H, W) logit array"),
+        ("shape", "query_logits"),
+        ("coverage_k", "coverage_k holds fractions of pixels"),
+        ("coverage_l", "coverage_l holds fractions of pixels"),
+        ("sigma", "sigma_fallback must have shape (4,)"),
+    ],
+)
+def test_the_fusion_names_the_input_that_is_wrong(bad: str, said: str) -> None:
+    rng = np.random.default_rng(0)
+    q = rng.standard_normal((4, 6, 8)).astype(np.float32)
+    s = rng.standard_normal((4, 6, 8)).astype(np.float32)
+    ck = cl = np.full(4, 0.25)
+    sigma: np.ndarray | None = np.ones(4)
+    if bad == "query":
+        q = q[0]
+    elif bad == "template":
+        s = s[0]
+    elif bad == "shape":
+        s = s[:, :5]
+    elif bad == "coverage_k":
+        ck = np.full(4, 2.0)
+    elif bad == "coverage_l":
+        cl = np.full(4, -1.0)
+    else:
+        sigma = np.ones(3)
+    with pytest.raises(Exception, match=re.escape(said)) as e:
+        fu.similar_place_fusion(q, s, ck, cl, 0, sigma_fallback=sigma)
+    if bad == "shape":
+        assert "template_logits" in str(e.value)

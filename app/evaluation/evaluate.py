@@ -283,6 +283,7 @@ def _cell(x: float | None) -> str:
 
 def main(args: argparse.Namespace) -> int:
     engine = Engine.from_index(args.index, args.weights_dir, args.threads, execution=Execution.of(args))
+    engine.prepare()
     methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
     res = evaluate(engine, args.queries, args.labels, args.out, methods, args.condition, args.severity, args.seed,
                    args.k, args.l, args.label_map, args.limit, not args.no_figures, camera=args.camera)  # fmt: skip
