@@ -111,6 +111,7 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
         eng = Engine.from_index(idx, assets / "weights", verify=False, reference_fit=reference_fit,
                                 execution=Execution(runtime=runtime))  # fmt: skip
         eng.prepare()  # the runtime readied for the references' frame size, as the service does
+        summary.setdefault("runtime_info", {})[net] = eng.segmenter.runtime_info()
         net_res: dict[str, Any] = {}
         for col, folder, cond in COLUMNS + HELD_OUT_COLUMNS:
             if col not in columns:

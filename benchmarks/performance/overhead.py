@@ -81,10 +81,11 @@ def measure(index: Path, images: list[Path], weights: Path | None, condition: st
     }
 
 
-def service(index: Path, images: list[Path], weights: Path | None, condition: str) -> dict[str, Any]:
+def service(index: Path, images: list[Path], weights: Path | None, condition: str,
+            runtime: str | None = None) -> dict[str, Any]:  # fmt: skip
     """The service end to end, each request right after a bare forward of the same frame here (interleaved)."""
     seg = Engine.from_index(index, weights, threads=1, verify=False).segmenter
-    proc, url = local_server.start(index, weights)
+    proc, url = local_server.start(index, weights, runtime=runtime)
     try:
         bodies = []
         for f in images:
@@ -159,6 +160,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=40)
     ap.add_argument("--method", default="prior+query")
     ap.add_argument("--out", type=Path, default=HERE / "overhead.json")
+    ap.add_argument("--runtime", default=None, help="the service's SIMPLACE_RUNTIME (default: its own default)")
     args = ap.parse_args()
     images = imaging.list_images(args.images)[: args.n]
     result: dict[str, Any] = {
@@ -173,7 +175,7 @@ def main() -> None:
     }
     for condition in ("none", "night"):
         r = measure(args.index, images, args.weights_dir, condition, args.method)
-        r["service"] = service(args.index, images, args.weights_dir, condition)
+        r["service"] = service(args.index, images, args.weights_dir, condition, args.runtime)
         r["service_over_bare_p50"] = r["service"]["over_bare_p50"]
         result[condition] = r
         print(condition, json.dumps(r, indent=2), flush=True)
