@@ -19,7 +19,7 @@ from torch.nn import functional as F
 
 from app import imaging
 from app.core import fusion as fu
-from app.core.methods import PRODUCT
+from app.core.methods import DEFAULT, PRODUCT
 from app.engine import Engine, EngineError
 from app.models.descriptors import ThumbnailDescriptor
 from app.store.index import ReferenceIndex
@@ -258,3 +258,42 @@ def test_the_fusion_names_the_input_that_is_wrong(bad: str, said: str) -> None:
         fu.similar_place_fusion(q, s, ck, cl, 0, sigma_fallback=sigma)
     if bad == "shape":
         assert "template_logits" in str(e.value)
+
+
+def test_a_normal_query_left_as_it_is_gets_the_full_account_of_why(engine: Engine) -> None:
+    """The coverage trigger's quick answer: the network's labels, and every statistic the fused answer has."""
+    method = replace(DEFAULT, name="coverage-trigger-here", trigger="coverage")
+    idx = engine.index
+    scenes = [synthetic_scene(i, 48, 64) for i in range(6)]
+    for img in scenes:
+        a = engine.analyse(img, K, L)
+        r = engine.apply(a, method)
+        if r.extra.get("prior_weight") == 0.0:
+            break
+    else:
+        pytest.fail("no synthetic scene passed the coverage test")
+    ids = [n.id for n in a.neighbours]
+    q = engine.segmenter.logits(img)
+    lab = q.argmax(0)
+    n = engine.n_classes
+    cov_q = np.bincount(lab.ravel(), minlength=n) / lab.size
+    cov = idx.coverage.astype(np.float64)
+    ones = np.ones(n)
+    want_omega, _ = fu.omega_and_gain(cov_q, cov[ids[:K]].mean(0), cov[ids].mean(0), ones, ones, lab.size)
+    assert r.method == "coverage-trigger-here" and "template" not in a.timings_ms and a.timings_ms["fusion"] > 0
+    np.testing.assert_array_equal(r.labels, lab)
+    np.testing.assert_array_equal(r.road_mask, lab == engine.road)
+    assert r.omega is not None and r.gain is not None and r.coverage_query is not None
+    np.testing.assert_allclose(r.omega, want_omega, rtol=1e-5)
+    np.testing.assert_array_equal(r.gain, np.zeros(n))
+    np.testing.assert_allclose(r.coverage_query, cov_q, atol=1e-12)
+    np.testing.assert_allclose(r.coverage_k, cov[ids[:K]].mean(0), atol=1e-6)
+    np.testing.assert_allclose(r.coverage_l, cov[ids].mean(0), atol=1e-6)
+    p, beta = engine.coverage_test(a)
+    assert r.extra["p_value"] == p and r.extra["prior_weight"] == beta == 0.0
+    assert "confidence_p_value" in r.extra and 0 < r.extra["confidence_p_value"] <= 1
+    weights = r.prior_weight_map()
+    assert weights is not None and weights.shape == lab.shape and weights.dtype == np.float32 and not weights.any()
+    road = r.template_road_mask()  # the coarse template's road, formed on demand
+    prior = engine.apply(a, "prior").template_road_mask()
+    assert road is not None and prior is not None and (road == prior).mean() > 0.9
