@@ -8,6 +8,7 @@ NumPy warn is a fault a client's operator sees.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -16,8 +17,10 @@ from app.core import fusion as fu
 
 
 @pytest.fixture(autouse=True)
-def _warnings_are_errors() -> None:
-    warnings.simplefilter("error")
+def _warnings_are_errors() -> Iterator[None]:
+    with warnings.catch_warnings():  # this module's tests only
+        warnings.simplefilter("error")
+        yield
 
 
 def _logits(labels: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
