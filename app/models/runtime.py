@@ -1,6 +1,7 @@
 """Where and how a built-in network runs: its device, its precision and its runtime.
 
-Two runtimes run the same weights. Eager PyTorch is the reference every accuracy table was measured with.
+Three runtimes run the same weights. Eager PyTorch is the reference every accuracy table was measured with.
+``compile`` runs ``torch.compile`` (inductor) for each prepared shape (``CompiledForward``).
 ONNX Runtime runs the network exported from those weights (``torch.onnx.export(dynamo=True)``; the
 TorchScript exporter fails on ESPNetv2's adaptive pooling) with its graph optimisations, on the CPU. On
 this project's 2-core machine it runs ESPNetv2 s2.0 at 480x352 in about 0.7x the eager time on one
