@@ -28,6 +28,8 @@ from app.api.protocol import PROTOCOL
 from app.api.routes import PRODUCT, ROUTERS, VERSION
 from app.api.service import ANSWER_INFO, EngineFactory, Service
 from app.engine import Engine
+from app.models.runtime import Execution, resolve_device, resolve_runtime
+from app.models.segmenter import ModelError
 from app.settings import Settings
 from app.store.index import MANIFEST, resolve_index
 
@@ -61,6 +63,13 @@ def configure_logging(level: str) -> None:
     root.propagate = False
 
 
+def execution_of(settings: Settings) -> Execution:
+    """Where and how the served network runs; a device or runtime this machine cannot give is a ModelError."""
+    ex = Execution(settings.device, settings.runtime, settings.precision, settings.export_dir)
+    resolve_runtime(ex.runtime, resolve_device(ex.device), ex.precision)
+    return ex
+
+
 def default_engine_factory(settings: Settings) -> EngineFactory:
     def make(path: Path) -> Engine:
         return Engine.from_index(
@@ -73,7 +82,7 @@ def default_engine_factory(settings: Settings) -> EngineFactory:
             confidence_test=settings.confidence_test,
             reference_fit=settings.reference_fit,
             search_effort=settings.search_effort or None,
-            execution=settings.execution,
+            execution=execution_of(settings),
         )
 
     return make
@@ -226,6 +235,13 @@ def serve(args: argparse.Namespace) -> int:
                 f"{err['msg']}",
                 file=sys.stderr,
             )
+        return 2
+    try:  # a device this machine lacks, or a runtime it cannot run, stops the start, not the first request
+        execution_of(s)
+    except ModelError as e:
+        print(
+            f"simplace: invalid setting SIMPLACE_DEVICE / SIMPLACE_RUNTIME / SIMPLACE_PRECISION: {e}", file=sys.stderr
+        )
         return 2
     if s.index is None:
         print(

@@ -14,18 +14,8 @@ from app.core import methods
 from app.core.calibrated import DEFAULT_ALPHA
 from app.core.geometry import DEFAULT_FIT, Fit
 from app.core.methods import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, DEFAULT_METHOD
+from app.execution import DEFAULT_DEVICE, DEFAULT_PRECISION, DEFAULT_RUNTIME, Precision, RuntimeName
 from app.imaging import MAX_PIXELS, WORK_PIXELS
-from app.models.runtime import (
-    DEFAULT_DEVICE,
-    DEFAULT_PRECISION,
-    DEFAULT_RUNTIME,
-    Execution,
-    Precision,
-    RuntimeName,
-    resolve_device,
-    resolve_runtime,
-)
-from app.models.segmenter import ModelError
 
 
 class Settings(BaseSettings):
@@ -180,20 +170,12 @@ class Settings(BaseSettings):
             )
         if self.k > self.k_max or self.l > self.l_max:
             raise ValueError(f"defaults k={self.k}, l={self.l} exceed k_max={self.k_max}, l_max={self.l_max}")
-        try:  # a device this machine lacks, or a runtime it cannot run, stops the start, not the first request
-            resolve_runtime(self.runtime, resolve_device(self.device), self.precision)
-        except ModelError as e:
-            raise ValueError(str(e)) from None
         if self.auth == "on" and not self.api_key_list():
             raise ValueError(
                 "authentication is on but no API key is configured: set SIMPLACE_API_KEYS or SIMPLACE_API_KEYS_FILE, "
                 "or SIMPLACE_AUTH=off to serve without keys"
             )
         return self
-
-    @property
-    def execution(self) -> Execution:
-        return Execution(self.device, self.runtime, self.precision, self.export_dir)
 
     @property
     def offered_methods(self) -> tuple[str, ...]:

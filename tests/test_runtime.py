@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from pydantic import ValidationError
 from torch import Tensor, nn
 
+from app.main import execution_of, serve
 from app.models import runtime
 from app.models.runtime import EagerForward, Execution, OnnxForward, resolve_device, resolve_runtime
 from app.models.segmenter import ModelError
@@ -101,7 +102,9 @@ def test_a_new_shape_runs_eagerly_and_is_exported_in_the_background_once_it_recu
     np.testing.assert_allclose(fwd(x)[0].numpy(), first.numpy(), atol=1e-5)
 
 
-def test_devices_and_runtimes_that_cannot_run_here_are_refused_with_what_to_use() -> None:
+def test_devices_and_runtimes_that_cannot_run_here_are_refused_with_what_to_use(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     cpu = torch.device("cpu")
     assert resolve_device("cpu") == cpu and resolve_device(" CPU ") == cpu
     assert resolve_runtime("auto", cpu, "fp32") == "onnx"  # measured faster on the CPU, same labels
@@ -118,9 +121,12 @@ def test_devices_and_runtimes_that_cannot_run_here_are_refused_with_what_to_use(
     for spec in ("cuda", "cuda:1"):
         with pytest.raises(ModelError, match="no usable CUDA GPU; use auto or cpu"):
             resolve_device(spec)
-    with pytest.raises(ValidationError, match="no usable CUDA GPU"):  # the service refuses to start
-        Settings(auth="off", device="cuda")
-    ex = Settings(auth="off").execution
+    # the service refuses to start, saying why, before it loads anything
+    monkeypatch.setenv("SIMPLACE_AUTH", "off")
+    monkeypatch.setenv("SIMPLACE_DEVICE", "cuda")
+    assert serve(argparse.Namespace(index=None, host=None, port=None, workers=None)) == 2
+    assert "SIMPLACE_DEVICE / SIMPLACE_RUNTIME / SIMPLACE_PRECISION: device 'cuda'" in capsys.readouterr().err
+    ex = execution_of(Settings(auth="off", device="auto"))
     assert (ex.device, ex.runtime, ex.precision) == ("auto", "auto", "fp32")
     args = type("Args", (), {"device": "cpu", "runtime": "eager", "precision": "fp32"})
     assert Execution.of(args) == Execution("cpu", "eager")

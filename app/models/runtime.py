@@ -35,17 +35,11 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from app.execution import DEFAULT_DEVICE, DEFAULT_PRECISION, DEFAULT_RUNTIME, Precision, RuntimeName
 from app.models.segmenter import ModelError
 
 log = logging.getLogger("simplace.runtime")
 
-RuntimeName = Literal["auto", "eager", "onnx", "compile"]
-Precision = Literal["fp32", "fp16"]
-#: ``auto``: a GPU where one is present, else the CPU.
-DEFAULT_DEVICE = "auto"
-#: ``auto``: ONNX Runtime on the CPU (measured faster, same labels), eager PyTorch on a GPU.
-DEFAULT_RUNTIME: RuntimeName = "auto"
-DEFAULT_PRECISION: Precision = "fp32"
 #: Environment variable naming the export cache (default ~/.cache/simplace/exports).
 EXPORT_DIR_ENV = "SIMPLACE_EXPORT_DIR"
 #: Input shapes one network keeps exported sessions for; a shape beyond them runs eagerly.
