@@ -249,7 +249,7 @@ def test_the_onnx_runtime_gives_eager_pytorchs_labels_and_descriptors_on_camvid(
     for f in _seq05(camvid)[:3]:
         img = decode(f)
         a, b = eager.run([img]), onnx.run([img])
-        # measured: 1.9e-4 (ESPNetv2) and 3.4e-5 (ESPNet) at most on logits spanning tens, no label changed
+        # measured (runtimes.json): 3.0e-4 (ESPNetv2) and 5.2e-5 (ESPNet) at most on logits spanning tens
         np.testing.assert_allclose(b.logits, a.logits, atol=2e-3)
         assert (b.logits.argmax(0) != a.logits.argmax(0)).mean() <= 1e-4
         np.testing.assert_allclose(desc_o.describe_batch([img], b.features)[0],

@@ -1,19 +1,23 @@
 """Where and how a built-in network runs: its device, its precision and its runtime.
 
-Three runtimes run the same weights. Eager PyTorch is the reference every accuracy table was measured with.
-``compile`` runs ``torch.compile`` (inductor) for each prepared shape (``CompiledForward``).
-ONNX Runtime runs the network exported from those weights (``torch.onnx.export(dynamo=True)``; the
-TorchScript exporter fails on ESPNetv2's adaptive pooling) with its graph optimisations, on the CPU. On
-this project's 2-core machine it runs ESPNetv2 s2.0 at 480x352 in about 0.7x the eager time on one
-thread and ESPNet in about 0.6x (benchmarks/performance/runtimes.py), with the same labels
-(TABLE.md, "Runtimes"), so ``auto`` picks it on the CPU and eager PyTorch on a GPU.
+Three runtimes run the same weights:
 
-An export is made for one input shape (a dynamic-shape export takes minutes and fails on other shapes at
-run time) and cached on disk, keyed by the network's name, its weights' sha256 and the shape, so a
-process exports a shape once per machine. ``prepare`` exports the shapes a service expects before its
-first request; another shape runs eagerly, and once it has come ``EXPORT_AFTER`` times its export is made
-in the background.
-Every export is checked against the eager network on a probe input before it is used.
+- ``eager`` PyTorch, the reference every accuracy table was measured with;
+- ``onnx``: ONNX Runtime on the network exported from those weights (``torch.onnx.export(dynamo=True)``;
+  the TorchScript exporter fails on ESPNetv2's adaptive pooling), on the CPU (``OnnxForward``);
+- ``compile``: ``torch.compile`` (inductor) for each prepared input shape (``CompiledForward``).
+
+On this project's 2-core machine ONNX Runtime runs the built-in networks' forward in 0.67-0.77x the eager
+time on one thread with the same labels (benchmarks/performance/runtimes.py; TABLE.md, "Runtimes"), and
+the service as much faster as torch.compile's, without compiling at start-up: ``auto`` picks it on the
+CPU, and eager PyTorch on a GPU.
+
+An export is made for one input shape (a dynamic-shape export, tried, took minutes and failed on other
+shapes at run time) and cached on disk, keyed by the network's name, its weights' sha256 and the shape,
+so a process exports a shape once per machine. ``prepare`` exports the shapes a service expects before
+its first request; another shape runs eagerly, and once it has come ``EXPORT_AFTER`` times its export is
+made in the background. Every export and every compile is checked against the eager network on a probe
+input before it is used (``_disagreement``).
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor, nn
 
 from app.execution import DEFAULT_DEVICE, DEFAULT_PRECISION, DEFAULT_RUNTIME, Precision, RuntimeName
@@ -44,15 +49,15 @@ log = logging.getLogger("simplace.runtime")
 EXPORT_DIR_ENV = "SIMPLACE_EXPORT_DIR"
 #: Input shapes one network keeps exported sessions for; a shape beyond them runs eagerly.
 MAX_SHAPES = 8
-#: An export is used only where it agrees with the eager network this closely on the probe input: the
-#: largest logit difference, relative to the logits' range, and the share of probe pixels whose label
-#: differs. Measured: 1.6e-4 absolute (ESPNetv2) and 2e-3 (ESPNet) on logits of range ~30-60, no label.
+#: An export (or compile) is used only where it agrees with the eager network this closely on the probe
+#: input: the largest logit difference, relative to the logits' range, and the share of probe pixels whose
+#: label differs. Measured on real frames (runtimes.json): at most 3e-4 absolute on logits spanning tens.
 EXPORT_TOLERANCE = 1e-3
 EXPORT_LABEL_TOLERANCE = 1e-3
 #: Bumped when the exported graph's inputs or outputs change, so old cache files are not read.
 EXPORT_FORMAT = 1
 #: A shape not prepared is exported in the background once it has run this many times: a frame size a
-#: client keeps sending, not a one-off probe (each export costs 10-20 s of one core).
+#: client keeps sending, not a one-off probe (each export costs 5-25 s of one core).
 EXPORT_AFTER = 3
 #: One export at a time per process: torch.export's tracing modes are process-wide state, and two exports
 #: in two threads break each other.
@@ -132,6 +137,23 @@ def default_export_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "simplace" / "exports"
 
 
+def _probe(shape: tuple[int, int]) -> Tensor:
+    """The fixed input a runtime's output is compared with eager's on."""
+    return torch.from_numpy(np.random.default_rng(0).standard_normal((1, 3, *shape)).astype(np.float32))
+
+
+def _disagreement(got: NDArray[np.floating], ref: NDArray[np.floating]) -> str | None:
+    """Why a runtime's logits on the probe do not stand for the eager network's, or None where they do."""
+    if got.shape != ref.shape:
+        return f"logits of shape {got.shape}, the network's {ref.shape}"
+    span = float(ref.max() - ref.min()) or 1.0
+    diff = float(np.abs(got - ref).max()) / span
+    flips = float((got.argmax(1) != ref.argmax(1)).mean())
+    if diff > EXPORT_TOLERANCE or flips > EXPORT_LABEL_TOLERANCE:
+        return f"logits {diff:.2e} of their range apart, {flips:.2e} of the labels"
+    return None
+
+
 class EagerForward:
     """The module on a device in a precision; inputs come from and outputs go back to the CPU as float32."""
 
@@ -197,10 +219,8 @@ class OnnxForward:
         return logits, torch.from_numpy(np.concatenate([o[1] for o in outs]))
 
     def describe(self) -> str:
-        import onnxruntime
-
         ready = ", ".join(f"{h}x{w}" for h, w in sorted(self._sessions)) or "none yet"
-        return f"ONNX Runtime {onnxruntime.__version__} on the CPU (exported input shapes: {ready})"
+        return f"ONNX Runtime {self._ort.__version__} on the CPU (exported input shapes: {ready})"
 
     # ------------------------------------------------------------------ exporting
     def path_for(self, shape: tuple[int, int]) -> Path:
@@ -284,19 +304,11 @@ class OnnxForward:
         return sess
 
     def _check(self, sess: Any, shape: tuple[int, int]) -> None:
-        """The session must give the eager network's logits and labels on a fixed probe input."""
-        x = torch.from_numpy(np.random.default_rng(0).standard_normal((1, 3, *shape)).astype(np.float32))
-        with torch.inference_mode():
-            ref, _ = self.eager(x)
-        got = sess.run(None, {"x": x.numpy()})[0]
-        r = ref.numpy()
-        if got.shape != r.shape:
-            raise ModelError(f"export gives logits of shape {got.shape}, the network {r.shape}")
-        span = float(r.max() - r.min()) or 1.0
-        diff = float(np.abs(got - r).max()) / span
-        flips = float((got.argmax(1) != r.argmax(1)).mean())
-        if diff > EXPORT_TOLERANCE or flips > EXPORT_LABEL_TOLERANCE:
-            raise ModelError(f"export disagrees with the network: logits {diff:.2e} of their range, {flips:.2e} labels")
+        """The session must give the eager network's logits and labels on the probe input."""
+        x = _probe(shape)
+        why = _disagreement(sess.run(None, {"x": x.numpy()})[0], self.eager(x)[0].numpy())
+        if why:
+            raise ModelError(f"the export disagrees with the network: {why}")
 
 
 class CompiledForward:
@@ -327,14 +339,13 @@ class CompiledForward:
             return True
         if len(self._ready) >= MAX_SHAPES:
             return False
-        x = torch.from_numpy(np.random.default_rng(0).standard_normal((1, 3, *shape)).astype(np.float32))
+        x = _probe(shape)
         try:
             with _EXPORTING, torch.inference_mode():  # one compile at a time, as for exports
                 got = self._compiled(x.to(self.eager.device))[0].cpu().numpy()
-                ref = self.eager(x)[0].cpu().numpy()
-            span = float(ref.max() - ref.min()) or 1.0
-            if float(np.abs(got - ref).max()) / span > EXPORT_TOLERANCE:
-                raise ModelError("the compiled network disagrees with the eager one")
+                why = _disagreement(got, self.eager(x)[0].numpy())
+            if why:
+                raise ModelError(f"the compiled network disagrees with the eager one: {why}")
         except Exception as e:
             where = {"shape": f"{shape[0]}x{shape[1]}", "error": str(e)[:300]}
             log.warning("torch.compile failed; this shape runs eagerly", extra=where)
