@@ -86,3 +86,12 @@ def test_gain_and_omega_lie_in_their_ranges_without_warnings() -> None:
     g_far = fu.gain_from_omega(omega * 10, np.ones(3), np.ones(3))
     assert np.all(g_far < g2) and np.all(g_far > 0)
     np.testing.assert_array_equal(fu.gain_from_omega(np.ones(3), np.zeros(3), np.ones(3)), np.zeros(3))
+
+
+def test_the_literal_formula_overflowing_float64_itself_is_pinned_quietly() -> None:
+    # a weight of ~1e300 on template logits of 1e10 passes float64's largest number: inf, pinned to float32's
+    q = np.zeros((2, 1, 2), np.float32)
+    s = np.array([[[1e10, -1e10]], [[0.0, 0.0]]], np.float32)
+    out = fu.paper_literal_update(q, s, np.array([0.0, 1.0]), np.ones(2), np.ones(2), np.ones((1, 2), bool))
+    big = np.finfo(np.float32).max
+    np.testing.assert_array_equal(out[0, 0], [big, -big])

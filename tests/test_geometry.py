@@ -115,3 +115,24 @@ def test_simulated_cameras_change_image_and_label_together() -> None:
     )
     with pytest.raises(CameraError, match="unknown camera 'fisheye'"):
         apply_camera(img, label, "fisheye")
+
+
+@pytest.mark.parametrize(
+    ("grid", "aspect", "query"),
+    [((0, 4), 1.0, (4, 4)), ((4, 0), 1.0, (4, 4)), ((4, 4), 1.0, (0, 4)), ((4, 4), 1.0, (4, 0)), ((4, 4), 0.0, (4, 4))],
+)
+def test_every_size_and_the_aspect_must_be_positive(
+    grid: tuple[int, int], aspect: float, query: tuple[int, int]
+) -> None:
+    # one argument wrong at a time: a guard that forgets one of them lets that case through
+    with pytest.raises(CoreInputError, match="need positive sizes and aspect"):
+        aspect_window(grid, aspect, query)
+
+
+def test_the_window_keeps_at_least_one_row_or_column_and_takes_thin_grids() -> None:
+    # a one-row grid and portrait references (aspect below 1) are valid
+    assert aspect_window((1, 4), 4.0, (10, 40)) == (slice(0, 1), slice(0, 4))
+    assert aspect_window((8, 4), 0.5, (80, 40)) == (slice(0, 8), slice(0, 4))
+    # a query 100 times wider than tall sees round(10 / 100) = 0 rows of a square grid: one, the middle one
+    assert aspect_window((10, 10), 1.0, (1, 100)) == (slice(4, 5), slice(0, 10))
+    assert aspect_window((10, 10), 1.0, (100, 1)) == (slice(0, 10), slice(4, 5))

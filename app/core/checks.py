@@ -80,8 +80,3 @@ def same_shape(a: NDArray[np.generic], b: HasShape, name_a: str, name_b: str) ->
             f"{name_a} {a.shape} and {name_b} {b.shape} must have the same (C, H, W); "
             "resize the template to the query's logit size first (app.core.fusion.make_template)"
         )
-
-
-def k_and_l(k: int, l: int) -> None:
-    if not 1 <= k < l:
-        raise CoreInputError(f"need 1 <= k < l, got k={k}, l={l}")

@@ -384,9 +384,9 @@ def gain_from_omega(
     omega: NDArray[np.floating], sigma_query: NDArray[np.floating], sigma_template: NDArray[np.floating]
 ) -> NDArray[np.float64]:
     """``g = sq^2 / (sq^2 + (omega*ss)^2)`` for an omega given directly (in [0, 1] for omega >= 0)."""
-    sq2 = np.asarray(sigma_query, np.float64) ** 2
-    tau2 = (np.asarray(omega, np.float64) * np.asarray(sigma_template, np.float64)) ** 2
-    with np.errstate(over="ignore"):
+    with np.errstate(over="ignore"):  # an omega past ~1e154 (given directly) squares to inf: gain 0
+        sq2 = np.asarray(sigma_query, np.float64) ** 2
+        tau2 = (np.asarray(omega, np.float64) * np.asarray(sigma_template, np.float64)) ** 2
         return np.clip(sq2 / (sq2 + tau2), 0.0, 1.0)
 
 
