@@ -15,3 +15,10 @@ DEFAULT_DEVICE = "auto"
 #: ``auto``: ONNX Runtime on the CPU (measured faster, same labels), eager PyTorch on a GPU.
 DEFAULT_RUNTIME: RuntimeName = "auto"
 DEFAULT_PRECISION: Precision = "fp32"
+#: ``auto``: dynamic batching on a GPU (up to ``GPU_BATCH_MAX`` images), none on the CPU, where a batch measured
+#: slower per image (benchmarks/performance/RESULTS.md, "Dynamic batching"). A number: at most that many.
+BatchMax = int | Literal["auto"]
+DEFAULT_BATCH_MAX: BatchMax = "auto"
+GPU_BATCH_MAX = 8
+#: How long the first request of a batch waits for others to join it, in milliseconds.
+DEFAULT_BATCH_WAIT_MS = 5.0

@@ -65,7 +65,14 @@ def configure_logging(level: str) -> None:
 
 def execution_of(settings: Settings) -> Execution:
     """Where and how the served network runs; a device or runtime this machine cannot give is a ModelError."""
-    ex = Execution(settings.device, settings.runtime, settings.precision, settings.export_dir)
+    ex = Execution(
+        settings.device,
+        settings.runtime,
+        settings.precision,
+        settings.export_dir,
+        batch_max=settings.batch_max,
+        batch_wait_ms=settings.batch_wait_ms,
+    )
     resolve_runtime(ex.runtime, resolve_device(ex.device), ex.precision)
     return ex
 

@@ -14,7 +14,16 @@ from app.core import methods
 from app.core.calibrated import DEFAULT_ALPHA
 from app.core.geometry import DEFAULT_FIT, Fit
 from app.core.methods import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, DEFAULT_METHOD
-from app.execution import DEFAULT_DEVICE, DEFAULT_PRECISION, DEFAULT_RUNTIME, Precision, RuntimeName
+from app.execution import (
+    DEFAULT_BATCH_MAX,
+    DEFAULT_BATCH_WAIT_MS,
+    DEFAULT_DEVICE,
+    DEFAULT_PRECISION,
+    DEFAULT_RUNTIME,
+    BatchMax,
+    Precision,
+    RuntimeName,
+)
 from app.imaging import MAX_PIXELS, WORK_PIXELS
 
 
@@ -116,6 +125,14 @@ class Settings(BaseSettings):
         description="where ONNX exports are cached, keyed by network, weights sha256 and input shape "
         "(unset: $SIMPLACE_EXPORT_DIR or ~/.cache/simplace/exports)",
     )
+    batch_max: BatchMax = Field(
+        DEFAULT_BATCH_MAX,
+        description="dynamic batching: at most this many concurrent requests of one image size run as one forward "
+        "(auto: 8 on a GPU, 1 = off on the CPU, where a batch measured slower per image)",
+    )
+    batch_wait_ms: float = Field(
+        DEFAULT_BATCH_WAIT_MS, ge=0, le=1000, description="how long the first request of a batch waits for others"
+    )
 
     # capacity
     max_concurrency: int = Field(2, ge=1, description="requests computed at once (a bounded thread pool)")
@@ -137,6 +154,13 @@ class Settings(BaseSettings):
     # logging
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
     drain_timeout_s: float = Field(25.0, ge=0, description="longest wait for in-flight requests on SIGTERM")
+
+    @field_validator("batch_max")
+    @classmethod
+    def _batch_max(cls, v: BatchMax) -> BatchMax:
+        if v != "auto" and v < 1:
+            raise ValueError(f"batch_max must be 'auto' or at least 1 (1 = no batching), got {v}")
+        return v
 
     @field_validator("public_url")
     @classmethod

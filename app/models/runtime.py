@@ -40,7 +40,16 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
-from app.execution import DEFAULT_DEVICE, DEFAULT_PRECISION, DEFAULT_RUNTIME, Precision, RuntimeName
+from app.execution import (
+    DEFAULT_BATCH_WAIT_MS,
+    DEFAULT_DEVICE,
+    DEFAULT_PRECISION,
+    DEFAULT_RUNTIME,
+    BatchMax,
+    Precision,
+    RuntimeName,
+)
+from app.models.batching import BatchingForward, Forward, batch_size_for
 from app.models.segmenter import ModelError
 
 log = logging.getLogger("simplace.runtime")
@@ -63,8 +72,6 @@ EXPORT_AFTER = 3
 #: in two threads break each other.
 _EXPORTING = threading.Lock()
 
-Forward = Callable[[Tensor], tuple[Tensor, Tensor | None]]
-
 
 @dataclass(frozen=True)
 class Execution:
@@ -74,6 +81,10 @@ class Execution:
     runtime: RuntimeName = DEFAULT_RUNTIME
     precision: Precision = DEFAULT_PRECISION
     export_dir: Path | None = None
+    #: Most images in one dynamically batched forward (``batching`` module): ``auto`` batches on CUDA only.
+    #: 1 (no batching) unless the service asks: offline work sends its images in batches already.
+    batch_max: BatchMax = 1
+    batch_wait_ms: float = DEFAULT_BATCH_WAIT_MS
 
     @classmethod
     def of(cls, args: Any) -> Execution:
@@ -363,11 +374,17 @@ def make_forward(module: nn.Module, name: str, weights_sha256: str, threads: int
     """The forward a built-in network runs with, what to call it, and how to prepare an input shape."""
     device = resolve_device(execution.device)
     runtime = resolve_runtime(execution.runtime, device, execution.precision)
+    fwd: Forward
+    prepare: Callable[[tuple[int, int]], bool] | None
     if runtime == "onnx":
-        fwd = OnnxForward(module, name, weights_sha256, threads, execution.export_dir)
-        return fwd, "onnx", fwd.prepare
-    if runtime == "compile":
+        onnx = OnnxForward(module, name, weights_sha256, threads, execution.export_dir)
+        fwd, prepare = onnx, onnx.prepare
+    elif runtime == "compile":
         comp = CompiledForward(module, device)
-        return comp, "compile", comp.prepare
-    eager = EagerForward(module, device, execution.precision)
-    return eager, "eager", None
+        fwd, prepare = comp, comp.prepare
+    else:
+        fwd, prepare = EagerForward(module, device, execution.precision), None
+    batch = batch_size_for(execution.batch_max, device)
+    if batch > 1:
+        fwd = BatchingForward(fwd, batch, execution.batch_wait_ms / 1e3)
+    return fwd, runtime, prepare

@@ -21,11 +21,12 @@ def start(
     ready_s: float = 180.0,
     computations: int = 1,
     runtime: str | None = None,
+    batch_max: str | None = None,
 ) -> tuple[subprocess.Popen[bytes], str]:
     """Start the server in its own process group and wait for /readyz; returns (process, base URL).
 
     ``workers`` uvicorn processes, each computing ``computations`` requests at once on one torch thread;
-    ``runtime``: SIMPLACE_RUNTIME (None: the service's default).
+    ``runtime``: SIMPLACE_RUNTIME, ``batch_max``: SIMPLACE_BATCH_MAX (None: the service's defaults).
     """
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -38,6 +39,8 @@ def start(
         env["SIMPLACE_WEIGHTS_DIR"] = str(weights)
     if runtime:
         env["SIMPLACE_RUNTIME"] = runtime
+    if batch_max:
+        env["SIMPLACE_BATCH_MAX"] = batch_max
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--index", str(index), "--port", str(port)],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)  # fmt: skip

@@ -1,11 +1,13 @@
 """Requests per second of the service for several layouts of two cores, and several client concurrencies.
 
     python benchmarks/performance/throughput.py --index INDEX --images DIR [--seconds 15] [--runtimes eager,onnx]
+        [--batching 1,4]
 
 One torch thread per computation. Layouts: one worker computing one request at a time; two uvicorn
 workers of one computation each; one worker computing two requests at once (the defaults, and the
 Kubernetes manifest's). Each layout is run under each runtime (SIMPLACE_RUNTIME) at 1, 2, 4 and 8 clients,
-which keep their connections alive. Writes throughput.json beside this file.
+which keep their connections alive, and with each dynamic batching size (SIMPLACE_BATCH_MAX; 1 = off).
+Writes throughput.json beside this file.
 """
 
 from __future__ import annotations
@@ -73,6 +75,7 @@ def main() -> None:
     ap.add_argument("--runtimes", default="eager,onnx", help="SIMPLACE_RUNTIME values to compare")
     ap.add_argument("--layouts", default="1x1,2x1,1x2", help="workers x computations per worker")
     ap.add_argument("--clients", default="1,2,4,8", help="client concurrencies")
+    ap.add_argument("--batching", default="1", help="SIMPLACE_BATCH_MAX values to compare (1 = no batching)")
     args = ap.parse_args()
     bodies = []
     for f in imaging.list_images(args.images)[:20]:
@@ -83,16 +86,18 @@ def main() -> None:
     layouts = [tuple(int(v) for v in lay.split("x")) for lay in args.layouts.split(",")]
     for workers, computations in layouts:
         for rt in args.runtimes.split(","):
-            proc, url = local_server.start(args.index, args.weights_dir, workers, computations=computations,
-                                           runtime=rt)  # fmt: skip
-            try:
-                asyncio.run(drive(url, bodies, 2 * workers * computations, 5.0))  # warm-up of every worker
-                for conc in (int(c) for c in args.clients.split(",")):
-                    r = asyncio.run(drive(url, bodies, conc, args.seconds))
-                    result["runs"][f"runtime={rt} workers={workers} computations={computations} clients={conc}"] = r
-                    print(rt, workers, computations, conc, r, flush=True)
-            finally:
-                local_server.stop(proc)
+            for batch in args.batching.split(","):
+                proc, url = local_server.start(args.index, args.weights_dir, workers, computations=computations,
+                                               runtime=rt, batch_max=batch)  # fmt: skip
+                try:
+                    asyncio.run(drive(url, bodies, 2 * workers * computations, 5.0))  # warm-up of every worker
+                    for conc in (int(c) for c in args.clients.split(",")):
+                        r = asyncio.run(drive(url, bodies, conc, args.seconds))
+                        key = f"runtime={rt} batch={batch} workers={workers} computations={computations} clients={conc}"
+                        result["runs"][key] = r
+                        print(key, r, flush=True)
+                finally:
+                    local_server.stop(proc)
     args.out.write_text(json.dumps(result, indent=2))
 
 
