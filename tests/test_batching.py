@@ -118,7 +118,8 @@ def test_batching_is_on_by_default_on_a_gpu_only_and_refuses_nonsense() -> None:
         batch_size_for(0, torch.device("cpu"))
     with pytest.raises(ValueError, match="batch_max must be 'auto' or at least 1"):
         Settings(batch_max=0, auth="off")
-    assert Settings(batch_max="auto", auth="off").batch_max == "auto" and Settings(batch_max=4, auth="off").batch_max == 4
+    assert Settings(batch_max="auto", auth="off").batch_max == "auto"
+    assert Settings(batch_max=4, auth="off").batch_max == 4
     net = Net()
     fwd, runtime, _ = make_forward(net, "net", "0" * 64, 1, Execution(runtime="eager", batch_max=4))
     assert runtime == "eager" and isinstance(fwd, BatchingForward) and fwd.max_batch == 4

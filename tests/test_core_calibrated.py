@@ -482,3 +482,53 @@ def test_correction_trigger_properties(x: dict[str, np.ndarray], corr: list[floa
     else:  # the least weight of the coverage path, started at the first step
         beta, labels = least_sufficient_weight(q, s, r.union, cl, ref, use_prior=True)
         assert r.prior_weight == beta and np.array_equal(r.labels, labels)
+
+
+def _least_weight_oracle(
+    q: np.ndarray, s: np.ndarray, mask: np.ndarray, cl: np.ndarray, ref: np.ndarray, pooling: str
+) -> tuple[float, np.ndarray, str]:
+    """The least-weight rule by its definition: fuse at each eighth in turn and test the whole answer."""
+    n = q.shape[0]
+
+    def deviation(lab: np.ndarray) -> float:
+        return coverage_deviation(np.bincount(lab.ravel(), minlength=n) / lab.size, cl)
+
+    beta_p = prior_weight(p_value(deviation(q.argmax(0)), ref), ref.size)
+    if beta_p == 0.0 or not mask.any():
+        return 0.0, q.argmax(0), "passes"
+    for j in range(1, 9):
+        lab = fused_labels(q, s, j / 8, mask, pooling)
+        if p_value(deviation(lab), ref) >= 0.05:
+            return j / 8, lab, "grid"
+    return beta_p, fused_labels(q, s, beta_p, mask, pooling), "evidence"
+
+
+def test_the_least_sufficient_weight_is_the_first_eighth_whose_whole_answer_passes() -> None:
+    # random scenes and nulls, both poolings, the template dense and lazy, with and without the caller's
+    # caches: every way in must give the oracle's weight and labels
+    outcomes: set[tuple[str, str, float]] = set()
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        s = rng.normal(size=(3, 9, 11)).astype(np.float32)
+        s[0, :, :5] += 3.0
+        s[1, :, 5:] += 3.0
+        q = rng.normal(size=(3, 9, 11)).astype(np.float32)
+        q[1] += rng.uniform(0, 4)
+        cl = np.array([5 / 11, 6 / 11, 0.0])
+        ref = np.sort(rng.uniform(0, rng.uniform(0.05, 0.6), 99))
+        a_q, a_s = q.argmax(0), s.argmax(0)
+        mask = union_mask(a_q, a_s, (0,))
+        lazy = ResizedLogits(s, s.shape[1:])
+        for pooling in ("log-linear", "product"):
+            want, labels, how = _least_weight_oracle(q, s, mask, cl, ref, pooling)
+            outcomes.add((pooling, how, want))
+            cached = {"query_labels": a_q, "template_labels": a_s, "query_coverage": coverage(a_q, 3)}
+            for template in (s, lazy):
+                for kw in ({}, cached):
+                    beta, got = least_sufficient_weight(q, template, mask, cl, ref, pooling=pooling, **kw)
+                    assert beta == pytest.approx(want), (seed, pooling, kw.keys())
+                    np.testing.assert_array_equal(got, labels)
+    # the cases reach every kind of answer, the grid's last steps among them
+    for pooling in ("log-linear", "product"):
+        assert {how for p, how, _ in outcomes if p == pooling} == {"passes", "grid", "evidence"}
+    assert any(p == "product" and how == "grid" and w >= 7 / 8 for p, how, w in outcomes)

@@ -1,0 +1,151 @@
+"""The product on one device: the bare network, the priors against it, and the service with and without batching.
+
+    python benchmarks/performance/gpu.py --images DIR --weights-dir W --index INDEX [--device cuda] [--n 16]
+
+Run by ``gpu.sh`` on a GPU machine (``--device cpu`` for a dry run anywhere). In one process, one device:
+
+1. **The bare network**, each built-in one, eager PyTorch: ms per frame at batch 1 and images/s at batch
+   ``--batch`` (the throughput a dynamic batcher in front of the bare network would reach), in fp32 and,
+   on CUDA, fp16 (with the share of labels fp16 changes against fp32 on the same frames).
+2. **The priors against the forward**, through the engine on ``--index``: per frame, the forward's
+   milliseconds and the rest of a ``prior+query`` answer's (descriptor, search, template, fusion), from
+   the engine's own stage timings. The target: the priors at most 10 % of the forward.
+3. **The service**, by ``throughput.py`` on this device: requests/s and p50/p99 at 1, 2, 4 and 8 clients,
+   without batching and with ``--batch``, one worker computing up to ``--batch`` requests at once.
+
+Prints a summary and writes gpu.json beside this file (or ``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from app import imaging  # noqa: E402
+from app.engine import Engine  # noqa: E402
+from app.models.registry import get_segmenter  # noqa: E402
+from app.models.runtime import Execution, resolve_device  # noqa: E402
+
+NETWORKS = ("espnetv2-s2.0-cityscapes", "espnet-camvid", "espnet-cityscapes")
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def bare_network(name: str, frames: list[np.ndarray], weights: Path | None, device: str, batch: int) -> dict[str, Any]:
+    dev = resolve_device(device)
+    precisions = ("fp32", "fp16") if dev.type == "cuda" else ("fp32",)
+    out: dict[str, Any] = {}
+    labels: dict[str, list[np.ndarray]] = {}
+    for prec in precisions:
+        seg = get_segmenter(name, weights, threads=1, execution=Execution(device, "eager", prec))  # type: ignore[arg-type]
+        xs = [seg.preprocessing.to_tensor([f]) for f in frames]
+        xb = torch.cat([xs[i % len(xs)] for i in range(batch)])
+        with torch.inference_mode():
+            for _ in range(3):  # warm-up: cuDNN's algorithm search, the allocator
+                seg.forward_fn(xs[0])
+                seg.forward_fn(xb)
+            single = []
+            labels[prec] = []
+            for x in xs:
+                t0 = time.perf_counter()
+                logits, _ = seg.forward_fn(x)  # the forward hands logits back on the CPU: a sync
+                single.append(time.perf_counter() - t0)
+                labels[prec].append(logits.argmax(1).numpy())
+            batched = []
+            for _ in range(max(3, len(xs) // batch)):
+                t0 = time.perf_counter()
+                seg.forward_fn(xb)
+                batched.append(time.perf_counter() - t0)
+        out[prec] = {
+            "batch1_ms_p50": round(1e3 * statistics.median(single), 2),
+            "batch1_images_per_s": round(1 / statistics.median(single), 1),
+            f"batch{batch}_images_per_s": round(batch / statistics.median(batched), 1),
+            "input": f"{xs[0].shape[2]}x{xs[0].shape[3]}",
+        }
+    if "fp16" in labels:
+        diff = [float((a != b).mean()) for a, b in zip(labels["fp16"], labels["fp32"], strict=True)]
+        out["fp16"]["labels_differing_vs_fp32"] = float(np.mean(diff))
+    return out
+
+
+def priors(index: Path, frames: list[np.ndarray], weights: Path | None, device: str) -> dict[str, Any]:
+    engine = Engine.from_index(index, weights, threads=1, verify=False, execution=Execution(device, "eager"))
+    engine.prepare()
+    rows: list[dict[str, float]] = []
+    for i, f in enumerate([frames[0], *frames]):
+        a = engine.analyse(f)
+        t0 = time.perf_counter()
+        engine.apply(a, "prior+query")
+        answer_ms = (time.perf_counter() - t0) * 1e3
+        if i == 0:
+            continue  # warm-up
+        t = dict(a.timings_ms)
+        rest = t.get("descriptor", 0.0) + t.get("search", 0.0) + answer_ms
+        rows.append({"forward_ms": t["forward"], "priors_ms": rest, "share": rest / t["forward"]})
+    med = {k: round(statistics.median(r[k] for r in rows), 3) for k in rows[0]}
+    return {"frames": len(rows), "median": med, "target_share": 0.10, "met": med["share"] <= 0.10}
+
+
+def service(index: Path, images: Path, weights: Path | None, device: str, batch: int, seconds: float) -> dict[str, Any]:
+    out = HERE / f"_throughput_{os.getpid()}.json"
+    cmd = [sys.executable, str(HERE / "throughput.py"), "--index", str(index), "--images", str(images),
+           "--seconds", str(seconds), "--runtimes", "eager", "--batching", f"1,{batch}",
+           "--layouts", f"1x{batch}", "--clients", "1,2,4,8", "--out", str(out)]  # fmt: skip
+    if weights:
+        cmd += ["--weights-dir", str(weights)]
+    subprocess.run(cmd, check=True, cwd=REPO, env={**os.environ, "SIMPLACE_DEVICE": device})
+    try:
+        return dict(json.loads(out.read_text()))
+    finally:
+        out.unlink(missing_ok=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--images", type=Path, required=True)
+    ap.add_argument("--index", type=Path, required=True, help="an index of one of the built-in networks")
+    ap.add_argument("--weights-dir", type=Path, default=None)
+    ap.add_argument("--device", default="cuda")
+    ap.add_argument("--networks", default=",".join(NETWORKS))
+    ap.add_argument("--n", type=int, default=16, help="frames per measurement")
+    ap.add_argument("--batch", type=int, default=8, help="the batch size compared with batch 1")
+    ap.add_argument("--seconds", type=float, default=10.0, help="seconds per service measurement")
+    ap.add_argument("--skip-service", action="store_true")
+    ap.add_argument("--out", type=Path, default=HERE / "gpu.json")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    dev = resolve_device(args.device)
+    frames = [imaging.decode(f) for f in imaging.list_images(args.images)[: args.n]]
+    card = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "CPU (dry run)"
+    result: dict[str, Any] = {"command": " ".join(sys.argv), "device": str(dev), "card": card,
+                              "torch": torch.__version__, "frames": len(frames), "networks": {}}  # fmt: skip
+    for name in args.networks.split(","):
+        result["networks"][name] = r = bare_network(name, frames, args.weights_dir, args.device, args.batch)
+        print(name, json.dumps(r), flush=True)
+    result["priors"] = priors(args.index, frames, args.weights_dir, args.device)
+    print("priors", json.dumps(result["priors"]), flush=True)
+    if not args.skip_service:
+        result["service"] = service(args.index, args.images, args.weights_dir, args.device, args.batch, args.seconds)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out} ({card})")
+
+
+if __name__ == "__main__":
+    main()
