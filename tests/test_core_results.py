@@ -159,3 +159,67 @@ def test_uncertainty_weights_are_float32_and_zero_outside_the_mask() -> None:
     assert (weights[~mask] == 0).all() and (weights[mask] > 0).all()
     np.testing.assert_array_equal(weights[mask], ca.normalised_entropy(q[:, mask]))
     np.testing.assert_array_equal(labels[~mask], q.argmax(0)[~mask])
+
+
+def test_normalised_entropy_never_exceeds_one_where_float32_rounding_would() -> None:
+    # near-uniform columns: the float32 formula rounds up to 1.0000001 for some; the clip holds them at 1
+    rng = np.random.default_rng(0)
+    x = (rng.normal(size=(1, 20000)) * 50 + rng.normal(size=(19, 20000)) * 1e-4).astype(np.float32)
+    z = x - x.max(axis=0, keepdims=True)
+    e = np.exp(z)
+    raw = (np.log(e.sum(0)) - (e * z).sum(0) / e.sum(0)) / np.float32(math.log(19))
+    assert raw.max() > 1.0  # the case the clip exists for
+    h = ca.normalised_entropy(x)
+    assert h.max() == 1.0 and h.min() > 0.99
+
+
+def test_the_confidence_test_fires_only_at_the_least_p_value_there_is() -> None:
+    for n in (1, 3, 99):
+        ref = np.linspace(0.5, 0.9, n)
+        least = ca.confidence_p_value(0.1, ref)  # below every reference
+        assert least == pytest.approx(1 / (n + 1)) and ca.confidence_fails(least, n)
+        second = ca.confidence_p_value(0.5, ref)  # at most as confident as one reference
+        assert second == pytest.approx(2 / (n + 1)) and not ca.confidence_fails(second, n)
+
+
+def test_the_log_probability_update_defaults_to_log_linear_pooling() -> None:
+    q, s, _, _, _ = _scene()
+    mask = np.ones(q.shape[1:], bool)
+    np.testing.assert_array_equal(
+        ca.log_prob_update(q, s, 0.5, mask), ca.log_prob_update(q, s, 0.5, mask, "log-linear")
+    )
+    want = 0.5 * ca.log_softmax(q) + np.float32(0.5) * ca.log_softmax(s)
+    np.testing.assert_allclose(ca.log_prob_update(q, s, 0.5, mask), want, atol=1e-6)
+
+
+def test_the_bayes_update_is_float32_arithmetic_as_written() -> None:
+    # x* = Q + g (S - Q) in float32 (a float64 gain is cast first): the same bits as NumPy's float32 formula
+    q, s, _, _, _ = _scene()
+    g = np.array([0.3, 0.7, 1 / 3, 0.9])  # float64, as omega_and_gain gives
+    mask = np.zeros(q.shape[1:], bool)
+    mask[2:7] = True
+    g32 = g.astype(np.float32)[:, None, None]
+    want = np.where(mask, q + g32 * (s - q), q)
+    out = fu.bayes_update(q, s, g, mask)
+    assert out.dtype == np.float32
+    np.testing.assert_array_equal(out, want)
+
+
+def test_the_resize_is_two_float32_linear_passes_in_a_fixed_order() -> None:
+    # width then height, each x[lo] + frac (x[hi] - x[lo]) with frac in float32: bit for bit
+    x = np.random.default_rng(2).normal(size=(3, 5, 7)).astype(np.float32) * 10
+    h_out, w_out = 11, 16
+
+    def taps(n_out: int, n_in: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        src = np.clip((np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5, 0, n_in - 1)
+        lo = np.floor(src).astype(np.int64)
+        return lo, np.minimum(lo + 1, n_in - 1), (src - lo).astype(np.float32)
+
+    lo, hi, f = taps(w_out, 7)
+    wide = x[:, :, lo] + f * (x[:, :, hi] - x[:, :, lo])
+    lo, hi, f = taps(h_out, 5)
+    want = wide[:, lo, :] + f[:, None] * (wide[:, hi, :] - wide[:, lo, :])
+    r = fu.ResizedLogits(x, (h_out, w_out))
+    np.testing.assert_array_equal(r.dense(), want)
+    idx = np.array([0, 17, 100, h_out * w_out - 1])
+    np.testing.assert_array_equal(fu.ResizedLogits(x, (h_out, w_out)).at(idx), want.reshape(3, -1)[:, idx])
