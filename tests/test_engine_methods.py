@@ -297,3 +297,32 @@ def test_a_normal_query_left_as_it_is_gets_the_full_account_of_why(engine: Engin
     road = r.template_road_mask()  # the coarse template's road, formed on demand
     prior = engine.apply(a, "prior").template_road_mask()
     assert road is not None and prior is not None and (road == prior).mean() > 0.9
+    # exactly: the top-k's mean stored map, its argmax enlarged by nearest stored pixel (row i of H reads
+    # stored row floor(i h / H), the last rows the last stored row)
+    small = np.asarray(idx.stored_logits(ids[:K], float32=True), np.float32).mean(0).argmax(0)
+    h, w = lab.shape
+    rows, cols = np.arange(h) * small.shape[0] // h, np.arange(w) * small.shape[1] // w
+    assert rows[-1] == small.shape[0] - 1 and cols[-1] == small.shape[1] - 1
+    np.testing.assert_array_equal(road, small[rows][:, cols] == engine.road)
+    assert road[-1].any() or not (small[-1] == engine.road).any()  # the last stored row is read
+
+
+def test_a_template_handed_in_replaces_its_own_kind_only(engine: Engine) -> None:
+    # research code hands a query another template (research/probes/template_alignment.py): the labels
+    # cached from the old one must go, and the ground truth's template must stay as it was
+    a = engine.analyse(synthetic_scene(77, *SIZE), K, L, place="placeA")
+    n, road, other = engine.n_classes, engine.road, (engine.road + 1) % engine.n_classes
+    np.testing.assert_array_equal(engine.template_labels(a), engine.template(a, gt=False).labels())
+    gt_before = engine.template_labels(a, gt=True).copy()
+    assert not np.array_equal(gt_before, engine.template_labels(a))  # two templates, told apart
+    flat = np.zeros((n, 3, 4), np.float32)
+    flat[road] = 5.0
+    a.use_template(fu.ResizedLogits(flat, a.image_size))
+    assert (engine.template_labels(a) == road).all()
+    np.testing.assert_array_equal(engine.template_labels(a, gt=True), gt_before)
+    flat_other = np.zeros_like(flat)
+    flat_other[other] = 5.0
+    a.use_template(fu.ResizedLogits(flat_other, a.image_size), gt=True)
+    assert (engine.template_labels(a, gt=True) == other).all() and (engine.template_labels(a) == road).all()
+    # the methods read the template handed in: the prior alone is all road now
+    assert engine.apply(a, "prior").road_mask.all()
