@@ -326,3 +326,20 @@ def test_a_template_handed_in_replaces_its_own_kind_only(engine: Engine) -> None
     assert (engine.template_labels(a, gt=True) == other).all() and (engine.template_labels(a) == road).all()
     # the methods read the template handed in: the prior alone is all road now
     assert engine.apply(a, "prior").road_mask.all()
+
+
+def test_stage_timings_are_the_clocks_milliseconds_and_add_up(engine: Engine, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the engine's clock made to advance exactly 0.25 s per reading: every stage is 250 ms to the bit, and a
+    # stage timed twice (the calibrated methods' tests, then the fusion) adds its parts
+    import types
+
+    import app.engine as engine_module
+
+    ticks = iter(range(10_000))
+    monkeypatch.setattr(engine_module, "time", types.SimpleNamespace(perf_counter=lambda: 0.25 * next(ticks)))
+    a = engine.analyse(synthetic_scene(9, *SIZE), K, L)
+    assert a.timings_ms == {"forward": 250.0, "descriptor": 250.0, "search": 250.0}
+    a.spent("fusion", engine_module.time.perf_counter())  # one tick later: 250 ms
+    a.spent("fusion", engine_module.time.perf_counter() - 1.0)  # 1 s before, read one tick later: 1250 ms
+    assert a.timings_ms["fusion"] == 250.0 + 1250.0
+    np.testing.assert_array_equal(a.descriptor, engine.descriptor.describe_batch([synthetic_scene(9, *SIZE)])[0])
