@@ -343,3 +343,35 @@ def test_stage_timings_are_the_clocks_milliseconds_and_add_up(engine: Engine, mo
     a.spent("fusion", engine_module.time.perf_counter() - 1.0)  # 1 s before, read one tick later: 1250 ms
     assert a.timings_ms["fusion"] == 250.0 + 1250.0
     np.testing.assert_array_equal(a.descriptor, engine.descriptor.describe_batch([synthetic_scene(9, *SIZE)])[0])
+
+
+def test_a_query_excludes_references_near_its_gps_and_the_ids_it_names(tmp_path: Path) -> None:
+    # 3 places of 4 frames; place A's frames lie 40-70 m from the query's position, the others kilometres
+    # away: a 100 m radius excludes all of A, a radius of 0 none (so a dropped radius shows), and named ids go
+    refs = write_scenes(tmp_path / "refs", 4, "placeA", 0)
+    write_scenes(refs, 4, "placeB", 300)
+    write_scenes(refs, 4, "placeC", 600)
+    lat0, lon0 = 51.5, -0.12
+    rows = ["image,place,lat,lon"]
+    for f in sorted(refs.iterdir()):
+        place, i = f.stem.split("_")
+        north = {"placeA": 0.00036 + 0.0001 * int(i), "placeB": 0.05, "placeC": -0.05}[place]  # 40-73 m, 5.5 km
+        rows.append(f"{f.name},{place},{lat0 + north},{lon0}")
+    (tmp_path / "meta.csv").write_text("\n".join(rows) + "\n")
+    seg = synthetic_segmenter()
+    out = build_index(refs, tmp_path / "idx", "synthetic", seg=seg, desc=ThumbnailDescriptor(), progress=False,
+                      meta=tmp_path / "meta.csv")  # fmt: skip
+    engine = Engine(ReferenceIndex(out), seg, ThumbnailDescriptor(), exclusion_radius_m=100.0)
+    img = synthetic_scene(2, 48, 64)  # place A's own scene: its frames are its nearest neighbours
+    places = engine.index.places
+    assert places[engine.analyse(img, 1, 4).neighbours[0].id] == "placeA"
+    near = engine.analyse(img, 1, 8, gps=(lat0, lon0))
+    assert not any(places[n.id] == "placeA" for n in near.neighbours)
+    a, _ = engine.query(img, "base", 1, 8, gps=(lat0, lon0))
+    assert [n.id for n in a.neighbours] == [n.id for n in near.neighbours]
+    engine.exclusion_radius_m = 0.0
+    assert any(places[n.id] == "placeA" for n in engine.analyse(img, 1, 8, gps=(lat0, lon0)).neighbours)
+    first = engine.analyse(img, 1, 4).neighbours[0].id
+    assert first not in [n.id for n in engine.analyse(img, 1, 4, exclude_ids=[first]).neighbours]
+    with pytest.raises(EngineError, match="only 8 references remain after excluding the query's place; need l=9"):
+        engine.analyse(img, 1, 9, place="placeA")
