@@ -375,3 +375,20 @@ def test_a_query_excludes_references_near_its_gps_and_the_ids_it_names(tmp_path:
     assert first not in [n.id for n in engine.analyse(img, 1, 4, exclude_ids=[first]).neighbours]
     with pytest.raises(EngineError, match="only 8 references remain after excluding the query's place; need l=9"):
         engine.analyse(img, 1, 9, place="placeA")
+
+
+def test_the_coarse_template_road_of_portrait_references_reads_every_stored_row(tmp_path: Path) -> None:
+    # references taller than wide: the enlargement's row and column clamps are each the right axis's
+    refs = write_scenes(tmp_path / "refs", 4, "placeA", 0, h=64, w=48)
+    write_scenes(refs, 4, "placeB", 300, h=64, w=48)
+    seg = synthetic_segmenter()
+    out = build_index(refs, tmp_path / "idx", "synthetic", seg=seg, desc=ThumbnailDescriptor(), progress=False)
+    engine = Engine(ReferenceIndex(out), seg, ThumbnailDescriptor())
+    a = engine.analyse(synthetic_scene(5, 64, 48), 2, 4)
+    small = np.asarray(engine.index.stored_logits([n.id for n in a.top_k], float32=True), np.float32)
+    lab = small.mean(0).argmax(0)
+    assert lab.shape[0] > lab.shape[1]
+    rows, cols = np.arange(64) * lab.shape[0] // 64, np.arange(48) * lab.shape[1] // 48
+    # the picture's template road of a query left as it is (what /segment's overlay draws)
+    got = engine._coarse_template_road(a, False)
+    np.testing.assert_array_equal(got, lab[rows][:, cols] == engine.road)
