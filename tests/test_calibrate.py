@@ -82,6 +82,8 @@ def test_a_wide_cameras_calibration_makes_its_frames_the_home_geometry(index: Pa
     assert idx.calibration.shape == (24,) and idx.confidence.shape == (24,)
     assert np.all(np.diff(idx.calibration) >= 0)
     eng = Engine.from_index(index)
+    # the service readies the network for the references' frames and the camera's (height, width), in order
+    assert eng.expected_sizes() == [(48, 64), (32, 128)]
     wide = np.ascontiguousarray(synthetic_scene(999, 96, 128)[36:68])
     a, _ = eng.query(wide, k=3, l=8)
     dom = eng.reference_domain(a).to_dict()
