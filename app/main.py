@@ -79,7 +79,7 @@ def execution_of(settings: Settings) -> Execution:
 
 def default_engine_factory(settings: Settings) -> EngineFactory:
     def make(path: Path) -> Engine:
-        return Engine.from_index(
+        engine = Engine.from_index(
             path,
             settings.weights_dir,
             settings.torch_threads,
@@ -91,6 +91,10 @@ def default_engine_factory(settings: Settings) -> EngineFactory:
             search_effort=settings.search_effort or None,
             execution=execution_of(settings),
         )
+        # NumPy's OpenBLAS runs on the OpenMP runtime FAISS loaded, so limiting BLAS to the computation's
+        # threads (in from_index) resized FAISS's pool too: give the search its own setting back
+        faiss.omp_set_num_threads(settings.faiss_threads)
+        return engine
 
     return make
 

@@ -609,6 +609,36 @@ def test_from_index_loads_what_the_index_names_and_passes_each_setting_on(tmp_pa
         Engine.from_index(index)
 
 
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: NumPy's BLAS has one thread whatever the limit")
+def test_numpys_blas_is_held_to_the_computation_threads_and_faiss_keeps_its_own(tmp_path: Path) -> None:
+    # a computation is given `threads` cores (SIMPLACE_TORCH_THREADS): NumPy's BLAS must not take every
+    # core. NumPy's OpenBLAS shares FAISS's OpenMP runtime, so that limit resizes FAISS's pool as well; the
+    # service's engine factory gives FAISS its own SIMPLACE_FAISS_THREADS back
+    import faiss
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from app.main import default_engine_factory
+    from app.settings import Settings
+
+    refs = write_scenes(tmp_path / "refs", 4, "placeA", 0)
+    write_scenes(refs, 4, "placeB", 100)
+    net = synthetic_torchscript(tmp_path / "net")
+    index = build_index(refs, tmp_path / "idx", str(net), "thumbnail", progress=False)
+
+    def pools(api: str, where: str = "") -> set[int]:
+        return {int(p["num_threads"]) for p in threadpool_info() if p["user_api"] == api and where in p["filepath"]}
+
+    with threadpool_limits(limits=None):  # every pool's size restored on the way out
+        faiss.omp_set_num_threads(2)
+        assert max(pools("blas")) > 1 and pools("openmp", "faiss") == {2}  # the case the limit exists for
+        Engine.from_index(index, threads=1)
+        assert pools("blas") == {1}
+        faiss.omp_set_num_threads(2)
+        s = Settings(auth="off", torch_threads=1, faiss_threads=2, verify_index=False)
+        default_engine_factory(s)(index)
+        assert pools("blas") == {1} and faiss.omp_get_max_threads() == 2
+
+
 def test_a_query_of_another_geometry_is_not_fused_on_coverage_evidence_alone(syn_refs: Path, tmp_path: Path) -> None:
     idx = ReferenceIndex(_syn_build(syn_refs, tmp_path / "idx"))
     m = idx.manifest
