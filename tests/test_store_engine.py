@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from app import imaging
@@ -637,6 +638,74 @@ def test_numpys_blas_is_held_to_the_computation_threads_and_faiss_keeps_its_own(
         s = Settings(auth="off", torch_threads=1, faiss_threads=2, verify_index=False)
         default_engine_factory(s)(index)
         assert pools("blas") == {1} and faiss.omp_get_max_threads() == 2
+
+
+class _TinyNet(torch.nn.Module):
+    """A built-in network's stand-in: 3 classes from one convolution, and its input as the features."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv = torch.nn.Conv2d(3, 3, 1)
+
+    def forward_with_features(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.conv(x), x
+
+
+def test_from_index_builds_a_registry_network_as_the_index_recorded_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a registry network (weights read from the weights folder, hash-checked), indexed at a working scale of
+    # its own and with the encoder-grid descriptor: from_index must pass each of them, and the caller's
+    # threads, device/runtime and reference fit, on to what it builds
+    from app.models import registry
+    from app.models.batching import BatchingForward
+    from app.models.runtime import Execution
+    from app.models.segmenter import Preprocessing
+    from app.models.weights import WeightsError, WeightsFile, sha256_of
+
+    torch.manual_seed(0)
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    torch.save(_TinyNet().state_dict(), weights / "tiny.pth")
+    entry = registry.ModelEntry(
+        name="tiny",
+        build=_TinyNet,
+        weights=WeightsFile("tiny.pth", "https://weights.invalid/tiny.pth", sha256_of(weights / "tiny.pth")),
+        class_names=("road", "building", "sky"),
+        road_class=0,
+        void_class=None,
+        preprocessing=Preprocessing(mean=(0.5, 0.5, 0.5), std=(0.25, 0.25, 0.25), stride=8, short_side=40),
+    )
+    monkeypatch.setitem(registry.ENTRIES, "tiny", entry)
+    monkeypatch.setenv("SIMPLACE_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("SIMPLACE_WEIGHTS_DIR", raising=False)
+    refs = write_scenes(tmp_path / "refs", 4, "placeA", 0)
+    write_scenes(refs, 4, "placeB", 100)
+    index = build_index(refs, tmp_path / "idx", "tiny", "encoder-grid", weights_dir=weights, progress=False,
+                        input_short_side=24)  # fmt: skip
+    shutil.rmtree(tmp_path / "cache")  # the build remembered the file: forget it, so only the folder has it
+    torch.set_num_threads(2)
+    try:
+        eng = Engine.from_index(index, weights, threads=1, reference_fit="stretch",
+                                execution=Execution(runtime="eager", batch_max=2))  # fmt: skip
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(1)
+    assert eng.segmenter.name == "tiny" and eng.segmenter.preprocessing.short_side == 24  # the index's scale
+    assert isinstance(eng.segmenter.forward_fn, BatchingForward)  # the execution asked for
+    assert eng.descriptor.name == "encoder-grid" and eng.reference_fit == "stretch"
+    assert eng.descriptor.dim == ReferenceIndex(index).manifest["counts"]["descriptor_dim"]
+    # the weights came from the folder given (the URL does not resolve): elsewhere, with the cache gone, none
+    shutil.rmtree(tmp_path / "cache")
+    with pytest.raises(WeightsError, match=r"tiny\.pth was not found"):
+        Engine.from_index(index, tmp_path / "elsewhere")
+    # without the build's own names, the manifest's are used (both are registry names here)
+    m = json.loads((resolve_index(index) / "manifest.json").read_text())
+    m["build_settings"].pop("segmenter")
+    m["build_settings"].pop("descriptor")
+    (resolve_index(index) / "manifest.json").write_text(json.dumps(m))
+    again = Engine.from_index(index, weights, verify=False)
+    assert (again.segmenter.name, again.descriptor.name) == ("tiny", "encoder-grid")
 
 
 def test_a_query_of_another_geometry_is_not_fused_on_coverage_evidence_alone(syn_refs: Path, tmp_path: Path) -> None:
