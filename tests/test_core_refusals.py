@@ -21,6 +21,11 @@ from app.core.checks import CoreInputError
 C, H, W = 3, 4, 5
 
 
+def whole(message: str) -> str:
+    """A pattern that matches exactly ``message``: a fixed sentence is pinned whole, not found inside another."""
+    return "^" + re.escape(message) + "$"
+
+
 def _q() -> np.ndarray:
     return np.random.default_rng(0).standard_normal((C, H, W)).astype(np.float32)
 
@@ -60,14 +65,15 @@ def _inputs(**change: object) -> dict[str, object]:
         ({"coverage_k": np.full(C + 1, 0.25)}, f"coverage_k must have shape ({C},)"),
         ({"coverage_l": np.full(C + 1, 0.25)}, f"coverage_l must have shape ({C},)"),
         ({"coverage_l": np.array([1.5, 0.0, 0.0])}, "coverage_l holds fractions of pixels and must lie in [0, 1]"),
-        ({"road_class": []}, "road_class must be a class index or a non-empty sequence of them"),
+        ({"road_class": []}, "^road_class must be a class index or a non-empty sequence of them$"),
         ({"road_class": [1.5]}, "target class 1.5 is not an integer index"),
         ({"road_class": [True]}, "target class True is not an integer index"),
         ({"road_class": [C]}, f"target class {C} is outside 0..{C - 1}"),
     ],
 )
 def test_the_fusion_names_the_argument_that_is_wrong(change: dict[str, object], message: str) -> None:
-    with pytest.raises(CoreInputError, match=re.escape(message)):
+    exact = message.startswith("^")
+    with pytest.raises(CoreInputError, match=whole(message[1:-1]) if exact else re.escape(message)):
         fu.fusion_inputs(**_inputs(**change))  # type: ignore[arg-type]
 
 
@@ -109,17 +115,17 @@ def test_class_vectors_come_back_as_float64_and_name_themselves() -> None:
 
 
 def test_statistics_refuse_what_they_cannot_be_computed_from() -> None:
-    with pytest.raises(CoreInputError, match=re.escape("coverage of an empty label map is undefined")):
+    with pytest.raises(CoreInputError, match=whole("coverage of an empty label map is undefined")):
         fu.coverage(np.zeros((0, 4), np.int64), 3)
     deviations = "reference_deviations must be a non-empty 1-D array (the index's calibration)"
     for ref in (np.array([]), np.ones((2, 3))):  # empty, and 2-D though not empty
-        with pytest.raises(CoreInputError, match=re.escape(deviations)):
+        with pytest.raises(CoreInputError, match=whole(deviations)):
             ca.p_value(0.1, ref)
     confidences = "reference_confidences must be a non-empty 1-D array (the index's confidences)"
     for ref in (np.array([]), np.ones((2, 3))):
-        with pytest.raises(CoreInputError, match=re.escape(confidences)):
+        with pytest.raises(CoreInputError, match=whole(confidences)):
             ca.confidence_p_value(0.5, ref)
-    with pytest.raises(CoreInputError, match=re.escape("need at least one calibration reference")):
+    with pytest.raises(CoreInputError, match=whole("need at least one calibration reference")):
         ca.prior_weight(0.5, 0)
     for alpha in (0.0, 1.0, -0.1, 1.5):  # the open interval: at 0 or 1 the weight is meaningless
         with pytest.raises(CoreInputError, match=re.escape(f"alpha must lie in (0, 1), got {alpha}")):

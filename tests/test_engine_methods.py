@@ -392,3 +392,63 @@ def test_the_coarse_template_road_of_portrait_references_reads_every_stored_row(
     # the picture's template road of a query left as it is (what /segment's overlay draws)
     got = engine._coarse_template_road(a, False)
     np.testing.assert_array_equal(got, lab[rows][:, cols] == engine.road)
+
+
+def _dusk(seed: int) -> np.ndarray:
+    """A synthetic scene at half its brightness: the network's coverage fails and the calibrated methods fuse."""
+    return (synthetic_scene(seed, *SIZE).astype(np.float32) * 0.5).astype(np.uint8)
+
+
+def test_each_calibrated_variant_fuses_with_its_own_pooling_rule_template_and_coverages(engine: Engine) -> None:
+    from app.core.calibrated import calibrated_fusion
+    from app.core.methods import get as method
+
+    idx, n = engine.index, engine.n_classes
+    variants = [DEFAULT, replace(DEFAULT, name="product-here", pooling="product"),
+                replace(DEFAULT, name="evidence-here", rule="evidence"), method("gt-prior+query")]  # fmt: skip
+    checked_maps = 0
+    # at dusk; and a clean frame that only the ground truth's coverage test flags
+    for when, img in (("dusk", _dusk(4005)), ("clean", synthetic_scene(4003, *SIZE))):
+        a = engine.analyse(img, K, L, place="placeA")
+        ids = [x.id for x in a.neighbours]
+        q = engine.segmenter.logits(img)
+        cov = {False: idx.coverage[ids].astype(np.float64), True: _coverages(idx.gt_logits[ids], n)}
+        got = {}
+        for m in variants:
+            gt = m.uses_gt
+            stored = idx.gt_logits if gt else idx.logits
+            template = fu.ResizedLogits(np.asarray(stored[sorted(ids[:K])], np.float32).mean(0), SIZE)
+            want = calibrated_fusion(
+                q, template, cov[gt][:K].mean(0), cov[gt].mean(0), engine.targets, idx.calibration, engine.alpha,
+                pooling=m.pooling, rule=m.rule, reference_confidences=idx.confidence,
+                query_confidence=engine.query_confidence(a), reference_corrections=idx.corrections,
+            )  # fmt: skip
+            r = got[m.name] = engine.apply(a, m)
+            assert (r.labels == want.labels).mean() >= 0.999, m.name
+            assert r.extra["prior_weight"] == pytest.approx(want.prior_weight), m.name
+            weights = r.prior_weight_map()  # the picture's weight map: the prior's weight on the union
+            assert weights is not None and weights.dtype == np.float32, m.name
+            if r.extra["prior_weight"] > 0 and want.pixel_weights is None:
+                np.testing.assert_array_equal(weights, np.where(want.union, np.float32(want.prior_weight), 0))
+                checked_maps += 1
+        base = engine.apply(a, "base").labels
+        if when == "clean":
+            assert got["prior+query"].extra["prior_weight"] == 0.0 and np.array_equal(got["prior+query"].labels, base)
+            assert got["gt-prior+query"].extra["prior_weight"] > 0 and (got["gt-prior+query"].labels != base).any()
+        else:  # each variant gives its own answer here, so a slip that picks another's shows
+            for other in ("product-here", "evidence-here", "gt-prior+query"):
+                assert (got[other].labels != got["prior+query"].labels).mean() > 0.001, other
+            # the coverage trigger's tests run before the template is built; their time is part of the
+            # fusion's, and no other stage appears
+            b = engine.analyse(img, K, L, place="placeA")
+            assert engine.apply(b, replace(DEFAULT, name="coverage-here", trigger="coverage")).extra["prior_weight"] > 0
+            assert set(b.timings_ms) == {"forward", "descriptor", "search", "template", "fusion"}
+    assert checked_maps >= 3
+
+
+def test_a_template_can_be_handed_to_a_fresh_analysis(engine: Engine) -> None:
+    a = engine.analyse(synthetic_scene(78, *SIZE), K, L)
+    flat = np.zeros((engine.n_classes, 3, 4), np.float32)
+    flat[engine.road] = 5.0
+    a.use_template(fu.ResizedLogits(flat, a.image_size))  # no labels were cached yet: nothing to drop
+    assert (engine.template_labels(a) == engine.road).all()
