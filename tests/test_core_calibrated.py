@@ -532,3 +532,42 @@ def test_the_least_sufficient_weight_is_the_first_eighth_whose_whole_answer_pass
     for pooling in ("log-linear", "product"):
         assert {how for p, how, _ in outcomes if p == pooling} == {"passes", "grid", "evidence"}
     assert any(p == "product" and how == "grid" and w >= 7 / 8 for p, how, w in outcomes)
+
+
+def test_rule_both_is_the_first_eighth_that_passes_both_tests_by_their_definitions() -> None:
+    # the oracle fuses at each eighth and measures the answer's own correction with prior_correction (the
+    # template's labels put into the union), at two significance levels
+    seen: set[float] = set()
+    for seed in range(30):
+        rng = np.random.default_rng(100 + seed)
+        s = rng.normal(size=(3, 9, 11)).astype(np.float32)
+        s[0, :, :5] += 3.0
+        s[1, :, 5:] += 3.0
+        q = rng.normal(size=(3, 9, 11)).astype(np.float32)
+        q[1] += rng.uniform(0, 4)
+        cl = np.array([5 / 11, 6 / 11, 0.0])
+        ref = np.sort(rng.uniform(0, rng.uniform(0.05, 0.6), 99))
+        corr = np.sort(rng.uniform(-0.05, rng.uniform(0.02, 0.3), 99))
+        a_q, a_s = q.argmax(0), s.argmax(0)
+        union = union_mask(a_q, a_s, (0,))
+        for alpha in (0.05, 0.1):
+            got = calibrated_fusion(q, s, cl, cl, 0, ref, alpha=alpha, reference_corrections=corr, rule="both")
+            if correction_explains(p_value(prior_correction(a_q, a_s, union, cl, 3), corr), corr.size, alpha):
+                want, labels = None, None  # the prior explains the query's anomaly: the search runs
+                for j in range(1, 9):
+                    lab = fused_labels(q, s, j / 8, union)
+                    t = coverage_deviation(np.bincount(lab.ravel(), minlength=3) / lab.size, cl)
+                    c = prior_correction(lab, a_s, union, cl, 3)
+                    if p_value(t, ref) >= alpha and not correction_explains(p_value(c, corr), corr.size, alpha):
+                        want, labels = j / 8, lab
+                        break
+                if want is None:  # no eighth passes both: the evidence weight
+                    cov = np.bincount(a_q.ravel(), minlength=3) / a_q.size
+                    want = prior_weight(p_value(coverage_deviation(cov, cl), ref), ref.size, alpha)
+                    labels = fused_labels(q, s, want, union)
+            else:
+                want, labels = 0.0, a_q
+            seen.add(want)
+            assert got.prior_weight == pytest.approx(want), (seed, alpha)
+            np.testing.assert_array_equal(got.labels, labels)
+    assert len(seen - {0.0, 1.0}) >= 3  # the search lands on several eighths, not only its ends

@@ -452,3 +452,12 @@ def test_a_template_can_be_handed_to_a_fresh_analysis(engine: Engine) -> None:
     flat[engine.road] = 5.0
     a.use_template(fu.ResizedLogits(flat, a.image_size))  # no labels were cached yet: nothing to drop
     assert (engine.template_labels(a) == engine.road).all()
+
+
+def test_a_references_neighbours_say_how_many_other_places_offer(engine: Engine) -> None:
+    n = len(engine.index)  # 24 references in 3 places of 8: a reference has 16 from other places
+    assert len(engine.reference_neighbours(0, 2, 16).neighbours) == 16
+    with pytest.raises(EngineError, match=r"^only 16 references remain after excluding the query's place; need l=17"):
+        engine.reference_neighbours(0, 2, 17)
+    with pytest.raises(EngineError, match=f"no reference {n}; ids run 0..{n - 1}"):
+        engine.reference_neighbours(n, 2, 4)
