@@ -630,8 +630,9 @@ def test_numpys_blas_is_held_to_the_computation_threads_and_faiss_keeps_its_own(
         return {int(p["num_threads"]) for p in threadpool_info() if p["user_api"] == api and where in p["filepath"]}
 
     with threadpool_limits(limits=None):  # every pool's size restored on the way out
+        threadpool_limits(2, user_api="blas")  # as a fresh process starts on 2 cores (another test may have held it)
         faiss.omp_set_num_threads(2)
-        assert max(pools("blas")) > 1 and pools("openmp", "faiss") == {2}  # the case the limit exists for
+        assert pools("blas") == {2} and pools("openmp", "faiss") == {2}  # the case the limit exists for
         Engine.from_index(index, threads=1)
         assert pools("blas") == {1}
         faiss.omp_set_num_threads(2)
