@@ -19,6 +19,7 @@ from torch.nn import functional as F
 
 from app import imaging
 from app.core import fusion as fu
+from app.core import geometry
 from app.core.methods import DEFAULT, PRODUCT
 from app.engine import Engine, EngineError
 from app.models.descriptors import ThumbnailDescriptor
@@ -461,3 +462,39 @@ def test_a_references_neighbours_say_how_many_other_places_offer(engine: Engine)
         engine.reference_neighbours(0, 2, 17)
     with pytest.raises(EngineError, match=f"no reference {n}; ids run 0..{n - 1}"):
         engine.reference_neighbours(n, 2, 4)
+
+
+def test_a_ground_truth_method_on_the_coverage_trigger_tests_and_pictures_with_the_ground_truth(engine: Engine) -> None:
+    # the coverage trigger answers a normal query without the template; a ground-truth variant must run its
+    # tests on the ground truth's coverages and draw the ground truth's template road
+    from app.core.methods import get as method
+
+    gt_cov = replace(method("gt-prior+query"), name="gt-coverage-here", trigger="coverage")
+    net_cov = replace(DEFAULT, name="coverage-here", trigger="coverage")
+    idx, n = engine.index, engine.n_classes
+    clean = synthetic_scene(4003, *SIZE)  # normal for the network's coverages, not for the ground truth's
+    a = engine.analyse(clean, K, L, place="placeA")
+    assert engine.apply(a, net_cov).extra["prior_weight"] == 0.0
+    assert engine.apply(a, gt_cov).extra["prior_weight"] > 0
+    for seed in range(20):  # a frame both leave as it is: the picture's template road is the ground truth's
+        b = engine.analyse(synthetic_scene(seed, *SIZE), K, L, place="placeA")
+        r = engine.apply(b, gt_cov)
+        if r.extra["prior_weight"] == 0.0 and "confidence_p_value" in r.extra:
+            break
+    else:
+        pytest.fail("no synthetic scene passed the ground truth's coverage test")
+    ids = [x.id for x in b.neighbours]
+    small = np.asarray(idx.gt_logits[sorted(ids[:K])], np.float32).mean(0).argmax(0)
+    rows, cols = np.arange(SIZE[0]) * small.shape[0] // SIZE[0], np.arange(SIZE[1]) * small.shape[1] // SIZE[1]
+    np.testing.assert_array_equal(r.template_road_mask(), small[rows][:, cols] == engine.road)
+    # a wide frame sees the references through a window: its coverages are the ground truth's in that window
+    wide = np.ascontiguousarray(synthetic_scene(7, 90, 80)[25:55])  # 30 x 80, aspect 8:3
+    w = engine.analyse(wide, K, L, place="placeA")
+    got = engine.apply(w, gt_cov)
+    window = geometry.aspect_window(idx.gt_logits.shape[2:], idx.reference_aspect, wide.shape[:2])
+    ids = [x.id for x in w.neighbours]
+    cov = geometry.window_coverages(np.asarray(idx.gt_logits[ids], np.float32), window, n)
+    assert window != (slice(0, idx.gt_logits.shape[2]), slice(0, idx.gt_logits.shape[3]))
+    np.testing.assert_allclose(got.coverage_k, cov[:K].mean(0), atol=1e-9)
+    np.testing.assert_allclose(got.coverage_l, cov.mean(0), atol=1e-9)
+    assert np.abs(got.coverage_l - engine.apply(w, net_cov).coverage_l).max() > 1e-3  # told apart
