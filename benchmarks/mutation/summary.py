@@ -79,7 +79,9 @@ def main() -> int:
         "each mutant is one small change to the code (an operator, a constant, a dropped call); the tests listed "
         "under `[tool.mutmut]` in pyproject.toml must fail for it. Score = killed / (mutants - equivalent). "
         "A mutant the latest `mutmut run` did not check keeps its status from results.json where the function "
-        "it mutates is unchanged since.",
+        "it mutates is unchanged since. Every survivor has a verdict: 'equivalent' (the code means the same, "
+        "with the reason) or 'not killed' (a real change no test catches, with why that is accepted); only the "
+        "first kind leaves the score's denominator.",
         "",
         "| module | mutants | killed | equivalent | surviving | score | not run |",
         "|---|---|---|---|---|---|---|",
