@@ -484,6 +484,18 @@ def test_correction_trigger_properties(x: dict[str, np.ndarray], corr: list[floa
         assert r.prior_weight == beta and np.array_equal(r.labels, labels)
 
 
+def _random_scene(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(query, template, C_l, reference deviations): road on the template's left, the query leaning to class 1
+    by a random margin, and a null of random width (so the search ends anywhere on its grid, or not at all)."""
+    s = rng.normal(size=(3, 9, 11)).astype(np.float32)
+    s[0, :, :5] += 3.0
+    s[1, :, 5:] += 3.0
+    q = rng.normal(size=(3, 9, 11)).astype(np.float32)
+    q[1] += rng.uniform(0, 4)
+    cl = np.array([5 / 11, 6 / 11, 0.0])
+    return q, s, cl, np.sort(rng.uniform(0, rng.uniform(0.05, 0.6), 99))
+
+
 def _least_weight_oracle(
     q: np.ndarray, s: np.ndarray, mask: np.ndarray, cl: np.ndarray, ref: np.ndarray, pooling: str
 ) -> tuple[float, np.ndarray, str]:
@@ -509,13 +521,7 @@ def test_the_least_sufficient_weight_is_the_first_eighth_whose_whole_answer_pass
     outcomes: set[tuple[str, str, float]] = set()
     for seed in range(40):
         rng = np.random.default_rng(seed)
-        s = rng.normal(size=(3, 9, 11)).astype(np.float32)
-        s[0, :, :5] += 3.0
-        s[1, :, 5:] += 3.0
-        q = rng.normal(size=(3, 9, 11)).astype(np.float32)
-        q[1] += rng.uniform(0, 4)
-        cl = np.array([5 / 11, 6 / 11, 0.0])
-        ref = np.sort(rng.uniform(0, rng.uniform(0.05, 0.6), 99))
+        q, s, cl, ref = _random_scene(rng)
         a_q, a_s = q.argmax(0), s.argmax(0)
         mask = union_mask(a_q, a_s, (0,))
         lazy = ResizedLogits(s, s.shape[1:])
@@ -540,13 +546,7 @@ def test_rule_both_is_the_first_eighth_that_passes_both_tests_by_their_definitio
     seen: set[float] = set()
     for seed in range(30):
         rng = np.random.default_rng(100 + seed)
-        s = rng.normal(size=(3, 9, 11)).astype(np.float32)
-        s[0, :, :5] += 3.0
-        s[1, :, 5:] += 3.0
-        q = rng.normal(size=(3, 9, 11)).astype(np.float32)
-        q[1] += rng.uniform(0, 4)
-        cl = np.array([5 / 11, 6 / 11, 0.0])
-        ref = np.sort(rng.uniform(0, rng.uniform(0.05, 0.6), 99))
+        q, s, cl, ref = _random_scene(rng)
         corr = np.sort(rng.uniform(-0.05, rng.uniform(0.02, 0.3), 99))
         a_q, a_s = q.argmax(0), s.argmax(0)
         union = union_mask(a_q, a_s, (0,))
