@@ -7,8 +7,9 @@ each caller its own slice. Images of different sizes never share a batch (one bu
 padding would change the network's answer at the borders, and a fleet's cameras send a few fixed sizes.
 
 Where a batch pays depends on the device: on a GPU one forward of 8 images costs little more than one of
-1; on this project's 2-core CPUs a batch is slower per image (benchmarks/performance/RESULTS.md), so the
-default (``batch_max="auto"``) batches on CUDA only.
+1; on this project's 2-core CPUs a batch is slower per image and the service measured no faster with it
+(benchmarks/performance/RESULTS.md, "Dynamic batching"), so the default (``batch_max="auto"``) batches on
+CUDA only.
 """
 
 from __future__ import annotations
