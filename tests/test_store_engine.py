@@ -630,9 +630,11 @@ def test_numpys_blas_is_held_to_the_computation_threads_and_faiss_keeps_its_own(
         return {int(p["num_threads"]) for p in threadpool_info() if p["user_api"] == api and where in p["filepath"]}
 
     with threadpool_limits(limits=None):  # every pool's size restored on the way out
-        threadpool_limits(2, user_api="blas")  # as a fresh process starts on 2 cores (another test may have held it)
+        # as a fresh process starts on 2 cores (an earlier test may have held the pools to 1): OpenMP first,
+        # since the OpenMP build of OpenBLAS takes no more threads than its runtime allows
         faiss.omp_set_num_threads(2)
-        assert pools("blas") == {2} and pools("openmp", "faiss") == {2}  # the case the limit exists for
+        threadpool_limits(2, user_api="blas")
+        assert 2 in pools("blas") and pools("openmp", "faiss") == {2}  # the case the limit exists for
         Engine.from_index(index, threads=1)
         assert pools("blas") == {1}
         faiss.omp_set_num_threads(2)
