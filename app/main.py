@@ -91,8 +91,8 @@ def default_engine_factory(settings: Settings) -> EngineFactory:
             search_effort=settings.search_effort or None,
             execution=execution_of(settings),
         )
-        # NumPy's OpenBLAS runs on the OpenMP runtime FAISS loaded, so limiting BLAS to the computation's
-        # threads (in from_index) resized FAISS's pool too: give the search its own setting back
+        # FAISS ships its own OpenBLAS, an OpenMP build, so limiting BLAS to the computation's threads (in
+        # from_index) resized FAISS's OpenMP pool too: give the search its own setting back
         faiss.omp_set_num_threads(settings.faiss_threads)
         return engine
 

@@ -613,8 +613,8 @@ def test_from_index_loads_what_the_index_names_and_passes_each_setting_on(tmp_pa
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: NumPy's BLAS has one thread whatever the limit")
 def test_numpys_blas_is_held_to_the_computation_threads_and_faiss_keeps_its_own(tmp_path: Path) -> None:
     # a computation is given `threads` cores (SIMPLACE_TORCH_THREADS): NumPy's BLAS must not take every
-    # core. NumPy's OpenBLAS shares FAISS's OpenMP runtime, so that limit resizes FAISS's pool as well; the
-    # service's engine factory gives FAISS its own SIMPLACE_FAISS_THREADS back
+    # core. FAISS ships its own OpenBLAS, an OpenMP build, so the same BLAS limit resizes FAISS's OpenMP
+    # pool as well; the service's engine factory gives FAISS its own SIMPLACE_FAISS_THREADS back
     import faiss
     from threadpoolctl import threadpool_info, threadpool_limits
 
@@ -626,21 +626,19 @@ def test_numpys_blas_is_held_to_the_computation_threads_and_faiss_keeps_its_own(
     net = synthetic_torchscript(tmp_path / "net")
     index = build_index(refs, tmp_path / "idx", str(net), "thumbnail", progress=False)
 
-    def pools(api: str, where: str = "") -> set[int]:
-        return {int(p["num_threads"]) for p in threadpool_info() if p["user_api"] == api and where in p["filepath"]}
+    def numpy_blas() -> set[int]:  # NumPy's (and SciPy's) own OpenBLAS: threaded by pthreads, not OpenMP
+        return {int(p["num_threads"]) for p in threadpool_info()
+                if p["user_api"] == "blas" and p.get("threading_layer") == "pthreads"}  # fmt: skip
 
     with threadpool_limits(limits=None):  # every pool's size restored on the way out
-        # as a fresh process starts on 2 cores (an earlier test may have held the pools to 1): OpenMP first,
-        # since the OpenMP build of OpenBLAS takes no more threads than its runtime allows
-        faiss.omp_set_num_threads(2)
-        threadpool_limits(2, user_api="blas")
-        assert 2 in pools("blas") and pools("openmp", "faiss") == {2}  # the case the limit exists for
+        threadpool_limits(2, user_api="blas")  # as a fresh process starts on 2 cores (a test may have held it)
+        assert numpy_blas() == {2}  # the case the limit exists for
         Engine.from_index(index, threads=1)
-        assert pools("blas") == {1}
+        assert numpy_blas() == {1}
         faiss.omp_set_num_threads(2)
         s = Settings(auth="off", torch_threads=1, faiss_threads=2, verify_index=False)
         default_engine_factory(s)(index)
-        assert pools("blas") == {1} and faiss.omp_get_max_threads() == 2
+        assert numpy_blas() == {1} and faiss.omp_get_max_threads() == 2
 
 
 class _TinyNet(torch.nn.Module):
