@@ -610,13 +610,12 @@ def test_from_index_loads_what_the_index_names_and_passes_each_setting_on(tmp_pa
         Engine.from_index(index)
 
 
-@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: NumPy's BLAS has one thread whatever the limit")
-def test_numpys_blas_is_held_to_the_computation_threads_and_faiss_keeps_its_own(tmp_path: Path) -> None:
-    # a computation is given `threads` cores (SIMPLACE_TORCH_THREADS): NumPy's BLAS must not take every
-    # core. FAISS ships its own OpenBLAS, an OpenMP build, so the same BLAS limit resizes FAISS's OpenMP
-    # pool as well; the service's engine factory gives FAISS its own SIMPLACE_FAISS_THREADS back
+def test_faiss_keeps_its_own_threads_after_the_service_loads_an_index(tmp_path: Path) -> None:
+    # from_index holds BLAS to the computation's threads (SIMPLACE_TORCH_THREADS); FAISS ships its own
+    # OpenBLAS, an OpenMP build, so that limit resizes FAISS's OpenMP pool as well. The service's engine
+    # factory gives FAISS its own SIMPLACE_FAISS_THREADS back.
     import faiss
-    from threadpoolctl import threadpool_info, threadpool_limits
+    from threadpoolctl import threadpool_limits
 
     from app.main import default_engine_factory
     from app.settings import Settings
@@ -625,19 +624,11 @@ def test_numpys_blas_is_held_to_the_computation_threads_and_faiss_keeps_its_own(
     write_scenes(refs, 4, "placeB", 100)
     net = synthetic_torchscript(tmp_path / "net")
     index = build_index(refs, tmp_path / "idx", str(net), "thumbnail", progress=False)
-
-    def numpy_blas() -> set[int]:  # NumPy's (and SciPy's) own OpenBLAS: threaded by pthreads, not OpenMP
-        return {int(p["num_threads"]) for p in threadpool_info()
-                if p["user_api"] == "blas" and p.get("threading_layer") == "pthreads"}  # fmt: skip
-
     with threadpool_limits(limits=None):  # every pool's size restored on the way out
-        # (NumPy's pools are not asserted here: in the full suite one of them keeps a size set by another test)
-        faiss.omp_set_num_threads(2)
-        Engine.from_index(index, threads=1)  # its BLAS limit resizes FAISS's OpenMP pool (run alone: to 1)
         faiss.omp_set_num_threads(2)
         s = Settings(auth="off", torch_threads=1, faiss_threads=2, verify_index=False)
         default_engine_factory(s)(index)
-        assert faiss.omp_get_max_threads() == 2 and numpy_blas()
+        assert faiss.omp_get_max_threads() == 2
 
 
 class _TinyNet(torch.nn.Module):
