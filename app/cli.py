@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from app.execution import RUNTIMES
+
 
 def _size(text: str) -> tuple[int, int]:
     try:
@@ -91,9 +93,9 @@ WEIGHTS_HELP = (
 def _execution(parser: argparse.ArgumentParser, runtime: str) -> None:
     """--device, --runtime, --precision: where and how a built-in network runs (app/models/runtime.py)."""
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default auto: a GPU if present)")
-    parser.add_argument("--runtime", default=runtime, choices=("auto", "eager", "onnx", "compile"),
-                        help=f"what runs a built-in network: eager PyTorch, ONNX Runtime (CPU), torch.compile, or auto "
-                        f"(ONNX Runtime on the CPU, eager on a GPU); default {runtime}")  # fmt: skip
+    parser.add_argument("--runtime", default=runtime, choices=RUNTIMES,
+                        help=f"what runs a built-in network: eager PyTorch, OpenVINO or ONNX Runtime (CPU), "
+                        f"torch.compile, or auto (OpenVINO on the CPU, eager on a GPU); default {runtime}")  # fmt: skip
     parser.add_argument("--precision", default="fp32", choices=("fp32", "fp16"), help="fp16 on a CUDA device only")
 
 

@@ -8,11 +8,14 @@ from __future__ import annotations
 
 from typing import Literal
 
-RuntimeName = Literal["auto", "eager", "onnx", "compile"]
+RuntimeName = Literal["auto", "eager", "openvino", "onnx", "compile"]
+#: Every ``RuntimeName``, for the commands' ``--runtime`` choices.
+RUNTIMES: tuple[RuntimeName, ...] = ("auto", "eager", "openvino", "onnx", "compile")
 Precision = Literal["fp32", "fp16"]
 #: ``auto``: a GPU where one is present, else the CPU.
 DEFAULT_DEVICE = "auto"
-#: ``auto``: ONNX Runtime on the CPU (measured faster, same labels), eager PyTorch on a GPU.
+#: ``auto``: OpenVINO on the CPU (measured the fastest there, same labels; ONNX Runtime where OpenVINO is not
+#: installed), eager PyTorch on a GPU.
 DEFAULT_RUNTIME: RuntimeName = "auto"
 DEFAULT_PRECISION: Precision = "fp32"
 #: ``auto``: dynamic batching on a GPU (up to ``GPU_BATCH_MAX`` images), none on the CPU, where a batch measured

@@ -72,6 +72,7 @@ def execution_of(settings: Settings) -> Execution:
         settings.export_dir,
         batch_max=settings.batch_max,
         batch_wait_ms=settings.batch_wait_ms,
+        concurrency=settings.max_concurrency,
     )
     resolve_runtime(ex.runtime, resolve_device(ex.device), ex.precision)
     return ex

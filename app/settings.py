@@ -116,8 +116,8 @@ class Settings(BaseSettings):
     )
     runtime: RuntimeName = Field(
         DEFAULT_RUNTIME,
-        description="auto | eager | onnx: what runs the built-in networks (auto: ONNX Runtime on the CPU, measured "
-        "faster with the same labels, and eager PyTorch on a GPU)",
+        description="auto | eager | openvino | onnx | compile: what runs the built-in networks (auto: OpenVINO on the "
+        "CPU, measured the fastest with the same labels, and eager PyTorch on a GPU)",
     )
     precision: Precision = Field(DEFAULT_PRECISION, description="fp32 | fp16 (fp16 on a CUDA device only)")
     export_dir: Path | None = Field(

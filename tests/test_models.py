@@ -13,6 +13,7 @@ import torch
 from PIL import Image
 
 from app.core.metrics import IoUAccumulator
+from app.execution import RuntimeName
 from app.imaging import decode
 from app.models import registry
 from app.models.descriptors import ThumbnailDescriptor, get_descriptor
@@ -235,21 +236,28 @@ def test_onnx_export_gives_the_same_logits(weights_dir: Path, camvid: Path, tmp_
     np.testing.assert_allclose(mine.logits(img), seg.logits(img), atol=1e-3)
 
 
+@pytest.fixture(scope="module")
+def export_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One export cache for the runtimes that run the export: each network is exported once."""
+    return tmp_path_factory.mktemp("exports")
+
+
+@pytest.mark.parametrize("runtime,called", [("openvino", "OpenVINO"), ("onnx", "ONNX Runtime")])
 @pytest.mark.parametrize("name", ["espnetv2-s2.0-cityscapes", "espnet-camvid"])
-def test_the_onnx_runtime_gives_eager_pytorchs_labels_and_descriptors_on_camvid(
-    name: str, weights_dir: Path, camvid: Path, tmp_path: Path
+def test_the_exported_runtimes_give_eager_pytorchs_labels_and_descriptors_on_camvid(
+    name: str, runtime: RuntimeName, called: str, weights_dir: Path, camvid: Path, export_dir: Path
 ) -> None:
-    """The default CPU runtime runs the built-in network's own export: same labels, same descriptor."""
+    """The CPU runtimes (OpenVINO the default) run the built-in network's own export: same labels, same descriptor."""
     eager = registry.get_segmenter(name, weights_dir, threads=1)
-    onnx_ex = Execution(runtime="onnx", export_dir=tmp_path)
+    onnx_ex = Execution(runtime=runtime, export_dir=export_dir)
     onnx = registry.get_segmenter(name, weights_dir, threads=1, execution=onnx_ex)
-    assert onnx.runtime == "onnx" and eager.runtime == "eager"
-    assert onnx.prepare(360, 480) and "ONNX Runtime" in onnx.runtime_info()
+    assert onnx.runtime == runtime and eager.runtime == "eager"
+    assert onnx.prepare(360, 480) and onnx.runtime_info().startswith(called)
     desc_e, desc_o = get_descriptor("encoder-grid", eager), get_descriptor("encoder-grid", onnx)
     for f in _seq05(camvid)[:3]:
         img = decode(f)
         a, b = eager.run([img]), onnx.run([img])
-        # measured (runtimes.json): 3.0e-4 (ESPNetv2) and 5.2e-5 (ESPNet) at most on logits spanning tens
+        # measured (runtimes.json): 3.0e-4 (ESPNetv2) and 6.2e-5 (ESPNet) at most on logits spanning tens
         np.testing.assert_allclose(b.logits, a.logits, atol=2e-3)
         assert (b.logits.argmax(0) != a.logits.argmax(0)).mean() <= 1e-4
         np.testing.assert_allclose(desc_o.describe_batch([img], b.features)[0],

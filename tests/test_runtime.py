@@ -13,7 +13,15 @@ from torch import Tensor, nn
 
 from app.main import execution_of, serve
 from app.models import runtime
-from app.models.runtime import EagerForward, Execution, OnnxForward, resolve_device, resolve_runtime
+from app.models.runtime import (
+    EagerForward,
+    Execution,
+    ExportedForward,
+    OnnxForward,
+    OpenVinoForward,
+    resolve_device,
+    resolve_runtime,
+)
 from app.models.segmenter import ModelError
 from app.settings import Settings
 
@@ -35,14 +43,19 @@ class Tiny(nn.Module):
         return logits, f
 
 
+#: Both runtimes that run the ONNX export: the cache, the check and the eager fallback are theirs alike.
+EXPORTED = pytest.mark.parametrize("kind", [OnnxForward, OpenVinoForward], ids=["onnxruntime", "openvino"])
+
+
 def _x(h: int, w: int, seed: int = 1) -> Tensor:
     return torch.from_numpy(np.random.default_rng(seed).standard_normal((1, 3, h, w)).astype(np.float32))
 
 
+@EXPORTED
 def test_an_export_gives_the_eager_networks_outputs_and_is_cached_by_weights_and_shape(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    kind: type[ExportedForward], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    fwd = OnnxForward(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path)
+    fwd = kind(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path)
     assert fwd.prepare((32, 48))
     path = tmp_path / f"tiny-{SHA[:16]}-32x48-b1-v{runtime.EXPORT_FORMAT}.onnx"
     assert path.is_file() and list(tmp_path.iterdir()) == [path]  # no partial file left beside it
@@ -61,24 +74,25 @@ def test_an_export_gives_the_eager_networks_outputs_and_is_cached_by_weights_and
         raise AssertionError("exported again")
 
     monkeypatch.setattr(torch.onnx, "export", no_export)
-    again = OnnxForward(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path)
+    again = kind(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path)
     assert again.prepare((32, 48))  # read from the cache: no export
-    other = OnnxForward(Tiny(), "tiny", "cd" * 32, threads=1, export_dir=tmp_path)
+    other = kind(Tiny(), "tiny", "cd" * 32, threads=1, export_dir=tmp_path)
     assert not other.prepare((32, 48))  # other weights are another key: an export, which fails here
     assert torch.equal(other(x)[0], want)  # and the shape runs eagerly, exactly
 
 
-def test_a_damaged_or_stale_export_is_made_again(tmp_path: Path) -> None:
-    assert OnnxForward(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path).prepare((16, 16))
+@EXPORTED
+def test_a_damaged_or_stale_export_is_made_again(kind: type[ExportedForward], tmp_path: Path) -> None:
+    assert kind(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path).prepare((16, 16))
     path = next(tmp_path.iterdir())
     path.write_bytes(path.read_bytes()[:1000])  # truncated
-    fwd = OnnxForward(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path)
+    fwd = kind(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path)
     assert fwd.prepare((16, 16))
     x = _x(16, 16)
     np.testing.assert_allclose(fwd(x)[0].numpy(), fwd.eager(x)[0].numpy(), atol=1e-5)
     # an export from other weights under the same key (a weights file replaced without its hash changing)
     # fails the check against the network it is loaded for, and is made again from that network
-    stale = OnnxForward(Tiny(seed=7), "tiny", SHA, threads=1, export_dir=tmp_path)
+    stale = kind(Tiny(seed=7), "tiny", SHA, threads=1, export_dir=tmp_path)
     assert stale.prepare((16, 16))
     np.testing.assert_allclose(stale(x)[0].numpy(), stale.eager(x)[0].numpy(), atol=1e-5)
     assert not np.allclose(stale(x)[0].numpy(), fwd(x)[0].numpy(), atol=1e-3)
@@ -107,14 +121,29 @@ def test_devices_and_runtimes_that_cannot_run_here_are_refused_with_what_to_use(
 ) -> None:
     cpu = torch.device("cpu")
     assert resolve_device("cpu") == cpu and resolve_device(" CPU ") == cpu
-    assert resolve_runtime("auto", cpu, "fp32") == "onnx"  # measured faster on the CPU, same labels
+    assert resolve_runtime("auto", cpu, "fp32") == "openvino"  # measured the fastest on the CPU, same labels
     assert resolve_runtime("eager", cpu, "fp32") == "eager"
+    assert resolve_runtime("auto", torch.device("cuda"), "fp32") == "eager"
     with pytest.raises(ModelError, match="fp16 needs a CUDA device"):
         resolve_runtime("auto", cpu, "fp16")
     with pytest.raises(ModelError, match="unknown device 'tpu:0'"):
         resolve_device("tpu:0")
-    with pytest.raises(ModelError, match="runtime onnx runs on the CPU"):
-        resolve_runtime("onnx", torch.device("cuda"), "fp32")
+    for name in ("onnx", "openvino"):
+        with pytest.raises(ModelError, match=f"^runtime {name} runs on the CPU here; on a GPU use runtime eager"):
+            resolve_runtime(name, torch.device("cuda"), "fp32")
+    with pytest.raises(ModelError, match=r"^unknown runtime 'tensorrt'; use auto, eager, openvino, onnx or compile$"):
+        resolve_runtime("tensorrt", cpu, "fp32")  # type: ignore[arg-type]
+    # a machine without OpenVINO: auto falls back to ONNX Runtime, and naming OpenVINO says what to install
+    real = runtime._importable
+    monkeypatch.setattr(runtime, "_importable", lambda *m: "openvino" not in m and real(*m))
+    assert resolve_runtime("auto", cpu, "fp32") == "onnx"
+    with pytest.raises(
+        ModelError, match=r"^runtime openvino needs openvino and onnxscript: pip install openvino onnxscript$"
+    ):
+        resolve_runtime("openvino", cpu, "fp32")
+    monkeypatch.setattr(runtime, "_importable", lambda *m: False)
+    assert resolve_runtime("auto", cpu, "fp32") == "eager"
+    monkeypatch.setattr(runtime, "_importable", real)
     if torch.cuda.is_available():
         pytest.skip("this machine has a GPU: the no-GPU errors cannot be shown here")
     assert resolve_device("auto") == cpu
@@ -126,8 +155,8 @@ def test_devices_and_runtimes_that_cannot_run_here_are_refused_with_what_to_use(
     monkeypatch.setenv("SIMPLACE_DEVICE", "cuda")
     assert serve(argparse.Namespace(index=None, host=None, port=None, workers=None)) == 2
     assert "SIMPLACE_DEVICE / SIMPLACE_RUNTIME / SIMPLACE_PRECISION: device 'cuda'" in capsys.readouterr().err
-    ex = execution_of(Settings(auth="off", device="auto"))
-    assert (ex.device, ex.runtime, ex.precision) == ("auto", "auto", "fp32")
+    ex = execution_of(Settings(auth="off", device="auto", max_concurrency=3))
+    assert (ex.device, ex.runtime, ex.precision, ex.concurrency) == ("auto", "auto", "fp32", 3)
     args = type("Args", (), {"device": "cpu", "runtime": "eager", "precision": "fp32"})
     assert Execution.of(args) == Execution("cpu", "eager")
 
@@ -151,3 +180,21 @@ def test_the_compiled_runtime_runs_prepared_shapes_compiled_and_others_eagerly_f
         assert feats is not None and feats.shape == (1, 8, 16, 24)
     assert torch.equal(fwd(other)[0], fwd.eager(other)[0])  # another shape is never compiled by a request
     assert fwd(torch.cat([x, x]))[0].shape == (2, 4, 32, 48)
+
+
+def test_openvino_runs_as_many_requests_at_once_as_the_service_computes_each_equal_to_eager(tmp_path: Path) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    fwd = OpenVinoForward(Tiny(), "tiny", SHA, threads=1, export_dir=tmp_path, concurrency=2)
+    assert "none yet" in fwd.describe()
+    xs = [_x(32, 48, seed=s) for s in range(8)]
+    assert torch.equal(fwd(xs[0])[0], fwd.eager(xs[0])[0])  # not prepared: eager, exactly
+    assert fwd.prepare((32, 48)) and fwd.describe().startswith("OpenVINO ") and "32x48" in fwd.describe()
+    with torch.inference_mode():
+        want = [fwd.eager(x) for x in xs]
+    with ThreadPoolExecutor(2) as pool:  # two callers at once, each with its own infer request
+        outs = list(pool.map(fwd, xs * 4))
+    for (logits, feats), (w_logits, w_feats) in zip(outs, want * 4, strict=True):
+        np.testing.assert_allclose(logits.numpy(), w_logits.numpy(), atol=1e-5)
+        assert feats is not None and w_feats is not None
+        np.testing.assert_allclose(feats.numpy(), w_feats.numpy(), atol=1e-5)

@@ -1,16 +1,17 @@
 """Where and how a built-in network runs: its device, its precision and its runtime.
 
-Three runtimes run the same weights:
+Four runtimes run the same weights:
 
 - ``eager`` PyTorch, the reference every accuracy table was measured with;
-- ``onnx``: ONNX Runtime on the network exported from those weights (``torch.onnx.export(dynamo=True)``;
-  the TorchScript exporter fails on ESPNetv2's adaptive pooling), on the CPU (``OnnxForward``);
+- ``openvino``: OpenVINO on the network exported from those weights to ONNX (``torch.onnx.export(dynamo=True)``;
+  the TorchScript exporter fails on ESPNetv2's adaptive pooling), on the CPU (``OpenVinoForward``);
+- ``onnx``: ONNX Runtime on the same export, on the CPU (``OnnxForward``);
 - ``compile``: ``torch.compile`` (inductor) for each prepared input shape (``CompiledForward``).
 
-On this project's 2-core machine ONNX Runtime runs the built-in networks' forward in 0.67-0.77x the eager
-time on one thread with the same labels (benchmarks/performance/runtimes.py; TABLE.md, "Runtimes"), and
-the service as much faster as torch.compile's, without compiling at start-up: ``auto`` picks it on the
-CPU, and eager PyTorch on a GPU.
+On this project's 2-core machine OpenVINO runs the built-in networks' forward in 0.55-0.67x the eager time on
+one thread, ONNX Runtime in 0.67-0.93x, both with the same labels (benchmarks/performance/runtimes.py;
+TABLE.md, "Runtimes"): ``auto`` picks OpenVINO on the CPU (ONNX Runtime where OpenVINO is not installed),
+and eager PyTorch on a GPU.
 
 An export is made for one input shape (a dynamic-shape export, tried, took minutes and failed on other
 shapes at run time) and cached on disk, keyed by the network's name, its weights' sha256 and the shape,
@@ -27,6 +28,7 @@ import copy
 import io
 import logging
 import os
+import queue
 import tempfile
 import threading
 import warnings
@@ -85,6 +87,9 @@ class Execution:
     #: 1 (no batching) unless the service asks: offline work sends its images in batches already.
     batch_max: BatchMax = 1
     batch_wait_ms: float = DEFAULT_BATCH_WAIT_MS
+    #: Computations that may run the network at once (the service's ``max_concurrency``): OpenVINO keeps one
+    #: stream for each, so two requests run side by side rather than one after the other.
+    concurrency: int = 1
 
     @classmethod
     def of(cls, args: Any) -> Execution:
@@ -116,30 +121,42 @@ def resolve_device(spec: str) -> torch.device:
     return dev
 
 
+def _importable(*modules: str) -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in modules)
+
+
+#: What each exported-graph runtime needs installed.
+_NEEDS = {"onnx": ("onnxruntime", "onnxscript"), "openvino": ("openvino", "onnxscript")}
+
+
 def onnx_available() -> bool:
-    try:
-        import onnxruntime  # noqa: F401
-        import onnxscript  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return _importable(*_NEEDS["onnx"])
+
+
+def openvino_available() -> bool:
+    return _importable(*_NEEDS["openvino"])
 
 
 def resolve_runtime(
     runtime: RuntimeName, device: torch.device, precision: Precision
-) -> Literal["eager", "onnx", "compile"]:
+) -> Literal["eager", "openvino", "onnx", "compile"]:
     """The runtime that ``runtime`` means on ``device``, or a ModelError for a combination that cannot run."""
     if precision == "fp16" and device.type != "cuda":
         raise ModelError("precision fp16 needs a CUDA device (SIMPLACE_DEVICE=cuda); the CPU runs fp32")
     if runtime == "auto":
-        return "onnx" if device.type == "cpu" and precision == "fp32" and onnx_available() else "eager"
-    if runtime == "onnx":
+        if device.type != "cpu" or precision != "fp32":
+            return "eager"
+        return "openvino" if openvino_available() else "onnx" if onnx_available() else "eager"
+    if runtime in ("onnx", "openvino"):
         if device.type != "cpu":
-            raise ModelError("runtime onnx runs on the CPU here; on a GPU use runtime eager (or auto)")
-        if not onnx_available():
-            raise ModelError("runtime onnx needs onnxruntime and onnxscript: pip install onnxruntime onnxscript")
-    if runtime not in ("eager", "onnx", "compile"):
-        raise ModelError(f"unknown runtime {runtime!r}; use auto, eager, onnx or compile")
+            raise ModelError(f"runtime {runtime} runs on the CPU here; on a GPU use runtime eager (or auto)")
+        if not (onnx_available() if runtime == "onnx" else openvino_available()):
+            need = _NEEDS[runtime]
+            raise ModelError(f"runtime {runtime} needs {' and '.join(need)}: pip install {' '.join(need)}")
+    if runtime not in ("eager", "openvino", "onnx", "compile"):
+        raise ModelError(f"unknown runtime {runtime!r}; use auto, eager, openvino, onnx or compile")
     return runtime
 
 
@@ -198,8 +215,17 @@ class _WithFeatures(nn.Module):
         return self.module.forward_with_features(x)  # type: ignore[operator]
 
 
-class OnnxForward:
-    """A built-in network run by ONNX Runtime, one exported session per input shape, eager where none is ready."""
+#: An exported graph ready to run: the (1, 3, h, w) float32 image in, its (logits, features) out.
+Session = Callable[[NDArray[np.float32]], tuple[NDArray[np.float32], NDArray[np.float32]]]
+
+
+class ExportedForward:
+    """A built-in network run from its ONNX export, one session per input shape, eager where none is ready.
+
+    The export, its cache and its check against the eager network are the same whatever runs the graph; a
+    subclass says only how a session is opened (``_session``) and what it is called (``runtime_name``)."""
+
+    runtime_name = "an exported graph"
 
     def __init__(self, module: nn.Module, name: str, weights_sha256: str, threads: int | None,
                  export_dir: Path | None = None) -> None:  # fmt: skip
@@ -209,14 +235,14 @@ class OnnxForward:
         self.sha = weights_sha256
         self.threads = threads
         self.export_dir = export_dir or default_export_dir()
-        self._sessions: dict[tuple[int, int], Any] = {}
+        self._sessions: dict[tuple[int, int], Session] = {}
         self._pending: set[tuple[int, int]] = set()
         self._seen: dict[tuple[int, int], int] = {}
         self._failed: set[tuple[int, int]] = set()
         self._lock = threading.Lock()
-        import onnxruntime as ort
 
-        self._ort = ort
+    def _session(self, path: Path) -> Session:
+        raise NotImplementedError
 
     # ------------------------------------------------------------------ running
     def __call__(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
@@ -225,13 +251,13 @@ class OnnxForward:
         if sess is None:
             self._export_later(shape)
             return self.eager(x)
-        outs = [sess.run(None, {"x": x[i : i + 1].numpy()}) for i in range(x.shape[0])]  # exported for batch 1
+        outs = [sess(x[i : i + 1].numpy()) for i in range(x.shape[0])]  # exported for batch 1
         logits = torch.from_numpy(np.concatenate([o[0] for o in outs]))
         return logits, torch.from_numpy(np.concatenate([o[1] for o in outs]))
 
     def describe(self) -> str:
         ready = ", ".join(f"{h}x{w}" for h, w in sorted(self._sessions)) or "none yet"
-        return f"ONNX Runtime {self._ort.__version__} on the CPU (exported input shapes: {ready})"
+        return f"{self.runtime_name} on the CPU (exported input shapes: {ready})"
 
     # ------------------------------------------------------------------ exporting
     def path_for(self, shape: tuple[int, int]) -> Path:
@@ -274,16 +300,7 @@ class OnnxForward:
 
         threading.Thread(target=work, name=f"onnx-export-{shape[0]}x{shape[1]}", daemon=True).start()
 
-    def _session(self, path: Path) -> Any:
-        ort = self._ort
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if self.threads:
-            opts.intra_op_num_threads = self.threads
-            opts.inter_op_num_threads = 1
-        return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
-
-    def _load_or_export(self, shape: tuple[int, int]) -> Any:
+    def _load_or_export(self, shape: tuple[int, int]) -> Session:
         path = self.path_for(shape)
         if path.is_file():
             try:
@@ -296,7 +313,7 @@ class OnnxForward:
         where = {"network": self.name, "shape": f"{shape[0]}x{shape[1]}", "path": str(path)}
         log.info("exporting to ONNX (once per network, weights and input shape)", extra=where)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part.onnx")
         os.close(fd)
         try:
             # a copy: tracing must not share the module a serving thread is running
@@ -314,12 +331,81 @@ class OnnxForward:
             Path(tmp).unlink(missing_ok=True)
         return sess
 
-    def _check(self, sess: Any, shape: tuple[int, int]) -> None:
+    def _check(self, sess: Session, shape: tuple[int, int]) -> None:
         """The session must give the eager network's logits and labels on the probe input."""
         x = _probe(shape)
-        why = _disagreement(sess.run(None, {"x": x.numpy()})[0], self.eager(x)[0].numpy())
+        why = _disagreement(sess(x.numpy())[0], self.eager(x)[0].numpy())
         if why:
             raise ModelError(f"the export disagrees with the network: {why}")
+
+
+class OnnxForward(ExportedForward):
+    """The export run by ONNX Runtime (its graph optimisations on; one session serves every thread)."""
+
+    def __init__(self, module: nn.Module, name: str, weights_sha256: str, threads: int | None,
+                 export_dir: Path | None = None) -> None:  # fmt: skip
+        super().__init__(module, name, weights_sha256, threads, export_dir)
+        import onnxruntime as ort
+
+        self._ort = ort
+        self.runtime_name = f"ONNX Runtime {ort.__version__}"
+
+    def _session(self, path: Path) -> Session:
+        ort = self._ort
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if self.threads:
+            opts.intra_op_num_threads = self.threads
+            opts.inter_op_num_threads = 1
+        sess = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+
+        def run(x: NDArray[np.float32]) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+            logits, feats = sess.run(None, {"x": x})
+            return logits, feats
+
+        return run
+
+
+class OpenVinoForward(ExportedForward):
+    """The export compiled by OpenVINO for the CPU, in fp32 (its default on some CPUs is bf16, which moves
+    labels), with one stream per computation the caller runs at once (``concurrency``): a compiled model
+    runs one inference per stream, and a lone request uses its own ``threads`` only."""
+
+    def __init__(self, module: nn.Module, name: str, weights_sha256: str, threads: int | None,
+                 export_dir: Path | None = None, concurrency: int = 1) -> None:  # fmt: skip
+        super().__init__(module, name, weights_sha256, threads, export_dir)
+        import openvino
+
+        self._ov = openvino
+        self._core = openvino.Core()
+        self.concurrency = max(1, concurrency)
+        self.runtime_name = f"OpenVINO {openvino.get_version().split('-')[0]}"
+
+    def _session(self, path: Path) -> Session:
+        config: dict[str, Any] = {
+            "INFERENCE_PRECISION_HINT": "f32",
+            "NUM_STREAMS": self.concurrency,
+            # pinned streams of two processes (or replicas on one host) would share cores: the OS places them
+            "ENABLE_CPU_PINNING": False,
+        }
+        if self.threads:
+            config["INFERENCE_NUM_THREADS"] = self.threads * self.concurrency
+        compiled = self._core.compile_model(str(path), "CPU", config)
+        logits_port, feats_port = compiled.outputs[0], compiled.outputs[1]
+        idle: queue.SimpleQueue[Any] = queue.SimpleQueue()  # an infer request holds its buffers: one per caller
+
+        def run(x: NDArray[np.float32]) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+            try:
+                req = idle.get_nowait()
+            except queue.Empty:
+                req = compiled.create_infer_request()
+            try:
+                out = req.infer({0: x})  # copies the outputs: the request's buffers are reused
+                return out[logits_port], out[feats_port]
+            finally:
+                idle.put(req)
+
+        return run
 
 
 class CompiledForward:
@@ -376,9 +462,13 @@ def make_forward(module: nn.Module, name: str, weights_sha256: str, threads: int
     runtime = resolve_runtime(execution.runtime, device, execution.precision)
     fwd: Forward
     prepare: Callable[[tuple[int, int]], bool] | None
-    if runtime == "onnx":
-        onnx = OnnxForward(module, name, weights_sha256, threads, execution.export_dir)
-        fwd, prepare = onnx, onnx.prepare
+    if runtime in ("onnx", "openvino"):
+        exported: ExportedForward = (
+            OnnxForward(module, name, weights_sha256, threads, execution.export_dir)
+            if runtime == "onnx"
+            else OpenVinoForward(module, name, weights_sha256, threads, execution.export_dir, execution.concurrency)
+        )
+        fwd, prepare = exported, exported.prepare
     elif runtime == "compile":
         comp = CompiledForward(module, device)
         fwd, prepare = comp, comp.prepare

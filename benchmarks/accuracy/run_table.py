@@ -31,6 +31,7 @@ from app.core.methods import PRODUCT
 from app.engine import Engine
 from app.evaluation.cameras import CAMERAS, query_frame
 from app.evaluation.evaluate import evaluate
+from app.execution import RUNTIMES
 from app.models.runtime import Execution, RuntimeName
 from app.store.index import MANIFEST, read_manifest, resolve_index
 from benchmarks.accuracy import prepare
@@ -200,7 +201,7 @@ def main() -> None:
                     help="every n-th reference frame (a smoke run, or a small reference set; give it its own --work: "
                     "the folders and indexes under --work are reused as they are)")  # fmt: skip
     ap.add_argument("--results", type=Path, default=prepare.RESULTS, help="where results/<tag>/ goes")
-    ap.add_argument("--runtime", default="eager", choices=("eager", "onnx", "compile", "auto"),
+    ap.add_argument("--runtime", default="eager", choices=RUNTIMES,
                     help="what runs the network on the queries (the indexes are built eagerly)")  # fmt: skip
     args = ap.parse_args()
     columns = args.columns.split(",")
