@@ -391,19 +391,24 @@ class OpenVinoForward(ExportedForward):
         if self.threads:
             config["INFERENCE_NUM_THREADS"] = self.threads * self.concurrency
         compiled = self._core.compile_model(str(path), "CPU", config)
-        logits_port, feats_port = compiled.outputs[0], compiled.outputs[1]
+        shapes = [tuple(int(d) for d in out.get_shape()) for out in compiled.outputs[:2]]
         idle: queue.SimpleQueue[Any] = queue.SimpleQueue()  # an infer request holds its buffers: one per caller
+        tensor = self._ov.Tensor
 
         def run(x: NDArray[np.float32]) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
             try:
                 req = idle.get_nowait()
             except queue.Empty:
                 req = compiled.create_infer_request()
+            # written straight into arrays of the caller's own, not copied out of the request (13 MB of logits)
+            logits, feats = (np.empty(s, np.float32) for s in shapes)
             try:
-                out = req.infer({0: x})  # copies the outputs: the request's buffers are reused
-                return out[logits_port], out[feats_port]
+                req.set_output_tensor(0, tensor(logits, shared_memory=True))
+                req.set_output_tensor(1, tensor(feats, shared_memory=True))
+                req.infer({0: np.ascontiguousarray(x)}, share_inputs=True, share_outputs=True)
             finally:
                 idle.put(req)
+            return logits, feats
 
         return run
 

@@ -2,11 +2,11 @@
 
     python benchmarks/performance/runtimes.py --images DIR --weights-dir ../shared/assets/weights [--n 16]
 
-For each network: eager PyTorch (the reference), ONNX Runtime on the product's export (``app.models.runtime``),
-the same export with int8 dynamic quantisation (``onnxruntime.quantization.quantize_dynamic``) and
-``torch.compile`` (inductor). The runtimes take turns frame by frame, so drift on a shared machine hits
-them alike; each frame's logits are compared with eager's (largest difference, share of labels that
-differ). Prints a table and writes runtimes.json beside this file.
+For each network: eager PyTorch (the reference), OpenVINO and ONNX Runtime on the product's export
+(``app.models.runtime``), the same export with int8 dynamic quantisation
+(``onnxruntime.quantization.quantize_dynamic``) and ``torch.compile`` (inductor). The runtimes take turns
+frame by frame, so drift on a shared machine hits them alike; each frame's logits are compared with eager's
+(largest difference, share of labels that differ). Prints a table and writes runtimes.json beside this file.
 """
 
 from __future__ import annotations
@@ -58,8 +58,11 @@ def network(name: str, frames: list[np.ndarray], weights: Path | None, work: Pat
     assert onnx.prepare(*frames[0].shape[:2]), "the export failed"
     export_s = time.perf_counter() - t0
     assert isinstance(onnx.forward_fn, OnnxForward)
+    vino = get_segmenter(name, weights, threads=1, execution=Execution(runtime="openvino", export_dir=work / "exports"))
+    assert vino.prepare(*frames[0].shape[:2]), "OpenVINO could not run the export"  # the same file: no export
     runs: dict[str, Callable[[torch.Tensor], Any]] = {
         "eager": lambda x: eager.forward_fn(x)[0],
+        "openvino": lambda x: vino.forward_fn(x)[0],
         "onnx": lambda x: onnx.forward_fn(x)[0],
     }
     notes: dict[str, Any] = {"export_s": round(export_s, 1), "input": f"{shape[0]}x{shape[1]}"}
@@ -117,8 +120,10 @@ def main() -> None:
     result: dict[str, Any] = {"command": " ".join(sys.argv), "threads": 1, "frames": len(frames),
                               "torch": torch.__version__, "networks": {}}  # fmt: skip
     import onnxruntime
+    import openvino
 
     result["onnxruntime"] = onnxruntime.__version__
+    result["openvino"] = openvino.get_version()
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.networks.split(","):
             work = Path(tmp) / name

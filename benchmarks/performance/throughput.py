@@ -1,7 +1,7 @@
 """Requests per second of the service for several layouts of two cores, and several client concurrencies.
 
-    python benchmarks/performance/throughput.py --index INDEX --images DIR [--seconds 15] [--runtimes eager,onnx]
-        [--batching 1,4]
+    python benchmarks/performance/throughput.py --index INDEX --images DIR [--seconds 15]
+        [--runtimes eager,openvino,onnx] [--batching 1,4]
 
 One torch thread per computation. Layouts: one worker computing one request at a time; two uvicorn
 workers of one computation each; one worker computing two requests at once (the defaults, and the
@@ -72,7 +72,7 @@ def main() -> None:
     ap.add_argument("--weights-dir", type=Path, default=None)
     ap.add_argument("--seconds", type=float, default=15.0)
     ap.add_argument("--out", type=Path, default=HERE / "throughput.json")
-    ap.add_argument("--runtimes", default="eager,onnx", help="SIMPLACE_RUNTIME values to compare")
+    ap.add_argument("--runtimes", default="eager,openvino,onnx", help="SIMPLACE_RUNTIME values to compare")
     ap.add_argument("--layouts", default="1x1,2x1,1x2", help="workers x computations per worker")
     ap.add_argument("--clients", default="1,2,4,8", help="client concurrencies")
     ap.add_argument("--batching", default="1", help="SIMPLACE_BATCH_MAX values to compare (1 = no batching)")
