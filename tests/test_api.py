@@ -312,7 +312,7 @@ def test_probes_metrics_version(client: TestClient) -> None:
     v = client.get("/version", headers=AUTH).json()
     assert v["product"] == "simplace" and v["index"]["references"] == 24
     assert v["fusion"] == {"alpha": 0.05, "confidence_test": True, "classes": ["road"], "reference_fit": "crop"}
-    assert v["index"]["manifest"]["format_version"] == 3 and v["index"]["calibration"] == "references"
+    assert v["index"]["manifest"]["format_version"] == 4 and v["index"]["calibration"] == "references"
 
 
 def test_neighbours_needs_exactly_one_id(client: TestClient) -> None:

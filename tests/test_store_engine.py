@@ -26,6 +26,7 @@ from app.engine import Engine, EngineError
 from app.models.descriptors import ThumbnailDescriptor, get_descriptor
 from app.models.registry import get_segmenter
 from app.models.segmenter import ModelError
+from app.store import index as store
 from app.store.index import ReferenceIndex, StoreError, resolve_index, verify_files
 from index_builder.build import BuildError, build_index
 from research.variants import DOMAIN_BLIND
@@ -46,7 +47,6 @@ INDEX_FILES = (
     "logits.npy",
     "coverage.npy",
     "descriptors.npy",
-    "search.faiss",
     "sigma_ref.npy",
     "mean_logits.npy",
     "references.json",
@@ -429,8 +429,43 @@ def test_an_index_of_the_previous_format_asks_for_a_rebuild(syn_refs: Path, tmp_
     m = json.loads((out / "manifest.json").read_text())
     m["format_version"] = 1
     (out / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(StoreError, match="format version 1; this build reads version 3: rebuild the index"):
+    with pytest.raises(StoreError, match="format version 1; this build reads versions 3 and 4: rebuild the index"):
         ReferenceIndex(out)
+
+
+def test_exact_search_is_built_from_the_descriptors_and_only_approximate_search_is_stored(
+    syn_refs: Path, tmp_path: Path
+) -> None:
+    flat = resolve_index(_syn_build(syn_refs, tmp_path / "flat"))
+    assert not (flat / "search.faiss").exists()  # an IndexFlatIP is its descriptors: not stored twice
+    idx = ReferenceIndex(flat)
+    d = np.asarray(idx.descriptors)
+    assert idx.search_index.ntotal == len(d) == 12
+    for q in d[[0, 7]]:
+        want = np.argsort(-(d @ q), kind="stable")[:5]  # brute force: the exact top 5 by inner product
+        assert [n.id for n in idx.search(q, 5)] == want.tolist()
+    # format 3 stored the exact index too: such an index is still read, and from its own file
+    old = tmp_path / "old"
+    shutil.copytree(flat, old)
+    store.faiss.write_index(store.build_search_index(d, "flat"), str(old / "search.faiss"))
+    m = json.loads((old / "manifest.json").read_text())
+    m["format_version"] = 3
+    m["files"]["search.faiss"] = store.sha256_file(old / "search.faiss")
+    (old / "manifest.json").write_text(json.dumps(m))
+    assert verify_files(old) == []
+    q = d[3]
+    assert [(n.id, n.similarity) for n in ReferenceIndex(old).search(q, 5)] == [
+        (n.id, n.similarity) for n in idx.search(q, 5)
+    ]
+    # an approximate index is stored (it is trained and linked, not rebuilt in a moment): its file must be there
+    hnsw = resolve_index(_syn_build(syn_refs, tmp_path / "hnsw", search="hnsw"))
+    assert (hnsw / "search.faiss").is_file()
+    (hnsw / "search.faiss").unlink()
+    assert verify_files(hnsw) == ["search.faiss: missing"]
+    m = json.loads((hnsw / "manifest.json").read_text())
+    del m["files"]["search.faiss"]
+    (hnsw / "manifest.json").write_text(json.dumps(m))
+    assert verify_files(hnsw) == ["search.faiss: missing (a hnsw search is stored, not rebuilt)"]
 
 
 def test_partial_build_is_not_an_index(syn_refs: Path, tmp_path: Path) -> None:

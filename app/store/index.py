@@ -7,7 +7,9 @@ Layout of an index folder (format version 3)::
     logits.npy         (N, C, h, w) float16 class logits at the store resolution (memory-mapped)
     coverage.npy       (N, C) float32 fraction of each reference's pixels per argmax class
     descriptors.npy    (N, D) float32 L2-normalised place descriptors
-    search.faiss       FAISS inner-product index over the descriptors
+    search.faiss       FAISS inner-product index over the descriptors, for approximate search only (HNSW, IVF):
+                       exact search is the descriptors themselves, so it is built from them on opening
+                       (an IndexFlatIP holds nothing else) rather than stored, hashed and verified twice
     sigma_ref.npy      (C,) float64 per-class logit spread over the whole set (the sigma fallback)
     mean_logits.npy    (C, h, w) float32 mean logits over all references (the Dataset-Avg prior)
     calibration.npy    (m,) float64 sorted coverage deviations of references from their own neighbours
@@ -68,7 +70,11 @@ from numpy.typing import NDArray
 from app.errors import UserError
 
 #: 2: confidence.npy (the confidence test's calibration). 3: corrections.npy (the correction test's).
-FORMAT_VERSION = 3
+#: 4: no search.faiss for exact search (built from descriptors.npy on opening).
+FORMAT_VERSION = 4
+#: Formats this build reads: 3 differs from 4 only in storing the exact search's index, which is still read.
+READABLE_FORMATS = (3, 4)
+SEARCH_FILE = "search.faiss"
 MANIFEST = "manifest.json"
 REFERENCES = "references.json"
 PROGRESS = "progress.json"
@@ -408,7 +414,8 @@ class IndexWriter:
             np.save(self.partial / f"{name}.npy", np.ascontiguousarray(values), allow_pickle=False)
         kind = choose_search(n, search, p.descriptor_dim)
         desc = np.asarray(self._arrays["descriptors"])
-        faiss.write_index(build_search_index(desc, kind), str(self.partial / "search.faiss"))
+        if kind != "flat":  # an exact index is its descriptors: ReferenceIndex builds it from them
+            faiss.write_index(build_search_index(desc, kind), str(self.partial / SEARCH_FILE))
         _write_json_atomic(self.partial / REFERENCES, [asdict(r) for r in p.references])
         if changes is not None:
             _write_json_atomic(self.partial / CHANGES, changes)
@@ -553,9 +560,10 @@ def read_manifest(path: Path | str) -> dict[str, Any]:
         manifest = json.loads(mpath.read_text())
     except json.JSONDecodeError as e:
         raise StoreError(f"{mpath} is not valid JSON: {e}") from e
-    if manifest.get("format_version") != FORMAT_VERSION:
+    if manifest.get("format_version") not in READABLE_FORMATS:
+        readable = " and ".join(map(str, READABLE_FORMATS))
         raise StoreError(
-            f"{path} has format version {manifest.get('format_version')}; this build reads version {FORMAT_VERSION}: "
+            f"{path} has format version {manifest.get('format_version')}; this build reads versions {readable}: "
             "rebuild the index"
         )
     # an index written before the multi-class extension fuses the road alone: filled in here, read everywhere
@@ -627,11 +635,15 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
             problems.append(f"{REFERENCES}: {len(refs)} entries, manifest says {n}")
     except (OSError, json.JSONDecodeError) as e:
         problems.append(f"{REFERENCES}: unreadable ({e})")
+    if SEARCH_FILE not in files:
+        if m["search"]["type"] != "flat":
+            problems.append(f"{SEARCH_FILE}: missing (a {m['search']['type']} search is stored, not rebuilt)")
+        return problems
     try:
-        if faiss.read_index(str(root / "search.faiss")).ntotal != n:
-            problems.append(f"search.faiss: holds a different number of vectors than {n}")
+        if faiss.read_index(str(root / SEARCH_FILE)).ntotal != n:
+            problems.append(f"{SEARCH_FILE}: holds a different number of vectors than {n}")
     except RuntimeError as e:
-        problems.append(f"search.faiss: unreadable ({str(e).splitlines()[0]})")
+        problems.append(f"{SEARCH_FILE}: unreadable ({str(e).splitlines()[0]})")
     return problems
 
 
@@ -922,10 +934,13 @@ class ReferenceIndex:
             if self.manifest.get("thumbnail_size")
             else None
         )
-        try:
-            self.search_index = faiss.read_index(str(root / "search.faiss"))
-        except RuntimeError as e:
-            raise StoreError(f"{root / 'search.faiss'} is unreadable: {str(e).splitlines()[0]}") from e
+        if SEARCH_FILE in self.manifest.get("files", {}):
+            try:
+                self.search_index = faiss.read_index(str(root / SEARCH_FILE))
+            except RuntimeError as e:
+                raise StoreError(f"{root / SEARCH_FILE} is unreadable: {str(e).splitlines()[0]}") from e
+        else:  # exact search: its index is the descriptors (verified above), added in the stored order
+            self.search_index = build_search_index(self.descriptors, "flat")
         if search_effort is not None:
             set_search_effort(self.search_index, search_effort)
         self._manifest_sha256 = sha256_file(root / MANIFEST)  # read-only: hashed once, not per request
