@@ -30,6 +30,7 @@ from app.store.index import (
     IndexWriter,
     Reference,
     ReferenceIndex,
+    StoreError,
     current_version,
     descriptor_sha256,
     is_versioned,
@@ -37,6 +38,7 @@ from app.store.index import (
     next_version_dir,
     prune_versions,
     set_current,
+    unswitched_version,
     version_dir,
     version_numbers,
     version_summary,
@@ -189,6 +191,9 @@ def add_references(
     ]
     origin = lineage(parent.version, parent.identity["manifest_sha256"], "add", len(sources), 0, images=str(images),
                      prefix=prefix)  # fmt: skip
+    changes = {"added": [s.name for s in sources], "removed": []}
+    if (done_before := _switch_to_unswitched(index, origin, changes, keep_versions)) is not None:
+        return done_before
     plan = _plan(parent, refs, origin)
     writer = IndexWriter(next_version_dir(index), plan)
     done = writer.open()
@@ -227,9 +232,31 @@ def add_references(
         report,
     )
     _drop_camera_calibration_note(parent)
-    changes = {"added": [s.name for s in sources], "removed": []}
     skipped_all = list(parent.manifest.get("skipped", [])) + skipped
     return publish(writer, extra, manifest, parent.manifest["search"]["requested"], skipped_all, changes, keep_versions)
+
+
+def _switch_to_unswitched(
+    index: Path, origin: dict[str, Any], changes: dict[str, list[str]], keep_versions: int | None
+) -> Path | None:
+    """Where an earlier run of this very change finished its version but stopped before switching CURRENT to
+    it: verify that version and switch now (and prune, as the run would have); None where there is none, or
+    where it fails verification (the change is then made afresh: a damaged leftover is never switched to)."""
+    number = unswitched_version(index, origin, changes)
+    if number is None:
+        return None
+    try:
+        ReferenceIndex(version_dir(index, number))
+    except StoreError as e:
+        print(f"version {number} holds this change but is damaged ({e}); making it afresh", file=sys.stderr)
+        return None
+    print(
+        f"version {number} already holds this change (an earlier run stopped before switching to it): switching to it",
+        file=sys.stderr,
+    )
+    set_current(index, number)
+    prune_versions(index, keep_versions)
+    return index
 
 
 def _drop_camera_calibration_note(parent: ReferenceIndex) -> None:
@@ -291,6 +318,9 @@ def remove_references(
     refs = [Reference(j, r.name, r.place, r.lat, r.lon) for j, r in enumerate(parent.references[i] for i in kept)]
     origin = lineage(parent.version, parent.identity["manifest_sha256"], "remove", 0, int(gone.sum()),
                      places=list(places), references=list(references))  # fmt: skip
+    changes = {"added": [], "removed": [parent.references[i].name for i in np.flatnonzero(gone)]}
+    if (done_before := _switch_to_unswitched(index, origin, changes, keep_versions)) is not None:
+        return done_before
     plan = _plan(parent, refs, origin)
     writer = IndexWriter(next_version_dir(index), plan)
     writer.open()
@@ -320,7 +350,6 @@ def remove_references(
         cal.report,
     )
     _drop_camera_calibration_note(parent)
-    changes = {"added": [], "removed": [parent.references[i].name for i in np.flatnonzero(gone)]}
     return publish(writer, extra, manifest, m["search"]["requested"], m.get("skipped", []), changes, keep_versions)
 
 

@@ -227,6 +227,46 @@ def test_an_interrupted_add_resumes_to_the_same_version(sets: dict[str, Path], t
     _assert_same_index(ReferenceIndex(root), ReferenceIndex(fresh), atol=0.0)
 
 
+def test_a_change_stopped_before_its_switch_is_switched_to_when_run_again(
+    sets: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import index_builder.build as build_mod
+
+    root = _build(sets["A"], tmp_path / "idx")
+    real_switch = build_mod.set_current
+
+    def killed(*a: Any) -> None:
+        raise KeyboardInterrupt  # the process dies after the version's final rename, before CURRENT moves
+
+    monkeypatch.setattr(build_mod, "set_current", killed)
+    with pytest.raises(KeyboardInterrupt):
+        _add(root, sets["B"])
+    assert version_numbers(root) == [1, 2] and current_version(root) == 1  # finished, not switched to
+    monkeypatch.setattr(build_mod, "set_current", real_switch)
+
+    class NoNetwork(ThumbnailDescriptor):
+        def describe_batch(self, images: Any, features: Any = None) -> np.ndarray:
+            raise AssertionError("the change was made again")
+
+    # the same add again: it finds version 2, verifies it and switches, running no network and writing nothing
+    add_references(root, sets["B"], seg=synthetic_segmenter(), desc=NoNetwork(), progress=False)
+    assert version_numbers(root) == [1, 2] and current_version(root) == 2
+    # a remove stopped the same way leaves version 3; another change is not mistaken for it
+    with pytest.raises(KeyboardInterrupt):
+        monkeypatch.setattr(build_mod, "set_current", killed)
+        remove_references(root, references=[ReferenceIndex(root).references[0].name], progress=False)
+    monkeypatch.setattr(build_mod, "set_current", real_switch)
+    _add(root, sets["B"], prefix="again/")
+    assert version_numbers(root) == [1, 2, 3, 4] and current_version(root) == 4
+    # a damaged leftover is never switched to: the change is made afresh instead
+    rollback(root, 2)
+    gone = ReferenceIndex(root).references[0].name
+    (root / "versions" / "3" / "coverage.npy").write_bytes(b"damaged")
+    remove_references(root, references=[gone], progress=False)
+    assert version_numbers(root) == [1, 2, 3, 4, 5] and current_version(root) == 5
+    assert gone not in {r.name for r in ReferenceIndex(root).references}
+
+
 def test_pruning_keeps_the_newest_the_current_and_the_served(sets: dict[str, Path], tmp_path: Path) -> None:
     root = _build(sets["A"], tmp_path / "idx")
     for prefix in ("d2/", "d3/", "d4/"):

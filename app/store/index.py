@@ -750,6 +750,26 @@ def set_current(root: Path | str, number: int) -> None:
     _fsync_dir(root)
 
 
+def unswitched_version(root: Path | str, origin: dict[str, Any], changes: dict[str, list[str]]) -> int | None:
+    """A finished version newer than CURRENT that made exactly this change (``origin``: its ``lineage`` record,
+    ``changes``: the names added and removed) from the current version: what a run leaves when it is stopped
+    between its version's final rename and the switch. Running the same change again switches to it."""
+    root = Path(root)
+    current = current_version(root)
+    for n in reversed(version_numbers(root)):
+        if n <= current:
+            break
+        folder = version_dir(root, n)
+        try:
+            made = json.loads((folder / MANIFEST).read_text()).get("version", {})
+            made_changes = json.loads((folder / CHANGES).read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        if {k: made.get(k) for k in origin} == origin and made_changes == changes:
+            return n
+    return None
+
+
 def version_summary(root: Path | str) -> list[dict[str, Any]]:
     """Each version's number, creation time, parent, operation, counts and whether it is current or served."""
     root = Path(root)
