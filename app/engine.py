@@ -25,6 +25,7 @@ from app.core.calibrated import (
     DEFAULT_ALPHA,
     calibrated_evidence,
     calibrated_fusion,
+    can_reach,
     confidence_fails,
     confidence_p_value,
     mean_confidence,
@@ -519,6 +520,18 @@ class Engine:
     ) -> tuple[Analysis, MethodResult]:
         a = self.analyse(image, k, l, place, gps)
         return a, self.apply(a, method)
+
+    def null_sizes(self) -> dict[str, int]:
+        """How many calibration values each of the default's tests compares a query with."""
+        idx = self.index
+        return {"coverage": int(idx.calibration.size), "correction": int(idx.corrections.size),
+                "confidence": int(idx.confidence.size)}  # fmt: skip
+
+    @property
+    def tests_can_fire(self) -> bool:
+        """Whether every test can reach ``alpha`` with the values it has: with fewer than 20 at 0.05 none can,
+        and the default then answers every query with the network's own labels."""
+        return all(can_reach(n, self.alpha) for n in self.null_sizes().values())
 
     def identity(self) -> dict[str, Any]:
         return {

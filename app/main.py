@@ -95,6 +95,12 @@ def default_engine_factory(settings: Settings) -> EngineFactory:
         # FAISS ships its own OpenBLAS, an OpenMP build, so limiting BLAS to the computation's threads (in
         # from_index) resized FAISS's OpenMP pool too: give the search its own setting back
         faiss.omp_set_num_threads(settings.faiss_threads)
+        if not engine.tests_can_fire:
+            log.warning(
+                "too few calibration values for the tests to reach alpha: every answer is the network's own "
+                "(add references, or calibrate on at least 20 of the camera's frames)",
+                extra={"calibration_values": engine.null_sizes(), "alpha": engine.alpha},
+            )
         return engine
 
     return make

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from app import imaging
 from app.core.baselines import class_mean_logits, gt_pseudo_logits
+from app.core.calibrated import DEFAULT_ALPHA, can_reach
 from app.core.fusion import resize_logits
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
@@ -574,6 +575,14 @@ def main(args: argparse.Namespace) -> int:
             f"index written to {out}: {summary['references']} references, {summary['places']} places, "
             f"{summary['skipped']} skipped, {summary['size_bytes'] / 1e6:.1f} MB"
         )
+        calibrated = int(read_manifest(out).get("calibration", {}).get("references", 0))
+        if not can_reach(calibrated):
+            print(
+                f"warning: {calibrated} references were calibrated; the default's tests need at least 20 to reach "
+                f"alpha = {DEFAULT_ALPHA}, so until the index has more (`simplace index add`) or a camera "
+                "calibration (`simplace index calibrate`), every answer is the network's own",
+                file=sys.stderr,
+            )
         return 0
     if cmd == "info":
         summary = info(args.index)

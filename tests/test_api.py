@@ -311,7 +311,9 @@ def test_probes_metrics_version(client: TestClient) -> None:
     assert rss == pytest.approx(actual, rel=0.10)
     v = client.get("/version", headers=AUTH).json()
     assert v["product"] == "simplace" and v["index"]["references"] == 24
-    assert v["fusion"] == {"alpha": 0.05, "confidence_test": True, "classes": ["road"], "reference_fit": "crop"}
+    assert v["fusion"] == {"alpha": 0.05, "confidence_test": True, "classes": ["road"], "reference_fit": "crop",
+                           "calibration_values": {"coverage": 24, "correction": 24, "confidence": 24},
+                           "tests_can_fire": True}  # fmt: skip
     assert v["index"]["manifest"]["format_version"] == 4 and v["index"]["calibration"] == "references"
 
 

@@ -49,6 +49,10 @@ def test_build_takes_the_classes_the_fusion_updates(tmp_path: Path) -> None:
     build = ("index", "build", "--images", str(refs), "--segmenter", str(net))
     r = run(*build, "--out", str(out), "--fusion-classes", "sky")
     assert r.returncode == 0, r.stderr
+    # 6 references: no test can reach alpha, and the build says so and what to do
+    assert "warning: 6 references were calibrated; the default's tests need at least 20 to reach alpha = 0.05" in (
+        " ".join(r.stderr.split())
+    )
     info = run("index", "info", str(out), "--json")
     assert info.returncode == 0 and '"fusion_classes": [\n    "road",\n    "sky"\n  ]' in info.stdout
     r = run(*build, "--out", str(tmp_path / "bad"), "--fusion-classes", "road,sea")

@@ -12,6 +12,7 @@ from hypothesis.extra import numpy as hnp
 
 from app.core.calibrated import (
     calibrated_fusion,
+    can_reach,
     confidence_fails,
     confidence_p_value,
     correction_explains,
@@ -45,6 +46,10 @@ def test_p_value_and_prior_weight_by_hand() -> None:
     assert prior_weight(0.025, 99) == pytest.approx(math.log(2) / math.log(5))
     assert prior_weight(0.05, 99) == 0.0  # exactly at alpha: not significant
     assert prior_weight(0.001, 10) == 0.0  # 10 references cannot reach 5 % significance
+    # the smallest p is 1/(n+1): 19 values cannot go below 0.05, 20 can; at alpha 0.1 the edge is 9 / 10
+    assert [can_reach(n) for n in (1, 19, 20, 99)] == [False, False, True, True]
+    assert (can_reach(9, alpha=0.1), can_reach(10, alpha=0.1)) == (False, True)
+    assert prior_weight(1 / 21, 20) > 0.0 and prior_weight(1 / 20, 19) == 0.0
     with pytest.raises(CoreInputError, match="alpha"):
         prior_weight(0.1, 99, alpha=1.5)
 

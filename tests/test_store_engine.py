@@ -311,6 +311,16 @@ def test_synthetic_engine_end_to_end(syn_refs: Path, tmp_path: Path) -> None:
         eng.query(img, method="magic", k=2, l=4)
 
 
+def test_an_index_too_small_for_its_tests_says_so_and_answers_with_the_network(syn_refs: Path, tmp_path: Path) -> None:
+    eng = Engine(ReferenceIndex(_syn_build(syn_refs, tmp_path / "idx")), synthetic_segmenter(), ThumbnailDescriptor())
+    assert eng.null_sizes() == {"coverage": 12, "correction": 12, "confidence": 12}
+    assert not eng.tests_can_fire  # p never drops below 1/13 > 0.05
+    img = imaging.decode(sorted(syn_refs.iterdir())[0])
+    a, r = eng.query(img, k=2, l=4, place="placeA")
+    assert np.array_equal(r.labels, eng.query_labels(a))  # so the default's answer is the network's own
+    assert Engine(eng.index, eng.segmenter, eng.descriptor, alpha=0.1).tests_can_fire  # 1/13 < 0.1
+
+
 def test_a_normal_querys_template_road_is_formed_only_when_asked(syn_refs: Path, tmp_path: Path) -> None:
     eng = Engine(ReferenceIndex(_syn_build(syn_refs, tmp_path / "idx")), synthetic_segmenter(), ThumbnailDescriptor())
     img = imaging.decode(sorted(syn_refs.iterdir())[0])

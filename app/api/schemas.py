@@ -115,7 +115,10 @@ class VersionResponse(BaseModel):
     fusion: dict[str, object] = Field(
         description="prior+query's settings: alpha (the coverage test's level), whether the confidence test runs, "
         "the classes the fusion updates (road first; the index fixes them) and how references are laid onto a "
-        "query of another aspect (reference_fit); index.calibration names the frames the tests were calibrated on"
+        "query of another aspect (reference_fit); how many calibration values each test compares a query with "
+        "(calibration_values) and whether every test can reach alpha with them (tests_can_fire: with fewer than "
+        "1/alpha, 20 at 0.05, none can, and every answer is the network's own); index.calibration names the "
+        "frames the tests were calibrated on"
     )
 
 

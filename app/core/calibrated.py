@@ -79,16 +79,21 @@ def p_value(deviation: float, reference_deviations: NDArray[np.floating]) -> flo
     return (1.0 + float(np.count_nonzero(ref >= deviation))) / (ref.size + 1.0)
 
 
+def can_reach(n_reference: int, alpha: float = DEFAULT_ALPHA) -> bool:
+    """Whether a test against ``n_reference`` calibration values can reach ``alpha`` at all: its smallest
+    p-value is ``1 / (n + 1)``, so it needs ``alpha (n + 1) > 1`` (20 values at the default 0.05)."""
+    return alpha * (n_reference + 1) > 1.0
+
+
 def prior_weight(p: float, n_reference: int, alpha: float = DEFAULT_ALPHA) -> float:
     """``clip(ln(alpha/p) / ln(alpha (n+1)), 0, 1)``: 0 for p >= alpha, 1 at the smallest possible p."""
     if not 0 < alpha < 1:
         raise CoreInputError(f"alpha must lie in (0, 1), got {alpha}")
     if n_reference < 1:
         raise CoreInputError("need at least one calibration reference")
-    floor = alpha * (n_reference + 1)
-    if floor <= 1.0:  # too few references to reach significance at this alpha: never trust the prior
+    if not can_reach(n_reference, alpha):  # too few references to reach significance: never trust the prior
         return 0.0
-    return float(np.clip(math.log(alpha / p) / math.log(floor), 0.0, 1.0))
+    return float(np.clip(math.log(alpha / p) / math.log(alpha * (n_reference + 1)), 0.0, 1.0))
 
 
 def calibrated_evidence(
