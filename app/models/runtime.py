@@ -8,8 +8,8 @@ Four runtimes run the same weights:
 - ``onnx``: ONNX Runtime on the same export, on the CPU (``OnnxForward``);
 - ``compile``: ``torch.compile`` (inductor) for each prepared input shape (``CompiledForward``).
 
-On this project's 2-core machine OpenVINO runs the built-in networks' forward in 0.55-0.67x the eager time on
-one thread, ONNX Runtime in 0.67-0.93x, both with the same labels (benchmarks/performance/runtimes.py;
+On this project's 2-core machine OpenVINO runs the built-in networks' forward in 0.56-0.67x the eager time on
+one thread, ONNX Runtime in 0.76-0.91x, both with the same labels (benchmarks/performance/runtimes.py;
 TABLE.md, "Runtimes"): ``auto`` picks OpenVINO on the CPU (ONNX Runtime where OpenVINO is not installed),
 and eager PyTorch on a GPU.
 
