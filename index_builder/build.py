@@ -412,12 +412,17 @@ def publish(writer: IndexWriter, extra: dict[str, NDArray[Any]], manifest: dict[
     """Finish a version, point CURRENT at it and prune old versions; returns the versioned root."""
     out = writer.finish(extra, manifest, search, skipped, changes)
     root = out.parent.parent
-    set_current(root, int(out.name))
+    switch_to(root, int(out.name), keep_versions)
+    return root
+
+
+def switch_to(root: Path, number: int, keep_versions: int | None = None) -> None:
+    """Point CURRENT at a finished version and prune old versions, saying which."""
+    set_current(root, number)
     gone = prune_versions(root, keep_versions)
     if gone:
         kept = keep_versions_setting(keep_versions)
         print(f"pruned versions {', '.join(map(str, gone))} (keeping the newest {kept})", file=sys.stderr)
-    return root
 
 
 def versioned_target(out: Path) -> Path:

@@ -53,6 +53,7 @@ from index_builder.build import (
     run_local,
     scan_sources,
     statistics_arrays,
+    switch_to,
 )
 from index_builder.statistics import (
     Calibration,
@@ -254,8 +255,7 @@ def _switch_to_unswitched(
         f"version {number} already holds this change (an earlier run stopped before switching to it): switching to it",
         file=sys.stderr,
     )
-    set_current(index, number)
-    prune_versions(index, keep_versions)
+    switch_to(index, number, keep_versions)
     return index
 
 
