@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,8 +34,9 @@ from app.core.checks import CoreInputError
 from app.core.methods import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, DEFAULT_METHOD, Method
 from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
+from app.models.device_logits import DeviceLogits
 from app.models.registry import ENTRIES, get_segmenter
-from app.models.runtime import EAGER, Execution
+from app.models.runtime import EAGER, Execution, resolve_device, resolve_priors
 from app.models.segmenter import Image, Segmenter
 from app.store.index import Neighbour, ReferenceIndex, StoreError
 
@@ -49,7 +50,8 @@ class Analysis:
     """The method-independent work for one query."""
 
     image_size: tuple[int, int]
-    query_logits: NDArray[np.float32]  # (C, H, W)
+    #: (C, H, W): an array, or a ``DeviceLogits`` where the priors' passes run on the network's device
+    logits: NDArray[np.float32] | DeviceLogits
     descriptor: NDArray[np.float32]  # (D,)
     neighbours: list[Neighbour]  # top-l, best first
     k: int
@@ -63,6 +65,13 @@ class Analysis:
     _query_confidence: float | None = None
     _coverage_tests: dict[bool, tuple[float, float]] = field(default_factory=dict)  # gt -> (p, beta)
     _domain: ReferenceDomain | None = None
+
+    @property
+    def query_logits(self) -> NDArray[np.float32]:
+        """The (C, H, W) logits as an array on the host (copied once from a device where they are kept there)."""
+        if isinstance(self.logits, DeviceLogits):
+            self.logits = self.logits.dense()
+        return self.logits
 
     def use_template(self, template: fu.ResizedLogits, gt: bool = False) -> None:
         """Answer this query with another template (an ablation's): every method then fuses with it."""
@@ -166,6 +175,7 @@ class Engine:
         alpha: float = DEFAULT_ALPHA,
         confidence_test: bool = True,
         reference_fit: geometry.Fit = geometry.DEFAULT_FIT,
+        priors: Literal["numpy", "torch"] = "numpy",
     ) -> None:
         m = index.manifest
         if list(segmenter.class_names) != index.class_names:
@@ -192,6 +202,10 @@ class Engine:
         if reference_fit not in geometry.FITS:
             raise EngineError(f"reference fit must be one of {', '.join(geometry.FITS)}, got {reference_fit!r}")
         self.reference_fit: geometry.Fit = reference_fit
+        if priors not in ("numpy", "torch"):
+            raise EngineError(f"priors backend must be numpy or torch, got {priors!r}")
+        #: where the passes over every pixel of the query run (``app.execution.PriorsBackend``)
+        self.priors: Literal["numpy", "torch"] = priors
         self.road = index.road_class
         self.targets = index.fusion_classes  # road first; the road mask is always the road class's
         self.n_classes = len(index.class_names)
@@ -228,7 +242,8 @@ class Engine:
         # queries run at the working scale the references were built at
         seg = get_segmenter(seg_src, weights_dir, threads, settings.get("input_short_side"), execution)
         desc = get_descriptor(str(settings.get("descriptor") or index.manifest["descriptor"]["name"]), seg)
-        return cls(index, seg, desc, exclusion_radius_m, alpha, confidence_test, reference_fit)
+        priors = resolve_priors(execution.priors, resolve_device(execution.device))
+        return cls(index, seg, desc, exclusion_radius_m, alpha, confidence_test, reference_fit, priors)
 
     def expected_sizes(self) -> list[tuple[int, int]]:
         """The frame sizes queries are expected at: the references' and a calibrated camera's."""
@@ -263,9 +278,16 @@ class Engine:
             raise EngineError(f"l={l} exceeds the {len(self.index)} references in the index")
         t: dict[str, float] = {}
         t0 = time.perf_counter()
-        out = self.segmenter.run([image])
+        logits: NDArray[np.float32] | DeviceLogits
+        if self.priors == "torch":  # the logits stay on the network's device
+            on_device, features = self.segmenter.run_on_device([image])
+            logits = DeviceLogits(on_device[0])
+            logits.wait()  # the forward's time is the forward's, not the first pass's that waits for it
+        else:
+            out = self.segmenter.run([image])
+            logits, features = out.logits[0], out.features
         t1 = time.perf_counter()
-        desc = self.descriptor.describe_batch([image], out.features if self.descriptor.needs_features else None)[0]
+        desc = self.descriptor.describe_batch([image], features if self.descriptor.needs_features else None)[0]
         t2 = time.perf_counter()
         try:
             neigh = self.index.search(
@@ -276,7 +298,7 @@ class Engine:
         t3 = time.perf_counter()
         t.update(forward=(t1 - t0) * 1e3, descriptor=(t2 - t1) * 1e3, search=(t3 - t2) * 1e3)
         h, w = image.shape[:2]
-        return Analysis((h, w), out.logits[0], desc, neigh, k, l, t)
+        return Analysis((h, w), logits, desc, neigh, k, l, t)
 
     def reference_domain(self, a: Analysis) -> ReferenceDomain:
         """Whether the query sees the references through the same window as the frames the tests were
@@ -320,7 +342,8 @@ class Engine:
     def query_labels(self, a: Analysis) -> NDArray[np.int64]:
         """(H, W) the network's own labels (computed once per query)."""
         if "query" not in a._labels:
-            a._labels["query"] = fu.argmax_labels(a.query_logits)
+            q = a.logits
+            a._labels["query"] = q.labels() if isinstance(q, DeviceLogits) else fu.argmax_labels(q)
         return a._labels["query"]
 
     def template_labels(self, a: Analysis, gt: bool = False) -> NDArray[np.int64]:
@@ -333,13 +356,20 @@ class Engine:
     def query_coverage(self, a: Analysis) -> NDArray[np.float64]:
         """(C,) class coverage of the query's own labels (computed once per query)."""
         if a._query_coverage is None:
-            a._query_coverage = fu.coverage(self.query_labels(a), self.n_classes)
+            q = a.logits
+            a._query_coverage = (
+                q.coverage() if isinstance(q, DeviceLogits) else fu.coverage(self.query_labels(a), self.n_classes)
+            )
         return a._query_coverage
 
     def query_confidence(self, a: Analysis) -> float:
         """The query's mean max-softmax, as the references' were measured (computed once per query)."""
         if a._query_confidence is None:
-            a._query_confidence = mean_confidence(a.query_logits, CONFIDENCE_STRIDE)
+            q = a.logits
+            if isinstance(q, DeviceLogits):
+                a._query_confidence = q.confidence(CONFIDENCE_STRIDE)
+            else:
+                a._query_confidence = mean_confidence(q, CONFIDENCE_STRIDE)
         return a._query_confidence
 
     def coverage_test(self, a: Analysis, gt: bool = False) -> tuple[float, float]:
@@ -418,7 +448,7 @@ class Engine:
         if m.fusion == "calibrated":
             conf_test = self._tests_confidence(m, a)
             r = calibrated_fusion(
-                a.query_logits,
+                a.logits,  # read at the pixels the fusion may change only
                 s,
                 ck,
                 cl,

@@ -23,5 +23,12 @@ DEFAULT_PRECISION: Precision = "fp32"
 BatchMax = int | Literal["auto"]
 DEFAULT_BATCH_MAX: BatchMax = "auto"
 GPU_BATCH_MAX = 8
+#: Where the priors' passes over every pixel of the query run: ``numpy`` (the core, on the host), ``torch`` (on the
+#: network's device, ``app.models.device_logits``, the logits never copied whole), or ``auto``: torch where the
+#: network runs on a GPU, NumPy on the CPU (there the compiled NumPy passes measured faster than torch's,
+#: benchmarks/performance/RESULTS.md "The priors on the device").
+PriorsBackend = Literal["auto", "numpy", "torch"]
+PRIORS_BACKENDS: tuple[PriorsBackend, ...] = ("auto", "numpy", "torch")
+DEFAULT_PRIORS: PriorsBackend = "auto"
 #: How long the first request of a batch waits for others to join it, in milliseconds.
 DEFAULT_BATCH_WAIT_MS = 5.0

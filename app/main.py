@@ -73,6 +73,7 @@ def execution_of(settings: Settings) -> Execution:
         batch_max=settings.batch_max,
         batch_wait_ms=settings.batch_wait_ms,
         concurrency=settings.max_concurrency,
+        priors=settings.priors_backend,
     )
     resolve_runtime(ex.runtime, resolve_device(ex.device), ex.precision)
     return ex

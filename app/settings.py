@@ -19,9 +19,11 @@ from app.execution import (
     DEFAULT_BATCH_WAIT_MS,
     DEFAULT_DEVICE,
     DEFAULT_PRECISION,
+    DEFAULT_PRIORS,
     DEFAULT_RUNTIME,
     BatchMax,
     Precision,
+    PriorsBackend,
     RuntimeName,
 )
 from app.imaging import MAX_PIXELS, WORK_PIXELS
@@ -120,6 +122,11 @@ class Settings(BaseSettings):
         "CPU, measured the fastest with the same labels, and eager PyTorch on a GPU)",
     )
     precision: Precision = Field(DEFAULT_PRECISION, description="fp32 | fp16 (fp16 on a CUDA device only)")
+    priors_backend: PriorsBackend = Field(
+        DEFAULT_PRIORS,
+        description="auto | numpy | torch: where the priors' passes over every pixel run (auto: torch on the "
+        "network's GPU, its logits never copied whole; NumPy on the CPU, measured faster there); the answers agree",
+    )
     export_dir: Path | None = Field(
         None,
         description="where ONNX exports are cached, keyed by network, weights sha256 and input shape "

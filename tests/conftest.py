@@ -55,3 +55,28 @@ def weights_dir(assets: Path) -> Path:
 @pytest.fixture(scope="session")
 def camvid(assets: Path) -> Path:
     return assets / "camvid"
+
+
+#: The network of the small real index the tests share (the smallest built-in one).
+REAL_SEG = "espnetv2-s0.5-cityscapes"
+
+
+@pytest.fixture(scope="session")
+def real_refs(tmp_path_factory: pytest.TempPathFactory, camvid: Path) -> Path:
+    """20 CamVid training frames from two drives (places), linked into one folder."""
+    from tests.helpers import link_frames
+
+    root = tmp_path_factory.mktemp("refs20")
+    link_frames(camvid, root, "0006R0_*.png", 12)
+    link_frames(camvid, root, "0016E5_*.png", 8)
+    return root
+
+
+@pytest.fixture(scope="session")
+def real_index(tmp_path_factory: pytest.TempPathFactory, real_refs: Path, weights_dir: Path) -> Path:
+    """An index of ``real_refs`` by ``REAL_SEG`` with the thumbnail descriptor."""
+    from index_builder.build import build_index
+
+    out = tmp_path_factory.mktemp("idx") / "index"
+    build_index(real_refs, out, REAL_SEG, "thumbnail", weights_dir=weights_dir, batch_size=4, progress=False)
+    return out

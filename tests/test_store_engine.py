@@ -30,8 +30,8 @@ from app.store import index as store
 from app.store.index import ReferenceIndex, StoreError, resolve_index, verify_files
 from index_builder.build import BuildError, build_index
 from research.variants import DOMAIN_BLIND
-from tests.conftest import REPO, needs_assets
-from tests.helpers import link_frames, synthetic_scene, synthetic_segmenter, synthetic_torchscript, write_scenes
+from tests.conftest import REAL_SEG, REPO, needs_assets
+from tests.helpers import synthetic_scene, synthetic_segmenter, synthetic_torchscript, write_scenes
 from tests.reliability.report import record
 
 # Variants of the default as values (the engine dispatches on their parts, not their names).
@@ -39,7 +39,7 @@ COVERAGE_TRIGGER = replace(DEFAULT, name="coverage-trigger", trigger="coverage")
 COVERAGE_ONLY = replace(COVERAGE_TRIGGER, name="coverage-only", confidence_step=False)
 EVIDENCE = replace(COVERAGE_TRIGGER, name="evidence", rule="evidence")
 
-SEG = "espnetv2-s0.5-cityscapes"
+SEG = REAL_SEG
 
 
 #: Every file an index holds besides its manifest (a build with thumbnails and without GT priors).
@@ -60,21 +60,6 @@ INDEX_FILES = (
     "calibration_neighbours.npy",
     "calibration_coverages.npy",
 )
-
-
-@pytest.fixture(scope="session")
-def real_refs(tmp_path_factory: pytest.TempPathFactory, camvid: Path) -> Path:
-    root = tmp_path_factory.mktemp("refs20")
-    link_frames(camvid, root, "0006R0_*.png", 12)
-    link_frames(camvid, root, "0016E5_*.png", 8)
-    return root
-
-
-@pytest.fixture(scope="session")
-def real_index(tmp_path_factory: pytest.TempPathFactory, real_refs: Path, weights_dir: Path) -> Path:
-    out = tmp_path_factory.mktemp("idx") / "index"
-    build_index(real_refs, out, SEG, "thumbnail", weights_dir=weights_dir, batch_size=4, progress=False)
-    return out
 
 
 @needs_assets

@@ -51,6 +51,7 @@ from app.core.checks import CoreInputError
 from app.core.fusion import (
     FusionResult,
     Logits,
+    QueryLogits,
     ResizedLogits,
     argmax_labels,
     class_sigma,
@@ -59,6 +60,8 @@ from app.core.fusion import (
     fusion_inputs,
     logit_columns,
     omega_and_gain,
+    query_columns,
+    query_dense,
     union_mask,
 )
 
@@ -207,7 +210,7 @@ def log_prob_update(
 
 
 def fused_labels(
-    query_logits: NDArray[np.floating],
+    query_logits: QueryLogits,
     template_logits: Logits,
     beta: float,
     mask: NDArray[np.bool_],
@@ -222,16 +225,15 @@ def fused_labels(
     at exact ties.
     """
     w_q = query_weight(beta, pooling)
-    q = np.asarray(query_logits, dtype=np.float32)
-    n_classes = q.shape[0]
-    base = argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
+    q = query_logits
+    base = argmax_labels(query_dense(q)) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
     labels = base.copy()
     if beta <= 0.0:
         return labels
     idx = np.flatnonzero(mask)
     if idx.size == 0:
         return labels
-    qm = np.take(q.reshape(n_classes, -1), idx, axis=1)
+    qm = query_columns(q, idx)
     sm = logit_columns(template_logits, idx)
     labels.reshape(-1)[idx] = argmax_labels(w_q * qm + np.float32(beta) * sm)
     return labels
@@ -245,7 +247,7 @@ WEIGHT_RULES = ("least", "both", "evidence")
 
 
 def least_sufficient_weight(
-    query_logits: NDArray[np.floating],
+    query_logits: QueryLogits,
     template_logits: Logits,
     mask: NDArray[np.bool_],
     coverage_l: NDArray[np.floating],
@@ -273,9 +275,9 @@ def least_sufficient_weight(
     test: the prior must no longer explain its anomaly (rule ``"both"`` of ``calibrated_fusion``).
     """
     query_weight(0.0, pooling)  # validates the pooling
-    q = np.asarray(query_logits, dtype=np.float32)
+    q = query_logits
     n_classes = q.shape[0]
-    a_q = argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
+    a_q = argmax_labels(query_dense(q)) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
     ref = np.asarray(reference_deviations, dtype=np.float64)
     cl = np.asarray(coverage_l, dtype=np.float64)
     n_pix = a_q.size
@@ -286,24 +288,24 @@ def least_sufficient_weight(
     beta_p = prior_weight(p_value(coverage_deviation(counts_q / n_pix, cl), ref), ref.size, alpha)
     if (beta_p == 0.0 and not use_prior) or not mask.any():  # it passes, or the prior has nothing to act on
         return 0.0, a_q.copy()
-    flat_q = q.reshape(n_classes, -1)
     # Each class's fused score is linear in beta, so a pixel with the same label at beta = 0 and at
     # beta = 1 keeps it for every weight in between: only the others ("hot") are recomputed per try.
     # Only their template logits are needed (a ResizedLogits forms no others).
     if pooling == "log-linear" and template_labels is not None:  # at beta = 1 the answer is the template's
         hot = np.flatnonzero(mask & (a_q != np.asarray(template_labels)))
-        if isinstance(template_logits, ResizedLogits):  # the query's columns and S - Q in one pass
+        if isinstance(template_logits, ResizedLogits) and isinstance(q, np.ndarray):  # both in one pass
             qh, step = template_logits.columns_and_step(q, hot)
-        else:
-            qh = np.take(flat_q, hot, axis=1)
+        else:  # the same values: a gather of the query's columns (on its device), the template's at them
+            qh = query_columns(q, hot)
             step = logit_columns(template_logits, hot) - qh
     else:
         idx = np.flatnonzero(mask)
         s_idx = logit_columns(template_logits, idx)
-        at_1 = argmax_labels(query_weight(1.0, pooling) * np.take(flat_q, idx, axis=1) + s_idx)
-        changes = a_q.reshape(-1)[idx] != at_1
-        hot, sh = idx[changes], np.take(s_idx, np.flatnonzero(changes), axis=1)
-        qh = np.take(flat_q, hot, axis=1)  # (C, N) in C order, so that each try's argmax streams by class
+        q_idx = query_columns(q, idx)
+        at_1 = argmax_labels(query_weight(1.0, pooling) * q_idx + s_idx)
+        changes = np.flatnonzero(a_q.reshape(-1)[idx] != at_1)
+        hot, sh = idx[changes], np.take(s_idx, changes, axis=1)
+        qh = np.take(q_idx, changes, axis=1)  # (C, N) in C order, so that each try's argmax streams by class
         # w_q Q + beta S as Q + beta D: one product and one sum per try
         step = sh - qh if pooling == "log-linear" else sh
     rest = counts_q - np.bincount(a_q.reshape(-1)[hot], minlength=n_classes)[:n_classes]
@@ -378,11 +380,11 @@ def normalised_entropy(columns: NDArray[np.floating]) -> NDArray[np.float32]:
 
 
 def _entropy_at(
-    q: NDArray[np.float32], mask: NDArray[np.bool_]
+    q: QueryLogits, mask: NDArray[np.bool_]
 ) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32]]:
     """The flat indices of ``mask``, the query's logit columns there and their normalised entropies."""
     idx = np.flatnonzero(mask)
-    qm = np.take(q.reshape(q.shape[0], -1), idx, axis=1)
+    qm = query_columns(q, idx)
     return idx, qm, normalised_entropy(qm)
 
 
@@ -403,7 +405,7 @@ def uncertainty_update(
 
 
 def uncertainty_labels(
-    query_logits: NDArray[np.floating],
+    query_logits: QueryLogits,
     template_logits: Logits,
     mask: NDArray[np.bool_],
     query_labels: NDArray[np.integer] | None = None,
@@ -415,8 +417,9 @@ def uncertainty_labels(
     The two logsumexps are one number per pixel, so the labels need only ``(1 - w) Q + w S``. Returns the
     labels and the (H, W) weights (0 outside ``mask``).
     """
-    q = np.asarray(query_logits, dtype=np.float32)
-    labels = (argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)).copy()
+    q = query_logits
+    base = argmax_labels(query_dense(q)) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
+    labels = base.copy()
     weights = np.zeros(q.shape[1:], dtype=np.float32)
     if not mask.any():
         return labels, weights
@@ -431,7 +434,7 @@ def uncertainty_labels(
 
 
 def calibrated_fusion(
-    query_logits: NDArray[np.floating],
+    query_logits: QueryLogits,
     template_logits: Logits,
     coverage_k: NDArray[np.floating] | Sequence[float],
     coverage_l: NDArray[np.floating] | Sequence[float],
@@ -488,7 +491,7 @@ def calibrated_fusion(
 
     if rule not in WEIGHT_RULES:
         raise CoreInputError(f"rule must be one of {WEIGHT_RULES}, got {rule!r}")
-    a_q = argmax_labels(q) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
+    a_q = argmax_labels(query_dense(q)) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
     if template_labels is not None:
         a_s = np.asarray(template_labels, dtype=np.int64)
     else:
@@ -540,13 +543,14 @@ def calibrated_fusion(
         if confidence_fails(p_conf, np.asarray(reference_confidences).size):
             labels, pixel_weights = uncertainty_labels(q, s, union, a_q)
             beta = float(pixel_weights[union].mean()) if union.any() else 0.0
-    if not with_logits:
+    q_dense = query_dense(q) if with_logits else None  # the whole map, only for the paper's diagnostics
+    if q_dense is None:
         fused = None
     elif pixel_weights is not None:
-        fused = uncertainty_update(q, dense_logits(s), union)
+        fused = uncertainty_update(q_dense, dense_logits(s), union)
     else:
-        fused = log_prob_update(q, dense_logits(s), beta, union, pooling)
-    sigma_q = class_sigma(q, a_q, fallback) if with_logits else None
+        fused = log_prob_update(q_dense, dense_logits(s), beta, union, pooling)
+    sigma_q = None if q_dense is None else class_sigma(q_dense, a_q, fallback)
     sigma_s = class_sigma(dense_logits(s), a_s, fallback) if with_logits else None
     ones = np.ones(n_classes)
     omega, _ = omega_and_gain(cov_q, ck, cl, ones, ones, h * w)  # omega does not depend on the spreads

@@ -25,18 +25,27 @@ class CoreInputError(UserError, ValueError):
     code = "invalid_array"
 
 
+def logits_shape(shape: tuple[int, ...], name: str) -> None:
+    """Check the shape of a (C, H, W) logit map: at least 2 classes and one pixel."""
+    if len(shape) != 3:
+        raise CoreInputError(f"{name} must be a (C, H, W) logit array, got shape {shape} (rank {len(shape)})")
+    if shape[0] < 2 or shape[1] < 1 or shape[2] < 1:
+        raise CoreInputError(f"{name} needs at least 2 classes and 1x1 pixels, got shape {shape}")
+
+
+#: What a non-finite logit map is told (the same words wherever the map is held).
+NOT_FINITE = "contains NaN or inf; the segmenter output must be finite"
+
+
 def logits_chw(x: NDArray[np.floating], name: str) -> NDArray[np.floating]:
     """Check a (C, H, W) float logit map and return it (no copy)."""
     arr = np.asarray(x)
-    if arr.ndim != 3:
-        raise CoreInputError(f"{name} must be a (C, H, W) logit array, got shape {arr.shape} (rank {arr.ndim})")
-    if not np.issubdtype(arr.dtype, np.floating):
+    if arr.ndim == 3 and not np.issubdtype(arr.dtype, np.floating):
         raise CoreInputError(f"{name} must be a float array, got dtype {arr.dtype}")
-    if arr.shape[0] < 2 or arr.shape[1] < 1 or arr.shape[2] < 1:
-        raise CoreInputError(f"{name} needs at least 2 classes and 1x1 pixels, got shape {arr.shape}")
+    logits_shape(arr.shape, name)
     finite = kernels.all_finite(arr) if arr.dtype == np.float32 and arr.flags.c_contiguous else np.isfinite(arr).all()
     if not finite:
-        raise CoreInputError(f"{name} contains NaN or inf; the segmenter output must be finite")
+        raise CoreInputError(f"{name} {NOT_FINITE}")
     return arr
 
 
@@ -74,7 +83,7 @@ def target_classes(road_class: int | Sequence[int], n_classes: int) -> tuple[int
     return tuple(out)
 
 
-def same_shape(a: NDArray[np.generic], b: HasShape, name_a: str, name_b: str) -> None:
+def same_shape(a: HasShape, b: HasShape, name_a: str, name_b: str) -> None:
     if a.shape != b.shape:
         raise CoreInputError(
             f"{name_a} {a.shape} and {name_b} {b.shape} must have the same (C, H, W); "

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -218,15 +218,53 @@ def logit_columns(x: Logits, idx: NDArray[np.integer]) -> NDArray[np.float32]:
     return np.take(arr.reshape(arr.shape[0], -1), idx, axis=1)
 
 
+class LogitMap(Protocol):
+    """A (C, H, W) map of finite float32 logits kept where the network left them (a GPU's memory, say).
+
+    The fusion reads the query's logits only at the pixels it may change, so such a map hands out
+    columns (one gather there, and a copy of those alone) and the whole map only where a caller asks for
+    the fused logits. Its holder checks that it is finite, as ``checks.logits_chw`` does for an array.
+    """
+
+    @property
+    def shape(self) -> tuple[int, int, int]: ...
+
+    def columns(self, idx: NDArray[np.int64]) -> NDArray[np.float32]:
+        """(C, N) float32 logits at flat pixel indices ``idx``, C-contiguous (``np.take`` of the array)."""
+        ...
+
+    def dense(self) -> NDArray[np.float32]:
+        """The whole (C, H, W) map as a float32 array."""
+        ...
+
+
+#: The query as the fusion takes it: an array, or a ``LogitMap`` read where needed.
+QueryLogits = NDArray[np.floating] | LogitMap
+
+
+def query_dense(q: QueryLogits) -> NDArray[np.float32]:
+    """The whole (C, H, W) float32 map of either form."""
+    return np.asarray(q, dtype=np.float32) if isinstance(q, np.ndarray) else q.dense()
+
+
+def query_columns(q: QueryLogits, idx: NDArray[np.integer]) -> NDArray[np.float32]:
+    """(C, N) float32 query logits of either form at flat pixel indices ``idx`` (C-contiguous)."""
+    ix = np.asarray(idx, dtype=np.int64)
+    if isinstance(q, np.ndarray):
+        arr = np.asarray(q, dtype=np.float32)
+        return np.take(arr.reshape(arr.shape[0], -1), ix, axis=1)
+    return q.columns(ix)
+
+
 def fusion_inputs(
-    query_logits: NDArray[np.floating],
+    query_logits: QueryLogits,
     template_logits: Logits,
     coverage_k: NDArray[np.floating] | Sequence[float],
     coverage_l: NDArray[np.floating] | Sequence[float],
     road_class: int | Sequence[int],
     sigma_fallback: NDArray[np.floating] | Sequence[float] | None,
 ) -> tuple[
-    NDArray[np.floating],
+    QueryLogits,
     Logits,
     NDArray[np.float64],
     NDArray[np.float64],
@@ -234,7 +272,12 @@ def fusion_inputs(
     NDArray[np.float64] | None,
 ]:
     """The checks every fusion entry point makes: (Q, S, C_k, C_l, targets, sigma fallback)."""
-    q = checks.logits_chw(query_logits, "query_logits")
+    q: QueryLogits
+    if isinstance(query_logits, np.ndarray) or not hasattr(query_logits, "columns"):
+        q = checks.logits_chw(query_logits, "query_logits")  # type: ignore[arg-type]
+    else:  # a LogitMap: its holder checked it is finite
+        checks.logits_shape(tuple(query_logits.shape), "query_logits")
+        q = query_logits
     s: Logits
     if isinstance(template_logits, ResizedLogits):  # finite where stored, so finite once resized
         checks.logits_chw(template_logits.small, "template_logits")
@@ -456,7 +499,7 @@ def paper_literal_update(
 
 
 def similar_place_fusion(
-    query_logits: NDArray[np.floating],
+    query_logits: QueryLogits,
     template_logits: Logits,
     coverage_k: NDArray[np.floating] | Sequence[float],
     coverage_l: NDArray[np.floating] | Sequence[float],
@@ -486,9 +529,10 @@ def similar_place_fusion(
         >>> bool(r.road_mask.all()), bool(np.array_equal(r.logits, q))
         (True, True)
     """
-    q, s_in, ck, cl, targets, fallback = fusion_inputs(
+    q_in, s_in, ck, cl, targets, fallback = fusion_inputs(
         query_logits, template_logits, coverage_k, coverage_l, road_class, sigma_fallback
     )
+    q = query_dense(q_in)
     s = dense_logits(s_in)
     n_classes, h, w = q.shape
     if variant not in VARIANTS:

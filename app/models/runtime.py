@@ -46,9 +46,12 @@ from app.execution import (
     DEFAULT_BATCH_WAIT_MS,
     DEFAULT_DEVICE,
     DEFAULT_PRECISION,
+    DEFAULT_PRIORS,
     DEFAULT_RUNTIME,
+    PRIORS_BACKENDS,
     BatchMax,
     Precision,
+    PriorsBackend,
     RuntimeName,
 )
 from app.models.batching import BatchingForward, Forward, batch_size_for
@@ -90,6 +93,8 @@ class Execution:
     #: Computations that may run the network at once (the service's ``max_concurrency``): OpenVINO keeps one
     #: stream for each, so two requests run side by side rather than one after the other.
     concurrency: int = 1
+    #: Where the priors' passes over every pixel run (``app.execution.PriorsBackend``).
+    priors: PriorsBackend = DEFAULT_PRIORS
 
     @classmethod
     def of(cls, args: Any) -> Execution:
@@ -119,6 +124,15 @@ def resolve_device(spec: str) -> torch.device:
     if dev.index is not None and dev.index >= torch.cuda.device_count():
         raise ModelError(f"device {spec!r} does not exist: this machine has {torch.cuda.device_count()} CUDA GPU(s)")
     return dev
+
+
+def resolve_priors(spec: PriorsBackend, device: torch.device) -> Literal["numpy", "torch"]:
+    """``auto`` -> torch where the network runs on a GPU (its logits stay there), else NumPy."""
+    if spec not in PRIORS_BACKENDS:
+        raise ModelError(f"unknown priors backend {spec!r}; use {', '.join(PRIORS_BACKENDS)}")
+    if spec == "auto":
+        return "torch" if device.type == "cuda" else "numpy"
+    return spec
 
 
 def _importable(*modules: str) -> bool:
@@ -183,7 +197,11 @@ def _disagreement(got: NDArray[np.floating], ref: NDArray[np.floating]) -> str |
 
 
 class EagerForward:
-    """The module on a device in a precision; inputs come from and outputs go back to the CPU as float32."""
+    """The module on a device in a precision; inputs come from the CPU, outputs stay on the device as float32.
+
+    ``Segmenter.run`` brings them to the CPU after restoring the image's size there; ``Segmenter.run_on_device``
+    leaves the logits where they are, for priors that run on the device (``app.models.device_logits``).
+    """
 
     def __init__(self, module: nn.Module, device: torch.device, precision: Precision = "fp32") -> None:
         self.device = device
@@ -196,9 +214,7 @@ class EagerForward:
         x = x.to(self.device, self.dtype, non_blocking=True)
         out = self._fwf(x) if callable(self._fwf) else self.module(x)
         logits, feats = (out[0], out[1]) if isinstance(out, tuple | list) else (out, None)
-        if self.device.type == "cpu" and self.dtype == torch.float32:
-            return logits, feats
-        return logits.float().cpu(), (None if feats is None else feats.float().cpu())
+        return logits.float(), (None if feats is None else feats.float())
 
     def describe(self) -> str:
         return f"eager PyTorch {torch.__version__} on {self.device}" + (", fp16" if self.dtype == torch.float16 else "")
@@ -334,7 +350,7 @@ class ExportedForward:
     def _check(self, sess: Session, shape: tuple[int, int]) -> None:
         """The session must give the eager network's logits and labels on the probe input."""
         x = _probe(shape)
-        why = _disagreement(sess(x.numpy())[0], self.eager(x)[0].numpy())
+        why = _disagreement(sess(x.numpy())[0], self.eager(x)[0].cpu().numpy())
         if why:
             raise ModelError(f"the export disagrees with the network: {why}")
 
@@ -433,7 +449,7 @@ class CompiledForward:
             return self.eager(x)
         xd = x.to(self.eager.device)
         outs = [self._compiled(xd[i : i + 1]) for i in range(x.shape[0])]  # compiled for batch 1
-        return torch.cat([o[0] for o in outs]).cpu(), torch.cat([o[1] for o in outs]).cpu()
+        return torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs])
 
     def prepare(self, shape: tuple[int, int]) -> bool:
         """Compile one input shape now (checked against eager); False where it could not be used."""
@@ -445,7 +461,7 @@ class CompiledForward:
         try:
             with _EXPORTING, torch.inference_mode():  # one compile at a time, as for exports
                 got = self._compiled(x.to(self.eager.device))[0].cpu().numpy()
-                why = _disagreement(got, self.eager(x)[0].numpy())
+                why = _disagreement(got, self.eager(x)[0].cpu().numpy())
             if why:
                 raise ModelError(f"the compiled network disagrees with the eager one: {why}")
         except Exception as e:

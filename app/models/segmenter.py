@@ -179,9 +179,18 @@ class Segmenter:
     def num_classes(self) -> int:
         return len(self.class_names)
 
-    @torch.inference_mode()
     def run(self, images: Sequence[Image]) -> SegmenterOutput:
         """Run a batch of same-size images; logits at their size, plus encoder features if any."""
+        logits, features = self.run_on_device(images)
+        return SegmenterOutput(np.ascontiguousarray(logits.cpu().numpy(), dtype=np.float32), features)
+
+    @torch.inference_mode()
+    def run_on_device(self, images: Sequence[Image]) -> tuple[Tensor, Tensor | None]:
+        """As ``run``, with the (N, C, H, W) float32 logits left on the network's device (features on the CPU).
+
+        The size is restored there too: on a GPU the resize back to the image is cheap, and the logits
+        (13 MB at 480x360) need never be copied where only their labels and a few pixels are read.
+        """
         if not images:
             raise ModelError("run() needs at least one image")
         imgs = [check_image(im) for im in images]
@@ -195,7 +204,7 @@ class Segmenter:
                 f"{self.name} returned logits of shape {tuple(logits.shape)}; expected (N, {self.num_classes}, H, W)"
             )
         out = self.preprocessing.restore(logits.float(), h, w)
-        return SegmenterOutput(np.ascontiguousarray(out.numpy(), dtype=np.float32), features)
+        return out, (None if features is None else features.cpu())
 
     def logits(self, image: Image) -> NDArray[np.float32]:
         """(H, W, 3) uint8 -> (C, H, W) float32."""
