@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.execution import RUNTIMES
+from app.execution import DEFAULT_PRIORS, PRIORS_BACKENDS, RUNTIMES
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -90,13 +90,19 @@ WEIGHTS_HELP = (
 )
 
 
-def _execution(parser: argparse.ArgumentParser, runtime: str) -> None:
-    """--device, --runtime, --precision: where and how a built-in network runs (app/models/runtime.py)."""
+def _execution(parser: argparse.ArgumentParser, runtime: str, priors: bool = True) -> None:
+    """--device, --runtime, --precision (and --priors, where queries are answered): where and how a built-in
+    network runs (app/models/runtime.py)."""
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default auto: a GPU if present)")
     parser.add_argument("--runtime", default=runtime, choices=RUNTIMES,
                         help=f"what runs a built-in network: eager PyTorch, OpenVINO or ONNX Runtime (CPU), "
                         f"torch.compile, or auto (OpenVINO on the CPU, eager on a GPU); default {runtime}")  # fmt: skip
     parser.add_argument("--precision", default="fp32", choices=("fp32", "fp16"), help="fp16 on a CUDA device only")
+    if not priors:
+        return
+    parser.add_argument("--priors", default=DEFAULT_PRIORS, choices=PRIORS_BACKENDS,
+                        help="where the priors' passes over every pixel run: numpy (host), torch (the network's "
+                        "device), or auto (torch on a GPU, NumPy on the CPU); the answers agree")  # fmt: skip
 
 
 def _keep_versions(parser: argparse.ArgumentParser) -> None:
@@ -188,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--engine", default="local", help="local (this process) or ray (a Ray Data actor pool; extra [ray])")
     b.add_argument("--workers", type=int, default=None, help="Ray actors, each with the network loaded (default 2)")
     b.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local instance)")
-    _execution(b, "eager")  # the references' logits come from the reference runtime
+    _execution(b, "eager", priors=False)  # the references' logits come from the reference runtime
     _keep_versions(b)
     b.set_defaults(func=_cmd_index)
     add = isub.add_parser("add", help="a new version with more references: only the new images run the network")

@@ -313,7 +313,7 @@ def test_probes_metrics_version(client: TestClient) -> None:
     assert v["product"] == "simplace" and v["index"]["references"] == 24
     assert v["fusion"] == {"alpha": 0.05, "confidence_test": True, "classes": ["road"], "reference_fit": "crop",
                            "calibration_values": {"coverage": 24, "correction": 24, "confidence": 24},
-                           "tests_can_fire": True}  # fmt: skip
+                           "tests_can_fire": True, "priors_backend": "numpy"}  # fmt: skip
     assert v["index"]["manifest"]["format_version"] == 4 and v["index"]["calibration"] == "references"
 
 

@@ -39,6 +39,14 @@ def test_segment_writes_masks_and_overlays(tmp_path: Path) -> None:
     )
     assert r.returncode == 0, r.stderr
     assert np.asarray(Image.open(tmp_path / "out2" / "q_0000.png")).shape == (60, 80)
+    # the priors' passes in torch give the same mask, byte for byte
+    r = run("segment", str(imgs / "q_0000.png"), "--index", str(index), "-o", str(tmp_path / "out3"), "--k", "2",
+            "--l", "4", "--priors", "torch")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out3" / "q_0000.png").read_bytes() == (tmp_path / "out2" / "q_0000.png").read_bytes()
+    r = run("segment", str(imgs / "q_0000.png"), "--index", str(index), "-o", str(tmp_path), "--priors", "gpu")
+    assert r.returncode == 2
+    assert "argument --priors: invalid choice: 'gpu' (choose from 'auto', 'numpy', 'torch')" in r.stderr
 
 
 def test_build_takes_the_classes_the_fusion_updates(tmp_path: Path) -> None:

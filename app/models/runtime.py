@@ -99,7 +99,7 @@ class Execution:
     @classmethod
     def of(cls, args: Any) -> Execution:
         """From a command's ``--device``, ``--runtime`` and ``--precision`` (app/cli.py)."""
-        return cls(str(args.device), args.runtime, args.precision)
+        return cls(str(args.device), args.runtime, args.precision, priors=getattr(args, "priors", DEFAULT_PRIORS))
 
 
 #: What offline work (building, evaluating) uses unless told otherwise: eager PyTorch, the reference.

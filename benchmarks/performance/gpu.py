@@ -9,7 +9,9 @@ Run by ``gpu.sh`` on a GPU machine (``--device cpu`` for a dry run anywhere). In
    on CUDA, fp16 (with the share of labels fp16 changes against fp32 on the same frames).
 2. **The priors against the forward**, through the engine on ``--index``: per frame, the forward's
    milliseconds and the rest of a ``prior+query`` answer's (descriptor, search, template, fusion), from
-   the engine's own stage timings. The target: the priors at most 10 % of the forward.
+   the engine's own stage timings, by day and at night (where the fusion runs), with the per-pixel passes
+   in NumPy on the host and in torch on the device (``SIMPLACE_PRIORS_BACKEND``), taking turns, their
+   answers checked equal. The target: the priors at most 10 % of the forward with ``auto``'s backend.
 3. **The service**, by ``throughput.py`` on this device: requests/s and p50/p99 at 1, 2, 4 and 8 clients,
    without batching and with ``--batch``, one worker computing up to ``--batch`` requests at once.
 
@@ -37,8 +39,9 @@ import torch  # noqa: E402
 
 from app import imaging  # noqa: E402
 from app.engine import Engine  # noqa: E402
+from app.evaluation.conditions import apply_condition  # noqa: E402
 from app.models.registry import get_segmenter  # noqa: E402
-from app.models.runtime import Execution, resolve_device  # noqa: E402
+from app.models.runtime import Execution, resolve_device, resolve_priors  # noqa: E402
 
 NETWORKS = ("espnetv2-s2.0-cityscapes", "espnet-camvid", "espnet-cityscapes")
 
@@ -65,13 +68,13 @@ def bare_network(name: str, frames: list[np.ndarray], weights: Path | None, devi
             labels[prec] = []
             for x in xs:
                 t0 = time.perf_counter()
-                logits, _ = seg.forward_fn(x)  # the forward hands logits back on the CPU: a sync
+                logits = seg.forward_fn(x)[0].cpu()  # the logits handed back to the host: a sync
                 single.append(time.perf_counter() - t0)
                 labels[prec].append(logits.argmax(1).numpy())
             batched = []
             for _ in range(max(3, len(xs) // batch)):
                 t0 = time.perf_counter()
-                seg.forward_fn(xb)
+                seg.forward_fn(xb)[0].cpu()
                 batched.append(time.perf_counter() - t0)
         out[prec] = {
             "batch1_ms_p50": round(1e3 * statistics.median(single), 2),
@@ -86,21 +89,40 @@ def bare_network(name: str, frames: list[np.ndarray], weights: Path | None, devi
 
 
 def priors(index: Path, frames: list[np.ndarray], weights: Path | None, device: str) -> dict[str, Any]:
-    engine = Engine.from_index(index, weights, threads=1, verify=False, execution=Execution(device, "eager"))
-    engine.prepare()
-    rows: list[dict[str, float]] = []
-    for i, f in enumerate([frames[0], *frames]):
-        a = engine.analyse(f)
-        t0 = time.perf_counter()
-        engine.apply(a, "prior+query")
-        answer_ms = (time.perf_counter() - t0) * 1e3
-        if i == 0:
-            continue  # warm-up
-        t = dict(a.timings_ms)
-        rest = t.get("descriptor", 0.0) + t.get("search", 0.0) + answer_ms
-        rows.append({"forward_ms": t["forward"], "priors_ms": rest, "share": rest / t["forward"]})
-    med = {k: round(statistics.median(r[k] for r in rows), 3) for k in rows[0]}
-    return {"frames": len(rows), "median": med, "target_share": 0.10, "met": med["share"] <= 0.10}
+    """The priors against the forward, with their per-pixel passes in NumPy on the host and in torch on the
+    network's device (``SIMPLACE_PRIORS_BACKEND``), the two taking turns frame by frame, by day and at night
+    (where the fusion runs); each frame's two answers must be equal."""
+    engines = {b: Engine.from_index(index, weights, threads=1, verify=False,
+                                    execution=Execution(device, "eager", priors=b))  # type: ignore[arg-type]
+               for b in ("numpy", "torch")}  # fmt: skip
+    for e in engines.values():
+        e.prepare()
+    out: dict[str, Any] = {"auto": resolve_priors("auto", resolve_device(device))}
+    for condition in ("none", "night"):
+        seen = [apply_condition(f, condition, 4, seed=1) if condition != "none" else f for f in frames]
+        rows: dict[str, list[dict[str, float]]] = {b: [] for b in engines}
+        fused = 0
+        for i, f in enumerate([seen[0], *seen]):
+            answers = {}
+            for b, engine in engines.items():
+                a = engine.analyse(f)
+                t0 = time.perf_counter()
+                answers[b] = engine.apply(a, "prior+query")
+                answer_ms = (time.perf_counter() - t0) * 1e3
+                t = dict(a.timings_ms)
+                rest = t.get("descriptor", 0.0) + t.get("search", 0.0) + answer_ms
+                if i:  # the first frame warms up
+                    rows[b].append({"forward_ms": t["forward"], "priors_ms": rest, "total_ms": t["forward"] + rest,
+                                    "share": rest / t["forward"]})  # fmt: skip
+            if not np.array_equal(answers["numpy"].labels, answers["torch"].labels):
+                raise SystemExit(f"the two backends disagree on frame {i} ({condition})")
+            fused += i > 0 and answers["numpy"].extra["prior_weight"] > 0
+        medians = {b: {k: round(statistics.median(r[k] for r in rs), 3) for k in rs[0]} for b, rs in rows.items()}
+        out[condition] = {"frames": len(seen), "fused": int(fused), "answers_equal": True, **medians}
+    chosen = out["auto"]
+    out["target_share"] = 0.10
+    out["met"] = all(out[c][chosen]["share"] <= 0.10 for c in ("none", "night"))
+    return out
 
 
 def service(index: Path, images: Path, weights: Path | None, device: str, batch: int, seconds: float) -> dict[str, Any]:

@@ -60,6 +60,7 @@ async def version(service: ServiceDep, key: KeyDep) -> VersionResponse:
             "reference_fit": engine.reference_fit,
             "calibration_values": engine.null_sizes(),
             "tests_can_fire": engine.tests_can_fire,
+            "priors_backend": engine.priors,  # where the passes over every pixel run (SIMPLACE_PRIORS_BACKEND)
         },
     )
 
