@@ -247,6 +247,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "do not retrieve it (default: the place from the file name, as the build)")  # fmt: skip
     cal.add_argument("--place-pattern", default=None, help="regex whose first group is the place (as the build)")
     cal.add_argument("--name", default=None, help="what /version calls this calibration (default: the folder name)")
+    cal.add_argument("--geometry", default=None, metavar="HxW",
+                     help="no frames: the null for queries of this frame size (e.g. 375x1242) from the references' "
+                     "stored rows, seen through the window such a query sees of them")  # fmt: skip
     cal.add_argument("--clear", action="store_true", help="remove the camera calibration: back to the references'")
     cal.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
     cal.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")

@@ -1,6 +1,7 @@
 """Calibrate an index on a deployment's own camera: the default's null statistics from the fleet's frames.
 
     simplace index calibrate --index DIR --images FLEET_FRAMES [--meta CSV] [--name NAME]
+    simplace index calibrate --index DIR --geometry HxW [--name NAME]
     simplace index calibrate --index DIR --clear
 
 The default's tests ask how unusual a query is against frames where the network is known to work: the
@@ -13,6 +14,11 @@ part of the grid its aspect sees, ``Engine.reference_window``). Run on the refer
 the build's statistics, so the answers do not change. The index then carries the calibration (manifest
 ``camera_calibration``, ``/version``), queries of that camera's geometry are tested against it, and
 ``--clear`` returns to the references' own.
+
+Before a fleet has frames, ``--geometry HxW`` gives the null for its frame size from the index's stored rows
+alone (no forward): each reference is measured as a query of that size sees the references, through the
+window of its aspect (``statistics.null_through_window``), against the neighbours the build found for it.
+At the references' own geometry that is the build's null itself.
 """
 
 from __future__ import annotations
@@ -27,15 +33,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app import imaging
+from app.core import geometry
 from app.core.calibrated import coverage_deviation, prior_correction
 from app.core.fusion import argmax_labels, template_mean, union_mask
 from app.engine import Engine
 from app.errors import UserError
 from app.progress import Progress
-from app.store.index import write_camera_calibration
+from app.store.index import ReferenceIndex, write_camera_calibration
 from index_builder.build import scan_sources
 from index_builder.rows import downsample_logits
-from index_builder.statistics import CALIBRATION_K, CALIBRATION_L, CALIBRATION_SAMPLE
+from index_builder.statistics import CALIBRATION_K, CALIBRATION_L, CALIBRATION_SAMPLE, Calibration, null_through_window
 
 #: Fewer frames than this cannot reach the default's alpha = 0.05 (p-values start at 1 / (n + 1)).
 MIN_FRAMES = 20
@@ -111,13 +118,61 @@ def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern
     return info
 
 
+def parse_size(text: str) -> tuple[int, int]:
+    """``HxW`` (e.g. ``375x1242``) -> (H, W), or a CalibrationError saying what to give."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise CalibrationError(
+            f"--geometry takes a frame size as HxW, height first (e.g. 375x1242), got {text!r}"
+        ) from None
+    if min(h, w) < 1:
+        raise CalibrationError(f"--geometry needs a positive height and width, got {text!r}")
+    return h, w
+
+
+def calibrate_geometry(index: Path, size: tuple[int, int], name: str | None = None,
+                       progress: bool = True) -> dict[str, Any]:  # fmt: skip
+    """The null for queries of ``size`` (H, W) from the stored references (no frames); returns the manifest's entry."""
+    idx = ReferenceIndex(index)
+    rows = idx.statistics_rows()
+    if rows is None:
+        raise CalibrationError(f"{index} keeps no per-reference statistics (an older build): rebuild it, or "
+                               "calibrate on the camera's frames with --images")  # fmt: skip
+    grid = (int(idx.manifest["store_resolution"][0]), int(idx.manifest["store_resolution"][1]))
+    window = geometry.partial_window(grid, idx.reference_aspect, size)
+    cal = Calibration(rows["calibration_rows"], rows["calibration_neighbours"], rows["calibration_coverages"])
+    dev, corr = null_through_window(idx.logits, idx.coverage, cal, idx.fusion_classes, window, progress)
+    h, w = size
+    info = {
+        "name": name or f"geometry-{h}x{w}",
+        "images": len(idx.reference_null[2]),  # the references, measured as stored: no frame was read
+        "source": "references",
+        "tested": len(dev),
+        "image_size": [h, w],
+        "window": None if window is None else [[s.start, s.stop] for s in window],
+        "l": int(cal.neighbours.shape[1]),
+        "k": CALIBRATION_K,
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+    }
+    write_camera_calibration(index, [np.sort(dev), np.sort(corr), idx.reference_null[2]], info)
+    return info
+
+
 def main(args: argparse.Namespace) -> int:
     if args.clear:
         write_camera_calibration(args.index, None, {})
         print(f"{args.index}: camera calibration removed; the tests use the references' own statistics")
         return 0
+    if getattr(args, "geometry", None) is not None:
+        if args.images is not None:
+            raise CalibrationError("give --images (the camera's frames) or --geometry (its frame size), not both")
+        info = calibrate_geometry(args.index, parse_size(args.geometry), args.name)
+        print(f"{args.index}: calibrated for {info['image_size'][1]}x{info['image_size'][0]} frames from "
+              f"{info['tested']} references ({info['name']}); reload the service (SIGHUP) to use it")  # fmt: skip
+        return 0
     if args.images is None:
-        raise CalibrationError("give --images (the fleet camera's ordinary frames), or --clear")
+        raise CalibrationError("give --images (the fleet camera's ordinary frames), --geometry HxW, or --clear")
     info = calibrate(args.index, args.images, args.meta, args.place_pattern, args.name, args.weights_dir,
                      args.threads)  # fmt: skip
     print(f"{args.index}: calibrated on {info['images']} frames of {info['image_size'][1]}x{info['image_size'][0]} "

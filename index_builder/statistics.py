@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from app.core.calibrated import corrected_coverages, correction_between, coverage_deviation
 from app.core.fusion import argmax_labels, template_mean, union_mask
+from app.core.geometry import window_coverages
 from app.core.methods import DEFAULT_K, DEFAULT_L
 from app.progress import Progress
 from app.store.index import AUTO_EXACT_MAX, build_search_index, choose_search
@@ -316,3 +317,37 @@ def calibrate_shrunk(
         "had_no_value": int((sampled & missing).sum()),
     }
     return cal
+
+
+def null_through_window(
+    logits: NDArray[np.floating],
+    coverage: NDArray[np.floating],
+    cal: Calibration,
+    targets: Sequence[int],
+    window: tuple[slice, slice] | None,
+    progress: bool = False,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The calibrated references' (deviations, corrections) as queries seeing the references through ``window``
+    would have them: each against the neighbours it was calibrated against, its own labels, their coverages
+    and its template all read through the window (as ``Engine.neighbour_coverages`` and the template are for
+    such a query). ``window`` None (the references' own geometry) gives the build's values, unchanged."""
+    ok = np.flatnonzero(~np.isnan(cal.rows[:, 0]))
+    if window is None:
+        return cal.rows[ok, 0].copy(), cal.rows[ok, 1].copy()
+    rows, cols = window
+    n_classes = np.shape(coverage)[1]
+    seen = window_coverages(logits, window, n_classes)  # (n, C): every reference as the window shows it
+    dev, corr = np.empty(len(ok)), np.empty(len(ok))
+    bar = Progress(len(ok), "calibrating", enabled=progress)
+    for j, i in enumerate(ok):
+        keep = cal.neighbours[i][cal.neighbours[i] >= 0]
+        cl = seen[keep].mean(0)
+        a_i = argmax_labels(np.ascontiguousarray(logits[i][:, rows, cols], dtype=np.float32))
+        top_k = np.sort(keep[:CALIBRATION_K])
+        tmpl = template_mean(np.asarray(logits[top_k], dtype=np.float32))[:, rows, cols]
+        a_s = argmax_labels(np.ascontiguousarray(tmpl))
+        before, after = corrected_coverages(a_i, a_s, union_mask(a_i, a_s, targets), n_classes)
+        dev[j], corr[j] = coverage_deviation(seen[i], cl), correction_between(before, after, cl)
+        bar.update(1)
+    bar.close()
+    return dev, corr

@@ -14,7 +14,7 @@ from app import imaging
 from app.engine import Engine
 from app.store.index import CAMERA_FILES, ReferenceIndex, StoreError, read_manifest, resolve_index, verify_files
 from index_builder.build import build_index
-from index_builder.calibrate import CalibrationError, calibrate
+from index_builder.calibrate import CalibrationError, calibrate, calibrate_geometry
 from tests.conftest import REPO
 from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
 
@@ -111,3 +111,68 @@ def test_calibration_refuses_what_cannot_calibrate(index: Path, tmp_path: Path) 
     assert rc.returncode != 0 and "give --images" in rc.stderr
     assert read_manifest(index).get("camera_calibration") is None
     assert imaging.list_images(few)  # the frames are left as they were
+
+
+def test_a_geometry_calibration_is_the_references_null_seen_through_that_geometrys_window(
+    index: Path, tmp_path: Path
+) -> None:
+    before = ReferenceIndex(index)
+    eng = Engine.from_index(index)
+    queries = [synthetic_scene(900 + i) for i in range(3)]
+    answers = [Engine(before, eng.segmenter, eng.descriptor, alpha=0.1).query(q, k=3, l=8)[1] for q in queries]
+    # at the references' own geometry it is the build's null, value for value, and the answers do not move
+    info = calibrate_geometry(index, (48, 64), progress=False)
+    same = ReferenceIndex(index)
+    assert (info["name"], info["images"], info["source"], info["window"]) == ("geometry-48x64", 32, "references", None)
+    np.testing.assert_array_equal(same.calibration, before.calibration)
+    np.testing.assert_array_equal(same.corrections, before.corrections)
+    np.testing.assert_array_equal(same.confidence, before.confidence)
+    eng_same = Engine(same, eng.segmenter, eng.descriptor, alpha=0.1)
+    for q, r in zip(queries, answers, strict=True):
+        r2 = eng_same.query(q, k=3, l=8)[1]
+        assert np.array_equal(r2.labels, r.labels) and r2.extra == r.extra
+    # a 4:1 camera: each reference measured through the centred band such a query sees, against the
+    # neighbours the build found for it (an oracle from the stored arrays, NumPy's own argmax and bincount)
+    rc = _cli("--index", index, "--geometry", "32x128")
+    assert rc.returncode == 0, rc.stderr
+    assert "calibrated for 128x32 frames from 32 references (geometry-32x128)" in rc.stdout
+    wide = ReferenceIndex(index)
+    rows = before.statistics_rows()
+    assert rows is not None
+    logits = np.asarray(before.logits, dtype=np.float32)
+    assert before.manifest["store_resolution"] == [12, 16]
+    band = slice(4, 8)  # of the 12 stored rows of 4:3 frames, a 4:1 query sees the middle 4
+    assert wide.manifest["camera_calibration"]["window"] == [[band.start, band.stop], [0, 16]]
+    lab = logits[:, :, band].argmax(1)
+    n, c = len(before), logits.shape[1]
+    cov = np.stack([np.bincount(x.ravel(), minlength=c) / x.size for x in lab])
+    road = before.road_class
+    dev, corr = [], []
+    for i in range(n):
+        keep = rows["calibration_neighbours"][i]
+        keep = keep[keep >= 0]
+        cl = cov[keep].mean(0)
+        s = logits[np.sort(keep[:5])].mean(0)[:, band].argmax(0)
+        union = (lab[i] == road) | (s == road)
+        moved = np.where(union, s, lab[i])
+        after = np.bincount(moved.ravel(), minlength=c) / moved.size
+        dev.append(0.5 * np.abs(cov[i] - cl).sum())
+        corr.append(0.5 * np.abs(cov[i] - cl).sum() - 0.5 * np.abs(after - cl).sum())
+    np.testing.assert_allclose(wide.calibration, np.sort(dev), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(wide.corrections, np.sort(corr), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(wide.confidence, before.confidence)  # the references' own
+    assert not np.array_equal(wide.calibration, before.calibration)
+    # queries of that size are now of the calibrated geometry; the references' own 4:3 frames are not
+    eng_wide = Engine.from_index(index)
+    a, _ = eng_wide.query(np.ascontiguousarray(synthetic_scene(999, 96, 128)[36:68]), k=3, l=8)
+    dom = eng_wide.reference_domain(a).to_dict()
+    assert dom["same"] is True and dom["calibration"] == "geometry-32x128"
+    assert eng_wide.reference_domain(eng_wide.query(synthetic_scene(999), k=3, l=8)[0]).same is False
+    # what it refuses, saying what to give
+    rc = _cli("--index", index, "--geometry", "32by128")
+    assert rc.returncode != 0 and "--geometry takes a frame size as HxW, height first (e.g. 375x1242)" in rc.stderr
+    rc = _cli("--index", index, "--geometry", "32x128", "--images", tmp_path)
+    assert (
+        rc.returncode != 0
+        and "give --images (the camera's frames) or --geometry (its frame size), not both" in rc.stderr
+    )

@@ -938,6 +938,8 @@ class ReferenceIndex:
         self.calibration = np.load(root / "calibration.npy", allow_pickle=False)
         self.corrections = np.load(root / "corrections.npy", allow_pickle=False)
         self.confidence = np.load(root / "confidence.npy", allow_pickle=False)
+        #: the references' own null (calibration, corrections, confidence), whichever one the tests use
+        self.reference_null = (self.calibration, self.corrections, self.confidence)
         #: where the tests' null statistics come from: None (the references themselves) or a camera calibration
         self.camera_calibration: dict[str, Any] | None = self.manifest.get("camera_calibration")
         if self.camera_calibration:  # the deployment's own camera: the tests compare a query with its frames

@@ -36,7 +36,7 @@ from app.models.runtime import Execution, RuntimeName
 from app.store.index import MANIFEST, read_manifest, resolve_index
 from benchmarks.accuracy import prepare
 from index_builder.build import build_index
-from index_builder.calibrate import calibrate
+from index_builder.calibrate import calibrate, calibrate_geometry
 
 #: Table I's methods: the product's and the research variants it is compared with.
 METHODS = [m.name for m in (*PRODUCT, *research.variants.METHODS)]
@@ -91,13 +91,15 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
         descriptor: str, tag: str, methods: list[str] | None = None,
         protocol: str = "main", fusion: str | None = None, every: int = 1,
         every_ref: int = 1, camera: str = "none", reference_fit: Fit = DEFAULT_FIT,
-        calibrate_camera: bool = False, runtime: RuntimeName = "eager") -> dict[str, Any]:  # fmt: skip
+        calibrate_camera: bool = False, runtime: RuntimeName = "eager",
+        calibrate_geometry: bool = False) -> dict[str, Any]:  # fmt: skip
     data = prepare.data_dir(work, protocol)
     prepare.main(assets, data, protocol, every, every_ref)
     summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor,
                                "protocol": protocol, "fusion_classes": fusion, "camera": camera,
                                "reference_fit": reference_fit, "every": every, "every_ref": every_ref,
                                "calibrate_camera": calibrate_camera, "runtime": runtime,
+                               "calibrate_geometry": calibrate_geometry,
                                "networks": {}}  # fmt: skip
     for net in networks:
         idx = prepare.index_dir(work, net, descriptor, protocol, fusion)
@@ -109,6 +111,8 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
             print(f"built {idx} in {time.perf_counter() - t0:.0f} s", flush=True)
         if calibrate_camera:
             idx = _camera_calibrated(idx, data, work, camera, assets)
+        if calibrate_geometry:
+            idx = _geometry_calibrated(idx, data, camera)
         eng = Engine.from_index(idx, assets / "weights", verify=False, reference_fit=reference_fit,
                                 execution=Execution(runtime=runtime))  # fmt: skip
         eng.prepare()  # the runtime readied for the references' frame size, as the service does
@@ -147,6 +151,23 @@ def _camera_calibrated(idx: Path, data: Path, work: Path, camera: str, assets: P
     t0 = time.perf_counter()
     calibrate(cal_idx, frames, name=f"camera-{camera}", weights_dir=assets / "weights")
     print(f"calibrated {cal_idx} in {time.perf_counter() - t0:.0f} s", flush=True)
+    return cal_idx
+
+
+def _geometry_calibrated(idx: Path, data: Path, camera: str) -> Path:
+    """A copy of ``idx`` calibrated for the frame size of ``camera``'s queries from its stored references alone
+    (``index calibrate --geometry``, NOTES section 14.3): no frame is read beyond one query's size."""
+    first = sorted((data / "day").iterdir())[0]
+    img, _ = query_frame(first, data / "day_labels" / first.name, first.name, camera)
+    size = (int(img.shape[0]), int(img.shape[1]))
+    cal_idx = idx.with_name(f"{idx.name}-geometry-{size[0]}x{size[1]}")
+    if (resolve_index(cal_idx) / MANIFEST).is_file() and read_manifest(cal_idx).get("camera_calibration"):
+        return cal_idx
+    shutil.rmtree(cal_idx, ignore_errors=True)  # a copy an interrupted run left uncalibrated
+    shutil.copytree(idx, cal_idx)
+    t0 = time.perf_counter()
+    calibrate_geometry(cal_idx, size, progress=False)
+    print(f"calibrated {cal_idx} for {size[1]}x{size[0]} in {time.perf_counter() - t0:.0f} s", flush=True)
     return cal_idx
 
 
@@ -196,6 +217,8 @@ def main() -> None:
                     help="how references are laid onto a query of another aspect (app/core/geometry.py)")  # fmt: skip
     ap.add_argument("--calibrate-camera", action="store_true",
                     help="use a copy of the index calibrated on the references as --camera takes them")  # fmt: skip
+    ap.add_argument("--calibrate-geometry", action="store_true",
+                    help="use a copy of the index calibrated for --camera's frame size (no frames)")  # fmt: skip
     ap.add_argument("--every", type=int, default=1, help="every n-th query frame (a smoke run: not Table I)")
     ap.add_argument("--every-ref", type=int, default=1,
                     help="every n-th reference frame (a smoke run, or a small reference set; give it its own --work: "
@@ -208,7 +231,7 @@ def main() -> None:
     summary = run(args.assets, args.work, args.networks.split(","), args.k, args.l, args.severity, columns,
                   args.descriptor, args.tag, args.methods.split(",") if args.methods else None,
                   args.protocol, args.fusion_classes, args.every, args.every_ref, args.camera,
-                  args.reference_fit, args.calibrate_camera, args.runtime)  # fmt: skip
+                  args.reference_fit, args.calibrate_camera, args.runtime, args.calibrate_geometry)  # fmt: skip
     summary["command"] = " ".join(sys.argv)
     out = args.results / args.tag
     out.mkdir(parents=True, exist_ok=True)
