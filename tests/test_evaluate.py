@@ -194,6 +194,27 @@ def test_accuracy_protocols_never_index_a_query_drive(protocol: str, assets: Pat
         )
 
 
+@needs_assets
+def test_a_protocol_laid_out_again_with_another_selection_holds_only_that_selection(
+    assets: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # a work folder laid out for every frame, then for every 3rd, must evaluate 57 frames, not 171
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("prepare", ROOT / "benchmarks" / "accuracy" / "prepare.py")
+    assert spec is not None and spec.loader is not None
+    prepare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(prepare)
+    prepare.main(assets, tmp_path, "main")
+    assert len(list((tmp_path / "day").iterdir())) == 171
+    capsys.readouterr()
+    prepare.main(assets, tmp_path, "main", every=3, every_ref=4)
+    said = capsys.readouterr().out
+    assert "day: 57 frames in" in said and "(114 left from another selection removed)" in said
+    for group, n in (("day", 57), ("refs", 102), ("dusk", 21)):
+        assert len(list((tmp_path / group).iterdir())) == n == len(list((tmp_path / f"{group}_labels").iterdir()))
+
+
 def test_protocol_layout_refuses_a_folder_without_the_asset_index(tmp_path: Path) -> None:
     run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "accuracy" / "prepare.py"), str(tmp_path),
                           str(tmp_path / "out")], capture_output=True, text=True, timeout=60)  # fmt: skip

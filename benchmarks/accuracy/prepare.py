@@ -74,13 +74,24 @@ def main(assets: Path, out: Path, protocol: str = "main", every: int = 1, every_
         img_dir.mkdir(parents=True, exist_ok=True)
         lab_dir.mkdir(parents=True, exist_ok=True)
         n = 0
+        wanted = set()
         for r in [r for r in rows if keep(r)][:: every_ref if group == "refs" else every]:
             name = Path(r["image"]).name
+            wanted.add(name)
             for src, dst in ((camvid / r["image"], img_dir / name), (camvid / r["label"], lab_dir / name)):
                 if not dst.exists():
                     dst.symlink_to(src.resolve())
             n += 1
-        print(f"{group}: {n} frames in {img_dir}")
+        # a folder laid out before with another --every keeps links this run did not ask for: they go, so
+        # that the folder holds this protocol's frames and no others (what is evaluated is what is printed)
+        stale = 0
+        for folder in (img_dir, lab_dir):
+            for link in folder.iterdir():
+                if link.name not in wanted and link.is_symlink():
+                    link.unlink()
+                    stale += folder is img_dir
+        note = f" ({stale} left from another selection removed)" if stale else ""
+        print(f"{group}: {n} frames in {img_dir}{note}")
 
 
 if __name__ == "__main__":
