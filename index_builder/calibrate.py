@@ -33,7 +33,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app import imaging
-from app.core import geometry
 from app.core.calibrated import coverage_deviation, prior_correction
 from app.core.fusion import argmax_labels, template_mean, union_mask
 from app.engine import Engine
@@ -42,7 +41,7 @@ from app.progress import Progress
 from app.store.index import ReferenceIndex, write_camera_calibration
 from index_builder.build import scan_sources
 from index_builder.rows import downsample_logits
-from index_builder.statistics import CALIBRATION_K, CALIBRATION_L, CALIBRATION_SAMPLE, Calibration, null_through_window
+from index_builder.statistics import CALIBRATION_K, CALIBRATION_L, CALIBRATION_SAMPLE, Calibration, geometry_null
 
 #: Fewer frames than this cannot reach the default's alpha = 0.05 (p-values start at 1 / (n + 1)).
 MIN_FRAMES = 20
@@ -140,22 +139,10 @@ def calibrate_geometry(index: Path, size: tuple[int, int], name: str | None = No
         raise CalibrationError(f"{index} keeps no per-reference statistics (an older build): rebuild it, or "
                                "calibrate on the camera's frames with --images")  # fmt: skip
     grid = (int(idx.manifest["store_resolution"][0]), int(idx.manifest["store_resolution"][1]))
-    window = geometry.partial_window(grid, idx.reference_aspect, size)
     cal = Calibration(rows["calibration_rows"], rows["calibration_neighbours"], rows["calibration_coverages"])
-    dev, corr = null_through_window(idx.logits, idx.coverage, cal, idx.fusion_classes, window, progress)
-    h, w = size
-    info = {
-        "name": name or f"geometry-{h}x{w}",
-        "images": len(idx.reference_null[2]),  # the references, measured as stored: no frame was read
-        "source": "references",
-        "tested": len(dev),
-        "image_size": [h, w],
-        "window": None if window is None else [[s.start, s.stop] for s in window],
-        "l": int(cal.neighbours.shape[1]),
-        "k": CALIBRATION_K,
-        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-    }
-    write_camera_calibration(index, [np.sort(dev), np.sort(corr), idx.reference_null[2]], info)
+    arrays, info = geometry_null(idx.logits, idx.coverage, idx.reference_null[2], cal, idx.fusion_classes, grid,
+                                 idx.reference_aspect, size, name, progress)  # fmt: skip
+    write_camera_calibration(index, arrays, info)
     return info
 
 

@@ -25,6 +25,7 @@ from app.models.registry import get_segmenter
 from app.models.segmenter import Segmenter
 from app.progress import Progress
 from app.store.index import (
+    CAMERA_FILES,
     MANIFEST,
     BuildPlan,
     IndexWriter,
@@ -62,6 +63,7 @@ from index_builder.statistics import (
     calibrate_all,
     calibrate_grown,
     calibrate_shrunk,
+    geometry_null,
 )
 
 #: Rows copied from the parent version between checkpoints.
@@ -108,8 +110,9 @@ def _refuse_research_index(parent: ReferenceIndex, what: str) -> None:
 def _copy_rows(parent: ReferenceIndex, writer: IndexWriter, old_ids: NDArray[np.int64], progress: bool) -> None:
     """Rows ``0..len(old_ids)`` of the new version from the parent's ``old_ids``, checkpointed as they go."""
     n = len(old_ids)
+    # the references' own confidences (``parent.confidence`` is a camera calibration's frames' where it has one)
     sources = {"logits": parent.logits, "coverage": parent.coverage, "descriptors": parent.descriptors,
-               "confidence": parent.confidence}  # fmt: skip
+               "confidence": parent.reference_null[2]}  # fmt: skip
     if parent.thumbnails is not None:
         sources["thumbnails"] = parent.thumbnails
     bar = Progress(n, "copying references", initial=min(writer.done, n), enabled=progress)
@@ -232,7 +235,7 @@ def add_references(
         EngineOptions(engine, workers).manifest(),
         report,
     )
-    _drop_camera_calibration_note(parent)
+    _carry_camera_calibration(parent, writer, plan, extra, manifest, progress)
     skipped_all = list(parent.manifest.get("skipped", [])) + skipped
     return publish(writer, extra, manifest, parent.manifest["search"]["requested"], skipped_all, changes, keep_versions)
 
@@ -259,13 +262,34 @@ def _switch_to_unswitched(
     return index
 
 
-def _drop_camera_calibration_note(parent: ReferenceIndex) -> None:
-    if parent.camera_calibration:
+def _carry_camera_calibration(
+    parent: ReferenceIndex,
+    writer: IndexWriter,
+    plan: BuildPlan,
+    extra: dict[str, NDArray[Any]],
+    manifest: dict[str, Any],
+    progress: bool,
+) -> None:
+    """A geometry calibration (``index calibrate --geometry``) is measured again on the changed set, into the same
+    version; one measured on a camera's frames compared them with the old references, and is dropped, saying so."""
+    cam = parent.camera_calibration
+    if not cam:
+        return
+    if cam.get("source") != "references":
         print(
-            f"the camera calibration {parent.camera_calibration.get('name')!r} was measured against the old "
-            "references and is not carried over: run `simplace index calibrate` again",
+            f"the camera calibration {cam.get('name')!r} was measured against the old references and is not "
+            "carried over: run `simplace index calibrate` again",
             file=sys.stderr,
         )
+        return
+    cal = Calibration(extra["calibration_rows"], extra["calibration_neighbours"], extra["calibration_coverages"])
+    size = (int(cam["image_size"][0]), int(cam["image_size"][1]))
+    arrays, info = geometry_null(writer.read("logits"), writer.read("coverage"), writer.read("confidence"), cal,
+                                 plan.targets, plan.store_resolution, parent.reference_aspect, size, cam["name"],
+                                 progress)  # fmt: skip
+    extra.update({name.removesuffix(".npy"): values for name, values in zip(CAMERA_FILES, arrays, strict=True)})
+    manifest["camera_calibration"] = info
+    print(f"the geometry calibration {cam['name']!r} was measured again on the changed references", file=sys.stderr)
 
 
 def _grown_statistics(
@@ -349,7 +373,7 @@ def remove_references(
         {"engine": "local"},
         cal.report,
     )
-    _drop_camera_calibration_note(parent)
+    _carry_camera_calibration(parent, writer, plan, extra, manifest, progress)
     return publish(writer, extra, manifest, m["search"]["requested"], m.get("skipped", []), changes, keep_versions)
 
 

@@ -8,6 +8,7 @@ the references whose neighbours changed, and the pixel work only where their top
 
 from __future__ import annotations
 
+import datetime as _dt
 import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -17,6 +18,7 @@ import faiss
 import numpy as np
 from numpy.typing import NDArray
 
+from app.core import geometry
 from app.core.calibrated import corrected_coverages, correction_between, coverage_deviation
 from app.core.fusion import argmax_labels, template_mean, union_mask
 from app.core.geometry import window_coverages
@@ -351,3 +353,26 @@ def null_through_window(
         bar.update(1)
     bar.close()
     return dev, corr
+
+
+def geometry_null(logits: NDArray[np.floating], coverage: NDArray[np.floating], confidence: NDArray[np.floating],
+                  cal: Calibration, targets: Sequence[int], grid: tuple[int, int], reference_aspect: float,
+                  size: tuple[int, int], name: str | None = None,
+                  progress: bool = False) -> tuple[list[NDArray[Any]], dict[str, Any]]:  # fmt: skip
+    """A set's null for queries of ``size`` from its stored rows (``CAMERA_FILES``' arrays) and the manifest's entry:
+    what ``--geometry`` stores, and what an add or remove measures again for the changed set."""
+    window = geometry.partial_window(grid, reference_aspect, size)
+    dev, corr = null_through_window(logits, coverage, cal, targets, window, progress)
+    h, w = size
+    info = {
+        "name": name or f"geometry-{h}x{w}",
+        "images": len(confidence),  # the references, measured as stored: no frame was read
+        "source": "references",
+        "tested": len(dev),
+        "image_size": [h, w],
+        "window": None if window is None else [[s.start, s.stop] for s in window],
+        "l": int(cal.neighbours.shape[1]),
+        "k": CALIBRATION_K,
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+    }
+    return [np.sort(dev), np.sort(corr), np.asarray(confidence)], info

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +16,7 @@ from app.engine import Engine
 from app.store.index import CAMERA_FILES, ReferenceIndex, StoreError, read_manifest, resolve_index, verify_files
 from index_builder.build import build_index
 from index_builder.calibrate import CalibrationError, calibrate, calibrate_geometry
+from index_builder.grow import add_references, remove_references
 from tests.conftest import REPO
 from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
 
@@ -176,3 +178,59 @@ def test_a_geometry_calibration_is_the_references_null_seen_through_that_geometr
         rc.returncode != 0
         and "give --images (the camera's frames) or --geometry (its frame size), not both" in rc.stderr
     )
+
+
+def _wide_fleet(folder: Path, n: int = 24) -> Path:
+    folder.mkdir()
+    for i in range(n):  # a wide camera's ordinary frames: 4:1 bands of daylight scenes
+        Image.fromarray(np.ascontiguousarray(synthetic_scene(500 + i, 96, 128)[36:68])).save(folder / f"f{i:03d}.png")
+    return folder
+
+
+def test_an_add_or_a_remove_drops_a_frames_calibration_and_keeps_the_references_own_confidences(
+    index: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    own = ReferenceIndex(index).confidence.copy()
+    calibrate(index, _wide_fleet(tmp_path / "fleet"), progress=False)  # 24 frames, fewer than the 32 references
+    assert ReferenceIndex(index).confidence.shape == (24,)
+    add_references(index, write_scenes(tmp_path / "new", 4, "placeE", 900), progress=False)
+    assert "the camera calibration 'fleet' was measured against the old references" in capsys.readouterr().err
+    grown = ReferenceIndex(index)
+    assert grown.camera_calibration is None and len(grown) == 36
+    np.testing.assert_array_equal(grown.confidence[:32], own)  # not the camera frames' confidences
+    calibrate(index, _wide_fleet(tmp_path / "fleet2", 40), progress=False)  # more frames than references
+    remove_references(index, places=["placeA"], progress=False)
+    assert "is not carried over" in capsys.readouterr().err
+    shrunk = ReferenceIndex(index)
+    assert shrunk.camera_calibration is None and len(shrunk) == 28
+    np.testing.assert_array_equal(shrunk.confidence, grown.confidence[8:])
+
+
+def test_a_geometry_calibration_is_measured_again_by_an_add_and_a_remove(
+    index: Path, refs: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    calibrate_geometry(index, (32, 128), progress=False)
+    new = write_scenes(tmp_path / "new", 4, "placeE", 900)
+    add_references(index, new, progress=False)
+    assert "the geometry calibration 'geometry-32x128' was measured again" in capsys.readouterr().err
+    grown = ReferenceIndex(index)
+    assert verify_files(index) == [] and grown.manifest["camera_calibration"]["name"] == "geometry-32x128"
+    # what a build of the whole set calibrated for the same geometry holds, value for value
+    both = tmp_path / "both"
+    shutil.copytree(refs, both)
+    for f in new.iterdir():
+        shutil.copy(f, both / f.name)
+    net = synthetic_torchscript(tmp_path / "net2")
+    fresh = build_index(both, tmp_path / "fresh", str(net), "thumbnail", batch_size=4, progress=False)
+    calibrate_geometry(fresh, (32, 128), progress=False)
+    want = ReferenceIndex(fresh)
+    assert want.calibration.shape == (36,)
+    for name in ("calibration", "corrections", "confidence"):
+        np.testing.assert_array_equal(getattr(grown, name), getattr(want, name), err_msg=name)
+    remove_references(index, places=["placeE"], progress=False)
+    shrunk = ReferenceIndex(index)
+    assert shrunk.manifest["camera_calibration"]["tested"] == 32
+    # removing the added place gives back the set of version 2, and its geometry calibration, value for value
+    first = ReferenceIndex(resolve_index(index).parent / "2")
+    for name in ("calibration", "corrections", "confidence"):
+        np.testing.assert_array_equal(getattr(shrunk, name), getattr(first, name), err_msg=name)
