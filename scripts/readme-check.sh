@@ -60,6 +60,7 @@ for f in "${FRAMES[@]:0:20}"; do ln -s "$f" "$W/fleet-frames/"; done
 .venv/bin/simplace index calibrate --index "$W/my-index" --images "$W/fleet-frames" --weights-dir "$ASSETS/weights" \
   || fail "simplace index calibrate"
 .venv/bin/simplace index verify "$W/my-index" || fail "simplace index verify after calibrate"
+.venv/bin/simplace index calibrate --index "$W/my-index" --geometry 375x1242 || fail "simplace index calibrate --geometry"
 # grow, shrink and roll back the index: each a version
 mkdir -p "$W/new-drive"
 C=("$ASSETS"/camvid/train/0001TP_*.png)
@@ -67,7 +68,7 @@ for f in "${C[@]:0:2}"; do ln -s "$f" "$W/new-drive/"; done
 .venv/bin/simplace index add --index "$W/my-index" --images "$W/new-drive" --prefix drive7/ \
   --weights-dir "$ASSETS/weights" || fail "simplace index add"
 .venv/bin/simplace index remove --index "$W/my-index" --places 0016E5 || fail "simplace index remove"
-.venv/bin/simplace index versions "$W/my-index" | grep -q '^\*   4 .* remove .* 6 references' || fail "simplace index versions"
+.venv/bin/simplace index versions "$W/my-index" | grep -q '^\*   5 .* remove .* 6 references' || fail "simplace index versions"
 .venv/bin/simplace index rollback --index "$W/my-index" --to 1 || fail "simplace index rollback"
 .venv/bin/simplace index verify "$W/my-index" || fail "simplace index verify after rollback"
 .venv/bin/simplace models >/dev/null || fail "simplace models"
