@@ -165,6 +165,7 @@ def main() -> None:
     print("priors", json.dumps(result["priors"]), flush=True)
     if not args.skip_service:
         result["service"] = service(args.index, args.images, args.weights_dir, args.device, args.batch, args.seconds)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out} ({card})")
 
