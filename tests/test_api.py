@@ -543,3 +543,21 @@ def test_the_schema_declares_the_bearer_key_and_a_raw_body_generated_clients_sen
     # what such a client sends: raw bytes as application/octet-stream, the key as a bearer token
     r = post(client, png(QUERY), ctype="application/octet-stream")
     assert r.status_code == 200 and r.json()["image"] == {"width": 80, "height": 60}
+
+
+def test_the_priors_backend_setting_reaches_the_engine_and_the_answers_agree(
+    client: TestClient, syn_index: Path
+) -> None:
+    # SIMPLACE_PRIORS_BACKEND=torch: the query's per-pixel passes in torch (here on the CPU's device), the
+    # same answers as the default's, byte for byte in the mask, by day and dimmed (where the fusion runs)
+    dim = (QUERY.astype(np.float32) * 0.5).astype(np.uint8)
+    with make_client(syn_index, priors_backend="torch") as dev:
+        assert dev.get("/version", headers=AUTH).json()["fusion"]["priors_backend"] == "torch"
+        fused = 0
+        for img in (QUERY, dim, synthetic_scene(4005, 60, 80)):
+            a = post(client, png(img), place="placeA").json()
+            b = post(dev, png(img), place="placeA").json()
+            for key in ("mask", "omega", "gain", "evidence", "neighbours", "reference_domain"):
+                assert b[key] == a[key], key
+            fused += a["evidence"]["prior_weight"] > 0
+        assert fused >= 1
