@@ -140,7 +140,7 @@ def calibrate_geometry(index: Path, size: tuple[int, int], name: str | None = No
                                "calibrate on the camera's frames with --images")  # fmt: skip
     grid = (int(idx.manifest["store_resolution"][0]), int(idx.manifest["store_resolution"][1]))
     cal = Calibration(rows["calibration_rows"], rows["calibration_neighbours"], rows["calibration_coverages"])
-    arrays, info = geometry_null(idx.logits, idx.coverage, idx.reference_null[2], cal, idx.fusion_classes, grid,
+    arrays, info = geometry_null(idx.logits, idx.reference_null[2], cal, idx.fusion_classes, grid,
                                  idx.reference_aspect, size, name, progress)  # fmt: skip
     write_camera_calibration(index, arrays, info)
     return info

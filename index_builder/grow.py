@@ -284,8 +284,8 @@ def _carry_camera_calibration(
         return
     cal = Calibration(extra["calibration_rows"], extra["calibration_neighbours"], extra["calibration_coverages"])
     size = (int(cam["image_size"][0]), int(cam["image_size"][1]))
-    arrays, info = geometry_null(writer.read("logits"), writer.read("coverage"), writer.read("confidence"), cal,
-                                 plan.targets, plan.store_resolution, parent.reference_aspect, size, cam["name"],
+    arrays, info = geometry_null(writer.read("logits"), writer.read("confidence"), cal, plan.targets,
+                                 plan.store_resolution, parent.reference_aspect, size, cam["name"],
                                  progress)  # fmt: skip
     extra.update({name.removesuffix(".npy"): values for name, values in zip(CAMERA_FILES, arrays, strict=True)})
     manifest["camera_calibration"] = info

@@ -21,7 +21,6 @@ from numpy.typing import NDArray
 from app.core import geometry
 from app.core.calibrated import corrected_coverages, correction_between, coverage_deviation
 from app.core.fusion import argmax_labels, template_mean, union_mask
-from app.core.geometry import window_coverages
 from app.core.methods import DEFAULT_K, DEFAULT_L
 from app.progress import Progress
 from app.store.index import AUTO_EXACT_MAX, build_search_index, choose_search
@@ -323,7 +322,6 @@ def calibrate_shrunk(
 
 def null_through_window(
     logits: NDArray[np.floating],
-    coverage: NDArray[np.floating],
     cal: Calibration,
     targets: Sequence[int],
     window: tuple[slice, slice] | None,
@@ -337,8 +335,8 @@ def null_through_window(
     if window is None:
         return cal.rows[ok, 0].copy(), cal.rows[ok, 1].copy()
     rows, cols = window
-    n_classes = np.shape(coverage)[1]
-    seen = window_coverages(logits, window, n_classes)  # (n, C): every reference as the window shows it
+    n_classes = np.shape(logits)[1]
+    seen = geometry.window_coverages(logits, window, n_classes)  # (n, C): every reference as the window shows it
     dev, corr = np.empty(len(ok)), np.empty(len(ok))
     bar = Progress(len(ok), "calibrating", enabled=progress)
     for j, i in enumerate(ok):
@@ -355,14 +353,14 @@ def null_through_window(
     return dev, corr
 
 
-def geometry_null(logits: NDArray[np.floating], coverage: NDArray[np.floating], confidence: NDArray[np.floating],
-                  cal: Calibration, targets: Sequence[int], grid: tuple[int, int], reference_aspect: float,
+def geometry_null(logits: NDArray[np.floating], confidence: NDArray[np.floating], cal: Calibration,
+                  targets: Sequence[int], grid: tuple[int, int], reference_aspect: float,
                   size: tuple[int, int], name: str | None = None,
                   progress: bool = False) -> tuple[list[NDArray[Any]], dict[str, Any]]:  # fmt: skip
     """A set's null for queries of ``size`` from its stored rows (``CAMERA_FILES``' arrays) and the manifest's entry:
     what ``--geometry`` stores, and what an add or remove measures again for the changed set."""
     window = geometry.partial_window(grid, reference_aspect, size)
-    dev, corr = null_through_window(logits, coverage, cal, targets, window, progress)
+    dev, corr = null_through_window(logits, cal, targets, window, progress)
     h, w = size
     info = {
         "name": name or f"geometry-{h}x{w}",

@@ -48,7 +48,6 @@ def test_labels_counts_columns_and_confidence_equal_the_numpy_core(shape: tuple[
         assert cols.flags.c_contiguous and cols.dtype == np.float32
         np.testing.assert_array_equal(cols, fu.query_columns(x, idx))
         np.testing.assert_array_equal(m.dense(), x)
-        np.testing.assert_array_equal(np.asarray(m), x)
         for stride in (1, 4):
             assert m.confidence(stride) == pytest.approx(mean_confidence(x, stride), rel=1e-6, abs=1e-7)
 

@@ -13,8 +13,6 @@ exactly; the mean confidence to float32 rounding (another summation order; tests
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 import torch
 from numpy.typing import NDArray
@@ -46,17 +44,18 @@ class DeviceLogits:
 
     @torch.inference_mode()
     def _summarise(self) -> None:
-        """Labels, class counts and the finiteness check in one trip to the device and back."""
+        """Labels, class counts and the finiteness check in two copies from the device: the check with the counts,
+        then (where it passed) the labels."""
         t = self.tensor
         n_classes = self.shape[0]
         lab = t.argmax(0)  # the first of equal maxima: the lower class, as argmax_labels
         counts = torch.bincount(lab.reshape(-1), minlength=n_classes)[:n_classes]
-        finite = torch.isfinite(t).all()
-        small = lab.to(torch.uint8) if n_classes <= 256 else lab  # a byte a pixel over the bus
-        if not bool(finite.cpu()):
+        head = torch.cat([torch.isfinite(t).all().reshape(1).long(), counts]).cpu().numpy()
+        if not head[0]:
             raise CoreInputError(f"{self.name} {NOT_FINITE}")
+        small = lab.to(torch.uint8) if n_classes <= 256 else lab  # a byte a pixel over the bus
         self._labels = small.cpu().numpy().astype(np.int64)
-        self._counts = counts.cpu().numpy().astype(np.int64)
+        self._counts = head[1:].astype(np.int64)
 
     def labels(self) -> NDArray[np.int64]:
         """(H, W) argmax over classes, ties to the lower class (``app.core.fusion.argmax_labels``)."""
@@ -89,8 +88,3 @@ class DeviceLogits:
     def dense(self) -> NDArray[np.float32]:
         """The whole (C, H, W) map on the host (for the paper's variants and the fused logits)."""
         return np.ascontiguousarray(self.tensor.cpu().numpy(), dtype=np.float32)
-
-    def __array__(self, dtype: Any = None, copy: bool | None = None) -> NDArray[Any]:
-        """So that NumPy code handed the map (``np.asarray``) reads the whole of it, copied to the host."""
-        arr = self.dense()
-        return arr if dtype is None else arr.astype(dtype, copy=False)

@@ -33,7 +33,7 @@ from app.evaluation.cameras import CAMERAS, query_frame
 from app.evaluation.evaluate import evaluate
 from app.execution import RUNTIMES
 from app.models.runtime import Execution, RuntimeName
-from app.store.index import MANIFEST, ReferenceIndex, read_manifest, resolve_index
+from app.store.index import MANIFEST, read_manifest, resolve_index
 from benchmarks.accuracy import prepare
 from index_builder.build import build_index
 from index_builder.calibrate import calibrate, calibrate_geometry
@@ -109,10 +109,10 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
                         weights_dir=assets / "weights", label_map="camvid",
                         fusion_classes=fusion.split(",") if fusion else None)  # fmt: skip
             print(f"built {idx} in {time.perf_counter() - t0:.0f} s", flush=True)
-        n_refs = sum(1 for _ in (data / "refs").iterdir())
-        if len(ReferenceIndex(idx, verify=False)) != n_refs:  # an index of another reference selection
-            raise SystemExit(f"{idx} holds {len(ReferenceIndex(idx, verify=False))} references, the protocol "
-                             f"{n_refs}: give this selection its own --work")  # fmt: skip
+        n_refs, indexed = sum(1 for _ in (data / "refs").iterdir()), read_manifest(idx)["counts"]["references"]
+        if indexed != n_refs:  # an index of another reference selection
+            raise SystemExit(f"{idx} holds {indexed} references, the protocol {n_refs}: give this selection its "
+                             "own --work")  # fmt: skip
         if calibrate_camera:
             idx = _camera_calibrated(idx, data, work, camera, assets)
         if calibrate_geometry:
