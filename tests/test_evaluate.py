@@ -220,3 +220,30 @@ def test_protocol_layout_refuses_a_folder_without_the_asset_index(tmp_path: Path
                           str(tmp_path / "out")], capture_output=True, text=True, timeout=60)  # fmt: skip
     assert run.returncode == 1 and "camvid/index.csv not found" in run.stderr
     assert not (tmp_path / "out").exists()  # nothing laid out
+
+
+def test_references_as_another_camera_takes_them_are_its_frames_and_labels(tmp_path: Path) -> None:
+    # a fleet's index of its own camera (NOTES 14.4): each reference and its label through the same camera
+    from benchmarks.accuracy.run_table import _camera_references
+
+    rng = np.random.default_rng(0)
+    (tmp_path / "refs").mkdir()
+    (tmp_path / "refs_labels").mkdir()
+    frames = {}
+    for name in ("a_f1.png", "b_f2.png"):
+        img = rng.integers(0, 256, (360, 480, 3), dtype=np.uint8)
+        label = rng.integers(0, 12, (360, 480), dtype=np.uint8)
+        Image.fromarray(img).save(tmp_path / "refs" / name)
+        Image.fromarray(label).save(tmp_path / "refs_labels" / name)
+        frames[name] = (img, label)
+    assert _camera_references(tmp_path, "none") == tmp_path / "refs"
+    out = _camera_references(tmp_path, "wide")
+    assert out == tmp_path / "refs-wide"
+    for name, (img, label) in frames.items():  # the centred 145 of 360 rows (3.3:1), label alike
+        assert np.array_equal(np.asarray(Image.open(out / name)), img[107:252])
+        assert np.array_equal(np.asarray(Image.open(tmp_path / "refs-wide_labels" / name)), label[107:252])
+    (tmp_path / "refs" / "b_f2.png").unlink()  # another selection: its folders hold only that selection
+    _camera_references(tmp_path, "wide")
+    assert (
+        [p.name for p in out.iterdir()] == ["a_f1.png"] == [p.name for p in (tmp_path / "refs-wide_labels").iterdir()]
+    )

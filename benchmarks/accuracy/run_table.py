@@ -10,7 +10,8 @@ and Seq05VD are not indexed at all). Figures and per-frame files stay in --work:
 ``--protocol queries-0006R0`` and ``queries-0016E5`` are held-out checks on other real frames
 (prepare.py): the day queries come from another drive, the references from the other two day drives.
 ``--fusion-classes road,sky`` builds indexes whose fusion also updates the sky (METHOD.md's multi-class
-extension) and adds each extra class's IoU to the table.
+extension) and adds each extra class's IoU to the table. ``--reference-camera wide`` indexes the references
+as that camera takes them (a fleet's index of its own camera, NOTES section 14.4).
 """
 
 from __future__ import annotations
@@ -92,24 +93,27 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
         protocol: str = "main", fusion: str | None = None, every: int = 1,
         every_ref: int = 1, camera: str = "none", reference_fit: Fit = DEFAULT_FIT,
         calibrate_camera: bool = False, runtime: RuntimeName = "eager",
-        calibrate_geometry: bool = False) -> dict[str, Any]:  # fmt: skip
+        calibrate_geometry: bool = False, reference_camera: str = "none") -> dict[str, Any]:  # fmt: skip
     data = prepare.data_dir(work, protocol)
     prepare.main(assets, data, protocol, every, every_ref)
+    refs = _camera_references(data, reference_camera)
     summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor,
                                "protocol": protocol, "fusion_classes": fusion, "camera": camera,
                                "reference_fit": reference_fit, "every": every, "every_ref": every_ref,
                                "calibrate_camera": calibrate_camera, "runtime": runtime,
-                               "calibrate_geometry": calibrate_geometry,
+                               "calibrate_geometry": calibrate_geometry, "reference_camera": reference_camera,
                                "networks": {}}  # fmt: skip
     for net in networks:
         idx = prepare.index_dir(work, net, descriptor, protocol, fusion)
+        if reference_camera != "none":
+            idx = idx.with_name(f"{idx.name}-refs-{reference_camera}")
         if not (resolve_index(idx) / MANIFEST).is_file():
             t0 = time.perf_counter()
-            build_index(data / "refs", idx, net, descriptor, labels=data / "refs_labels", gt_priors=True,
+            build_index(refs, idx, net, descriptor, labels=refs.with_name(f"{refs.name}_labels"), gt_priors=True,
                         weights_dir=assets / "weights", label_map="camvid",
                         fusion_classes=fusion.split(",") if fusion else None)  # fmt: skip
             print(f"built {idx} in {time.perf_counter() - t0:.0f} s", flush=True)
-        n_refs, indexed = sum(1 for _ in (data / "refs").iterdir()), read_manifest(idx)["counts"]["references"]
+        n_refs, indexed = sum(1 for _ in refs.iterdir()), read_manifest(idx)["counts"]["references"]
         if indexed != n_refs:  # an index of another reference selection
             raise SystemExit(f"{idx} holds {indexed} references, the protocol {n_refs}: give this selection its "
                              "own --work")  # fmt: skip
@@ -136,6 +140,26 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
             print(net, col, {m: v["road_iou"] for m, v in res["methods"].items()}, flush=True)
         summary["networks"][net] = net_res
     return summary
+
+
+def _camera_references(data: Path, camera: str) -> Path:
+    """The protocol's reference folder as ``camera`` takes its frames, image and label alike (``refs`` itself
+    for ``none``): ``refs-<camera>`` and ``refs-<camera>_labels`` beside it, holding exactly ``refs``' frames."""
+    if camera == "none":
+        return data / "refs"
+    out = data / f"refs-{camera}"
+    labels = out.with_name(f"{out.name}_labels")
+    wanted = {f.name for f in (data / "refs").iterdir()}
+    for folder in (out, labels):
+        folder.mkdir(parents=True, exist_ok=True)
+        for f in folder.iterdir():  # frames of another --every-ref
+            if f.name not in wanted:
+                f.unlink()
+    for name in sorted(wanted - {f.name for f in labels.iterdir()}):
+        img, truth = query_frame(data / "refs" / name, data / "refs_labels" / name, name, camera)
+        PILImage.fromarray(img).save(out / name)
+        PILImage.fromarray(truth.astype("uint8")).save(labels / name)  # the label last: a frame is done
+    return out
 
 
 def _camera_calibrated(idx: Path, data: Path, work: Path, camera: str, assets: Path) -> Path:
@@ -217,6 +241,8 @@ def main() -> None:
     )
     ap.add_argument("--camera", default="none", choices=sorted(CAMERAS),
                     help="the queries as another camera takes them (app/evaluation/cameras.py)")  # fmt: skip
+    ap.add_argument("--reference-camera", default="none", choices=sorted(CAMERAS),
+                    help="index the references as this camera takes them (a fleet's own camera's index)")  # fmt: skip
     ap.add_argument("--reference-fit", default=DEFAULT_FIT, choices=FITS,
                     help="how references are laid onto a query of another aspect (app/core/geometry.py)")  # fmt: skip
     ap.add_argument("--calibrate-camera", action="store_true",
@@ -235,7 +261,8 @@ def main() -> None:
     summary = run(args.assets, args.work, args.networks.split(","), args.k, args.l, args.severity, columns,
                   args.descriptor, args.tag, args.methods.split(",") if args.methods else None,
                   args.protocol, args.fusion_classes, args.every, args.every_ref, args.camera,
-                  args.reference_fit, args.calibrate_camera, args.runtime, args.calibrate_geometry)  # fmt: skip
+                  args.reference_fit, args.calibrate_camera, args.runtime, args.calibrate_geometry,
+                  args.reference_camera)  # fmt: skip
     summary["command"] = " ".join(sys.argv)
     out = args.results / args.tag
     out.mkdir(parents=True, exist_ok=True)
