@@ -60,6 +60,7 @@ def _args(name: str, work: Path, assets: Path, explore: Path) -> list[str | Path
         "gentle_fusion": [*w, *a, "--network", NET],
         "held_out_cells": ["--tag", "smoke", "--results", work / "results", *w],
         "layout": [*w, *a, "--network", NET],
+        "partition_tests": [*w, *a, "--network", NET, "--cells", "dusk:none,day:night", "--limit", "3"],
         "road_coverage": [*w, *a, "--network", NET],
         "score_rules": e,
         "sky_stage": [*w, *a, "--network", NET],
@@ -75,7 +76,7 @@ def test_every_script_has_a_smoke_run() -> None:
     """A new script comes with its arguments here (explore_evidence runs as the fixture)."""
     names = {"agreement", "confidence_calibration", "confidence_rules", "default_paths", "diverse_template",
              "domain_signals", "drive_shift", "flip", "frame_probes", "gentle_fusion", "held_out_cells", "layout",
-             "road_coverage", "score_rules", "sky_stage", "template_alignment"}  # fmt: skip
+             "partition_tests", "road_coverage", "score_rules", "sky_stage", "template_alignment"}  # fmt: skip
     assert set(SCRIPTS) == names | {"explore_evidence"}
 
 
