@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from app.core import geometry
 from app.core.calibrated import DEFAULT_ALPHA, corrected_coverages, p_value
 from app.core.fusion import argmax_labels, template_mean, union_mask
+from app.core.methods import DEFAULT_K, DEFAULT_L
 from app.engine import Engine
 from app.evaluation.cameras import CAMERAS, query_frame
 from app.evaluation.evaluate import labelled_queries, place_of
@@ -58,7 +59,7 @@ def reference_null(eng: Engine, window: tuple[slice, slice] | None) -> dict[str,
             continue
         cl = seen[keep].mean(0)
         a_i = argmax_labels(np.ascontiguousarray(logits[i][:, rows, cols], dtype=np.float32))
-        tmpl = template_mean(np.asarray(logits[np.sort(keep[:5])], dtype=np.float32))[:, rows, cols]
+        tmpl = template_mean(np.asarray(logits[np.sort(keep[:DEFAULT_K])], dtype=np.float32))[:, rows, cols]
         a_s = argmax_labels(np.ascontiguousarray(tmpl))
         before, after = corrected_coverages(a_i, a_s, union_mask(a_i, a_s, targets), n_classes)
         for s in STATISTICS:
@@ -96,7 +97,7 @@ def main() -> None:
         for f, lab in labelled_queries(data / folder, data / f"{folder}_labels", args.limit):
             name = f.relative_to(data / folder).as_posix()
             img, truth = query_frame(f, lab, name, args.camera, cond, args.severity)
-            a = eng.analyse(img, 5, 20, place=place_of(eng, name))
+            a = eng.analyse(img, DEFAULT_K, DEFAULT_L, place=place_of(eng, name))
             window = eng.reference_window(a)
             key = None if window is None else tuple((s.start, s.stop) for s in window)
             if key not in nulls:
