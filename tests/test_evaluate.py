@@ -236,14 +236,12 @@ def test_references_as_another_camera_takes_them_are_its_frames_and_labels(tmp_p
         Image.fromarray(img).save(tmp_path / "refs" / name)
         Image.fromarray(label).save(tmp_path / "refs_labels" / name)
         frames[name] = (img, label)
-    assert _camera_references(tmp_path, "none") == tmp_path / "refs"
-    out = _camera_references(tmp_path, "wide")
-    assert out == tmp_path / "refs-wide"
+    assert _camera_references(tmp_path, "none") == (tmp_path / "refs", tmp_path / "refs_labels")
+    out, labels = _camera_references(tmp_path, "wide")
+    assert (out, labels) == (tmp_path / "refs-wide", tmp_path / "refs-wide_labels")
     for name, (img, label) in frames.items():  # the centred 145 of 360 rows (3.3:1), label alike
         assert np.array_equal(np.asarray(Image.open(out / name)), img[107:252])
-        assert np.array_equal(np.asarray(Image.open(tmp_path / "refs-wide_labels" / name)), label[107:252])
+        assert np.array_equal(np.asarray(Image.open(labels / name)), label[107:252])
     (tmp_path / "refs" / "b_f2.png").unlink()  # another selection: its folders hold only that selection
     _camera_references(tmp_path, "wide")
-    assert (
-        [p.name for p in out.iterdir()] == ["a_f1.png"] == [p.name for p in (tmp_path / "refs-wide_labels").iterdir()]
-    )
+    assert [p.name for p in out.iterdir()] == ["a_f1.png"] == [p.name for p in labels.iterdir()]

@@ -96,7 +96,7 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
         calibrate_geometry: bool = False, reference_camera: str = "none") -> dict[str, Any]:  # fmt: skip
     data = prepare.data_dir(work, protocol)
     prepare.main(assets, data, protocol, every, every_ref)
-    refs = _camera_references(data, reference_camera)
+    refs, refs_labels = _camera_references(data, reference_camera)
     summary: dict[str, Any] = {"k": k, "l": l, "severity": severity, "descriptor": descriptor,
                                "protocol": protocol, "fusion_classes": fusion, "camera": camera,
                                "reference_fit": reference_fit, "every": every, "every_ref": every_ref,
@@ -109,7 +109,7 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
             idx = idx.with_name(f"{idx.name}-refs-{reference_camera}")
         if not (resolve_index(idx) / MANIFEST).is_file():
             t0 = time.perf_counter()
-            build_index(refs, idx, net, descriptor, labels=refs.with_name(f"{refs.name}_labels"), gt_priors=True,
+            build_index(refs, idx, net, descriptor, labels=refs_labels, gt_priors=True,
                         weights_dir=assets / "weights", label_map="camvid",
                         fusion_classes=fusion.split(",") if fusion else None)  # fmt: skip
             print(f"built {idx} in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -142,11 +142,11 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
     return summary
 
 
-def _camera_references(data: Path, camera: str) -> Path:
-    """The protocol's reference folder as ``camera`` takes its frames, image and label alike (``refs`` itself
-    for ``none``): ``refs-<camera>`` and ``refs-<camera>_labels`` beside it, holding exactly ``refs``' frames."""
+def _camera_references(data: Path, camera: str) -> tuple[Path, Path]:
+    """The protocol's reference folders (images, labels) as ``camera`` takes the frames, image and label alike
+    (``refs`` itself for ``none``): ``refs-<camera>`` and ``refs-<camera>_labels``, holding exactly ``refs``' frames."""
     if camera == "none":
-        return data / "refs"
+        return data / "refs", data / "refs_labels"
     out = data / f"refs-{camera}"
     labels = out.with_name(f"{out.name}_labels")
     wanted = {f.name for f in (data / "refs").iterdir()}
@@ -159,7 +159,7 @@ def _camera_references(data: Path, camera: str) -> Path:
         img, truth = query_frame(data / "refs" / name, data / "refs_labels" / name, name, camera)
         PILImage.fromarray(img).save(out / name)
         PILImage.fromarray(truth.astype("uint8")).save(labels / name)  # the label last: a frame is done
-    return out
+    return out, labels
 
 
 def _camera_calibrated(idx: Path, data: Path, work: Path, camera: str, assets: Path) -> Path:

@@ -12,7 +12,9 @@ The candidate here is the same two tests on the partition {the fusion's classes,
 share alone. Per cell, for both statistics and both tests, the frames whose p-value falls below alpha,
 each test's null measured on the index's references exactly as the query sees them (through its window),
 and, over the frames the correction test fires on, the pooled road IoU of the network and of the prior
-alone (does it fire where the prior would help?). Nothing here changes the product; ``dusk:none`` on the
+alone (does it fire where the prior would help?); under the table, each null's median and 95th percentile,
+and per cell the mean share of the fusion's classes in the query and in its neighbours, and the query's
+largest classes. Nothing here changes the product; ``dusk:none`` on the
 references' own geometry shows what the candidate would fire on where the network is right.
 """
 
@@ -26,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.core import geometry
-from app.core.calibrated import DEFAULT_ALPHA, corrected_coverages, p_value
+from app.core.calibrated import DEFAULT_ALPHA, corrected_coverages, coverage_deviation, p_value
 from app.core.fusion import argmax_labels, template_mean, union_mask
 from app.core.methods import DEFAULT_K, DEFAULT_L
 from app.engine import Engine
@@ -41,7 +43,7 @@ def deviation(a: NDArray[np.floating], b: NDArray[np.floating], targets: Sequenc
     """Total-variation distance of two coverages over every class, or over {the fusion's classes, the rest}."""
     if statistic == "fusion classes":
         return float(abs(np.asarray(a)[list(targets)].sum() - np.asarray(b)[list(targets)].sum()))
-    return 0.5 * float(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)).sum())
+    return coverage_deviation(a, b)
 
 
 def reference_null(eng: Engine, window: tuple[slice, slice] | None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -89,8 +91,10 @@ def main() -> None:
     print(f"{index.name}, camera {args.camera}, alpha {DEFAULT_ALPHA}\n")
     print("| cell | frames | statistic | coverage test fires | correction test fires | road IoU where the correction "
           "test fires: network -> prior alone |\n|---|---|---|---|---|---|")  # fmt: skip
+    shares = []
     for cell in args.cells.split(","):
         folder, cond = cell.split(":")
+        cover = np.zeros((2, len(eng.index.class_names)))  # the query's and its top-l's mean coverage
         fires = {s: [0, 0] for s in STATISTICS}
         iou = {s: np.zeros(4) for s in STATISTICS}  # (network, prior) x (intersection, union)
         n = 0
@@ -106,6 +110,7 @@ def main() -> None:
             aq, at = eng.query_labels(a), eng.template_labels(a)
             before, after = corrected_coverages(aq, at, union_mask(aq, at, targets), len(cq))
             valid, true_road = truth != void, truth == road
+            cover += (cq, cl)
             n += 1
             for s in STATISTICS:
                 dev, corr = nulls[key][s]
@@ -120,6 +125,17 @@ def main() -> None:
             net, prior = (100 * iou[s][j] / max(iou[s][j + 1], 1) for j in (0, 2))
             where = f"{net:.1f} -> {prior:.1f}" if fires[s][1] else "-"
             print(f"| {cell} | {n} | {s} | {fires[s][0]} | {fires[s][1]} | {where} |")
+        cover /= max(n, 1)
+        top = ", ".join(f"{eng.index.class_names[c]} {cover[0, c]:.2f}" for c in np.argsort(-cover[0])[:2])
+        shares.append(f"{cell}: fusion classes' share {cover[0, list(targets)].sum():.2f}, neighbours' "
+                      f"{cover[1, list(targets)].sum():.2f}; the query's largest classes {top}")  # fmt: skip
+    print()
+    for key, null in nulls.items():
+        for s, (dev, corr) in null.items():
+            print(f"null ({'whole grid' if key is None else f'window {key}'}), {s}: deviations median "
+                  f"{np.median(dev):.3f}, 95th percentile {np.quantile(dev, 0.95):.3f}; corrections 95th "
+                  f"percentile {np.quantile(corr, 0.95):.3f}")  # fmt: skip
+    print("\n".join(shares))
 
 
 if __name__ == "__main__":
