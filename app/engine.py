@@ -320,10 +320,14 @@ class Engine:
 
     def reference_window(self, a: Analysis) -> tuple[slice, slice] | None:
         """The part of the stored grid laid onto this query (``geometry``), or None where it is all of it."""
+        return self.window_for(a.image_size)
+
+    def window_for(self, size: tuple[int, int]) -> tuple[slice, slice] | None:
+        """The part of the stored grid laid onto a query of ``size`` (H, W), or None where it is all of it."""
         if self.reference_fit != "crop":
             return None
         h, w = self.index.manifest["store_resolution"]
-        return geometry.partial_window((int(h), int(w)), self.index.reference_aspect, a.image_size)
+        return geometry.partial_window((int(h), int(w)), self.index.reference_aspect, size)
 
     def _small_template(self, a: Analysis, gt: bool) -> NDArray[np.float32]:
         """The top-k's mean stored logits, laid onto the query's aspect by the engine's reference fit."""

@@ -541,6 +541,8 @@ def info(path: Path) -> dict[str, Any]:
         "size_bytes": size,
         "bytes_per_reference": round(size / max(n, 1)),
         "road_coverage": m["road_coverage"],
+        # what the default's tests compare a query with: the references themselves, or a camera calibration
+        "camera_calibration": m.get("camera_calibration"),
     }
 
 

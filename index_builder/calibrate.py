@@ -13,7 +13,10 @@ statistics are computed exactly as the build computes a reference's (at the stor
 part of the grid its aspect sees, ``Engine.reference_window``). Run on the references themselves it reproduces
 the build's statistics, so the answers do not change. The index then carries the calibration (manifest
 ``camera_calibration``, ``/version``), queries of that camera's geometry are tested against it, and
-``--clear`` returns to the references' own.
+``--clear`` returns to the references' own. It keeps each tested frame's rows (``FrameRows``: descriptor,
+coverage, labels at the stored resolution, place), so that ``index add|remove`` measures it again against
+the changed references without the network or the frames (``statistics.frames_null``, also what a
+calibration computes).
 
 Before a fleet has frames, ``--geometry HxW`` gives the null for its frame size from the index's stored rows
 alone (no forward): each reference is measured as a query of that size sees the references, through the
@@ -33,15 +36,24 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app import imaging
-from app.core.calibrated import coverage_deviation, prior_correction
-from app.core.fusion import argmax_labels, template_mean, union_mask
+from app.core.fusion import argmax_labels
 from app.engine import Engine
 from app.errors import UserError
 from app.progress import Progress
 from app.store.index import ReferenceIndex, write_camera_calibration
 from index_builder.build import scan_sources
 from index_builder.rows import downsample_logits
-from index_builder.statistics import CALIBRATION_K, CALIBRATION_L, CALIBRATION_SAMPLE, Calibration, geometry_null
+from index_builder.statistics import (
+    CALIBRATION_K,
+    CALIBRATION_L,
+    CALIBRATION_SAMPLE,
+    Calibration,
+    FrameRows,
+    StoredSet,
+    frame_labels_dtype,
+    frames_null,
+    geometry_null,
+)
 
 #: Fewer frames than this cannot reach the default's alpha = 0.05 (p-values start at 1 / (n + 1)).
 MIN_FRAMES = 20
@@ -51,25 +63,25 @@ class CalibrationError(UserError):
     code = "calibration_error"
 
 
-def frame_statistics(eng: Engine, image: NDArray[np.uint8], place: str | None) -> tuple[float, float, float]:
-    """(coverage deviation, prior correction, mean confidence) of one frame, as the build measures a reference's."""
+def frame_row(eng: Engine, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32],
+                                                               NDArray[np.integer], float]:  # fmt: skip
+    """One frame's rows (descriptor, class coverage, labels at the stored resolution over its window) and mean
+    confidence, as the build keeps a reference's: nothing of it depends on the references."""
     idx = eng.index
-    l = min(CALIBRATION_L, len(idx) - 1)
-    others = len(idx) - int(np.count_nonzero(idx.places == place)) if place is not None else len(idx)
-    # the frame's own place is left out where enough others remain, as the build leaves a reference's
-    a = eng.analyse(image, max(1, min(CALIBRATION_K, l - 1)), l, place=place if others >= l else None)
+    a = eng.analyse(image, 1, 2)  # the forward and the descriptor; the frame's neighbours are found later
     n_classes = a.query_logits.shape[0]
-    own = eng.query_coverage(a).astype(np.float32).astype(np.float64)  # as the build stores it
-    confidence = float(np.float32(eng.query_confidence(a)))
-    cl = eng.neighbour_coverages(a)[1]  # through the frame's window where its aspect is not the references'
-    window = eng.reference_window(a) or (slice(None), slice(None))
-    keep = [n.id for n in a.neighbours]
-    tmpl = template_mean(idx.stored_logits(sorted(keep[:CALIBRATION_K]), float32=True))[:, window[0], window[1]]
-    small = downsample_logits(a.query_logits[None], tmpl.shape[1:])[0]  # the frame at the stored resolution
-    a_i = argmax_labels(np.asarray(small, dtype=np.float32))
-    a_s = argmax_labels(np.ascontiguousarray(tmpl))
-    union = union_mask(a_i, a_s, idx.fusion_classes)
-    return coverage_deviation(own, cl), prior_correction(a_i, a_s, union, cl, n_classes), confidence
+    grid = (int(idx.manifest["store_resolution"][0]), int(idx.manifest["store_resolution"][1]))
+    rows, cols = eng.window_for(a.image_size) or (slice(0, grid[0]), slice(0, grid[1]))
+    small = downsample_logits(a.query_logits[None], (rows.stop - rows.start, cols.stop - cols.start))[0]
+    labels = argmax_labels(np.asarray(small, dtype=np.float32)).astype(frame_labels_dtype(n_classes))
+    coverage = eng.query_coverage(a).astype(np.float32)  # as the build stores it
+    return np.asarray(a.descriptor, np.float32), coverage, labels, float(np.float32(eng.query_confidence(a)))
+
+
+def index_set(idx: ReferenceIndex) -> StoredSet:
+    """The calibration's view of an open index."""
+    return StoredSet(idx.descriptors, idx.coverage, idx.logits, [r.name for r in idx.references], idx.places,
+                     idx.fusion_classes)  # fmt: skip
 
 
 def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern: str | None = None,
@@ -87,33 +99,39 @@ def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern
     if len(sizes) > 1:
         raise CalibrationError(f"the frames come in {len(sizes)} sizes ({sorted(sizes)[:3]}...): calibrate one "
                                "camera at a time, with its frames at one size")  # fmt: skip
-    picked = np.unique(np.linspace(0, len(sources) - 1, min(len(sources), CALIBRATION_SAMPLE)).astype(np.int64))
-    dev, corr = np.zeros(len(picked)), np.zeros(len(picked))
+    picked = set(np.linspace(0, len(sources) - 1, min(len(sources), CALIBRATION_SAMPLE)).astype(np.int64).tolist())
     conf = np.zeros(len(sources), dtype=np.float32)
+    kept: list[tuple[NDArray[Any], ...]] = []
+    places: list[str] = []
     digest = hashlib.sha256()
-    bar = Progress(len(sources), "calibrating", unit="img", enabled=progress)
-    j = 0
+    bar = Progress(len(sources), "segmenting", unit="img", enabled=progress)
     for i, src in enumerate(sources):
         img = imaging.decode(src.path)
         digest.update(src.name.encode() + hashlib.sha256(img.tobytes()).digest())
-        d, c, conf[i] = frame_statistics(eng, img, src.place)
-        if j < len(picked) and picked[j] == i:
-            dev[j], corr[j] = d, c
-            j += 1
+        d, cov, lab, conf[i] = frame_row(eng, img)
+        if i in picked:
+            kept.append((d, cov, lab))
+            places.append(src.place)
         bar.update(1)
     bar.close()
+    frames = FrameRows(np.stack([r[0] for r in kept]), np.stack([r[1] for r in kept]), np.stack([r[2] for r in kept]),
+                       np.asarray(places, dtype=np.str_))  # fmt: skip
+    window = eng.window_for(sources[0].size)
+    dev, corr = frames_null(frames, index_set(eng.index), window, progress)
     info = {
         "name": name or images.name,
         "images": len(sources),
-        "tested": len(picked),
+        "tested": len(kept),
+        "measured_against": len(eng.index),
         "image_size": list(sources[0].size),
+        "window": None if window is None else [[window[0].start, window[0].stop], [window[1].start, window[1].stop]],
         "frames_sha256": digest.hexdigest(),
         "skipped": len(skipped),
         "l": CALIBRATION_L,
         "k": CALIBRATION_K,
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
     }
-    write_camera_calibration(index, [np.sort(dev), np.sort(corr), conf], info)
+    write_camera_calibration(index, [np.sort(dev), np.sort(corr), conf, *frames.arrays()], info)
     return info
 
 

@@ -10,6 +10,7 @@ version, resumable and atomic like a build, and points CURRENT at it; the old on
 from __future__ import annotations
 
 import argparse
+import datetime as _dt
 import json
 import sys
 import time
@@ -26,6 +27,7 @@ from app.models.segmenter import Segmenter
 from app.progress import Progress
 from app.store.index import (
     CAMERA_FILES,
+    CAMERA_FRAME_FILES,
     MANIFEST,
     BuildPlan,
     IndexWriter,
@@ -58,11 +60,13 @@ from index_builder.build import (
 )
 from index_builder.statistics import (
     Calibration,
+    FrameRows,
     LogitSums,
     StoredSet,
     calibrate_all,
     calibrate_grown,
     calibrate_shrunk,
+    frames_null,
     geometry_null,
 )
 
@@ -270,26 +274,38 @@ def _carry_camera_calibration(
     manifest: dict[str, Any],
     progress: bool,
 ) -> None:
-    """A geometry calibration (``index calibrate --geometry``) is measured again on the changed set, into the same
-    version; one measured on a camera's frames compared them with the old references, and is dropped, saying so."""
+    """A camera calibration is measured again on the changed set, into the same version: a geometry calibration
+    (``index calibrate --geometry``) from the stored rows, one on a camera's frames from the rows it kept of
+    them (its confidences are the frames' own and stay). One kept without those rows is dropped, saying so."""
     cam = parent.camera_calibration
     if not cam:
         return
-    if cam.get("source") != "references":
+    if cam.get("source") == "references":
+        cal = Calibration(extra["calibration_rows"], extra["calibration_neighbours"], extra["calibration_coverages"])
+        size = (int(cam["image_size"][0]), int(cam["image_size"][1]))
+        arrays, info = geometry_null(writer.read("logits"), writer.read("confidence"), cal, plan.targets,
+                                     plan.store_resolution, parent.reference_aspect, size, cam["name"],
+                                     progress)  # fmt: skip
+        what = "geometry calibration"
+    elif (rows := parent.camera_frame_rows()) is not None:
+        window = None if cam.get("window") is None else (slice(*cam["window"][0]), slice(*cam["window"][1]))
+        dev, corr = frames_null(FrameRows(*rows), StoredSet.of(writer, plan.references, plan.targets), window,
+                                progress)  # fmt: skip
+        arrays = [np.sort(dev), np.sort(corr), parent.confidence, *rows]  # the frames' own confidences
+        info = {**cam, "measured_against": len(plan.references),
+                "measured": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}  # fmt: skip
+        what = "camera calibration"
+    else:
         print(
-            f"the camera calibration {cam.get('name')!r} was measured against the old references and is not "
-            "carried over: run `simplace index calibrate` again",
+            f"the camera calibration {cam.get('name')!r} was measured against the old references and keeps no "
+            "rows of its frames to measure it again: run `simplace index calibrate` again",
             file=sys.stderr,
         )
         return
-    cal = Calibration(extra["calibration_rows"], extra["calibration_neighbours"], extra["calibration_coverages"])
-    size = (int(cam["image_size"][0]), int(cam["image_size"][1]))
-    arrays, info = geometry_null(writer.read("logits"), writer.read("confidence"), cal, plan.targets,
-                                 plan.store_resolution, parent.reference_aspect, size, cam["name"],
-                                 progress)  # fmt: skip
-    extra.update({name.removesuffix(".npy"): values for name, values in zip(CAMERA_FILES, arrays, strict=True)})
+    extra.update({name.removesuffix(".npy"): values for name, values in zip(CAMERA_FILES + CAMERA_FRAME_FILES,
+                                                                           arrays, strict=False)})  # fmt: skip
     manifest["camera_calibration"] = info
-    print(f"the geometry calibration {cam['name']!r} was measured again on the changed references", file=sys.stderr)
+    print(f"the {what} {cam['name']!r} was measured again on the changed references", file=sys.stderr)
 
 
 def _grown_statistics(

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.core import geometry
-from app.core.calibrated import corrected_coverages, correction_between, coverage_deviation
+from app.core.calibrated import corrected_coverages, correction_between, coverage_deviation, prior_correction
 from app.core.fusion import argmax_labels, template_mean, union_mask
 from app.core.methods import DEFAULT_K, DEFAULT_L
 from app.progress import Progress
@@ -166,7 +166,7 @@ def calibrate_rows(
             assert index is not None
             found = list(index.search(np.ascontiguousarray(descriptors[chunk], dtype=np.float32), depth)[1])
         else:
-            found = _exact_top(desc, chunk, depth)
+            found = _exact_top(desc, desc[chunk], depth)
         for i, ids in zip(chunk, found, strict=True):
             ids = ids[ids >= 0]
             keep = ids[(places[ids] != places[i]) if own[i] > 1 else (ids != i)][:ll]
@@ -195,11 +195,11 @@ def calibrate_rows(
     return templates
 
 
-def _exact_top(desc: NDArray[np.float32], rows: NDArray[np.int64], depth: int) -> list[NDArray[np.int64]]:
-    """Each row's ``depth`` most similar references, best first, ties by id (exact)."""
+def _exact_top(desc: NDArray[np.float32], queries: NDArray[np.float32], depth: int) -> list[NDArray[np.int64]]:
+    """Each of ``queries``' (at most ``SEARCH_CHUNK``) ``depth`` most similar references, best first, ties by id."""
     block = np.zeros((SEARCH_CHUNK, desc.shape[1]), dtype=np.float32)
-    block[: len(rows)] = desc[rows]
-    sims = (block @ desc.T)[: len(rows)]
+    block[: len(queries)] = queries
+    sims = (block @ desc.T)[: len(queries)]
     out = []
     for s in sims:
         kth = np.partition(s, len(s) - depth)[len(s) - depth]
@@ -349,6 +349,71 @@ def null_through_window(
         before, after = corrected_coverages(a_i, a_s, union_mask(a_i, a_s, targets), n_classes)
         dev[j], corr[j] = coverage_deviation(seen[i], cl), correction_between(before, after, cl)
         bar.update(1)
+    bar.close()
+    return dev, corr
+
+
+@dataclass(frozen=True)
+class FrameRows:
+    """What a calibration on a camera's frames keeps of each frame it tested: enough to measure the frame again
+    against a changed reference set without the network (the frame's rows never depend on the references)."""
+
+    descriptors: NDArray[np.float32]  # (t, D) as the index's own
+    coverage: NDArray[np.float32]  # (t, C) the class coverage of the frame's labels, stored as the index's
+    labels: NDArray[np.integer]  # (t, h, w) its labels at the stored resolution, over the part its window sees
+    places: NDArray[np.str_]  # (t,) its place: references of it are left out where enough others remain
+
+    def arrays(self) -> list[NDArray[Any]]:
+        return [self.descriptors, self.coverage, self.labels, self.places]
+
+
+def frame_labels_dtype(n_classes: int) -> type[np.integer]:
+    return np.uint8 if n_classes <= 256 else np.int16
+
+
+def frames_null(frames: FrameRows, stored: StoredSet, window: tuple[slice, slice] | None,
+                progress: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:  # fmt: skip
+    """Each frame's (coverage deviation, prior correction) against ``stored``, as the build measures a reference's:
+    its top-l of other places (all of them where too few others remain), their coverages and its template's
+    labels read through ``window`` (None: the whole grid), and the frame's own labels and coverage."""
+    n = len(stored)
+    ll = calibration_depth(n)
+    logits, places, targets = stored.logits, stored.places, stored.targets
+    c64 = np.asarray(stored.coverage, dtype=np.float64)
+    n_classes = c64.shape[1]
+    names, counts = np.unique(places, return_counts=True)
+    own = dict(zip(names.tolist(), counts.tolist(), strict=True))
+    index = search_over(stored.descriptors)
+    desc = np.ascontiguousarray(stored.descriptors, dtype=np.float32) if index is None else None
+    t = len(frames.places)
+    dev, corr = np.empty(t), np.empty(t)
+    bar = Progress(t, "calibrating", enabled=progress)
+    for start in range(0, t, SEARCH_CHUNK):
+        chunk = np.arange(start, min(t, start + SEARCH_CHUNK))
+        same = np.asarray([own.get(str(frames.places[j]), 0) for j in chunk])
+        whole = n - same >= ll
+        depth = min(n, ll + int(same[whole].max(initial=0)))
+        queries = np.ascontiguousarray(frames.descriptors[chunk], dtype=np.float32)
+        if index is None:
+            assert desc is not None
+            found = _exact_top(desc, queries, depth)
+        else:
+            found = list(index.search(queries, depth)[1])
+        for j, ids, skip_place in zip(chunk, found, whole, strict=True):
+            ids = ids[ids >= 0]
+            keep = (ids[places[ids] != frames.places[j]] if skip_place else ids)[:ll]
+            rows_k = np.asarray(logits[keep])
+            cl = (geometry.window_coverages(rows_k, window, n_classes) if window is not None
+                  else c64[keep]).mean(0)  # fmt: skip
+            tmpl = template_mean(np.asarray(logits[np.sort(keep[:CALIBRATION_K])], dtype=np.float32))
+            if window is not None:
+                tmpl = tmpl[:, window[0], window[1]]
+            a_s = argmax_labels(np.ascontiguousarray(tmpl))
+            a_i = np.asarray(frames.labels[j], dtype=np.int64)
+            union = union_mask(a_i, a_s, targets)
+            dev[j] = coverage_deviation(np.asarray(frames.coverage[j], dtype=np.float64), cl)
+            corr[j] = prior_correction(a_i, a_s, union, cl, n_classes)
+        bar.update(len(chunk))
     bar.close()
     return dev, corr
 

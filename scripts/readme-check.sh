@@ -57,10 +57,10 @@ done
 # your own camera: 20 of its ordinary frames calibrate the index's tests
 mkdir -p "$W/fleet-frames"
 for f in "${FRAMES[@]:0:20}"; do ln -s "$f" "$W/fleet-frames/"; done
+.venv/bin/simplace index calibrate --index "$W/my-index" --geometry 375x1242 || fail "simplace index calibrate --geometry"
 .venv/bin/simplace index calibrate --index "$W/my-index" --images "$W/fleet-frames" --weights-dir "$ASSETS/weights" \
   || fail "simplace index calibrate"
 .venv/bin/simplace index verify "$W/my-index" || fail "simplace index verify after calibrate"
-.venv/bin/simplace index calibrate --index "$W/my-index" --geometry 375x1242 || fail "simplace index calibrate --geometry"
 # grow, shrink and roll back the index: each a version
 mkdir -p "$W/new-drive"
 C=("$ASSETS"/camvid/train/0001TP_*.png)
@@ -69,6 +69,10 @@ for f in "${C[@]:0:2}"; do ln -s "$f" "$W/new-drive/"; done
   --weights-dir "$ASSETS/weights" || fail "simplace index add"
 .venv/bin/simplace index remove --index "$W/my-index" --places 0016E5 || fail "simplace index remove"
 .venv/bin/simplace index versions "$W/my-index" | grep -q '^\*   5 .* remove .* 6 references' || fail "simplace index versions"
+# the camera calibration went through the add and the remove, measured again on 6 references
+.venv/bin/simplace index info "$W/my-index" --json | .venv/bin/python -c '
+import json, sys; cam = json.load(sys.stdin)["camera_calibration"]
+assert (cam["name"], cam["measured_against"]) == ("fleet-frames", 6), cam' || fail "the calibration after add and remove"
 .venv/bin/simplace index rollback --index "$W/my-index" --to 1 || fail "simplace index rollback"
 .venv/bin/simplace index verify "$W/my-index" || fail "simplace index verify after rollback"
 .venv/bin/simplace models >/dev/null || fail "simplace models"

@@ -13,7 +13,15 @@ from PIL import Image
 
 from app import imaging
 from app.engine import Engine
-from app.store.index import CAMERA_FILES, ReferenceIndex, StoreError, read_manifest, resolve_index, verify_files
+from app.store.index import (
+    CAMERA_FILES,
+    ReferenceIndex,
+    StoreError,
+    read_manifest,
+    resolve_index,
+    verify_files,
+    write_camera_calibration,
+)
 from index_builder.build import build_index
 from index_builder.calibrate import CalibrationError, calibrate, calibrate_geometry
 from index_builder.grow import add_references, remove_references
@@ -187,23 +195,42 @@ def _wide_fleet(folder: Path, n: int = 24) -> Path:
     return folder
 
 
-def test_an_add_or_a_remove_drops_a_frames_calibration_and_keeps_the_references_own_confidences(
+def test_an_add_or_a_remove_measures_a_frames_calibration_again_as_calibrating_the_changed_set_would(
     index: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    own = ReferenceIndex(index).confidence.copy()
-    calibrate(index, _wide_fleet(tmp_path / "fleet"), progress=False)  # 24 frames, fewer than the 32 references
-    assert ReferenceIndex(index).confidence.shape == (24,)
+    fleet = _wide_fleet(tmp_path / "fleet")  # 24 frames, fewer than the 32 references
+    calibrate(index, fleet, progress=False)
+    first = ReferenceIndex(index)
+    assert first.manifest["camera_calibration"]["window"] is not None  # the 4:1 band's part of the 4:3 grid
     add_references(index, write_scenes(tmp_path / "new", 4, "placeE", 900), progress=False)
-    assert "the camera calibration 'fleet' was measured against the old references" in capsys.readouterr().err
-    grown = ReferenceIndex(index)
-    assert grown.camera_calibration is None and len(grown) == 36
-    np.testing.assert_array_equal(grown.confidence[:32], own)  # not the camera frames' confidences
-    calibrate(index, _wide_fleet(tmp_path / "fleet2", 40), progress=False)  # more frames than references
-    remove_references(index, places=["placeA"], progress=False)
-    assert "is not carried over" in capsys.readouterr().err
+    assert "the camera calibration 'fleet' was measured again on the changed references" in capsys.readouterr().err
+    grown = ReferenceIndex(index)  # verified: the carried files are listed, hashed and of the manifest's shapes
+    cam = grown.manifest["camera_calibration"]
+    assert len(grown) == 36 and (cam["name"], cam["images"], cam["measured_against"]) == ("fleet", 24, 36)
+    assert cam["frames_sha256"] == first.manifest["camera_calibration"]["frames_sha256"]
+    np.testing.assert_array_equal(grown.confidence, first.confidence)  # the frames' own, not the references'
+    assert not np.array_equal(grown.calibration, first.calibration)  # the new place entered some neighbourhoods
+    calibrate(index, fleet, progress=False)  # the frames read again, against the grown set
+    again = ReferenceIndex(index)
+    for name in ("calibration", "corrections", "confidence"):
+        np.testing.assert_array_equal(getattr(grown, name), getattr(again, name), err_msg=name)
+    remove_references(index, places=["placeA", "placeE"], progress=False)
+    assert "was measured again" in capsys.readouterr().err
     shrunk = ReferenceIndex(index)
-    assert shrunk.camera_calibration is None and len(shrunk) == 28
-    np.testing.assert_array_equal(shrunk.confidence, grown.confidence[8:])
+    assert len(shrunk) == 24 and shrunk.manifest["camera_calibration"]["measured_against"] == 24
+    calibrate(index, fleet, progress=False)
+    fresh = ReferenceIndex(index)
+    for name in ("calibration", "corrections", "confidence"):
+        np.testing.assert_array_equal(getattr(shrunk, name), getattr(fresh, name), err_msg=name)
+    # a frames calibration kept without its frames' rows cannot be measured again: it is dropped, saying so
+    old_entry = {k: v for k, v in fresh.manifest["camera_calibration"].items() if k != "window"}
+    write_camera_calibration(index, [fresh.calibration, fresh.corrections, fresh.confidence], old_entry)
+    own = ReferenceIndex(index).reference_null[2].copy()
+    remove_references(index, places=["placeB"], progress=False)
+    assert "keeps no rows of its frames" in capsys.readouterr().err
+    dropped = ReferenceIndex(index)
+    assert dropped.camera_calibration is None and len(dropped) == 16 and verify_files(index) == []
+    np.testing.assert_array_equal(dropped.confidence, own[8:])  # the references' own confidences again
 
 
 def test_a_geometry_calibration_is_measured_again_by_an_add_and_a_remove(

@@ -21,6 +21,10 @@ Layout of an index folder (format version 3)::
                        optional: the same three null statistics measured on a deployment's own camera
                        (``simplace index calibrate``; the manifest's ``camera_calibration`` says from what);
                        where present, the tests use them instead of the references' own
+    camera_frame_descriptors.npy, camera_frame_coverage.npy, camera_frame_labels.npy, camera_frame_places.npy
+                       optional, with a calibration on a camera's frames: per tested frame its descriptor,
+                       class coverage, labels at the stored resolution over its window, and place, so
+                       that ``index add|remove`` measures the calibration again without the frames
 
 Arrays are plain ``.npy`` files read with ``allow_pickle=False``; the large ones are memory-mapped, so
 an index may be larger than RAM. A build writes into ``<out>.partial/`` (with ``progress.json`` for
@@ -621,6 +625,12 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
         cam = m["camera_calibration"]
         expect.update({CAMERA_FILES[0]: (cam["tested"],), CAMERA_FILES[1]: (cam["tested"],),
                        CAMERA_FILES[2]: (cam["images"],)})  # fmt: skip
+        if CAMERA_FRAME_FILES[0] in files:
+            win = cam.get("window") or [[0, h], [0, w]]
+            expect.update({CAMERA_FRAME_FILES[0]: (cam["tested"], m["counts"]["descriptor_dim"]),
+                           CAMERA_FRAME_FILES[1]: (cam["tested"], c),
+                           CAMERA_FRAME_FILES[2]: (cam["tested"], win[0][1] - win[0][0], win[1][1] - win[1][0]),
+                           CAMERA_FRAME_FILES[3]: (cam["tested"],)})  # fmt: skip
     for name, shape in expect.items():
         try:
             arr = np.load(root / name, mmap_mode="r", allow_pickle=False)
@@ -649,19 +659,30 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
 
 #: A camera calibration's files: coverage deviations, prior corrections (both sorted) and confidences.
 CAMERA_FILES = ("camera_calibration.npy", "camera_corrections.npy", "camera_confidence.npy")
+#: A calibration on a camera's frames also keeps their rows (``FrameRows``), to be measured again after a change.
+CAMERA_FRAME_FILES = (
+    "camera_frame_descriptors.npy",
+    "camera_frame_coverage.npy",
+    "camera_frame_labels.npy",
+    "camera_frame_places.npy",
+)
 
 
 def write_camera_calibration(path: Path | str, arrays: Sequence[NDArray[Any]] | None, info: dict[str, Any]) -> None:
-    """Give an index a camera calibration (``arrays`` in ``CAMERA_FILES`` order), or remove it (None).
+    """Give an index a camera calibration, or remove it (None). ``arrays``: the ``CAMERA_FILES``' three, then
+    for a calibration on frames the ``CAMERA_FRAME_FILES``' four.
 
     A versioned index gets a new version holding them (the other files hard-linked), made current in one
     rename. An index folder from before versions is changed in place: the files are written under temporary
     names, then the manifest, which lists them with their sha256, replaces the old one in one rename.
     """
+    names = CAMERA_FILES + CAMERA_FRAME_FILES
+    if arrays is not None and len(arrays) not in (len(CAMERA_FILES), len(names)):
+        raise ValueError(f"a camera calibration has {len(CAMERA_FILES)} or {len(names)} arrays, got {len(arrays)}")
+    given = dict(zip(names[: len(arrays)], arrays, strict=True)) if arrays is not None else {}
     if is_versioned(path):  # versions are immutable: the calibrated index is a new version
-        replace: dict[str, NDArray[Any] | None] = {name: None for name in CAMERA_FILES}
-        if arrays is not None:
-            replace.update(zip(CAMERA_FILES, arrays, strict=True))
+        replace: dict[str, NDArray[Any] | None] = {name: None for name in names}
+        replace.update(given)
         derive_version(path, replace, {"camera_calibration": info} if arrays is not None else {},
                        "calibrate" if arrays is not None else "calibrate --clear", ("camera_calibration",))  # fmt: skip
         return
@@ -669,10 +690,10 @@ def write_camera_calibration(path: Path | str, arrays: Sequence[NDArray[Any]] | 
     m = read_manifest(root)
     files = dict(m["files"])
     staged: list[tuple[Path, Path]] = []
-    for name in CAMERA_FILES:
+    for name in names:
         files.pop(name, None)
     if arrays is not None:
-        for name, values in zip(CAMERA_FILES, arrays, strict=True):
+        for name, values in given.items():
             tmp = root / f".{name}.tmp"
             with tmp.open("wb") as f:
                 np.save(f, np.ascontiguousarray(values), allow_pickle=False)
@@ -687,8 +708,8 @@ def write_camera_calibration(path: Path | str, arrays: Sequence[NDArray[Any]] | 
     for tmp, final in staged:
         tmp.replace(final)
     _write_json_atomic(root / MANIFEST, manifest)
-    if arrays is None:
-        for name in CAMERA_FILES:
+    for name in names:
+        if name not in given:
             (root / name).unlink(missing_ok=True)
     _fsync_dir(root)
 
@@ -1105,6 +1126,13 @@ class ReferenceIndex:
         if not all(name in self.manifest["files"] for name in STATISTICS_FILES):
             return None
         return {name[: -len(".npy")]: np.load(self.path / name, allow_pickle=False) for name in STATISTICS_FILES}
+
+    def camera_frame_rows(self) -> list[NDArray[Any]] | None:
+        """A calibration on a camera's frames: their rows, in ``CAMERA_FRAME_FILES`` order (None: no such
+        calibration, or one written before frames' rows were kept)."""
+        if not self.camera_calibration or CAMERA_FRAME_FILES[0] not in self.manifest["files"]:
+            return None
+        return [np.load(self.path / name, allow_pickle=False) for name in CAMERA_FRAME_FILES]
 
     def thumbnail(self, ref_id: int) -> NDArray[np.uint8]:
         if self.thumbnails is None:
