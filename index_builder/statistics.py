@@ -432,6 +432,7 @@ def geometry_null(logits: NDArray[np.floating], confidence: NDArray[np.floating]
         "images": len(confidence),  # the references, measured as stored: no frame was read
         "source": "references",
         "tested": len(dev),
+        "measured_against": len(confidence),
         "image_size": [h, w],
         "window": None if window is None else [[s.start, s.stop] for s in window],
         "l": int(cal.neighbours.shape[1]),

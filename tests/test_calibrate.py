@@ -15,6 +15,7 @@ from app import imaging
 from app.engine import Engine
 from app.store.index import (
     CAMERA_FILES,
+    CAMERA_FRAME_FILES,
     ReferenceIndex,
     StoreError,
     read_manifest,
@@ -57,7 +58,7 @@ def test_calibrating_on_the_references_reproduces_their_statistics_and_answers(i
     assert rc.returncode == 0, rc.stderr
     assert "calibrated on 32 frames of 64x48" in rc.stdout
     after = ReferenceIndex(index)  # verified: the new files are listed and hashed in the manifest
-    assert verify_files(index) == [] and set(CAMERA_FILES) <= set(after.manifest["files"])
+    assert verify_files(index) == [] and set(CAMERA_FILES + CAMERA_FRAME_FILES) <= set(after.manifest["files"])
     cam = after.manifest["camera_calibration"]
     assert (cam["name"], cam["images"], cam["image_size"]) == ("the references", 32, [48, 64])
     np.testing.assert_array_equal(after.calibration, before.calibration)
@@ -75,7 +76,8 @@ def test_calibrating_on_the_references_reproduces_their_statistics_and_answers(i
     assert rc.returncode == 0, rc.stderr
     cleared = ReferenceIndex(index)
     assert cleared.camera_calibration is None and cleared.identity["calibration"] == "references"
-    assert not any((resolve_index(index) / f).exists() for f in CAMERA_FILES) and verify_files(index) == []
+    gone = CAMERA_FILES + CAMERA_FRAME_FILES
+    assert not any((resolve_index(index) / f).exists() for f in gone) and verify_files(index) == []
     # each is a version of its own: calibrated (2), then cleared (3), the built one (1) left as it was
     assert (before.version, after.version, cleared.version) == (1, 2, 3)
     assert ReferenceIndex(resolve_index(index).parent / "2").manifest["version"]["operation"] == "calibrate"
@@ -103,10 +105,13 @@ def test_a_wide_cameras_calibration_makes_its_frames_the_home_geometry(index: Pa
     assert eng.reference_domain(a2).same is False and "fleet: 4" in eng.reference_domain(a2).reasons[0]
     assert "correction_p_value" not in r2.extra
     # a file changed after calibrating is caught like any other of the index
-    f = resolve_index(index) / "camera_confidence.npy"  # in the version the calibration made
-    f.write_bytes(f.read_bytes()[:-1] + b"\x00")
-    with pytest.raises(StoreError, match=r"camera_confidence\.npy: sha256 differs"):
-        ReferenceIndex(index)
+    for name in ("camera_confidence.npy", "camera_frame_labels.npy"):  # in the version the calibration made
+        f = resolve_index(index) / name
+        kept = f.read_bytes()
+        f.write_bytes(kept[:-1] + bytes([kept[-1] ^ 1]))
+        with pytest.raises(StoreError, match=rf"{name.replace('.', '[.]')}: sha256 differs"):
+            ReferenceIndex(index)
+        f.write_bytes(kept)
 
 
 def test_calibration_refuses_what_cannot_calibrate(index: Path, tmp_path: Path) -> None:
@@ -207,6 +212,8 @@ def test_an_add_or_a_remove_measures_a_frames_calibration_again_as_calibrating_t
     grown = ReferenceIndex(index)  # verified: the carried files are listed, hashed and of the manifest's shapes
     cam = grown.manifest["camera_calibration"]
     assert len(grown) == 36 and (cam["name"], cam["images"], cam["measured_against"]) == ("fleet", 24, 36)
+    assert grown.identity["calibration"]["source"] == "frames"  # what /version says of it
+    assert grown.identity["calibration"]["measured_against"] == 36
     assert cam["frames_sha256"] == first.manifest["camera_calibration"]["frames_sha256"]
     np.testing.assert_array_equal(grown.confidence, first.confidence)  # the frames' own, not the references'
     assert not np.array_equal(grown.calibration, first.calibration)  # the new place entered some neighbourhoods

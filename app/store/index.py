@@ -1044,7 +1044,14 @@ class ReferenceIndex:
             "search_effort": search_effort(self.search_index),
             "calibration": "references"
             if not self.camera_calibration
-            else {key: self.camera_calibration[key] for key in ("name", "images", "created", "image_size")},
+            else {
+                "source": self.camera_calibration.get("source", "frames"),
+                **{
+                    key: self.camera_calibration[key]
+                    for key in ("name", "images", "created", "image_size", "measured_against")
+                    if key in self.camera_calibration
+                },
+            },
         }
 
     def search(

@@ -9,6 +9,11 @@ a build of A + B (the rebuild an add replaces), and a remove of B from that buil
 figures are ratios of wall time within the run; the equality columns compare the add with the rebuild and the
 remove with the build of A (stored rows by name, set-wide statistics, calibration). Writes index_growth.json
 (or ``--out``) beside this file.
+
+``--calibrate-frames DIR`` also calibrates A on a camera's frames (``index calibrate --images``) before the add, and
+the build of A + B on the same frames before the remove: the add and the remove then measure each calibration again
+from the rows it keeps of the frames, and the run compares what they carry with calibrating the changed set on the
+frames (the build of A + B's, and A's), and times the calibration itself.
 """
 
 from __future__ import annotations
@@ -29,9 +34,11 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
 from app import imaging  # noqa: E402
-from app.store.index import ReferenceIndex  # noqa: E402
+from app.store.index import CAMERA_FRAME_FILES, ReferenceIndex, resolve_index  # noqa: E402
 from index_builder.build import build_index  # noqa: E402
+from index_builder.calibrate import calibrate, index_set  # noqa: E402
 from index_builder.grow import add_references, remove_references  # noqa: E402
+from index_builder.statistics import FrameRows, frames_null  # noqa: E402
 
 ROWS = ("logits", "coverage", "descriptors", "confidence")
 SET_WIDE = ("calibration", "corrections", "sigma_ref", "mean_logits")
@@ -66,20 +73,47 @@ def _link(files: list[Path], folder: Path) -> Path:
     return folder
 
 
+def _own(x: ReferenceIndex, a: str) -> Any:
+    """An index's array ``a``, with the references' own null where a camera calibration stands in for it."""
+    return dict(zip(("calibration", "corrections", "confidence"), x.reference_null, strict=True)).get(a, getattr(x, a))
+
+
 def _compare(x: ReferenceIndex, y: ReferenceIndex) -> dict[str, Any]:
     """Rows by name: identical or not; set-wide arrays: the largest absolute difference."""
     ids_y = {r.name: r.id for r in y.references}
     same_names = sorted(ids_y) == sorted(r.name for r in x.references)
     rows_equal = same_names and all(
-        np.array_equal(np.asarray(getattr(x, a)[r.id]), np.asarray(getattr(y, a)[ids_y[r.name]]))
+        np.array_equal(np.asarray(_own(x, a)[r.id]), np.asarray(_own(y, a)[ids_y[r.name]]))
         for r in x.references
         for a in ROWS
     )
-    diffs = {
-        a: float(np.abs(getattr(x, a) - getattr(y, a)).max()) if getattr(x, a).shape == getattr(y, a).shape else None
-        for a in SET_WIDE
-    }
+    diffs = {a: _max_difference(_own(x, a), _own(y, a)) for a in SET_WIDE}
     return {"same_references": same_names, "rows_identical": rows_equal, "max_abs_difference": diffs}
+
+
+def _max_difference(x: Any, y: Any) -> float | None:
+    return float(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)).max()) if x.shape == y.shape else None
+
+
+def _compare_camera(carried: ReferenceIndex, again: ReferenceIndex) -> dict[str, Any]:
+    """A calibration an add or a remove measured again against the frames calibrated on the changed set anew."""
+    cam = carried.manifest["camera_calibration"]
+    names = ("calibration", "corrections")
+    diffs = {a: _max_difference(getattr(carried, a), getattr(again, a)) for a in names}
+    return {
+        "carried": cam["measured_against"] == len(carried),
+        "frames_tested": cam["tested"],
+        "max_abs_difference": diffs,
+        "identical": all(np.array_equal(getattr(carried, a), getattr(again, a)) for a in names),
+    }
+
+
+def _remeasure_s(idx: ReferenceIndex) -> float:
+    """Seconds to measure a calibration on frames again against ``idx`` from the rows it keeps (an add's share)."""
+    rows, cam = idx.camera_frame_rows(), idx.manifest["camera_calibration"]
+    assert rows is not None
+    window = None if cam.get("window") is None else (slice(*cam["window"][0]), slice(*cam["window"][1]))
+    return _timed(frames_null, FrameRows(*rows), index_set(idx), window)[1]
 
 
 def _timed(fn: Any, *args: Any, **kw: Any) -> tuple[Any, float]:
@@ -100,6 +134,8 @@ def main() -> None:
     ap.add_argument("--size", default="240x320", help="synthetic frame HxW")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--work", type=Path, default=None, help="keep the indexes in this (new) folder")
+    ap.add_argument("--calibrate-frames", type=Path, default=None,
+                    help="a camera's frames: carry a calibration on them through the add and the remove")  # fmt: skip
     args = ap.parse_args()
     if bool(args.synthetic) == (args.images is not None):
         ap.error("give --synthetic N or --images DIR")
@@ -118,10 +154,17 @@ def main() -> None:
         common = {"weights_dir": args.weights_dir, "progress": False}
         print(f"{len(a_files)} references + {len(b_files)} added; building A ...", file=sys.stderr)
         _, build_a_s = _timed(build_index, a, t / "grown", segmenter, args.descriptor, **common)
+        frames, calibrate_s = args.calibrate_frames, 0.0
+        if frames is not None:
+            print(f"calibrating A on {frames} ...", file=sys.stderr)
+            _, calibrate_s = _timed(calibrate, t / "grown", frames, **common)
         print("adding B ...", file=sys.stderr)
         _, add_s = _timed(add_references, t / "grown", b, **common)
         print("building A + B ...", file=sys.stderr)
         _, build_ab_s = _timed(build_index, ab, t / "whole", segmenter, args.descriptor, **common)
+        if frames is not None:
+            print("calibrating A + B on the same frames ...", file=sys.stderr)
+            calibrate(t / "whole", frames, **common)
         print("removing B ...", file=sys.stderr)
         _, remove_s = _timed(remove_references, t / "whole", references=[f.name for f in b_files], progress=False)
         grown, whole = ReferenceIndex(t / "grown"), ReferenceIndex(t / "whole" / "versions" / "1")
@@ -145,8 +188,18 @@ def main() -> None:
             "remove_recalibrated": shrunk.manifest["calibration"].get("recomputed"),
             "add_vs_rebuild": _compare(grown, whole),
             "remove_vs_build": _compare(shrunk, built_a),
-            "command": " ".join(sys.argv),
         }
+        if frames is not None:
+            result["camera_calibration"] = {
+                "frames": len(imaging.list_images(frames)),
+                "calibrate A (seconds)": round(calibrate_s, 2),
+                # what the add spent measuring it again, redone alone on the grown set; and what the rows cost
+                "measure again on A + B (seconds)": round(_remeasure_s(grown), 2),
+                "frame_rows_bytes": sum((resolve_index(t / "grown") / f).stat().st_size for f in CAMERA_FRAME_FILES),
+                "add_carried_vs_calibrating_a_plus_b": _compare_camera(grown, ReferenceIndex(t / "whole/versions/2")),
+                "remove_carried_vs_calibrating_a": _compare_camera(shrunk, ReferenceIndex(t / "grown/versions/2")),
+            }
+        result["command"] = " ".join(sys.argv)
         shutil.rmtree(t / "all", ignore_errors=True)
     print(json.dumps(result, indent=2))
     out = args.out or HERE / ("index_growth_synthetic.json" if args.synthetic else "index_growth.json")
