@@ -402,6 +402,10 @@ def frames_null(frames: FrameRows, stored: StoredSet, window: tuple[slice, slice
         for j, ids, skip_place in zip(chunk, found, whole, strict=True):
             ids = ids[ids >= 0]
             keep = (ids[places[ids] != frames.places[j]] if skip_place else ids)[:ll]
+            if len(keep) < ll:  # an approximate search came back short: this frame is searched exactly
+                every = np.ascontiguousarray(stored.descriptors, dtype=np.float32)
+                ids = _exact_top(every, queries[j - start : j - start + 1], n)[0]
+                keep = (ids[places[ids] != frames.places[j]] if skip_place else ids)[:ll]
             rows_k = np.asarray(logits[keep])
             cl = (geometry.window_coverages(rows_k, window, n_classes) if window is not None
                   else c64[keep]).mean(0)  # fmt: skip

@@ -268,3 +268,30 @@ def test_a_geometry_calibration_is_measured_again_by_an_add_and_a_remove(
     first = ReferenceIndex(resolve_index(index).parent / "2")
     for name in ("calibration", "corrections", "confidence"):
         np.testing.assert_array_equal(getattr(shrunk, name), getattr(first, name), err_msg=name)
+
+
+def test_a_frame_an_approximate_search_leaves_short_of_l_is_measured_on_the_exact_neighbours(
+    index: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import faiss
+
+    from index_builder import statistics
+    from index_builder.calibrate import index_set
+
+    calibrate(index, _wide_fleet(tmp_path / "fleet"), progress=False)
+    idx = ReferenceIndex(index)
+    rows, cam = idx.camera_frame_rows(), idx.manifest["camera_calibration"]
+    assert rows is not None
+    window = (slice(*cam["window"][0]), slice(*cam["window"][1]))
+    exact = statistics.frames_null(statistics.FrameRows(*rows), index_set(idx), window)
+    np.testing.assert_array_equal(np.sort(exact[0]), idx.calibration)  # what the calibration stored
+
+    def short_search(descriptors: np.ndarray) -> faiss.Index:  # an approximate index that finds only 5 references
+        few = faiss.IndexFlatIP(descriptors.shape[1])
+        few.add(np.ascontiguousarray(descriptors[:5], dtype=np.float32))
+        return few
+
+    monkeypatch.setattr(statistics, "search_over", short_search)
+    patched = statistics.frames_null(statistics.FrameRows(*rows), index_set(idx), window)
+    for got, want in zip(patched, exact, strict=True):
+        np.testing.assert_array_equal(got, want)
