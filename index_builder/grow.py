@@ -302,8 +302,8 @@ def _carry_camera_calibration(
             file=sys.stderr,
         )
         return
-    extra.update({name.removesuffix(".npy"): values for name, values in zip(CAMERA_FILES + CAMERA_FRAME_FILES,
-                                                                           arrays, strict=False)})  # fmt: skip
+    names = (CAMERA_FILES + CAMERA_FRAME_FILES)[: len(arrays)]  # a geometry calibration keeps no frames' rows
+    extra.update({name.removesuffix(".npy"): values for name, values in zip(names, arrays, strict=True)})
     manifest["camera_calibration"] = info
     print(f"the {what} {cam['name']!r} was measured again on the changed references", file=sys.stderr)
 
