@@ -24,7 +24,9 @@ if [ "${1:-}" = "--prepare" ]; then
   python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
     --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
     --platform manylinux2014_x86_64 -d .whl $PINS 2> >(grep -v "is ignored: it is neither" >&2)
-  ls "$ASSETS"/camvid/train/*.png | head -n "$FRAMES" | xargs -I{} cp {} .gpu/frames/
+  # a glob, not `ls | head`: under pipefail a reader that stops early kills the script with SIGPIPE (141)
+  TRAIN=("$ASSETS"/camvid/train/*.png)
+  cp "${TRAIN[@]:0:$FRAMES}" .gpu/frames/
   cp "$ASSETS"/weights/* .gpu/weights/
   du -sh .whl .gpu
   exit 0
