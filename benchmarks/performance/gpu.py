@@ -1,6 +1,10 @@
 """The product on one device: the bare network, the priors against it, and the service with and without batching.
 
-    python benchmarks/performance/gpu.py --images DIR --weights-dir W --index INDEX [--device cuda] [--n 16]
+    python benchmarks/performance/gpu.py --images QUERIES --weights-dir W --index INDEX [--device cuda] [--n 16]
+
+``--images``: query frames the index does not hold. A query that is one of the references ties its own stored
+confidence in the confidence test, and the two backends' float32 means differ in the last bit (torch's exp and
+reduction order are not NumPy's), so such a tie may fall either way and the answers with it.
 
 Run by ``gpu.sh`` on a GPU machine (``--device cpu`` for a dry run anywhere). In one process, one device:
 

@@ -3,8 +3,8 @@
 #
 # Here, once (needs the package registry and the asset folder):
 #     bash benchmarks/performance/gpu.sh --prepare
-#   puts the Python 3.12 wheels the GPU image lacks into .whl/ and 40 reference frames and the weights into
-#   .gpu/ (both ignored by git: the frames and weights are research-licensed and never committed).
+#   puts the Python 3.12 wheels the GPU image lacks into .whl/, and 40 reference frames, 16 query frames and
+#   the weights into .gpu/ (both ignored by git: the frames and weights are research-licensed and never committed).
 # On the GPU machine (the device tool), carrying .whl and .gpu:
 #     bash benchmarks/performance/gpu.sh
 #   builds a small index there (on the GPU), runs gpu.py and writes gpu.json to $OUT (or beside this file).
@@ -12,10 +12,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 FRAMES=40
+QUERIES=16
 if [ "${1:-}" = "--prepare" ]; then
   ASSETS=${SIMPLACE_ASSETS_DIR:-../shared/assets}
   for d in /.whl/ /.gpu/; do grep -qx "$d" .git/info/exclude 2>/dev/null || echo "$d" >> .git/info/exclude; done
-  rm -rf .whl .gpu && mkdir -p .whl .gpu/frames .gpu/weights
+  rm -rf .whl .gpu && mkdir -p .whl .gpu/frames .gpu/queries .gpu/weights
   # what the product imports that the GPU image (device/KINDS.md) does not hold, at the versions tested here
   NEED="fastapi starlette uvicorn pydantic pydantic-core pydantic-settings python-dotenv annotated-types
         typing-inspection python-multipart faiss-cpu"
@@ -25,8 +26,11 @@ if [ "${1:-}" = "--prepare" ]; then
     --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
     --platform manylinux2014_x86_64 -d .whl $PINS 2> >(grep -v "is ignored: it is neither" >&2)
   # a glob, not `ls | head`: under pipefail a reader that stops early kills the script with SIGPIPE (141)
-  TRAIN=("$ASSETS"/camvid/train/*.png)
+  TRAIN=("$ASSETS"/camvid/train/*.png); TEST=("$ASSETS"/camvid/test/*.png)
   cp "${TRAIN[@]:0:$FRAMES}" .gpu/frames/
+  # the queries are frames the index does not hold, as a fleet's are: a query that is one of the references
+  # ties its own stored confidence, and which side of the tie a backend lands on is float32 rounding
+  cp "${TEST[@]:0:$QUERIES}" .gpu/queries/
   cp "$ASSETS"/weights/* .gpu/weights/
   du -sh .whl .gpu
   exit 0
@@ -43,5 +47,5 @@ INDEX=$(mktemp -d)/index
 export SIMPLACE_WEIGHTS_DIR=$PWD/.gpu/weights
 "$PY" -m app.cli index build --images .gpu/frames --segmenter espnetv2-s2.0-cityscapes --descriptor encoder-grid \
   --weights-dir .gpu/weights --out "$INDEX" --device "$DEVICE"
-"$PY" benchmarks/performance/gpu.py --images .gpu/frames --index "$INDEX" --weights-dir .gpu/weights \
+"$PY" benchmarks/performance/gpu.py --images .gpu/queries --index "$INDEX" --weights-dir .gpu/weights \
   --device "$DEVICE" --n "${N:-16}" --seconds "${SECONDS_PER_RUN:-10}" --out "$RESULTS/gpu.json"
