@@ -136,12 +136,26 @@ def fire(url: str, n: int, out: list[int], data: bytes) -> list[threading.Thread
     return threads
 
 
+def wait_admitted(url: str, n: int, answered: list[int], timeout_s: float = 30.0) -> None:
+    """Until the server has admitted ``n`` requests: those in flight (its gauge) and those answered."""
+    deadline = time.monotonic() + timeout_s
+    seen = 0.0
+    while time.monotonic() < deadline:
+        done = len(answered)  # read before the gauge: a request answered in between is counted by neither
+        text = httpx.get(f"{url}/metrics", headers={"Authorization": f"Bearer {KEY}"}, timeout=5).text
+        seen = next(float(line.split()[1]) for line in text.splitlines() if line.startswith("simplace_in_flight "))
+        if done + seen >= n:
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"only {seen:.0f} in flight and {len(answered)} answered of {n} after {timeout_s} s")
+
+
 def test_sigterm_drains_in_flight_requests(server: tuple[Server, Path]) -> None:
     srv, _ = server
     data = body()
     results: list[int] = []
     threads = fire(srv.url, 8, results, data)
-    time.sleep(0.3)  # requests are queued in the pool now
+    wait_admitted(srv.url, 8, results)  # each is computing or queued: a request sent after SIGTERM gets 503
     srv.proc.send_signal(signal.SIGTERM)
     for t in threads:
         t.join(60)
