@@ -40,7 +40,7 @@ from app.core.fusion import argmax_labels
 from app.engine import Engine
 from app.errors import UserError
 from app.progress import Progress
-from app.store.index import ReferenceIndex, write_camera_calibration
+from app.store.index import ReferenceIndex, window_entry, write_camera_calibration
 from index_builder.build import scan_sources
 from index_builder.rows import downsample_logits
 from index_builder.statistics import (
@@ -63,25 +63,18 @@ class CalibrationError(UserError):
     code = "calibration_error"
 
 
-def frame_row(eng: Engine, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32],
-                                                               NDArray[np.integer], float]:  # fmt: skip
-    """One frame's rows (descriptor, class coverage, labels at the stored resolution over its window) and mean
-    confidence, as the build keeps a reference's: nothing of it depends on the references."""
-    idx = eng.index
+def frame_row(eng: Engine, image: NDArray[np.uint8], window: tuple[slice, slice] | None
+              ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.integer], float]:  # fmt: skip
+    """One frame's rows (descriptor, class coverage, labels at the stored resolution over ``window``, None: the
+    whole grid) and mean confidence, as the build keeps a reference's: nothing of it depends on the references."""
     a = eng.analyse(image, 1, 2)  # the forward and the descriptor; the frame's neighbours are found later
     n_classes = a.query_logits.shape[0]
-    grid = (int(idx.manifest["store_resolution"][0]), int(idx.manifest["store_resolution"][1]))
-    rows, cols = eng.window_for(a.image_size) or (slice(0, grid[0]), slice(0, grid[1]))
+    h, w = eng.index.manifest["store_resolution"]
+    rows, cols = window or (slice(0, int(h)), slice(0, int(w)))
     small = downsample_logits(a.query_logits[None], (rows.stop - rows.start, cols.stop - cols.start))[0]
     labels = argmax_labels(np.asarray(small, dtype=np.float32)).astype(frame_labels_dtype(n_classes))
     coverage = eng.query_coverage(a).astype(np.float32)  # as the build stores it
     return np.asarray(a.descriptor, np.float32), coverage, labels, float(np.float32(eng.query_confidence(a)))
-
-
-def index_set(idx: ReferenceIndex) -> StoredSet:
-    """The calibration's view of an open index."""
-    return StoredSet(idx.descriptors, idx.coverage, idx.logits, [r.name for r in idx.references], idx.places,
-                     idx.fusion_classes)  # fmt: skip
 
 
 def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern: str | None = None,
@@ -99,6 +92,7 @@ def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern
     if len(sizes) > 1:
         raise CalibrationError(f"the frames come in {len(sizes)} sizes ({sorted(sizes)[:3]}...): calibrate one "
                                "camera at a time, with its frames at one size")  # fmt: skip
+    window = eng.window_for(sources[0].size)  # one size, so one window
     picked = set(np.linspace(0, len(sources) - 1, min(len(sources), CALIBRATION_SAMPLE)).astype(np.int64).tolist())
     conf = np.zeros(len(sources), dtype=np.float32)
     kept: list[tuple[NDArray[Any], ...]] = []
@@ -108,7 +102,7 @@ def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern
     for i, src in enumerate(sources):
         img = imaging.decode(src.path)
         digest.update(src.name.encode() + hashlib.sha256(img.tobytes()).digest())
-        d, cov, lab, conf[i] = frame_row(eng, img)
+        d, cov, lab, conf[i] = frame_row(eng, img, window)
         if i in picked:
             kept.append((d, cov, lab))
             places.append(src.place)
@@ -116,15 +110,14 @@ def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern
     bar.close()
     frames = FrameRows(np.stack([r[0] for r in kept]), np.stack([r[1] for r in kept]), np.stack([r[2] for r in kept]),
                        np.asarray(places, dtype=np.str_))  # fmt: skip
-    window = eng.window_for(sources[0].size)
-    dev, corr = frames_null(frames, index_set(eng.index), window, progress)
+    dev, corr = frames_null(frames, StoredSet.of_index(eng.index), window, progress)
     info = {
         "name": name or images.name,
         "images": len(sources),
         "tested": len(kept),
         "measured_against": len(eng.index),
         "image_size": list(sources[0].size),
-        "window": None if window is None else [[window[0].start, window[0].stop], [window[1].start, window[1].stop]],
+        "window": window_entry(window),
         "frames_sha256": digest.hexdigest(),
         "skipped": len(skipped),
         "l": CALIBRATION_L,

@@ -34,6 +34,7 @@ from app.store.index import (
     Reference,
     ReferenceIndex,
     StoreError,
+    calibration_window,
     current_version,
     descriptor_sha256,
     is_versioned,
@@ -288,9 +289,8 @@ def _carry_camera_calibration(
                                      progress)  # fmt: skip
         what = "geometry calibration"
     elif (rows := parent.camera_frame_rows()) is not None:
-        window = None if cam.get("window") is None else (slice(*cam["window"][0]), slice(*cam["window"][1]))
-        dev, corr = frames_null(FrameRows(*rows), StoredSet.of(writer, plan.references, plan.targets), window,
-                                progress)  # fmt: skip
+        dev, corr = frames_null(FrameRows(*rows), StoredSet.of(writer, plan.references, plan.targets),
+                                calibration_window(cam), progress)  # fmt: skip
         arrays = [np.sort(dev), np.sort(corr), parent.confidence, *rows]  # the frames' own confidences
         info = {**cam, "measured_against": len(plan.references),
                 "measured": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}  # fmt: skip

@@ -23,7 +23,7 @@ from app.core.calibrated import corrected_coverages, correction_between, coverag
 from app.core.fusion import argmax_labels, template_mean, union_mask
 from app.core.methods import DEFAULT_K, DEFAULT_L
 from app.progress import Progress
-from app.store.index import AUTO_EXACT_MAX, build_search_index, choose_search
+from app.store.index import AUTO_EXACT_MAX, ReferenceIndex, build_search_index, choose_search, window_entry
 
 #: Neighbours per reference when calibrating the product's fusion (the service's default l), and references
 #: averaged into each one's template for its prior correction (the service's default k).
@@ -78,6 +78,12 @@ class StoredSet:
         """From anything with ``read(name)`` (an IndexWriter) and the references' names and places."""
         return cls(arrays.read("descriptors"), arrays.read("coverage"), arrays.read("logits"),
                    [r.name for r in references], np.asarray([r.place for r in references]), list(targets))  # fmt: skip
+
+    @classmethod
+    def of_index(cls, idx: ReferenceIndex) -> StoredSet:
+        """From an open index."""
+        return cls(idx.descriptors, idx.coverage, idx.logits, [r.name for r in idx.references], idx.places,
+                   idx.fusion_classes)  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.names)
@@ -395,7 +401,7 @@ def frames_null(frames: FrameRows, stored: StoredSet, window: tuple[slice, slice
         depth = min(n, ll + int(same[whole].max(initial=0)))
         queries = np.ascontiguousarray(frames.descriptors[chunk], dtype=np.float32)
         if index is None:
-            assert desc is not None
+            assert desc is not None  # made above for the exact search
             found = _exact_top(desc, queries, depth)
         else:
             found = list(index.search(queries, depth)[1])
@@ -403,8 +409,9 @@ def frames_null(frames: FrameRows, stored: StoredSet, window: tuple[slice, slice
             ids = ids[ids >= 0]
             keep = (ids[places[ids] != frames.places[j]] if skip_place else ids)[:ll]
             if len(keep) < ll:  # an approximate search came back short: this frame is searched exactly
-                every = np.ascontiguousarray(stored.descriptors, dtype=np.float32)
-                ids = _exact_top(every, queries[j - start : j - start + 1], n)[0]
+                if desc is None:
+                    desc = np.ascontiguousarray(stored.descriptors, dtype=np.float32)
+                ids = _exact_top(desc, queries[j - start : j - start + 1], n)[0]
                 keep = (ids[places[ids] != frames.places[j]] if skip_place else ids)[:ll]
             rows_k = np.asarray(logits[keep])
             cl = (geometry.window_coverages(rows_k, window, n_classes) if window is not None
@@ -438,7 +445,7 @@ def geometry_null(logits: NDArray[np.floating], confidence: NDArray[np.floating]
         "tested": len(dev),
         "measured_against": len(confidence),
         "image_size": [h, w],
-        "window": None if window is None else [[s.start, s.stop] for s in window],
+        "window": window_entry(window),
         "l": int(cal.neighbours.shape[1]),
         "k": CALIBRATION_K,
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),

@@ -18,6 +18,7 @@ from app.store.index import (
     CAMERA_FRAME_FILES,
     ReferenceIndex,
     StoreError,
+    calibration_window,
     read_manifest,
     resolve_index,
     verify_files,
@@ -276,14 +277,14 @@ def test_a_frame_an_approximate_search_leaves_short_of_l_is_measured_on_the_exac
     import faiss
 
     from index_builder import statistics
-    from index_builder.calibrate import index_set
 
     calibrate(index, _wide_fleet(tmp_path / "fleet"), progress=False)
     idx = ReferenceIndex(index)
     rows, cam = idx.camera_frame_rows(), idx.manifest["camera_calibration"]
     assert rows is not None
-    window = (slice(*cam["window"][0]), slice(*cam["window"][1]))
-    exact = statistics.frames_null(statistics.FrameRows(*rows), index_set(idx), window)
+    window = calibration_window(cam)
+    assert window is not None  # the 4:1 band's part of the grid
+    exact = statistics.frames_null(statistics.FrameRows(*rows), statistics.StoredSet.of_index(idx), window)
     np.testing.assert_array_equal(np.sort(exact[0]), idx.calibration)  # what the calibration stored
 
     def short_search(descriptors: np.ndarray) -> faiss.Index:  # an approximate index that finds only 5 references
@@ -292,6 +293,6 @@ def test_a_frame_an_approximate_search_leaves_short_of_l_is_measured_on_the_exac
         return few
 
     monkeypatch.setattr(statistics, "search_over", short_search)
-    patched = statistics.frames_null(statistics.FrameRows(*rows), index_set(idx), window)
+    patched = statistics.frames_null(statistics.FrameRows(*rows), statistics.StoredSet.of_index(idx), window)
     for got, want in zip(patched, exact, strict=True):
         np.testing.assert_array_equal(got, want)

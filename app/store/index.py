@@ -626,10 +626,10 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
         expect.update({CAMERA_FILES[0]: (cam["tested"],), CAMERA_FILES[1]: (cam["tested"],),
                        CAMERA_FILES[2]: (cam["images"],)})  # fmt: skip
         if CAMERA_FRAME_FILES[0] in files:
-            win = cam.get("window") or [[0, h], [0, w]]
+            rows, cols = calibration_window(cam) or (slice(0, h), slice(0, w))
             expect.update({CAMERA_FRAME_FILES[0]: (cam["tested"], m["counts"]["descriptor_dim"]),
                            CAMERA_FRAME_FILES[1]: (cam["tested"], c),
-                           CAMERA_FRAME_FILES[2]: (cam["tested"], win[0][1] - win[0][0], win[1][1] - win[1][0]),
+                           CAMERA_FRAME_FILES[2]: (cam["tested"], rows.stop - rows.start, cols.stop - cols.start),
                            CAMERA_FRAME_FILES[3]: (cam["tested"],)})  # fmt: skip
     for name, shape in expect.items():
         try:
@@ -655,6 +655,17 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
     except RuntimeError as e:
         problems.append(f"{SEARCH_FILE}: unreadable ({str(e).splitlines()[0]})")
     return problems
+
+
+def window_entry(window: tuple[slice, slice] | None) -> list[list[int]] | None:
+    """A camera calibration's ``window`` as its manifest entry keeps it: [[row start, stop], [column start, stop]]."""
+    return None if window is None else [[int(s.start), int(s.stop)] for s in window]
+
+
+def calibration_window(cam: dict[str, Any]) -> tuple[slice, slice] | None:
+    """The part of the stored grid a camera calibration's frames see the references through (None: all of it)."""
+    win = cam.get("window")
+    return None if win is None else (slice(*win[0]), slice(*win[1]))
 
 
 #: A camera calibration's files: coverage deviations, prior corrections (both sorted) and confidences.

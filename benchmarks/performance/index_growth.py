@@ -34,11 +34,11 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
 from app import imaging  # noqa: E402
-from app.store.index import CAMERA_FRAME_FILES, ReferenceIndex, resolve_index  # noqa: E402
+from app.store.index import CAMERA_FRAME_FILES, ReferenceIndex, calibration_window, resolve_index  # noqa: E402
 from index_builder.build import build_index  # noqa: E402
-from index_builder.calibrate import calibrate, index_set  # noqa: E402
+from index_builder.calibrate import calibrate  # noqa: E402
 from index_builder.grow import add_references, remove_references  # noqa: E402
-from index_builder.statistics import FrameRows, frames_null  # noqa: E402
+from index_builder.statistics import FrameRows, StoredSet, frames_null  # noqa: E402
 
 ROWS = ("logits", "coverage", "descriptors", "confidence")
 SET_WIDE = ("calibration", "corrections", "sigma_ref", "mean_logits")
@@ -112,8 +112,7 @@ def _remeasure_s(idx: ReferenceIndex) -> float:
     """Seconds to measure a calibration on frames again against ``idx`` from the rows it keeps (an add's share)."""
     rows, cam = idx.camera_frame_rows(), idx.manifest["camera_calibration"]
     assert rows is not None
-    window = None if cam.get("window") is None else (slice(*cam["window"][0]), slice(*cam["window"][1]))
-    return _timed(frames_null, FrameRows(*rows), index_set(idx), window)[1]
+    return _timed(frames_null, FrameRows(*rows), StoredSet.of_index(idx), calibration_window(cam))[1]
 
 
 def _timed(fn: Any, *args: Any, **kw: Any) -> tuple[Any, float]:

@@ -51,7 +51,10 @@ def reference_null(eng: Engine, window: tuple[slice, slice] | None) -> dict[str,
     against, everything read through ``window`` (None: the whole grid)."""
     index = eng.index
     logits, targets, n_classes = index.logits, index.fusion_classes, len(index.class_names)
-    neighbours = np.load(index.path / "calibration_neighbours.npy")
+    stats = index.statistics_rows()
+    if stats is None:
+        raise SystemExit(f"{index.path} keeps no per-reference statistics (an older build): rebuild it")
+    neighbours = stats["calibration_neighbours"]
     rows, cols = window or (slice(None), slice(None))
     seen = geometry.window_coverages(logits, (rows, cols), n_classes)
     out: dict[str, tuple[list[float], list[float]]] = {s: ([], []) for s in STATISTICS}
