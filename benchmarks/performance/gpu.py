@@ -107,9 +107,10 @@ def priors(index: Path, frames: list[np.ndarray], weights: Path | None, device: 
         rows: dict[str, list[dict[str, float]]] = {b: [] for b in engines}
         fused = 0
         for i, f in enumerate([seen[0], *seen]):
-            answers = {}
+            answers, confidence = {}, {}
             for b, engine in engines.items():
                 a = engine.analyse(f)
+                confidence[b] = engine.query_confidence(a)
                 t0 = time.perf_counter()
                 answers[b] = engine.apply(a, "prior+query")
                 answer_ms = (time.perf_counter() - t0) * 1e3
@@ -119,7 +120,8 @@ def priors(index: Path, frames: list[np.ndarray], weights: Path | None, device: 
                     rows[b].append({"forward_ms": t["forward"], "priors_ms": rest, "total_ms": t["forward"] + rest,
                                     "share": rest / t["forward"]})  # fmt: skip
             if not np.array_equal(answers["numpy"].labels, answers["torch"].labels):
-                raise SystemExit(f"the two backends disagree on frame {i} ({condition})")
+                said = {b: {"confidence": confidence[b], **answers[b].extra} for b in engines}
+                raise SystemExit(f"the two backends disagree on frame {i} ({condition}): {json.dumps(said)}")
             fused += i > 0 and answers["numpy"].extra["prior_weight"] > 0
         medians = {b: {k: round(statistics.median(r[k] for r in rs), 3) for k in rs[0]} for b, rs in rows.items()}
         out[condition] = {"frames": len(seen), "fused": int(fused), "answers_equal": True, **medians}
