@@ -110,10 +110,10 @@ def priors(index: Path, frames: list[np.ndarray], weights: Path | None, device: 
             answers, confidence = {}, {}
             for b, engine in engines.items():
                 a = engine.analyse(f)
-                confidence[b] = engine.query_confidence(a)
                 t0 = time.perf_counter()
                 answers[b] = engine.apply(a, "prior+query")
                 answer_ms = (time.perf_counter() - t0) * 1e3
+                confidence[b] = engine.query_confidence(a)  # after the clock: the answer's own pass is timed
                 t = dict(a.timings_ms)
                 rest = t.get("descriptor", 0.0) + t.get("search", 0.0) + answer_ms
                 if i:  # the first frame warms up
