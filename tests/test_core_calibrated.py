@@ -576,3 +576,64 @@ def test_rule_both_is_the_first_eighth_that_passes_both_tests_by_their_definitio
             assert got.prior_weight == pytest.approx(want), (seed, alpha)
             np.testing.assert_array_equal(got.labels, labels)
     assert len(seen - {0.0, 1.0}) >= 3  # the search lands on several eighths, not only its ends
+
+
+def test_the_least_weights_grid_ends_at_the_prior_alone() -> None:
+    # Product pooling, 3 classes, road = 2, references that never deviate: only road passes. The pixel is
+    # the query's class 0; at the prior's full weight (beta = 1) class 1 wins, and road would win only from
+    # beta = 1.0625 on. No weight of the grid (at most 1) passes, so the answer is the evidence weight, 1
+    # at the least p-value, and class 1: the search never weighs the prior above itself.
+    q = np.array([[[1.0]], [[0.32]], [[0.0]]], np.float32)
+    s = np.array([[[0.0]], [[1.2]], [[1.5]]], np.float32)
+    mask = union_mask(q.argmax(0), s.argmax(0), [2])
+    cl = np.array([0.0, 0.0, 1.0])
+    beta, labels = least_sufficient_weight(q, s, mask, cl, np.zeros(99), pooling="product")
+    assert beta == 1.0 and labels.tolist() == [[1]]
+
+
+def test_the_correction_test_applies_only_with_both_of_its_inputs() -> None:
+    # rule "both" hands the search the references' corrections and the template's deviation together; either
+    # one alone is no correction test, so the answer is the coverage test's
+    answers: list[tuple[float, float]] = []
+    for seed in range(12):
+        rng = np.random.default_rng(300 + seed)
+        q, s, cl, ref = _random_scene(rng)
+        mask = union_mask(q.argmax(0), s.argmax(0), (0,))
+        corr = np.sort(rng.uniform(-0.05, 0.05, 99))
+        plain = least_sufficient_weight(q, s, mask, cl, ref, use_prior=True)
+        for one in ({"reference_corrections": corr}, {"template_deviation": 0.0}):
+            beta, labels = least_sufficient_weight(q, s, mask, cl, ref, use_prior=True, **one)  # type: ignore[arg-type]
+            assert beta == plain[0] and np.array_equal(labels, plain[1]), (seed, one.keys())
+        both = least_sufficient_weight(q, s, mask, cl, ref, use_prior=True, reference_corrections=corr,
+                                       template_deviation=0.0)  # fmt: skip
+        answers.append((plain[0], both[0]))
+    assert any(b != p for p, b in answers)  # with both the test does change answers, so the check can fail
+
+
+def test_labels_handed_in_as_bytes_give_the_same_int64_answer() -> None:
+    # a caller's label maps may come as uint8 (a PNG mask's dtype): every entry point answers as with its own
+    # argmax, in int64
+    seen: set[str] = set()
+    for seed in range(12):
+        rng = np.random.default_rng(400 + seed)
+        q, s, cl, ref = _random_scene(rng)
+        a_q, a_s = q.argmax(0), s.argmax(0)
+        mask = union_mask(a_q, a_s, (0,))
+        u8 = {"query_labels": a_q.astype(np.uint8), "template_labels": a_s.astype(np.uint8)}
+        corr = {"reference_corrections": np.sort(rng.uniform(-0.05, 0.05, 99))}
+        for rule, kw in (("least", {}), ("evidence", {}), ("both", corr), ("least", {"coverage_evidence": False})):
+            own = calibrated_fusion(q, s, cl, cl, 0, ref, rule=rule, with_logits=False, **kw)  # type: ignore[arg-type]
+            given = calibrated_fusion(q, s, cl, cl, 0, ref, rule=rule, with_logits=False, **u8, **kw)  # type: ignore[arg-type]
+            assert given.labels.dtype == np.int64 and np.array_equal(given.labels, own.labels)
+            assert given.prior_weight == own.prior_weight
+            seen.add("passes" if own.prior_weight == 0.0 else "fused")
+        beta, labels = least_sufficient_weight(q, s, mask, cl, ref, query_labels=u8["query_labels"])
+        want_beta, want = least_sufficient_weight(q, s, mask, cl, ref)
+        assert labels.dtype == np.int64 and np.array_equal(labels, want) and beta == want_beta
+        for b in (0.0, 0.5):
+            got = fused_labels(q, s, b, mask, "log-linear", u8["query_labels"])
+            assert got.dtype == np.int64 and np.array_equal(got, fused_labels(q, s, b, mask, "log-linear"))
+        got_u, w_u = uncertainty_labels(q, s, mask, u8["query_labels"])
+        want_u, w = uncertainty_labels(q, s, mask)
+        assert got_u.dtype == np.int64 and np.array_equal(got_u, want_u) and np.array_equal(w_u, w)
+    assert seen == {"passes", "fused"}  # both kinds of answer were handed the bytes

@@ -144,3 +144,38 @@ def test_the_prior_weight_is_clipped_to_one_below_the_least_p_value() -> None:
     assert ca.prior_weight(1e-9, 99) == 1.0  # a p below every p-value there is: still at most 1
     assert ca.prior_weight(0.05, 99) == 0.0
     assert ca.prior_weight(0.9, 99) == 0.0  # above alpha the log is negative: clipped to 0
+
+
+class _HeldMap:
+    """A ``LogitMap`` (logits held elsewhere) of a given shape: only its shape is read before the checks fail."""
+
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        self.shape = shape
+
+    def columns(self, idx: np.ndarray) -> np.ndarray:
+        raise AssertionError("a map of the wrong shape is refused before it is read")
+
+    def dense(self) -> np.ndarray:
+        raise AssertionError("a map of the wrong shape is refused before it is read")
+
+
+@pytest.mark.parametrize(
+    ("shape", "message"),
+    [
+        ((1, H, W), f"query_logits needs at least 2 classes and 1x1 pixels, got shape {(1, H, W)}"),
+        ((H, W), f"query_logits must be a (C, H, W) logit array, got shape {(H, W)} (rank 2)"),
+    ],
+)
+def test_a_held_logit_map_of_the_wrong_shape_is_named_as_the_query(shape: tuple[int, ...], message: str) -> None:
+    with pytest.raises(CoreInputError, match=whole(message)):
+        fu.fusion_inputs(**_inputs(query_logits=_HeldMap(shape)))  # type: ignore[arg-type]
+
+
+def test_nested_lists_are_taken_as_arrays() -> None:
+    # research code may hand the core plain lists: they are checked and converted like an array, not
+    # mistaken for a held map (which a list is not: it hands out no columns)
+    q = _q()
+    got = fu.fusion_inputs(**_inputs(query_logits=q.tolist(), template_logits=q.tolist()))
+    assert isinstance(got[0], np.ndarray) and np.array_equal(got[0], q.astype(np.float64))
+    with pytest.raises(CoreInputError, match=re.escape("query_logits needs at least 2 classes")):
+        fu.fusion_inputs(**_inputs(query_logits=q[:1].tolist()))

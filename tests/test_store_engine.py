@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from app import imaging
 from app.core import fusion as fu
@@ -706,10 +707,13 @@ def test_from_index_builds_a_registry_network_as_the_index_recorded_it(
                         input_short_side=24)  # fmt: skip
     shutil.rmtree(tmp_path / "cache")  # the build remembered the file: forget it, so only the folder has it
     torch.set_num_threads(2)
+    threadpool_limits(2, user_api="blas")
     try:
         eng = Engine.from_index(index, weights, threads=1, reference_fit="stretch",
                                 execution=Execution(runtime="eager", batch_max=2))  # fmt: skip
         assert torch.get_num_threads() == 1
+        blas = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+        assert blas and set(blas) == {1}  # NumPy's BLAS too: one computation, one thread
     finally:
         torch.set_num_threads(1)
     assert eng.segmenter.name == "tiny" and eng.segmenter.preprocessing.short_side == 24  # the index's scale
@@ -795,3 +799,43 @@ def test_queries_run_at_the_working_scale_the_index_was_built_at(real_index: Pat
     (copy / "manifest.json").write_text(json.dumps(m))
     eng = Engine.from_index(copy, weights_dir, verify=False)
     assert eng.segmenter.preprocessing.input_size(375, 1242) == (384, 1280)
+
+
+def test_the_engine_runs_the_network_once_per_query_and_its_passes_where_asked(
+    syn_refs: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The encoder-grid descriptor is read from the forward the labels come from: one forward per query, not
+    # two. priors="torch" keeps the logits on the network's device (a DeviceLogits) and gives the NumPy
+    # engine's answer; an unknown backend is refused at start-up, naming the two there are. The query is
+    # not a reference: queried as itself, a reference's confidence ties its own, which the device's mean
+    # (equal to float32 rounding) may put on either side (app/models/device_logits.py).
+    from app.models.device_logits import DeviceLogits
+
+    seg = synthetic_segmenter()
+    desc = get_descriptor("encoder-grid", seg)
+    out = build_index(syn_refs, tmp_path / "idx", "synthetic", seg=seg, desc=desc, progress=False)  # type: ignore[arg-type]
+    idx = ReferenceIndex(out)
+    calls: list[int] = []
+    forward = seg.forward_fn
+
+    def counted(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        calls.append(x.shape[0])
+        return forward(x)
+
+    monkeypatch.setattr(seg, "forward_fn", counted)
+    host, dev = Engine(idx, seg, desc, alpha=0.1), Engine(idx, seg, desc, alpha=0.1, priors="torch")
+    img = imaging.decode(sorted(syn_refs.iterdir())[0])
+    img = img ^ np.random.default_rng(1).integers(0, 4, img.shape, np.uint8)  # a look-alike of placeA_0000
+    for eng, kind in ((host, np.ndarray), (dev, DeviceLogits)):
+        calls.clear()
+        a = eng.analyse(img, k=2, l=4, place="placeA")
+        assert calls == [1] and isinstance(a.logits, kind)
+    a, b = host.analyse(img, k=2, l=4, place="placeA"), dev.analyse(img, k=2, l=4, place="placeA")
+    ra, rb = host.apply(a, DEFAULT), dev.apply(b, DEFAULT)
+    np.testing.assert_array_equal(rb.labels, ra.labels)
+    assert rb.extra == ra.extra
+    with pytest.raises(EngineError, match=r"^priors backend must be numpy or torch, got 'jax'$"):
+        Engine(idx, seg, desc, priors="jax")  # type: ignore[arg-type]
+    # an index whose manifest records no segmenter (made by hand) opens: there are no weights to compare
+    del idx.manifest["segmenter"]
+    assert Engine(idx, seg, desc).segmenter is seg

@@ -8,7 +8,9 @@ where the fusion runs, the logit columns at the pixels it may change (``app.core
 rest of the fusion runs on the host on those small arrays, in the NumPy core, so there is one fusion.
 
 Equal to the NumPy core: labels (ties to the lower class, as ``argmax_labels``), counts and columns
-exactly; the mean confidence to float32 rounding (another summation order; tests/test_device_logits.py).
+exactly; the mean confidence to float32 rounding (another summation order; tests/test_device_logits.py),
+so where a query's confidence ties a reference's (a reference queried as itself) the confidence test's
+p-value may count that reference on the other side.
 """
 
 from __future__ import annotations
