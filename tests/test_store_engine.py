@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
-from threadpoolctl import threadpool_info, threadpool_limits
 
 from app import imaging
 from app.core import fusion as fu
@@ -707,13 +706,13 @@ def test_from_index_builds_a_registry_network_as_the_index_recorded_it(
                         input_short_side=24)  # fmt: skip
     shutil.rmtree(tmp_path / "cache")  # the build remembered the file: forget it, so only the folder has it
     torch.set_num_threads(2)
-    threadpool_limits(2, user_api="blas")
+    blas_limits: list[tuple[object, ...]] = []  # recorded, not read back: which BLAS libraries load varies by machine
+    monkeypatch.setattr("app.engine.threadpool_limits", lambda *a, **kw: blas_limits.append((*a, *kw.values())))
     try:
         eng = Engine.from_index(index, weights, threads=1, reference_fit="stretch",
                                 execution=Execution(runtime="eager", batch_max=2))  # fmt: skip
         assert torch.get_num_threads() == 1
-        blas = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
-        assert blas and set(blas) == {1}  # NumPy's BLAS too: one computation, one thread
+        assert blas_limits == [(1, "blas")]  # NumPy's and FAISS's BLAS too: one computation, one thread
     finally:
         torch.set_num_threads(1)
     assert eng.segmenter.name == "tiny" and eng.segmenter.preprocessing.short_side == 24  # the index's scale
