@@ -243,7 +243,10 @@ class Engine:
         seg = get_segmenter(seg_src, weights_dir, threads, settings.get("input_short_side"), execution)
         desc = get_descriptor(str(settings.get("descriptor") or index.manifest["descriptor"]["name"]), seg)
         priors = resolve_priors(execution.priors, resolve_device(execution.device))
-        return cls(index, seg, desc, exclusion_radius_m, alpha, confidence_test, reference_fit, priors)
+        engine = cls(index, seg, desc, exclusion_radius_m, alpha, confidence_test, reference_fit, priors)
+        if threads:  # again: compiling the fusion's kernels loads SciPy's BLAS (numba's), after the first call
+            threadpool_limits(threads, user_api="blas")
+        return engine
 
     def expected_sizes(self) -> list[tuple[int, int]]:
         """The frame sizes queries are expected at: the references' and a calibrated camera's."""

@@ -712,7 +712,8 @@ def test_from_index_builds_a_registry_network_as_the_index_recorded_it(
         eng = Engine.from_index(index, weights, threads=1, reference_fit="stretch",
                                 execution=Execution(runtime="eager", batch_max=2))  # fmt: skip
         assert torch.get_num_threads() == 1
-        assert blas_limits == [(1, "blas")]  # NumPy's and FAISS's BLAS too: one computation, one thread
+        # NumPy's and FAISS's BLAS too, and SciPy's, which the kernels' compilation loads: one thread each
+        assert blas_limits == [(1, "blas"), (1, "blas")]
     finally:
         torch.set_num_threads(1)
     assert eng.segmenter.name == "tiny" and eng.segmenter.preprocessing.short_side == 24  # the index's scale
