@@ -230,8 +230,6 @@ class Engine:
         ``search_effort``: HNSW efSearch / IVF nprobe for an approximate index (None: as it was built).
         ``execution``: the network's device, precision and runtime (eager PyTorch on the CPU by default).
         """
-        if threads:  # one computation = this many threads, for the network and for NumPy's BLAS alike
-            threadpool_limits(threads, user_api="blas")
         index = ReferenceIndex(path, verify=verify, search_effort=search_effort)
         settings = index.manifest.get("build_settings", {})
         seg_src = str(settings.get("segmenter") or index.manifest["segmenter"]["name"])
@@ -244,7 +242,9 @@ class Engine:
         desc = get_descriptor(str(settings.get("descriptor") or index.manifest["descriptor"]["name"]), seg)
         priors = resolve_priors(execution.priors, resolve_device(execution.device))
         engine = cls(index, seg, desc, exclusion_radius_m, alpha, confidence_test, reference_fit, priors)
-        if threads:  # again: compiling the fusion's kernels loads SciPy's BLAS (numba's), after the first call
+        # One computation = this many threads, for the network (get_segmenter) and every BLAS alike. Set once
+        # the engine is built: compiling the fusion's kernels loads SciPy's BLAS (numba's) on the way.
+        if threads:
             threadpool_limits(threads, user_api="blas")
         return engine
 

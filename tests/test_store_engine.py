@@ -712,8 +712,7 @@ def test_from_index_builds_a_registry_network_as_the_index_recorded_it(
         eng = Engine.from_index(index, weights, threads=1, reference_fit="stretch",
                                 execution=Execution(runtime="eager", batch_max=2))  # fmt: skip
         assert torch.get_num_threads() == 1
-        # NumPy's and FAISS's BLAS too, and SciPy's, which the kernels' compilation loads: one thread each
-        assert blas_limits == [(1, "blas"), (1, "blas")]
+        assert blas_limits == [(1, "blas")]  # every BLAS too (read back in a fresh process below)
     finally:
         torch.set_num_threads(1)
     assert eng.segmenter.name == "tiny" and eng.segmenter.preprocessing.short_side == 24  # the index's scale
@@ -731,6 +730,25 @@ def test_from_index_builds_a_registry_network_as_the_index_recorded_it(
     (resolve_index(index) / "manifest.json").write_text(json.dumps(m))
     again = Engine.from_index(index, weights, verify=False)
     assert (again.segmenter.name, again.descriptor.name) == ("tiny", "encoder-grid")
+
+
+@needs_assets
+def test_every_blas_reads_the_threads_asked_for_once_the_engine_is_open(real_index: Path, weights_dir: Path) -> None:
+    # In a fresh process, so that which libraries are loaded is the engine's doing alone: SciPy's BLAS is
+    # loaded while the fusion's kernels compile, so a limit set before that would leave it at the core count.
+    code = (
+        "import json, sys\n"
+        "from threadpoolctl import threadpool_info\n"
+        "from app.engine import Engine\n"
+        "Engine.from_index(sys.argv[1], sys.argv[2], threads=1)\n"
+        "print(json.dumps({p['filepath']: p['num_threads'] for p in threadpool_info() if p['user_api'] == 'blas'}))\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code, str(real_index), str(weights_dir)], cwd=REPO,
+                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    blas = json.loads(run.stdout.strip().splitlines()[-1])
+    assert any("scipy_openblas-" in path for path in blas), blas  # SciPy's own BLAS is among them
+    assert set(blas.values()) == {1}, blas
 
 
 def test_a_query_of_another_geometry_is_not_fused_on_coverage_evidence_alone(syn_refs: Path, tmp_path: Path) -> None:
