@@ -106,8 +106,13 @@ def synthetic_torchscript(folder: Path) -> Path:
     return path
 
 
+#: One folder per process for the network of ``synthetic_segmenter()``, removed at exit: the mutation run
+#: calls it thousands of times, and a folder each would be left behind in the temporary folder.
+_SCRATCH = tempfile.TemporaryDirectory(prefix="colournet-")
+
+
 def synthetic_segmenter(folder: Path | None = None) -> Segmenter:
-    """The synthetic network through the TorchScript path (a temporary folder when none is given)."""
+    """The synthetic network through the TorchScript path (one scratch folder per process when none is given)."""
     from app.models.registry import load_torchscript
 
-    return load_torchscript(synthetic_torchscript(folder or Path(tempfile.mkdtemp(prefix="colournet-"))))
+    return load_torchscript(synthetic_torchscript(folder or Path(_SCRATCH.name)))

@@ -83,7 +83,7 @@ class Server:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited: {Path(self.log.name).read_text()}")
+                raise RuntimeError(f"server exited: {self.stop()}")
             try:
                 if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
                     return
@@ -98,7 +98,12 @@ class Server:
             os.killpg(self.proc.pid, signal.SIGKILL)
         self.proc.wait(timeout=30)
         self.log.close()
-        return Path(self.log.name).read_text(errors="replace")
+        log = Path(self.log.name)
+        if not log.exists():  # stopped before
+            return ""
+        text = log.read_text(errors="replace")
+        log.unlink()  # the log is returned, not left in the temporary folder
+        return text
 
 
 @pytest.fixture()

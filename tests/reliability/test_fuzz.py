@@ -29,7 +29,8 @@ EXAMPLES = int(os.environ.get("SIMPLACE_FUZZ_EXAMPLES", "30"))
 #: SIMPLACE_FUZZ_SEED to explore other draws, and keep a failing draw here as a regression case.
 SEED = int(os.environ.get("SIMPLACE_FUZZ_SEED", "20261218"))
 
-_root = Path(tempfile.mkdtemp(prefix="simplace-fuzz-"))
+_scratch = tempfile.TemporaryDirectory(prefix="simplace-fuzz-")  # removed when the process exits
+_root = Path(_scratch.name)
 _refs = write_scenes(_root / "refs", 5, "placeA", 0)
 write_scenes(_refs, 5, "placeB", 100)
 _index = build_index(_refs, _root / "index", str(synthetic_torchscript(_root / "net")), "thumbnail", progress=False)
