@@ -49,6 +49,7 @@ def _args(name: str, work: Path, assets: Path, explore: Path) -> list[str | Path
     return {
         "agreement": e,
         "confidence_calibration": [*e, "--index", idx, *a],
+        "confidence_floor": [*w, *a, "--network", NET, "--cells", "dusk:none,day:night"],
         "confidence_rules": [*w, *a, "--network", NET],
         "default_paths": [*w, "--tag", "smoke"],
         "domain_signals": [*w, "--network", NET, "--tags", "smoke", "--columns", "clean day,night"],
@@ -74,9 +75,10 @@ SCRIPTS = sorted(p.stem for p in (REPO / "research" / "probes").glob("*.py") if 
 
 def test_every_script_has_a_smoke_run() -> None:
     """A new script comes with its arguments here (explore_evidence runs as the fixture)."""
-    names = {"agreement", "confidence_calibration", "confidence_rules", "default_paths", "diverse_template",
-             "domain_signals", "drive_shift", "flip", "frame_probes", "gentle_fusion", "held_out_cells", "layout",
-             "partition_tests", "road_coverage", "score_rules", "sky_stage", "template_alignment"}  # fmt: skip
+    names = {"agreement", "confidence_calibration", "confidence_floor", "confidence_rules", "default_paths",
+             "diverse_template", "domain_signals", "drive_shift", "flip", "frame_probes", "gentle_fusion",
+             "held_out_cells", "layout", "partition_tests", "road_coverage", "score_rules", "sky_stage",
+             "template_alignment"}  # fmt: skip
     assert set(SCRIPTS) == names | {"explore_evidence"}
 
 
