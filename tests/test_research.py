@@ -56,7 +56,7 @@ def _args(name: str, work: Path, assets: Path, explore: Path) -> list[str | Path
         "diverse_template": ["--index", idx, "--data", work / "data", "--weights-dir", assets / "weights",
                              "--limit", "2", "--pool", "40"],
         "drive_shift": [*w, *a, "--explore", f"main={explore}", "--networks", NET],
-        "flip": [*w, *a, "--network", NET],
+        "flip": [*w, *a, "--network", NET, "--limit", "6"],  # two forwards a frame: 6 references, 6 queries a column
         "frame_probes": [*w, *a, "--probe", "weights", "--cells", f"main/{NET}/clean_day"],
         "gentle_fusion": [*w, *a, "--network", NET],
         "held_out_cells": ["--tag", "smoke", "--results", work / "results", *w],

@@ -45,6 +45,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/simplace-eval"))
     ap.add_argument("--assets", type=Path, required=True)
     ap.add_argument("--network", default="espnet-camvid")
+    ap.add_argument("--limit", type=int, default=None, help="the first n references and queries of each folder")
     args = ap.parse_args()
     seg = build_builtin(args.network, weights_dir=args.assets / "weights")
     road = seg.road_class
@@ -66,7 +67,7 @@ def main() -> None:
         return stats, la, (np.exp(a) + np.exp(b)).argmax(0)
 
     data = args.work / "data"
-    ref_rows = [both(imaging.decode(f))[0] for f in imaging.list_images(data / "refs")]
+    ref_rows = [both(imaging.decode(f))[0] for f in imaging.list_images(data / "refs")[: args.limit]]
     refs = {s: np.array([r[s] for r in ref_rows]) for s in STATS}
     print(f"{args.network}: {refs['dis'].size} references; median conf {np.median(refs['conf']):.3f}, "
           f"dis {np.median(refs['dis']):.4f} (max {refs['dis'].max():.4f}), road_dis {np.median(refs['road_dis']):.4f} "
@@ -79,7 +80,7 @@ def main() -> None:
     for col, folder, cond in COLUMNS:
         rows: dict[str, list[float]] = {s: [] for s in STATS}
         inter, union = np.zeros(2), np.zeros(2)
-        for f, lab in labelled_queries(data / folder, data / f"{folder}_labels", None):
+        for f, lab in labelled_queries(data / folder, data / f"{folder}_labels", args.limit):
             img = apply_condition(imaging.decode(f), cond, 3, 0, f.relative_to(data / folder).as_posix())
             truth = imaging.load_label(lab)
             valid = truth != void
