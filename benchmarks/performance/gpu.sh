@@ -43,7 +43,9 @@ if [ -z "${SKIP_WHEELS:-}" ]; then
   export PYTHONPATH=/tmp/site:$PWD
 fi
 "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())"
-INDEX=$(mktemp -d)/index
+SCRATCH=$(mktemp -d)
+trap 'rm -rf "$SCRATCH"' EXIT  # the small index is rebuilt each run: nothing is left behind
+INDEX=$SCRATCH/index
 export SIMPLACE_WEIGHTS_DIR=$PWD/.gpu/weights
 "$PY" -m app.cli index build --images .gpu/frames --segmenter espnetv2-s2.0-cityscapes --descriptor encoder-grid \
   --weights-dir .gpu/weights --out "$INDEX" --device "$DEVICE"

@@ -83,7 +83,8 @@ def main() -> int:
     ap.add_argument("--size", default="480x640", help="HxW of the uploaded PNG (default 480x640)")
     a = ap.parse_args()
     h, w = (int(v) for v in a.size.split("x"))
-    root = Path(tempfile.mkdtemp(prefix="simplace-protocol-"))
+    scratch = tempfile.TemporaryDirectory(prefix="simplace-protocol-")  # removed when the script exits
+    root = Path(scratch.name)
     refs = write_scenes(root / "refs", 6, "placeA", 0, 240, 320)
     write_scenes(refs, 6, "placeB", 50, 240, 320)
     index = build_index(refs, root / "index", str(synthetic_torchscript(root / "net")), progress=False)
