@@ -90,8 +90,7 @@ class Server:
             except httpx.HTTPError:
                 pass
             time.sleep(0.1)
-        self.stop()
-        raise RuntimeError("server did not become ready in 60 s")
+        raise RuntimeError(f"server did not become ready in 60 s: {self.stop()}")  # its log, now deleted
 
     def stop(self) -> str:
         with contextlib.suppress(ProcessLookupError):
