@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from app import imaging
+from app.core import fusion as fu
 from app.core.calibrated import DEFAULT_ALPHA
 from app.engine import Analysis, Engine
-from app.evaluation.conditions import apply_condition
+from app.evaluation.cameras import query_frame
 from app.evaluation.evaluate import labelled_queries, place_of
 from benchmarks.accuracy import prepare
 
@@ -27,19 +27,25 @@ CELL_SOURCES = {c: (folder, cond) for c, folder, cond in COLUMNS} | {"jpeg": ("d
 
 
 def labelled_frames(
-    eng: Engine, data: Path, folder: str, cond: str, severity: int = 3, l: int = 20, limit: int | None = None
+    eng: Engine,
+    data: Path,
+    folder: str,
+    cond: str,
+    severity: int = 3,
+    l: int = 20,
+    limit: int | None = None,
+    camera: str = "none",
 ) -> Iterator[tuple[Analysis, np.ndarray, np.ndarray, np.ndarray]]:
-    """Replays a query folder under a condition (its first ``limit`` frames, the top ``l`` retrieved): per frame
-    (analysis, CamVid labels, valid pixels, true road)."""
+    """Replays a query folder as ``camera`` takes it, under a condition (its first ``limit`` frames, the top ``l``
+    retrieved): per frame (analysis, CamVid labels, valid pixels, true road)."""
     seg = eng.segmenter
     table = np.asarray(seg.label_maps["camvid"], dtype=np.int64)
     void = int(table[seg.void_class]) if seg.void_class is not None else -1
     road_label = int(table[seg.road_class])
     for f, lab_path in labelled_queries(data / folder, data / f"{folder}_labels", limit):
         name = f.relative_to(data / folder).as_posix()
-        truth = imaging.load_label(lab_path)
+        img, truth = query_frame(f, lab_path, name, camera, cond, severity)
         valid = truth != void
-        img = apply_condition(imaging.decode(f), cond, severity, 0, name)
         yield eng.analyse(img, 5, l, place=place_of(eng, name)), truth, valid, (truth == road_label) & valid
 
 
@@ -104,3 +110,26 @@ def step6_acts(ev: dict[str, float]) -> bool:
     """Whether the default's answer came from step 6 (the correction test left it, the confidence test fired)."""
     return (ev.get("correction_p_value", 1.0) >= DEFAULT_ALPHA and ev.get("confidence_p_value") is not None
             and ev.get("prior_weight", 0.0) > 0)  # fmt: skip
+
+
+def union_columns(
+    eng: Engine, a: Analysis, base: NDArray[np.int64]
+) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32]]:
+    """The road union's flat pixel indices and the query's and template's logits there, (C, n) each."""
+    q = a.query_logits
+    idx = np.flatnonzero(fu.union_mask(base, eng.template_labels(a, False), eng.targets))
+    qm = np.take(q.reshape(q.shape[0], -1), idx, axis=1).astype(np.float32)
+    return idx, qm, fu.logit_columns(eng.template(a, False), idx)
+
+
+def pooled_labels(
+    base: NDArray[np.int64],
+    idx: NDArray[np.intp],
+    qm: NDArray[np.float32],
+    sm: NDArray[np.float32],
+    w: NDArray[np.floating],
+) -> NDArray[np.int64]:
+    """The query's labels with ``argmax (1 - w) Q + w S`` at the union's pixels ``idx`` (log-linear pooling)."""
+    labels = base.copy()
+    labels.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)
+    return labels

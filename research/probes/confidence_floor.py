@@ -23,37 +23,25 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core import fusion as fu
 from app.core.calibrated import DEFAULT_ALPHA, confidence_fails, confidence_p_value, normalised_entropy
-from app.core.methods import DEFAULT_K, DEFAULT_L
 from app.engine import Analysis, Engine
-from app.evaluation.cameras import CAMERAS, query_frame
-from app.evaluation.evaluate import labelled_queries, place_of
+from app.evaluation.cameras import CAMERAS
 from benchmarks.accuracy import prepare
-from research.common import PooledRoad
+from research.common import PooledRoad, labelled_frames, pooled_labels, union_columns
 
 
 def candidate(eng: Engine, a: Analysis) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool, bool]:
     """(base labels, the default's, the candidate's, whether the trigger fired, whether the candidate acted)."""
     r, base = eng.apply(a, "prior+query"), eng.query_labels(a)
-    ev = r.extra
-    beta = float(ev.get("prior_weight", 0.0))
-    fired = ev.get("correction_p_value", 1.0) < DEFAULT_ALPHA and beta > 0
-    if not fired:  # the default's own answer: as it was, or step 6 already
+    beta = float(r.extra.get("prior_weight", 0.0))
+    if not (r.extra.get("correction_p_value", 1.0) < DEFAULT_ALPHA and beta > 0):  # as it was, or step 6 already
         return base, r.labels, r.labels, False, False
     conf = eng.index.confidence
     if not confidence_fails(confidence_p_value(eng.query_confidence(a), conf), conf.size):
         return base, r.labels, r.labels, True, False
-    q = a.query_logits
-    idx = np.flatnonzero(fu.union_mask(base, eng.template_labels(a, False), eng.targets))
-    qm = np.take(q.reshape(q.shape[0], -1), idx, axis=1).astype(np.float32)
-    sm = fu.logit_columns(eng.template(a, False), idx)
-    w = np.maximum(np.float32(beta), normalised_entropy(qm))
-    labels = base.copy()
-    # per-pixel log-linear pooling: the two logsumexps are one number per pixel, so the labels need only
-    # (1 - w) Q + w S (as ``uncertainty_labels``)
-    labels.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)
-    return base, r.labels, labels, True, True
+    idx, qm, sm = union_columns(eng, a, base)
+    floored = pooled_labels(base, idx, qm, sm, np.maximum(np.float32(beta), normalised_entropy(qm)))
+    return base, r.labels, floored, True, True
 
 
 def main() -> None:
@@ -70,10 +58,6 @@ def main() -> None:
     index = (args.work / args.index if args.index
              else prepare.index_dir(args.work, args.network, "thumbnail", args.protocol))  # fmt: skip
     eng = Engine.from_index(index, args.assets / "weights", verify=False, threads=1)  # two probes side by side
-    seg = eng.segmenter
-    table = np.asarray(seg.label_maps["camvid"], dtype=np.int64)
-    void = int(table[seg.void_class]) if seg.void_class is not None else -1
-    road = int(table[seg.road_class])
     data = prepare.data_dir(args.work, args.protocol)
     print(f"{index.name}, protocol {args.protocol}, camera {args.camera}\n")
     print("| cell | frames | trigger fires | of them, less confident than every reference | base | default "
@@ -82,13 +66,9 @@ def main() -> None:
         folder, cond = cell.split(":")
         score = PooledRoad(3, eng.road)
         n = fired = acted = worse_default = worse_candidate = 0
-        for f, lab in labelled_queries(data / folder, data / f"{folder}_labels", None):
-            name = f.relative_to(data / folder).as_posix()
-            img, truth = query_frame(f, lab, name, args.camera, cond, args.severity)
-            a = eng.analyse(img, DEFAULT_K, DEFAULT_L, place=place_of(eng, name))
+        for a, _, valid, t_road in labelled_frames(eng, data, folder, cond, args.severity, camera=args.camera):
             base, default, cand, on, act = candidate(eng, a)
-            valid = truth != void
-            iou = score.add((base, default, cand), valid, (truth == road) & valid)
+            iou = score.add((base, default, cand), valid, t_road)
             n, fired, acted = n + 1, fired + on, acted + act
             worse_default += iou[1] < iou[0] - 5
             worse_candidate += iou[2] < iou[0] - 5

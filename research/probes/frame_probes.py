@@ -111,7 +111,16 @@ from app.evaluation.evaluate import labelled_queries, place_of
 from app.models.classes import CAMVID_CLASSES
 from index_builder.rows import downsample_logits
 from research import variants
-from research.common import CELL_SOURCES, PooledRoad, engine_for, labelled_frames, road_frames, step6_acts
+from research.common import (
+    CELL_SOURCES,
+    PooledRoad,
+    engine_for,
+    labelled_frames,
+    pooled_labels,
+    road_frames,
+    step6_acts,
+    union_columns,
+)
 
 GUARD_CELLS = [
     ("queries-0006R0", "espnetv2-s2.0-cityscapes", c) for c in ("clean_day", "real_dusk", "snow", "fog", "rain")
@@ -168,29 +177,6 @@ def cell_of(col: str) -> tuple[str, str, int]:
 def cell_frames(eng: Engine, data: Path, col: str) -> Iterator[tuple[Analysis, NDArray[np.bool_], NDArray[np.bool_]]]:
     """A cell's frames (see ``cell_of``): analysis, valid pixels, true road pixels."""
     return road_frames(eng, data, *cell_of(col))
-
-
-def union_columns(
-    eng: Engine, a: Analysis, base: NDArray[np.int64]
-) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32]]:
-    """The road union's flat pixel indices and the query's and template's logits there, (C, n) each."""
-    q = a.query_logits
-    idx = np.flatnonzero(fu.union_mask(base, eng.template_labels(a, False), eng.targets))
-    qm = np.take(q.reshape(q.shape[0], -1), idx, axis=1).astype(np.float32)
-    return idx, qm, fu.logit_columns(eng.template(a, False), idx)
-
-
-def pooled(
-    base: NDArray[np.int64],
-    idx: NDArray[np.intp],
-    qm: NDArray[np.float32],
-    sm: NDArray[np.float32],
-    w: NDArray[np.floating],
-) -> NDArray[np.int64]:
-    """The query's labels with ``argmax (1 - w) Q + w S`` at the union's pixels ``idx`` (log-linear pooling)."""
-    labels = base.copy()
-    labels.reshape(-1)[idx] = fu.argmax_labels((1 - w) * qm + w * sm)
-    return labels
 
 
 def guard(work: Path, assets: Path, cells: Sequence[tuple[str, ...]]) -> None:
@@ -277,7 +263,7 @@ def weights(work: Path, assets: Path, cells: Sequence[tuple[str, ...]]) -> None:
                 for j, w in enumerate((hq / np.maximum(hq + ht, 1e-6), h_small[yi][:, xi].reshape(-1)[idx],
                                        box_mean(h_full, (h // 8, w_ // 8)).reshape(-1)[idx],
                                        decision_entropy(qm, eng.targets))):  # fmt: skip
-                    answers[2 + j] = pooled(base, idx, qm, sm, w)
+                    answers[2 + j] = pooled_labels(base, idx, qm, sm, w)
             score.add(answers, valid, t_road)
         print(f"| {protocol} | {net} | {col} | {acts} | " + score.cells() + " |", flush=True)
 
@@ -296,7 +282,7 @@ def decision(work: Path, assets: Path, cells: Sequence[tuple[str, ...]]) -> None
             if step6_acts(r.extra):
                 acts += 1
                 idx, qm, sm = union_columns(eng, a, base)
-                by_decision = pooled(base, idx, qm, sm, decision_entropy(qm, eng.targets))
+                by_decision = pooled_labels(base, idx, qm, sm, decision_entropy(qm, eng.targets))
             iou = score.add((base, r.labels, by_decision), valid, t_road)
             worse += iou[1:] < iou[0] - 5
         print(f"| {protocol} | {net} | {col} | {acts} | " + score.cells() + f" | {worse[0]}, {worse[1]} |", flush=True)
@@ -408,7 +394,7 @@ def floor(work: Path, assets: Path, cells: Sequence[tuple[str, ...]]) -> None:
             if r.extra.get("correction_p_value", 1.0) < DEFAULT_ALPHA and beta > 0:
                 fires += 1
                 idx, qm, sm = union_columns(eng, a, base)
-                floored = pooled(base, idx, qm, sm, np.maximum(beta, normalised_entropy(qm)))
+                floored = pooled_labels(base, idx, qm, sm, np.maximum(beta, normalised_entropy(qm)))
             score.add((base, r.labels, floored), valid, t_road)
         print(f"| {protocol} | {net} | {col} | {fires} | " + score.cells() + " |", flush=True)
 
