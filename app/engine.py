@@ -57,6 +57,8 @@ class Analysis:
     k: int
     l: int
     timings_ms: dict[str, float] = field(default_factory=dict)
+    #: what the neighbours were retrieved by: the whole frame's descriptor, or the reference window's cells
+    retrieval: geometry.RetrievalFit = "frame"
     # gt -> the template at the image's size, formed only where the method asks for it
     _templates: dict[bool, fu.ResizedLogits] = field(default_factory=dict)
     _coverages: dict[bool, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
@@ -133,6 +135,7 @@ class ReferenceDomain:
     query_aspect: float  # width / height
     reference_aspect: float  # of the frames the statistics were measured on
     calibration: str  # "references" or the camera calibration's name
+    retrieval: geometry.RetrievalFit = "frame"  # what the neighbours were found by (``Analysis.retrieval``)
 
     @property
     def reasons(self) -> list[str]:
@@ -148,6 +151,7 @@ class ReferenceDomain:
             "query_aspect": round(self.query_aspect, 4),
             "reference_aspect": round(self.reference_aspect, 4),
             "calibration": self.calibration,
+            "retrieval": self.retrieval,
             "reasons": self.reasons,
         }
 
@@ -176,6 +180,7 @@ class Engine:
         confidence_test: bool = True,
         reference_fit: geometry.Fit = geometry.DEFAULT_FIT,
         priors: Literal["numpy", "torch"] = "numpy",
+        retrieval_fit: geometry.RetrievalFit = geometry.DEFAULT_RETRIEVAL_FIT,
     ) -> None:
         m = index.manifest
         if list(segmenter.class_names) != index.class_names:
@@ -202,6 +207,11 @@ class Engine:
         if reference_fit not in geometry.FITS:
             raise EngineError(f"reference fit must be one of {', '.join(geometry.FITS)}, got {reference_fit!r}")
         self.reference_fit: geometry.Fit = reference_fit
+        if retrieval_fit not in geometry.RETRIEVAL_FITS:
+            raise EngineError(
+                f"retrieval fit must be one of {', '.join(geometry.RETRIEVAL_FITS)}, got {retrieval_fit!r}"
+            )
+        self.retrieval_fit: geometry.RetrievalFit = retrieval_fit
         if priors not in ("numpy", "torch"):
             raise EngineError(f"priors backend must be numpy or torch, got {priors!r}")
         #: where the passes over every pixel of the query run (``app.execution.PriorsBackend``)
@@ -224,6 +234,7 @@ class Engine:
         confidence_test: bool = True,
         reference_fit: geometry.Fit = geometry.DEFAULT_FIT,
         execution: Execution = EAGER,
+        retrieval_fit: geometry.RetrievalFit = geometry.DEFAULT_RETRIEVAL_FIT,
     ) -> Engine:
         """Open an index and load the segmenter and descriptor it was built with.
 
@@ -241,7 +252,7 @@ class Engine:
         seg = get_segmenter(seg_src, weights_dir, threads, settings.get("input_short_side"), execution)
         desc = get_descriptor(str(settings.get("descriptor") or index.manifest["descriptor"]["name"]), seg)
         priors = resolve_priors(execution.priors, resolve_device(execution.device))
-        engine = cls(index, seg, desc, exclusion_radius_m, alpha, confidence_test, reference_fit, priors)
+        engine = cls(index, seg, desc, exclusion_radius_m, alpha, confidence_test, reference_fit, priors, retrieval_fit)
         # One computation = this many threads, for the network (get_segmenter) and every BLAS alike. Set once
         # the engine is built: compiling the fusion's kernels loads SciPy's BLAS (numba's) on the way.
         if threads:
@@ -290,18 +301,39 @@ class Engine:
             out = self.segmenter.run([image])
             logits, features = out.logits[0], out.features
         t1 = time.perf_counter()
-        desc = self.descriptor.describe_batch([image], features if self.descriptor.needs_features else None)[0]
+        h, w = image.shape[:2]
+        desc, dims = self._describe(image, (h, w), features if self.descriptor.needs_features else None)
         t2 = time.perf_counter()
         try:
             neigh = self.index.search(
-                desc, l, exclude_place=place, exclude_gps=gps, radius_m=self.exclusion_radius_m, exclude_ids=exclude_ids
+                desc,
+                l,
+                exclude_place=place,
+                exclude_gps=gps,
+                radius_m=self.exclusion_radius_m,
+                exclude_ids=exclude_ids,
+                dims=dims,
             )
         except StoreError as e:
             raise EngineError(str(e)) from e
         t3 = time.perf_counter()
         t.update(forward=(t1 - t0) * 1e3, descriptor=(t2 - t1) * 1e3, search=(t3 - t2) * 1e3)
-        h, w = image.shape[:2]
-        return Analysis((h, w), logits, desc, neigh, k, l, t)
+        return Analysis((h, w), logits, desc, neigh, k, l, t, retrieval="frame" if dims is None else "window")
+
+    def _describe(
+        self, image: Image, size: tuple[int, int], features: Any
+    ) -> tuple[NDArray[np.float32], NDArray[np.bool_] | None]:
+        """The query's descriptor, and the values retrieval compares (None: all): through the reference
+        window where the retrieval fit asks for it and the query sees a window (``geometry``)."""
+        window = self.window_for(size) if self.retrieval_fit == "window" else None
+        if window is not None:
+            grid = self.index.manifest["store_resolution"]
+            part = self.descriptor.describe_window(
+                image, geometry.window_fractions(window, (int(grid[0]), int(grid[1]))), features
+            )
+            if part is not None:
+                return part
+        return self.descriptor.describe_batch([image], features)[0], None
 
     def reference_domain(self, a: Analysis) -> ReferenceDomain:
         """Whether the query sees the references through the same window as the frames the tests were
@@ -312,13 +344,13 @@ class Engine:
             q_aspect = a.image_size[1] / a.image_size[0]
             if cam is None:
                 a._domain = ReferenceDomain(geometry.same_geometry(grid, ref_aspect, a.image_size), q_aspect,
-                                            ref_aspect, "references")  # fmt: skip
+                                            ref_aspect, "references", a.retrieval)  # fmt: skip
             else:  # the frames the tests were calibrated on saw the references through their own window
                 home = (int(cam["image_size"][0]), int(cam["image_size"][1]))
                 same = geometry.aspect_window(grid, ref_aspect, a.image_size) == geometry.aspect_window(
                     grid, ref_aspect, home
                 )
-                a._domain = ReferenceDomain(same, q_aspect, home[1] / home[0], str(cam["name"]))
+                a._domain = ReferenceDomain(same, q_aspect, home[1] / home[0], str(cam["name"]), a.retrieval)
         return a._domain
 
     def reference_window(self, a: Analysis) -> tuple[slice, slice] | None:

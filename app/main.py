@@ -90,6 +90,7 @@ def default_engine_factory(settings: Settings) -> EngineFactory:
             alpha=settings.alpha,
             confidence_test=settings.confidence_test,
             reference_fit=settings.reference_fit,
+            retrieval_fit=settings.retrieval_fit,
             search_effort=settings.search_effort or None,
             execution=execution_of(settings),
         )

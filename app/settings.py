@@ -12,7 +12,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from app.core import methods
 from app.core.calibrated import DEFAULT_ALPHA
-from app.core.geometry import DEFAULT_FIT, Fit
+from app.core.geometry import DEFAULT_FIT, DEFAULT_RETRIEVAL_FIT, Fit, RetrievalFit
 from app.core.methods import DEFAULT_EXCLUSION_RADIUS_M, DEFAULT_K, DEFAULT_L, DEFAULT_METHOD
 from app.execution import (
     DEFAULT_BATCH_MAX,
@@ -89,6 +89,11 @@ class Settings(BaseSettings):
         DEFAULT_FIT,
         description="how a reference is laid onto a query of another aspect: crop (its centred window of the "
         "query's aspect) or stretch (resized whole)",
+    )
+    retrieval_fit: RetrievalFit = Field(
+        DEFAULT_RETRIEVAL_FIT,
+        description="what a query of another aspect is retrieved by (with reference_fit crop): frame (its whole "
+        "frame's descriptor) or window (its descriptor on the cells of the references' layout its view holds)",
     )
 
     # connections (the server's own limits: app/api/protocol.py)

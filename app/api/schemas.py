@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, Field
 
 
@@ -52,6 +54,11 @@ class ReferenceDomainOut(BaseModel):
     calibration: str = Field(
         description="those frames: 'references' (the index's own), or the name of the camera calibration the index "
         "carries (simplace index calibrate)"
+    )
+    retrieval: Literal["frame", "window"] = Field(
+        "frame",
+        description="what the neighbours were retrieved by: the query's whole-frame descriptor, or (retrieval_fit "
+        "'window', a query of another aspect) its descriptor on the part of the references' layout its view holds",
     )
     reasons: list[str] = Field(description="why the references do not speak for the query (empty where they do)")
 

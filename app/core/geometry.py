@@ -11,11 +11,14 @@ The references' class coverages are read through the same window (``window_cover
 proportions are compared with bands', never with whole frames'. The same window defines the geometry
 test: a query is of the references' geometry when the crop keeps the whole stored grid (the aspects
 agree to within one stored row or column, the precision at which the references are kept), and of
-another geometry otherwise.
+another geometry otherwise. Retrieval may look through it too (``RetrievalFit`` ``"window"``): the
+query is then described on the cells of a descriptor's layout that the window holds whole
+(``whole_cells``, ``query_part``) and compared with the references' values there alone.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import numpy as np
@@ -28,6 +31,11 @@ Fit = Literal["crop", "stretch"]
 FITS: tuple[Fit, ...] = ("crop", "stretch")
 #: How references are laid onto a query of another aspect (module docstring).
 DEFAULT_FIT: Fit = "crop"
+RetrievalFit = Literal["frame", "window"]
+RETRIEVAL_FITS: tuple[RetrievalFit, ...] = ("frame", "window")
+#: What a query of another aspect is retrieved by: its whole frame's descriptor, or the cells of the
+#: references' layout that its window holds (``window_fractions``).
+DEFAULT_RETRIEVAL_FIT: RetrievalFit = "frame"
 
 
 def aspect_window(grid: tuple[int, int], reference_aspect: float, query_size: tuple[int, int]) -> tuple[slice, slice]:
@@ -78,3 +86,33 @@ def window_coverages(logits: NDArray[np.floating], window: tuple[slice, slice], 
     """(k, C, h, w) stored logits -> (k, C) the class coverage of each one's argmax inside ``window``."""
     rows, cols = window
     return np.stack([coverage(argmax_labels(np.asarray(x[:, rows, cols], np.float32)), n_classes) for x in logits])
+
+
+#: A part of the reference frame a query sees, as fractions of its height and width: (top, bottom, left, right).
+Window = tuple[float, float, float, float]
+
+
+def window_fractions(window: tuple[slice, slice], grid: tuple[int, int]) -> Window:
+    """A window of an (h, w) grid as fractions of the frame: (top, bottom, left, right)."""
+    rows, cols = window
+    return rows.start / grid[0], rows.stop / grid[0], cols.start / grid[1], cols.stop / grid[1]
+
+
+def whole_cells(window: Window, grid: tuple[int, int]) -> tuple[slice, slice] | None:
+    """The (rows, cols) of a descriptor's ``grid`` of cells lying wholly inside ``window``; None where none does."""
+    top, bottom, left, right = window
+    eps = 1e-9
+    r0, r1 = math.ceil(top * grid[0] - eps), math.floor(bottom * grid[0] + eps)
+    c0, c1 = math.ceil(left * grid[1] - eps), math.floor(right * grid[1] + eps)
+    if r1 <= r0 or c1 <= c0:
+        return None
+    return slice(r0, r1), slice(c0, c1)
+
+
+def query_part(window: Window, cells: tuple[slice, slice], grid: tuple[int, int]) -> Window:
+    """The part of a query, as fractions of its height and width, that shows ``cells`` of the reference frame
+    when the query shows ``window`` of it."""
+    top, bottom, left, right = window
+    rows, cols = cells
+    return ((rows.start / grid[0] - top) / (bottom - top), (rows.stop / grid[0] - top) / (bottom - top),
+            (cols.start / grid[1] - left) / (right - left), (cols.stop / grid[1] - left) / (right - left))  # fmt: skip

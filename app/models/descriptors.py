@@ -18,6 +18,7 @@ from PIL import Image as PILImage
 from torch import Tensor
 from torch.nn import functional as F
 
+from app.core.geometry import Window, query_part, whole_cells
 from app.models.segmenter import Image, ModelError, Segmenter, check_image, load_sidecar, sidecar_preprocessing
 
 DESCRIPTOR_NAMES = ("thumbnail", "encoder-grid")
@@ -54,6 +55,19 @@ class Descriptor(ABC):
         """(D,) float32, unit norm."""
         return self.describe_batch([image], features)[0]
 
+    def describe_window(
+        self, image: Image, window: Window, features: Tensor | None = None
+    ) -> tuple[NDArray[np.float32], NDArray[np.bool_]] | None:
+        """The query described as the references' part ``window`` of their frame would be, on the cells of
+        the stored layout that the window holds whole: ((D,) values, zero elsewhere; (D,) mask of those
+        cells' values). None where the descriptor has no layout to window, or no cell lies wholly inside.
+
+        A query of another camera geometry (a wide band) sees only a window of a reference's scene; its
+        whole-frame descriptor squeezes the band onto a layout of whole frames, so that retrieval would
+        compare a band's horizon with a frame's road.
+        """
+        return None
+
     def info(self) -> dict[str, Any]:
         return {"name": self.name, "dim": self.dim}
 
@@ -77,12 +91,36 @@ class ThumbnailDescriptor(Descriptor):
         arr = check_image(image)
         h, w = self.size
         gray = PILImage.fromarray(arr).convert("L").resize((w, h), PILImage.Resampling.BOX)
-        g = np.asarray(gray, dtype=np.float32)
-        p = self.patch
+        return self._normalised(np.asarray(gray, dtype=np.float32)).reshape(-1)
+
+    def _normalised(self, g: NDArray[np.float32]) -> NDArray[np.float32]:
+        """(h, w) grey levels -> each patch shifted to zero mean and scaled to unit spread."""
+        p, (h, w) = self.patch, g.shape
         blocks = g.reshape(h // p, p, w // p, p)
         mean = blocks.mean(axis=(1, 3), keepdims=True)
         std = blocks.std(axis=(1, 3), keepdims=True)
-        return ((blocks - mean) / (std + 1.0)).reshape(-1)  # +1 grey level: flat patches stay ~0
+        return ((blocks - mean) / (std + 1.0)).reshape(h, w)  # +1 grey level: flat patches stay ~0
+
+    def describe_window(
+        self, image: Image, window: Window, features: Tensor | None = None
+    ) -> tuple[NDArray[np.float32], NDArray[np.bool_]] | None:
+        h, w = self.size
+        p = self.patch
+        cells = whole_cells(window, (h // p, w // p))
+        if cells is None:
+            return None
+        rows, cols = cells
+        arr = check_image(image)
+        top, bottom, left, right = query_part(window, cells, (h // p, w // p))
+        box = (left * arr.shape[1], top * arr.shape[0], right * arr.shape[1], bottom * arr.shape[0])
+        size = ((cols.stop - cols.start) * p, (rows.stop - rows.start) * p)
+        gray = PILImage.fromarray(arr).convert("L").resize(size, PILImage.Resampling.BOX, box=box)
+        out = np.zeros((h, w), np.float32)
+        mask = np.zeros((h, w), bool)
+        part = (slice(rows.start * p, rows.stop * p), slice(cols.start * p, cols.stop * p))
+        out[part] = self._normalised(np.asarray(gray, dtype=np.float32))
+        mask[part] = True
+        return l2_normalise(out.reshape(1, -1))[0], mask.reshape(-1)
 
     def describe_batch(self, images: Sequence[Image], features: Tensor | None = None) -> NDArray[np.float32]:
         if not images:
@@ -120,6 +158,32 @@ class EncoderGridDescriptor(Descriptor):
         if flat.shape[1] != self.dim:
             raise ModelError(f"encoder features give {flat.shape[1]} values, expected {self.dim}")
         return l2_normalise(flat)
+
+    def describe_window(
+        self, image: Image, window: Window, features: Tensor | None = None
+    ) -> tuple[NDArray[np.float32], NDArray[np.bool_]] | None:
+        cells = whole_cells(window, self.grid)
+        if cells is None:
+            return None
+        if features is None:
+            features = self.segmenter.run([image]).features
+            if features is None:
+                raise ModelError(f"{self.segmenter.name} exposes no encoder features; use the 'thumbnail' descriptor")
+        rows, cols = cells
+        fh, fw = features.shape[-2:]
+        top, bottom, left, right = query_part(window, cells, self.grid)
+        r0, r1 = round(top * fh), max(round(top * fh) + 1, round(bottom * fh))
+        c0, c1 = round(left * fw), max(round(left * fw) + 1, round(right * fw))
+        with torch.inference_mode():
+            part = features[:1, :, r0:r1, c0:c1].float()
+            pooled = F.normalize(F.adaptive_avg_pool2d(part, (rows.stop - rows.start, cols.stop - cols.start)), dim=1)
+            out = torch.zeros((1, features.shape[1], *self.grid))
+            out[:, :, rows, cols] = pooled
+            mask = torch.zeros((1, features.shape[1], *self.grid), dtype=torch.bool)
+            mask[:, :, rows, cols] = True
+        if out[0].numel() != self.dim:
+            raise ModelError(f"encoder features give {out[0].numel()} values, expected {self.dim}")
+        return l2_normalise(out.flatten(1).numpy())[0], mask.flatten().numpy()
 
     def info(self) -> dict[str, Any]:
         return {"name": self.name, "dim": self.dim, "grid": list(self.grid), "features": self.segmenter.feature_info}

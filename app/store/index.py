@@ -114,6 +114,8 @@ IVF_NPROBE = 128
 HNSW_LARGE_FROM = 300_000
 HNSW_EF_SEARCH_LARGE = 2048
 EARTH_RADIUS_M = 6_371_000.0
+#: Windowed descriptor matrices a reader keeps (one per query geometry seen: a fleet has one or two).
+WINDOWS_KEPT = 4
 
 
 class StoreError(UserError):
@@ -1004,6 +1006,7 @@ class ReferenceIndex:
         self.lat = np.asarray(lat, dtype=np.float64)
         self.lon = np.asarray(lon, dtype=np.float64)
         self._place_counts: dict[str, int] = {}
+        self._windows: dict[bytes, NDArray[np.float32]] = {}  # descriptor mask -> ``_window_rows``
         for pl in self.places:
             self._place_counts[str(pl)] = self._place_counts.get(str(pl), 0) + 1
 
@@ -1073,8 +1076,13 @@ class ReferenceIndex:
         exclude_gps: tuple[float, float] | None = None,
         radius_m: float = 0.0,
         exclude_ids: Iterable[int] = (),
+        dims: NDArray[np.bool_] | None = None,
     ) -> list[Neighbour]:
         """The top ``l`` references by cosine similarity, best first (ties by id), skipping excluded ones.
+
+        ``dims``: compare only these descriptor values (a query that sees a window of the references'
+        frames, ``Descriptor.describe_window``): the cosine of the references' values there, searched
+        exactly over every reference whatever the index's search type.
 
         Raises:
             StoreError: fewer than ``l`` references remain after the exclusions.
@@ -1083,6 +1091,8 @@ class ReferenceIndex:
         q = np.ascontiguousarray(np.asarray(descriptor, dtype=np.float32).reshape(1, -1))
         if q.shape[1] != self.search_index.d:
             raise StoreError(f"descriptor has {q.shape[1]} values, the index expects {self.search_index.d}")
+        if dims is not None and (dims.shape != (q.shape[1],) or dims.dtype != np.bool_ or not dims.any()):
+            raise StoreError(f"dims must be a boolean mask of {q.shape[1]} values with at least one set")
         excluded = np.zeros(n, dtype=bool)
         if exclude_place is not None:
             excluded |= self.places == exclude_place
@@ -1097,16 +1107,20 @@ class ReferenceIndex:
                 f"only {available} references remain after excluding the query's place; need l={l}: "
                 "lower l or index more places"
             )
-        want = min(n, l + int(excluded.sum()))
-        while True:
-            scores, ids = self.search_index.search(q, want)
-            keep = ids[0] >= 0
-            ids_k, sc_k = ids[0][keep], scores[0][keep]
-            ok = ~excluded[ids_k]
-            ids_k, sc_k = ids_k[ok], sc_k[ok]
-            if len(ids_k) >= l or want >= n:
-                break
-            want = min(n, want * 2)  # approximate indexes may return fewer: widen the search
+        if dims is not None:
+            ids_k = np.flatnonzero(~excluded)
+            sc_k = self._window_rows(dims)[ids_k] @ (q[0, dims] / max(float(np.linalg.norm(q[0, dims])), 1e-12))
+        else:
+            want = min(n, l + int(excluded.sum()))
+            while True:
+                scores, ids = self.search_index.search(q, want)
+                keep = ids[0] >= 0
+                ids_k, sc_k = ids[0][keep], scores[0][keep]
+                ok = ~excluded[ids_k]
+                ids_k, sc_k = ids_k[ok], sc_k[ok]
+                if len(ids_k) >= l or want >= n:
+                    break
+                want = min(n, want * 2)  # approximate indexes may return fewer: widen the search
         order = np.lexsort((ids_k, -sc_k))[:l]
         if len(order) < l:
             raise StoreError(f"the search returned {len(order)} usable references, fewer than l={l}")
@@ -1116,6 +1130,17 @@ class ReferenceIndex:
             )
             for i in order
         ]
+
+    def _window_rows(self, dims: NDArray[np.bool_]) -> NDArray[np.float32]:
+        """(N, |dims|) the references' descriptor values at ``dims``, each row at unit length (kept for the
+        few windows a deployment's cameras ask for)."""
+        key = dims.tobytes()
+        rows = self._windows.get(key)
+        if rows is None:
+            sub = np.asarray(self.descriptors[:, dims], dtype=np.float32)
+            rows = np.ascontiguousarray(sub / np.maximum(np.linalg.norm(sub, axis=1, keepdims=True), 1e-12))
+            self._windows = {**dict(list(self._windows.items())[-(WINDOWS_KEPT - 1) :]), key: rows}
+        return rows
 
     def stored_logits(self, ids: Sequence[int], gt: bool = False, float32: bool = False) -> NDArray[np.floating]:
         """(k, C, h, w) rows for ``ids`` (read from the memory map, in the given order): float16 as

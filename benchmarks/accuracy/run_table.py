@@ -27,7 +27,7 @@ from typing import Any
 from PIL import Image as PILImage
 
 import research.variants
-from app.core.geometry import DEFAULT_FIT, FITS, Fit
+from app.core.geometry import DEFAULT_FIT, DEFAULT_RETRIEVAL_FIT, FITS, RETRIEVAL_FITS, Fit, RetrievalFit
 from app.core.methods import PRODUCT
 from app.engine import Engine
 from app.evaluation.cameras import CAMERAS, query_frame
@@ -93,7 +93,8 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
         protocol: str = "main", fusion: str | None = None, every: int = 1,
         every_ref: int = 1, camera: str = "none", reference_fit: Fit = DEFAULT_FIT,
         calibrate_camera: bool = False, runtime: RuntimeName = "eager",
-        calibrate_geometry: bool = False, reference_camera: str = "none") -> dict[str, Any]:  # fmt: skip
+        calibrate_geometry: bool = False, reference_camera: str = "none",
+        retrieval_fit: RetrievalFit = DEFAULT_RETRIEVAL_FIT) -> dict[str, Any]:  # fmt: skip
     data = prepare.data_dir(work, protocol)
     prepare.main(assets, data, protocol, every, every_ref)
     refs, refs_labels = _camera_references(data, reference_camera)
@@ -102,6 +103,7 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
                                "reference_fit": reference_fit, "every": every, "every_ref": every_ref,
                                "calibrate_camera": calibrate_camera, "runtime": runtime,
                                "calibrate_geometry": calibrate_geometry, "reference_camera": reference_camera,
+                               "retrieval_fit": retrieval_fit,
                                "networks": {}}  # fmt: skip
     for net in networks:
         idx = prepare.index_dir(work, net, descriptor, protocol, fusion)
@@ -122,7 +124,7 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
         if calibrate_geometry:
             idx = _geometry_calibrated(idx, data, camera)
         eng = Engine.from_index(idx, assets / "weights", verify=False, reference_fit=reference_fit,
-                                execution=Execution(runtime=runtime))  # fmt: skip
+                                execution=Execution(runtime=runtime), retrieval_fit=retrieval_fit)  # fmt: skip
         eng.prepare()  # the runtime readied for the references' frame size, as the service does
         summary.setdefault("runtime_info", {})[net] = eng.segmenter.runtime_info()
         net_res: dict[str, Any] = {}
@@ -245,6 +247,8 @@ def main() -> None:
                     help="index the references as this camera takes them (a fleet's own camera's index)")  # fmt: skip
     ap.add_argument("--reference-fit", default=DEFAULT_FIT, choices=FITS,
                     help="how references are laid onto a query of another aspect (app/core/geometry.py)")  # fmt: skip
+    ap.add_argument("--retrieval-fit", default=DEFAULT_RETRIEVAL_FIT, choices=RETRIEVAL_FITS,
+                    help="what a query of another aspect is retrieved by (app/core/geometry.py)")  # fmt: skip
     ap.add_argument("--calibrate-camera", action="store_true",
                     help="use a copy of the index calibrated on the references as --camera takes them")  # fmt: skip
     ap.add_argument("--calibrate-geometry", action="store_true",
@@ -262,7 +266,7 @@ def main() -> None:
                   args.descriptor, args.tag, args.methods.split(",") if args.methods else None,
                   args.protocol, args.fusion_classes, args.every, args.every_ref, args.camera,
                   args.reference_fit, args.calibrate_camera, args.runtime, args.calibrate_geometry,
-                  args.reference_camera)  # fmt: skip
+                  args.reference_camera, args.retrieval_fit)  # fmt: skip
     summary["command"] = " ".join(sys.argv)
     out = args.results / args.tag
     out.mkdir(parents=True, exist_ok=True)

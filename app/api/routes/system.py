@@ -58,6 +58,7 @@ async def version(service: ServiceDep, key: KeyDep) -> VersionResponse:
             "confidence_test": engine.confidence_test,
             "classes": engine.index.fusion_class_names,
             "reference_fit": engine.reference_fit,
+            "retrieval_fit": engine.retrieval_fit,
             "calibration_values": engine.null_sizes(),
             "tests_can_fire": engine.tests_can_fire,
             "priors_backend": engine.priors,  # where the passes over every pixel run (SIMPLACE_PRIORS_BACKEND)
