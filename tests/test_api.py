@@ -103,8 +103,8 @@ def test_segment_returns_a_mask_of_the_image_size(client: TestClient) -> None:
     assert r.headers["X-Request-Id"] == body["request_id"]
     # the references' 4:3 geometry (80 x 60 against 64 x 48): their statistics speak for this query
     dom = body["reference_domain"]
-    assert (dom["same"], dom["evidence"], dom["calibration"], dom["reasons"]) == (
-        True, "references and network", "references", []
+    assert (dom["same"], dom["evidence"], dom["calibration"], dom["retrieval"], dom["reasons"]) == (
+        True, "references and network", "references", "frame", []
     )  # fmt: skip
     assert dom["query_aspect"] == dom["reference_aspect"] == 1.3333
 
@@ -113,7 +113,7 @@ def test_a_wide_query_is_answered_on_the_networks_evidence_and_says_so(client: T
     wide = np.ascontiguousarray(synthetic_scene(999, 96, 128)[36:60])  # a 5.3:1 band of a scene
     body = post(client, png(wide), place="placeA").json()
     dom = body["reference_domain"]
-    assert dom["same"] is False and dom["evidence"] == "network only"
+    assert dom["same"] is False and dom["evidence"] == "network only" and dom["retrieval"] == "frame"
     assert (
         dom["query_aspect"] == pytest.approx(128 / 24, abs=1e-4)
         and "calibrated on (references: 1.33)" in dom["reasons"][0]
@@ -312,6 +312,7 @@ def test_probes_metrics_version(client: TestClient) -> None:
     v = client.get("/version", headers=AUTH).json()
     assert v["product"] == "simplace" and v["index"]["references"] == 24
     assert v["fusion"] == {"alpha": 0.05, "confidence_test": True, "classes": ["road"], "reference_fit": "crop",
+                           "retrieval_fit": "frame",
                            "calibration_values": {"coverage": 24, "correction": 24, "confidence": 24},
                            "tests_can_fire": True, "priors_backend": "numpy"}  # fmt: skip
     assert v["index"]["manifest"]["format_version"] == 4 and v["index"]["calibration"] == "references"

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from app.core.checks import CoreInputError
-from app.core.geometry import aspect_window, fit_reference, same_geometry
+from app.core.geometry import aspect_window, fit_reference, query_part, same_geometry, whole_cells, window_fractions
 from app.evaluation.cameras import CAMERAS, CameraError, apply_camera
+from app.models.descriptors import EncoderGridDescriptor, ThumbnailDescriptor
 from app.models.registry import ENTRIES
 from app.models.segmenter import ModelError, Preprocessing
 
@@ -136,3 +137,51 @@ def test_the_window_keeps_at_least_one_row_or_column_and_takes_thin_grids() -> N
     # a query 100 times wider than tall sees round(10 / 100) = 0 rows of a square grid: one, the middle one
     assert aspect_window((10, 10), 1.0, (1, 100)) == (slice(4, 5), slice(0, 10))
     assert aspect_window((10, 10), 1.0, (100, 1)) == (slice(0, 10), slice(4, 5))
+
+
+def test_a_descriptor_window_holds_the_layout_cells_wholly_inside_it() -> None:
+    band = (0.3, 0.7, 0.0, 1.0)  # a wide camera's view of a 4:3 reference
+    assert whole_cells(band, (6, 8)) == (slice(2, 4), slice(0, 8))  # the thumbnail's middle two patch rows
+    assert whole_cells(band, (3, 4)) == (slice(1, 2), slice(0, 4))  # encoder-grid's middle row
+    assert whole_cells((0.4, 0.6, 0.0, 1.0), (3, 4)) is None  # no cell wholly inside: nothing to window
+    assert whole_cells((1 / 3, 2 / 3, 0.0, 1.0), (3, 4)) == (slice(1, 2), slice(0, 4))  # edges on the cells'
+    assert whole_cells((0.0, 1.0, 0.1, 0.9), (6, 8)) == (slice(0, 6), slice(1, 8 - 1))  # a narrower view
+    # the part of the query that shows those cells: the query shows rows 0.3..0.7 of the reference's frame
+    np.testing.assert_allclose(
+        query_part(band, (slice(2, 4), slice(0, 8)), (6, 8)), ((1 / 3 - 0.3) / 0.4, (2 / 3 - 0.3) / 0.4, 0, 1)
+    )
+    assert window_fractions((slice(4, 8), slice(0, 16)), (12, 16)) == (1 / 3, 2 / 3, 0.0, 1.0)
+
+
+def _scene(h: int, w: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    small = rng.integers(0, 255, (h // 6, w // 6, 3), dtype=np.uint8)
+    return np.ascontiguousarray(np.repeat(np.repeat(small, 6, 0), 6, 1))
+
+
+def test_a_band_described_through_its_window_is_the_references_own_values_there() -> None:
+    """A reference's own band, described through the window, equals the reference's stored values on the
+    cells the band holds (a whole-frame description of the band does not)."""
+    frame = _scene(288, 384)  # 4:3, six grey levels per thumbnail pixel
+    band = np.ascontiguousarray(frame[96:192])  # rows 1/3..2/3: a 4:1 camera's view
+    desc = ThumbnailDescriptor()
+    ref = desc.describe(frame)
+    part = desc.describe_window(band, (1 / 3, 2 / 3, 0.0, 1.0))
+    assert part is not None
+    values, mask = part
+    assert mask.reshape(48, 64)[16:32].all() and mask.sum() == 16 * 64  # patch rows 2 and 3, whole
+    assert np.all(values[~mask] == 0.0)
+    np.testing.assert_allclose(values[mask], ref[mask] / np.linalg.norm(ref[mask]), atol=1e-5)
+    assert float(desc.describe(band) @ ref) < 0.5  # squeezed onto a whole frame's layout it is another scene
+    assert desc.describe_window(band, (0.45, 0.55, 0.0, 1.0)) is None  # no patch row wholly inside
+
+
+def test_encoder_grid_features_through_a_window_are_the_references_cells() -> None:
+    desc = EncoderGridDescriptor(segmenter=None, channels=5)  # type: ignore[arg-type]
+    feats = torch.randn(1, 5, 6, 8, generator=torch.Generator().manual_seed(0))
+    ref = desc.describe_batch([np.zeros((6, 8, 3), np.uint8)], feats)[0]
+    part = desc.describe_window(np.zeros((2, 8, 3), np.uint8), (1 / 3, 2 / 3, 0.0, 1.0), feats[:, :, 2:4])
+    assert part is not None
+    values, mask = part
+    assert mask.reshape(5, 3, 4)[:, 1].all() and mask.sum() == 5 * 4  # the middle row of cells, every channel
+    np.testing.assert_allclose(values[mask], ref[mask] / np.linalg.norm(ref[mask]), atol=1e-6)

@@ -617,8 +617,8 @@ def test_from_index_loads_what_the_index_names_and_passes_each_setting_on(tmp_pa
     write_scenes(refs, 6, "placeB", 100)
     net = synthetic_torchscript(tmp_path / "net")
     index = build_index(refs, tmp_path / "idx", str(net), "thumbnail", progress=False)
-    eng = Engine.from_index(index, exclusion_radius_m=42.0, alpha=0.1, confidence_test=False)
-    assert (eng.exclusion_radius_m, eng.alpha, eng.confidence_test) == (42.0, 0.1, False)
+    eng = Engine.from_index(index, exclusion_radius_m=42.0, alpha=0.1, confidence_test=False, retrieval_fit="window")
+    assert (eng.exclusion_radius_m, eng.alpha, eng.confidence_test, eng.retrieval_fit) == (42.0, 0.1, False, "window")
     assert eng.segmenter.name == "colournet" and eng.descriptor.name == "thumbnail"
     assert Engine.from_index(index).confidence_test is True  # the default runs the confidence test
     # verification is on unless turned off: a changed byte is refused, and opens when asked not to check
@@ -656,8 +656,8 @@ def test_faiss_keeps_its_own_threads_after_the_service_loads_an_index(tmp_path: 
     index = build_index(refs, tmp_path / "idx", str(net), "thumbnail", progress=False)
     with threadpool_limits(limits=None):  # every pool's size restored on the way out
         faiss.omp_set_num_threads(2)
-        s = Settings(auth="off", torch_threads=1, faiss_threads=2, verify_index=False)
-        default_engine_factory(s)(index)
+        s = Settings(auth="off", torch_threads=1, faiss_threads=2, verify_index=False, retrieval_fit="window")
+        assert default_engine_factory(s)(index).retrieval_fit == "window"  # the service's setting reaches the engine
         assert faiss.omp_get_max_threads() == 2
 
 
@@ -797,6 +797,46 @@ def test_a_query_of_another_geometry_is_not_fused_on_coverage_evidence_alone(syn
     np.testing.assert_allclose(stretch.neighbour_coverages(a3)[1], idx.coverage[ids].mean(0))
     with pytest.raises(EngineError, match="reference fit must be one of crop, stretch"):
         Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), reference_fit="squash")  # type: ignore[arg-type]
+
+
+def test_a_query_of_another_geometry_is_retrieved_through_its_window_where_asked(
+    syn_refs: Path, tmp_path: Path
+) -> None:
+    idx = ReferenceIndex(_syn_build(syn_refs, tmp_path / "idx"))
+    frame_eng = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor())
+    window_eng = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), retrieval_fit="window")
+    assert frame_eng.retrieval_fit == "frame"  # the default
+    scene = imaging.decode(sorted(syn_refs.iterdir())[0])  # reference 0, of placeA
+    # the references' own geometry: the window is the whole grid, so retrieval is today's, value for value
+    a_f, a_w = frame_eng.analyse(scene, 2, 4, place="placeA"), window_eng.analyse(scene, 2, 4, place="placeA")
+    np.testing.assert_array_equal(a_w.descriptor, a_f.descriptor)
+    assert a_w.neighbours == a_f.neighbours and a_w.retrieval == "frame"
+    # a 4:1 band of it (stored grid 12 x 16: rows 4..7): compared on the thumbnail's patch rows 2 and 3 alone
+    wide = np.ascontiguousarray(scene[16:32])
+    a = window_eng.analyse(wide, 2, 4)
+    assert a.retrieval == "window" and window_eng.reference_domain(a).to_dict()["retrieval"] == "window"
+    # the band finds the frame it was cut from, at a cosine of 1 on the cells it holds
+    assert a.neighbours[0].id == 0 and a.neighbours[0].similarity == pytest.approx(1.0, abs=1e-5)
+    part = ThumbnailDescriptor().describe_window(wide, (1 / 3, 2 / 3, 0.0, 1.0))
+    assert part is not None
+    mask = part[1]
+    sub = np.asarray(idx.descriptors)[:, mask]
+    cos = sub @ part[0][mask] / np.linalg.norm(sub, axis=1)
+    assert [n.id for n in a.neighbours] == list(np.argsort(-cos, kind="stable")[:4])
+    np.testing.assert_allclose([n.similarity for n in a.neighbours], np.sort(cos)[::-1][:4], atol=1e-5)
+    squeezed = frame_eng.analyse(wide, 2, 4)
+    assert squeezed.retrieval == "frame" and squeezed.neighbours[0].similarity < 0.5  # the whole-frame layout
+    # the exclusions hold as in any search
+    assert all(n.place != "placeA" for n in window_eng.analyse(wide, 2, 4, place="placeA").neighbours)
+    # a stretched reference is laid whole: no window to retrieve through
+    stretch = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), reference_fit="stretch", retrieval_fit="window")
+    assert stretch.analyse(wide, 2, 4).retrieval == "frame"
+    with pytest.raises(EngineError, match="retrieval fit must be one of frame, window"):
+        Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), retrieval_fit="band")  # type: ignore[arg-type]
+    with pytest.raises(StoreError, match="dims must be a boolean mask"):
+        idx.search(part[0], 4, dims=mask[:-1])
+    with pytest.raises(StoreError, match="dims must be a boolean mask"):
+        idx.search(part[0], 4, dims=np.zeros_like(mask))
 
 
 def test_a_network_file_takes_its_working_scale_from_its_sidecar(tmp_path: Path) -> None:
