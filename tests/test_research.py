@@ -59,7 +59,7 @@ def _args(name: str, work: Path, assets: Path, explore: Path) -> list[str | Path
         "flip": [*w, *a, "--network", NET, "--limit", "6"],  # two forwards a frame: 6 references, 6 queries a column
         "frame_probes": [*w, *a, "--probe", "weights", "--cells", f"main/{NET}/clean_day"],
         "gentle_fusion": [*w, *a, "--network", NET],
-        "held_out_cells": ["--tag", "smoke", "--results", work / "results", *w],
+        "held_out_cells": ["--tag", "smoke", "--results", work / "results", *w, "--against", "smoke"],
         "layout": [*w, *a, "--network", NET],
         "partition_tests": [*w, *a, "--network", NET, "--cells", "dusk:none,day:night", "--limit", "3"],
         "road_coverage": [*w, *a, "--network", NET],

@@ -1,11 +1,13 @@
 """TABLE.md's held-out cells from run_table.py's summaries: base -> default (change, share of the paper's gain).
 
     python -m research.probes.held_out_cells --tag sev1-v2 [--prev prior+query-coverage-trigger] [--label prev.]
-        [--work /tmp/simplace-eval]
+        [--work /tmp/simplace-eval] [--against TAG,... --against-label LABEL]
 
 Each cell: the base network's road IoU -> the default's (its change and, where the paper's method gains,
 the share of that gain it keeps); the paper's Prior+Query; the ``--prev`` method (the previous default, or
-another method named by ``--label``); the share of frames the default made worse by more than 5 IoU.
+another method named by ``--label``); with ``--against`` (one run per ``--tag``, the same networks and
+columns), that run's default and the difference to it; the share of frames the default made worse by more
+than 5 IoU.
 With ``--work`` (run_table.py's, holding the per-frame records) it also counts, per cell, the frames the
 default's correction test fires on and those step 6 acts on.
 """
@@ -21,7 +23,13 @@ from app.core.calibrated import DEFAULT_ALPHA
 from benchmarks.accuracy.prepare import RESULTS
 
 
-def cell(res: dict[str, Any], prev: str | None, label: str = "prev.") -> str:
+def cell(
+    res: dict[str, Any],
+    prev: str | None,
+    label: str = "prev.",
+    other: dict[str, Any] | None = None,
+    other_label: str = "",
+) -> str:
     base, default, paper = (res[m]["road_iou"] for m in ("base", "prior+query", "paper"))
     change = default - base
     gain = paper - base
@@ -29,6 +37,9 @@ def cell(res: dict[str, Any], prev: str | None, label: str = "prev.") -> str:
     out = f"{base:.1f} -> **{default:.1f}** ({change:+.1f}{share}); paper {paper:.1f}"
     if prev and prev in res:
         out += f"; {label} {res[prev]['road_iou']:.1f}"
+    if other is not None:
+        theirs = other["prior+query"]["road_iou"]
+        out += f"; {other_label} {theirs:.1f} ({default - theirs:+.1f})"
     return out + f"; {100 * res['prior+query']['frames_worse_by_5']:.0f} %"
 
 
@@ -52,9 +63,16 @@ def main() -> None:
         "--work", type=Path, default=None, help="run_table.py's --work: also count the frames each test acts on"
     )
     ap.add_argument("--results", type=Path, default=RESULTS, help="run_table.py's --results")
+    ap.add_argument("--against", default=None, help="comma-separated runs, one per --tag: show each one's default too")
+    ap.add_argument("--against-label", default="against", help="what the --against runs' default is called")
     args = ap.parse_args()
     tags = args.tag.split(",")
-    runs = {tag: json.loads((args.results / tag / "summary.json").read_text())["networks"] for tag in tags}
+
+    def load(tag: str) -> dict[str, Any]:
+        return dict(json.loads((args.results / tag / "summary.json").read_text())["networks"])
+
+    runs = {tag: load(tag) for tag in tags}
+    against = dict(zip(tags, [load(t) for t in args.against.split(",")], strict=True)) if args.against else {}
     columns = list(next(iter(next(iter(runs.values())).values())))
     first = "run / network" if len(tags) > 1 else "network"
     print(f"| {first} | " + " | ".join(columns) + " |")
@@ -62,7 +80,9 @@ def main() -> None:
     for tag, nets in runs.items():
         for net, res in nets.items():
             name = f"{tag} / {net}" if len(tags) > 1 else net
-            print(f"| {name} | " + " | ".join(cell(res[c], args.prev, args.label) for c in columns) + " |")
+            other = against[tag][net] if tag in against else {}
+            cells = (cell(res[c], args.prev, args.label, other.get(c), args.against_label) for c in columns)
+            print(f"| {name} | " + " | ".join(cells) + " |")
     if args.work is not None:
         print("\n| run | network | column | frames | correction test fires | step 6 acts |\n|---|---|---|---|---|---|")
         for tag, nets in runs.items():
