@@ -93,6 +93,8 @@ def test_debug_page_upload_toggle_and_chart(server: Server, tmp_path: Path) -> N
         # one bar per class in the omega chart
         assert page.locator("#omega-chart .omega-bar").count() == 4
         assert page.locator("#verdict").inner_text().strip()
+        # how its neighbours were found: a query of the references' own geometry, by its whole frame
+        assert "neighbours retrieved by\tthe whole frame" in page.locator("#meta").inner_text()
         # the prior's weight per pixel is drawn at the image's size
         assert page.evaluate("[document.getElementById('weight').width, document.getElementById('weight').height]") == [
             160,
