@@ -182,7 +182,10 @@ def test_a_geometry_calibration_is_the_references_null_seen_through_that_geometr
     eng_wide = Engine.from_index(index)
     a, _ = eng_wide.query(np.ascontiguousarray(synthetic_scene(999, 96, 128)[36:68]), k=3, l=8)
     dom = eng_wide.reference_domain(a).to_dict()
-    assert dom["same"] is True and dom["calibration"] == "geometry-32x128"
+    assert dom["same"] is True and dom["calibration"] == "geometry-32x128" and dom["retrieval"] == "frame"
+    windowed = Engine.from_index(index, retrieval_fit="window")  # the answer says how the neighbours were found
+    a_w, _ = windowed.query(np.ascontiguousarray(synthetic_scene(999, 96, 128)[36:68]), k=3, l=8)
+    assert windowed.reference_domain(a_w).to_dict()["retrieval"] == "window" == a_w.retrieval
     assert eng_wide.reference_domain(eng_wide.query(synthetic_scene(999), k=3, l=8)[0]).same is False
     # what it refuses, saying what to give
     rc = _cli("--index", index, "--geometry", "32by128")

@@ -151,6 +151,14 @@ def test_a_descriptor_window_holds_the_layout_cells_wholly_inside_it() -> None:
         query_part(band, (slice(2, 4), slice(0, 8)), (6, 8)), ((1 / 3 - 0.3) / 0.4, (2 / 3 - 0.3) / 0.4, 0, 1)
     )
     assert window_fractions((slice(4, 8), slice(0, 16)), (12, 16)) == (1 / 3, 2 / 3, 0.0, 1.0)
+    # a narrower camera sees a column band: the same rules across the columns
+    assert whole_cells((0.0, 1.0, 0.3, 0.7), (6, 8)) == (slice(0, 6), slice(3, 5))
+    assert whole_cells((0.0, 1.0, 0.3, 0.4), (6, 8)) is None  # no column wholly inside
+    np.testing.assert_allclose(
+        query_part((0.0, 1.0, 0.1, 0.9), (slice(0, 6), slice(1, 7)), (6, 8)),
+        (0.0, 1.0, (1 / 8 - 0.1) / 0.8, (7 / 8 - 0.1) / 0.8),
+    )
+    assert window_fractions((slice(0, 12), slice(2, 14)), (12, 16)) == (0.0, 1.0, 0.125, 0.875)
 
 
 def _scene(h: int, w: int, seed: int = 0) -> np.ndarray:

@@ -23,7 +23,7 @@ from app.core import fusion as fu
 from app.core.calibrated import mean_confidence, normalised_entropy, prior_correction
 from app.core.methods import DEFAULT
 from app.engine import Engine, EngineError
-from app.models.descriptors import ThumbnailDescriptor, get_descriptor
+from app.models.descriptors import EncoderGridDescriptor, ThumbnailDescriptor, feature_channels, get_descriptor
 from app.models.registry import get_segmenter
 from app.models.segmenter import ModelError
 from app.store import index as store
@@ -837,6 +837,20 @@ def test_a_query_of_another_geometry_is_retrieved_through_its_window_where_asked
         idx.search(part[0], 4, dims=mask[:-1])
     with pytest.raises(StoreError, match="dims must be a boolean mask"):
         idx.search(part[0], 4, dims=np.zeros_like(mask))
+
+
+def test_encoder_grid_retrieval_through_the_window_pools_the_querys_own_forward(syn_refs: Path, tmp_path: Path) -> None:
+    seg = synthetic_segmenter()
+    desc = EncoderGridDescriptor(seg, feature_channels(seg))
+    idx = ReferenceIndex(build_index(syn_refs, tmp_path / "idx", "synthetic", seg=seg, desc=desc, progress=False))
+    eng = Engine(idx, seg, desc, retrieval_fit="window")
+    wide = np.ascontiguousarray(imaging.decode(sorted(syn_refs.iterdir())[0])[16:32])  # reference 0's 4:1 band
+    forwards = []
+    run = seg.run
+    seg.run = lambda images: forwards.append(len(images)) or run(images)  # type: ignore[method-assign]
+    a = eng.analyse(wide, 2, 4)
+    assert forwards == [1] and a.retrieval == "window"  # one forward: its features are the descriptor's too
+    assert a.neighbours[0].id == 0  # the band's pooled features match its frame's middle row of cells best
 
 
 def test_a_network_file_takes_its_working_scale_from_its_sidecar(tmp_path: Path) -> None:
