@@ -800,7 +800,7 @@ def test_a_query_of_another_geometry_is_not_fused_on_coverage_evidence_alone(syn
 
 
 def test_a_query_of_another_geometry_is_retrieved_through_its_window_where_asked(
-    syn_refs: Path, tmp_path: Path
+    syn_refs: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     idx = ReferenceIndex(_syn_build(syn_refs, tmp_path / "idx"))
     frame_eng = Engine(idx, synthetic_segmenter(), ThumbnailDescriptor())
@@ -837,6 +837,13 @@ def test_a_query_of_another_geometry_is_retrieved_through_its_window_where_asked
         idx.search(part[0], 4, dims=mask[:-1])
     with pytest.raises(StoreError, match="dims must be a boolean mask"):
         idx.search(part[0], 4, dims=np.zeros_like(mask))
+    # exact, so bounded: an index beyond the windowed search's size is refused at start-up, and by the store
+    monkeypatch.setattr(store, "WINDOW_SEARCH_MAX", len(idx) - 1)
+    with pytest.raises(EngineError, match=f"for at most {len(idx) - 1} references; the index holds {len(idx)}"):
+        Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), retrieval_fit="window")
+    with pytest.raises(StoreError, match="retrieve by the whole frame"):
+        idx.search(part[0], 4, dims=mask)
+    assert len(idx.search(part[0], 4)) == 4  # the whole frame's search is not bounded by it
 
 
 def test_encoder_grid_retrieval_through_the_window_pools_the_querys_own_forward(syn_refs: Path, tmp_path: Path) -> None:

@@ -116,6 +116,9 @@ HNSW_EF_SEARCH_LARGE = 2048
 EARTH_RADIUS_M = 6_371_000.0
 #: Windowed descriptor matrices a reader keeps (one per query geometry seen: a fleet has one or two).
 WINDOWS_KEPT = 4
+#: The most references a windowed search (``search(dims=)``) serves: it is exact and keeps an (N, |dims|)
+#: float32 matrix per window in memory, 0.4 GB for thumbnails' middle third at this size.
+WINDOW_SEARCH_MAX = AUTO_EXACT_MAX
 
 
 class StoreError(UserError):
@@ -1093,6 +1096,9 @@ class ReferenceIndex:
             raise StoreError(f"descriptor has {q.shape[1]} values, the index expects {self.search_index.d}")
         if dims is not None and (dims.shape != (q.shape[1],) or dims.dtype != np.bool_ or not dims.any()):
             raise StoreError(f"dims must be a boolean mask of {q.shape[1]} values with at least one set")
+        if dims is not None and n > WINDOW_SEARCH_MAX:
+            raise StoreError(f"a windowed search is exact, for at most {WINDOW_SEARCH_MAX} references; this index "
+                             f"holds {n}: retrieve by the whole frame (retrieval fit 'frame')")  # fmt: skip
         excluded = np.zeros(n, dtype=bool)
         if exclude_place is not None:
             excluded |= self.places == exclude_place
