@@ -844,6 +844,9 @@ def test_a_query_of_another_geometry_is_retrieved_through_its_window_where_asked
     with pytest.raises(StoreError, match="retrieve by the whole frame"):
         idx.search(part[0], 4, dims=mask)
     assert len(idx.search(part[0], 4)) == 4  # the whole frame's search is not bounded by it
+    monkeypatch.setattr(store, "WINDOW_SEARCH_MAX", len(idx))  # at the bound it serves
+    assert Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), retrieval_fit="window").retrieval_fit == "window"
+    assert len(idx.search(part[0], 4, dims=mask)) == 4
 
 
 def test_encoder_grid_retrieval_through_the_window_pools_the_querys_own_forward(syn_refs: Path, tmp_path: Path) -> None:
