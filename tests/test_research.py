@@ -66,6 +66,7 @@ def _args(name: str, work: Path, assets: Path, explore: Path) -> list[str | Path
         "score_rules": e,
         "sky_stage": [*w, *a, "--network", NET],
         "template_alignment": [*w, *a, "--cells", f"{NET}/clean_day"],
+        "window_retrieval": [*w, *a, "--network", NET, "--limit", "3"],
     }[name]
     # fmt: on
 
@@ -78,7 +79,7 @@ def test_every_script_has_a_smoke_run() -> None:
     names = {"agreement", "confidence_calibration", "confidence_floor", "confidence_rules", "default_paths",
              "diverse_template", "domain_signals", "drive_shift", "flip", "frame_probes", "gentle_fusion",
              "held_out_cells", "layout", "partition_tests", "road_coverage", "score_rules", "sky_stage",
-             "template_alignment"}  # fmt: skip
+             "template_alignment", "window_retrieval"}  # fmt: skip
     assert set(SCRIPTS) == names | {"explore_evidence"}
 
 

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Literal
-
 from pydantic import BaseModel, Field
+
+from app.core.geometry import RetrievalFit
 
 
 class ErrorDetail(BaseModel):
@@ -55,7 +55,7 @@ class ReferenceDomainOut(BaseModel):
         description="those frames: 'references' (the index's own), or the name of the camera calibration the index "
         "carries (simplace index calibrate)"
     )
-    retrieval: Literal["frame", "window"] = Field(
+    retrieval: RetrievalFit = Field(
         "frame",
         description="what the neighbours were retrieved by: the query's whole-frame descriptor, or (retrieval_fit "
         "'window', a query of another aspect) its descriptor on the part of the references' layout its view holds",
