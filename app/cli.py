@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.execution import DEFAULT_PRIORS, PRIORS_BACKENDS, RUNTIMES
+from app.execution import DEFAULT_PRECISION, DEFAULT_PRIORS, PRECISIONS, PRIORS_BACKENDS, RUNTIMES
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -97,7 +97,9 @@ def _execution(parser: argparse.ArgumentParser, runtime: str, priors: bool = Tru
     parser.add_argument("--runtime", default=runtime, choices=RUNTIMES,
                         help=f"what runs a built-in network: eager PyTorch, OpenVINO or ONNX Runtime (CPU), "
                         f"torch.compile, or auto (OpenVINO on the CPU, eager on a GPU); default {runtime}")  # fmt: skip
-    parser.add_argument("--precision", default="fp32", choices=("fp32", "fp16"), help="fp16 on a CUDA device only")
+    parser.add_argument("--precision", default=DEFAULT_PRECISION, choices=PRECISIONS,
+                        help="fp16: eager PyTorch in half precision (for a GPU; several times slower on the CPU, "
+                        "a way to measure its effect)")  # fmt: skip
     if not priors:
         return
     parser.add_argument("--priors", default=DEFAULT_PRIORS, choices=PRIORS_BACKENDS,

@@ -12,6 +12,8 @@ RuntimeName = Literal["auto", "eager", "openvino", "onnx", "compile"]
 #: Every ``RuntimeName``, for the commands' ``--runtime`` choices.
 RUNTIMES: tuple[RuntimeName, ...] = ("auto", "eager", "openvino", "onnx", "compile")
 Precision = Literal["fp32", "fp16"]
+#: Every ``Precision``, for the commands' ``--precision`` choices.
+PRECISIONS: tuple[Precision, ...] = ("fp32", "fp16")
 #: ``auto``: a GPU where one is present, else the CPU.
 DEFAULT_DEVICE = "auto"
 #: ``auto``: OpenVINO on the CPU (measured the fastest there, same labels; ONNX Runtime where OpenVINO is not

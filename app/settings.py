@@ -126,7 +126,10 @@ class Settings(BaseSettings):
         description="auto | eager | openvino | onnx | compile: what runs the built-in networks (auto: OpenVINO on the "
         "CPU, measured the fastest with the same labels, and eager PyTorch on a GPU)",
     )
-    precision: Precision = Field(DEFAULT_PRECISION, description="fp32 | fp16 (fp16 on a CUDA device only)")
+    precision: Precision = Field(
+        DEFAULT_PRECISION,
+        description="fp32 | fp16 (fp16 runs eagerly; several times slower on the CPU: a way to measure its effect)",
+    )
     priors_backend: PriorsBackend = Field(
         DEFAULT_PRIORS,
         description="auto | numpy | torch: where the priors' passes over every pixel run (auto: torch on the "

@@ -124,8 +124,12 @@ def test_devices_and_runtimes_that_cannot_run_here_are_refused_with_what_to_use(
     assert resolve_runtime("auto", cpu, "fp32") == "openvino"  # measured the fastest on the CPU, same labels
     assert resolve_runtime("eager", cpu, "fp32") == "eager"
     assert resolve_runtime("auto", torch.device("cuda"), "fp32") == "eager"
-    with pytest.raises(ModelError, match="fp16 needs a CUDA device"):
-        resolve_runtime("auto", cpu, "fp16")
+    # fp16 runs eagerly wherever it is asked for (on the CPU slowly, to measure its effect); the exported
+    # graphs and inductor's kernels are fp32, so naming them with fp16 is refused rather than ignored
+    assert resolve_runtime("auto", cpu, "fp16") == "eager" == resolve_runtime("eager", cpu, "fp16")
+    for name in ("openvino", "onnx", "compile"):
+        with pytest.raises(ModelError, match=f"^precision fp16 runs with runtime eager \\(or auto\\), not {name}$"):
+            resolve_runtime(name, cpu, "fp16")  # type: ignore[arg-type]
     with pytest.raises(ModelError, match="unknown device 'tpu:0'"):
         resolve_device("tpu:0")
     for name in ("onnx", "openvino"):
@@ -159,6 +163,25 @@ def test_devices_and_runtimes_that_cannot_run_here_are_refused_with_what_to_use(
     assert (ex.device, ex.runtime, ex.precision, ex.concurrency) == ("auto", "auto", "fp32", 3)
     args = type("Args", (), {"device": "cpu", "runtime": "eager", "precision": "fp32"})
     assert Execution.of(args) == Execution("cpu", "eager")
+
+
+def test_fp16_on_the_cpu_runs_the_network_in_half_precision_and_answers_in_float32(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from app.models.runtime import make_forward
+
+    with caplog.at_level("WARNING", logger="simplace.runtime"):
+        fwd, name, prepare = make_forward(Tiny(), "tiny", SHA, 1, Execution("cpu", "auto", "fp16"))
+    assert isinstance(fwd, EagerForward) and prepare is None and name == "eager"
+    assert fwd.describe().endswith("on cpu, fp16")
+    assert "several times slower than fp32" in caplog.text  # said once, when the forward is made
+    assert next(fwd.module.parameters()).dtype == torch.float16
+    x = _x(32, 48)
+    half, feats = fwd(x)
+    assert half.dtype == torch.float32 and feats is not None and feats.dtype == torch.float32
+    full = EagerForward(Tiny(), torch.device("cpu"))(x)[0]
+    assert not torch.equal(half, full)  # really computed in half precision ...
+    np.testing.assert_allclose(half.numpy(), full.numpy(), atol=2e-2)  # ... to half precision's resolution
 
 
 def test_the_compiled_runtime_runs_prepared_shapes_compiled_and_others_eagerly_from_two_threads() -> None:

@@ -157,8 +157,9 @@ def resolve_runtime(
     runtime: RuntimeName, device: torch.device, precision: Precision
 ) -> Literal["eager", "openvino", "onnx", "compile"]:
     """The runtime that ``runtime`` means on ``device``, or a ModelError for a combination that cannot run."""
-    if precision == "fp16" and device.type != "cuda":
-        raise ModelError("precision fp16 needs a CUDA device (SIMPLACE_DEVICE=cuda); the CPU runs fp32")
+    if precision == "fp16" and runtime not in ("auto", "eager"):
+        # the exported graphs and inductor's kernels are made in fp32: they would silently ignore fp16
+        raise ModelError(f"precision fp16 runs with runtime eager (or auto), not {runtime}")
     if runtime == "auto":
         if device.type != "cpu" or precision != "fp32":
             return "eager"
@@ -481,6 +482,11 @@ def make_forward(module: nn.Module, name: str, weights_sha256: str, threads: int
     """The forward a built-in network runs with, what to call it, and how to prepare an input shape."""
     device = resolve_device(execution.device)
     runtime = resolve_runtime(execution.runtime, device, execution.precision)
+    if execution.precision == "fp16" and device.type == "cpu":
+        log.warning(
+            "precision fp16 on the CPU runs PyTorch's half-precision kernels, several times slower than fp32 "
+            "(benchmarks/accuracy/TABLE.md, 'Half precision'): a way to measure fp16's effect, not to serve"
+        )
     fwd: Forward
     prepare: Callable[[tuple[int, int]], bool] | None
     if runtime in ("onnx", "openvino"):

@@ -32,7 +32,7 @@ from app.core.methods import PRODUCT
 from app.engine import Engine
 from app.evaluation.cameras import CAMERAS, query_frame
 from app.evaluation.evaluate import evaluate
-from app.execution import RUNTIMES
+from app.execution import PRECISIONS, RUNTIMES, Precision
 from app.models.runtime import Execution, RuntimeName
 from app.store.index import MANIFEST, read_manifest, resolve_index
 from benchmarks.accuracy import prepare
@@ -94,7 +94,8 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
         every_ref: int = 1, camera: str = "none", reference_fit: Fit = DEFAULT_FIT,
         calibrate_camera: bool = False, runtime: RuntimeName = "eager",
         calibrate_geometry: bool = False, reference_camera: str = "none",
-        retrieval_fit: RetrievalFit = DEFAULT_RETRIEVAL_FIT) -> dict[str, Any]:  # fmt: skip
+        retrieval_fit: RetrievalFit = DEFAULT_RETRIEVAL_FIT,
+        precision: Precision = "fp32") -> dict[str, Any]:  # fmt: skip
     data = prepare.data_dir(work, protocol)
     prepare.main(assets, data, protocol, every, every_ref)
     refs, refs_labels = _camera_references(data, reference_camera)
@@ -103,7 +104,7 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
                                "reference_fit": reference_fit, "every": every, "every_ref": every_ref,
                                "calibrate_camera": calibrate_camera, "runtime": runtime,
                                "calibrate_geometry": calibrate_geometry, "reference_camera": reference_camera,
-                               "retrieval_fit": retrieval_fit,
+                               "retrieval_fit": retrieval_fit, "precision": precision,
                                "networks": {}}  # fmt: skip
     for net in networks:
         idx = prepare.index_dir(work, net, descriptor, protocol, fusion)
@@ -124,7 +125,8 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
         if calibrate_geometry:
             idx = _geometry_calibrated(idx, data, camera)
         eng = Engine.from_index(idx, assets / "weights", verify=False, reference_fit=reference_fit,
-                                execution=Execution(runtime=runtime), retrieval_fit=retrieval_fit)  # fmt: skip
+                                execution=Execution(runtime=runtime, precision=precision),
+                                retrieval_fit=retrieval_fit)  # fmt: skip
         eng.prepare()  # the runtime readied for the references' frame size, as the service does
         summary.setdefault("runtime_info", {})[net] = eng.segmenter.runtime_info()
         net_res: dict[str, Any] = {}
@@ -260,13 +262,15 @@ def main() -> None:
     ap.add_argument("--results", type=Path, default=prepare.RESULTS, help="where results/<tag>/ goes")
     ap.add_argument("--runtime", default="eager", choices=RUNTIMES,
                     help="what runs the network on the queries (the indexes are built eagerly)")  # fmt: skip
+    ap.add_argument("--precision", default="fp32", choices=PRECISIONS,
+                    help="the network's precision on the queries (fp16 runs eagerly; indexes stay fp32)")  # fmt: skip
     args = ap.parse_args()
     columns = args.columns.split(",")
     summary = run(args.assets, args.work, args.networks.split(","), args.k, args.l, args.severity, columns,
                   args.descriptor, args.tag, args.methods.split(",") if args.methods else None,
                   args.protocol, args.fusion_classes, args.every, args.every_ref, args.camera,
                   args.reference_fit, args.calibrate_camera, args.runtime, args.calibrate_geometry,
-                  args.reference_camera, args.retrieval_fit)  # fmt: skip
+                  args.reference_camera, args.retrieval_fit, args.precision)  # fmt: skip
     summary["command"] = " ".join(sys.argv)
     out = args.results / args.tag
     out.mkdir(parents=True, exist_ok=True)
