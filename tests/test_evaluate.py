@@ -245,3 +245,29 @@ def test_references_as_another_camera_takes_them_are_its_frames_and_labels(tmp_p
     (tmp_path / "refs" / "b_f2.png").unlink()  # another selection: its folders hold only that selection
     _camera_references(tmp_path, "wide")
     assert [p.name for p in out.iterdir()] == ["a_f1.png"] == [p.name for p in labels.iterdir()]
+
+
+def test_compare_runs_puts_each_cell_beside_its_counterpart_and_finds_the_largest_change(tmp_path: Path) -> None:
+    def run(tag: str, day: float, night: float | None) -> None:
+        cells: dict[str, object] = {"clean day": {"base": {"road_iou": day, "miou": 50.0}, "_timing_ms": {}}}
+        if night is not None:
+            cells["night"] = {"base": {"road_iou": night, "miou": 9.0}}
+        (tmp_path / tag).mkdir()
+        (tmp_path / tag / "summary.json").write_text(json.dumps({"networks": {"net": cells}}))
+
+    run("fp32", 85.64, 10.09)
+    run("fp16", 85.61, None)  # a cell the second run lacks
+    out = subprocess.run(
+        [sys.executable, "-m", "benchmarks.accuracy.compare_runs", "--tags", "fp32,fp16", "--results", str(tmp_path)],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    assert "| net | clean day | base | 85.64 (mIoU 50.00) | 85.61 (mIoU 50.00) | 0.03 |" in out.stdout
+    assert "| net | night | base | 10.09 (mIoU 9.00) | - | 0.00 |" in out.stdout
+    assert "_timing_ms" not in out.stdout
+    assert out.stdout.rstrip().endswith("largest change of road IoU against fp32: 0.03")
+    missing = subprocess.run(
+        [sys.executable, "-m", "benchmarks.accuracy.compare_runs", "--tags", "fp32,bf16", "--results", str(tmp_path)],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert missing.returncode == 1
+    assert "bf16/summary.json not found: run run_table.py --tag bf16 first" in missing.stderr
