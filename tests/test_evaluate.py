@@ -248,26 +248,43 @@ def test_references_as_another_camera_takes_them_are_its_frames_and_labels(tmp_p
 
 
 def test_compare_runs_puts_each_cell_beside_its_counterpart_and_finds_the_largest_change(tmp_path: Path) -> None:
-    def run(tag: str, day: float, night: float | None) -> None:
-        cells: dict[str, object] = {"clean day": {"base": {"road_iou": day, "miou": 50.0}, "_timing_ms": {}}}
+    def run(tag: str, method: str, day: float, night: float | None) -> None:
+        cells: dict[str, object] = {"clean day": {method: {"road_iou": day, "miou": 50.0}, "_timing_ms": {}}}
         if night is not None:
-            cells["night"] = {"base": {"road_iou": night, "miou": 9.0}}
-        (tmp_path / tag).mkdir()
+            cells["night"] = {method: {"road_iou": night, "miou": 9.0}}
+        (tmp_path / tag).mkdir(exist_ok=True)
         (tmp_path / tag / "summary.json").write_text(json.dumps({"networks": {"net": cells}}))
 
-    run("fp32", 85.64, 10.09)
-    run("fp16", 85.61, None)  # a cell the second run lacks
-    out = subprocess.run(
-        [sys.executable, "-m", "benchmarks.accuracy.compare_runs", "--tags", "fp32,fp16", "--results", str(tmp_path)],
-        capture_output=True, text=True, check=True,
-    )  # fmt: skip
+    def compare(*extra: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "benchmarks.accuracy.compare_runs", "--results", str(tmp_path), *extra],
+            capture_output=True, text=True,
+        )  # fmt: skip
+
+    run("fp32", "base", 85.64, 10.09)
+    run("fp16", "base", 85.61, None)  # a cell the second run lacks
+    out = compare("--tags", "fp32,fp16")
+    assert out.returncode == 0, out.stderr
     assert "| net | clean day | base | 85.64 (mIoU 50.00) | 85.61 (mIoU 50.00) | 0.03 |" in out.stdout
     assert "| net | night | base | 10.09 (mIoU 9.00) | - | 0.00 |" in out.stdout
     assert "_timing_ms" not in out.stdout
     assert out.stdout.rstrip().endswith("largest change of road IoU against fp32: 0.03")
-    missing = subprocess.run(
-        [sys.executable, "-m", "benchmarks.accuracy.compare_runs", "--tags", "fp32,bf16", "--results", str(tmp_path)],
-        capture_output=True, text=True,
-    )  # fmt: skip
+    missing = compare("--tags", "fp32,bf16")
     assert missing.returncode == 1
     assert "bf16/summary.json not found: run run_table.py --tag bf16 first" in missing.stderr
+
+    # with the per-frame records: a step of the default's decision (another eighth, or the prior used where it
+    # was not) counts, step 6's continuous weight moving a little does not; and frames moved by more than 1
+    weights = {"fp32": (0.25, 0.099, 0.0, 0.5), "fp16": (0.375, 0.098, 0.125, 0.5)}
+    ious = {"fp32": (50.0, 90.0, 10.0, 70.0), "fp16": (52.0, 90.1, 10.5, 68.5)}
+    for tag in ("fp32", "fp16"):
+        run(tag, "prior+query", 85.64 if tag == "fp32" else 85.61, 10.09 if tag == "fp32" else None)
+        folder = tmp_path / "work" / f"eval-{tag}" / "net" / "clean_day"
+        folder.mkdir(parents=True)
+        frames = [{"name": f"f{i}", "prior+query": iou, "evidence": {"prior_weight": w}}
+                  for i, (w, iou) in enumerate(zip(weights[tag], ious[tag], strict=True))]  # fmt: skip
+        (folder / "results.json").write_text(json.dumps({"per_frame": frames}))
+    framed = compare("--tags", "fp32,fp16", "--work", str(tmp_path / "work"))
+    assert framed.returncode == 0, framed.stderr
+    assert "| 0.03 | fp16: decided otherwise 2, moved > 1 IoU 2 of 4 |" in framed.stdout
+    assert "| net | night | prior+query | 10.09 (mIoU 9.00) | - | 0.00 | fp16: no records |" in framed.stdout

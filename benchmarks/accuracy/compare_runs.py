@@ -2,10 +2,15 @@
 against the first run.
 
     python -m benchmarks.accuracy.compare_runs --tags runtime-eager,runtime-openvino [--methods base,prior+query]
+        [--work /tmp/simplace-eval]
 
 Made for the runs that change how the network runs (runtime, precision) and nothing else: the same
 networks, columns and methods, so every cell has a counterpart. A cell one run lacks is shown as "-".
-Prints a markdown table and the largest change of road IoU against the first run.
+Prints a markdown table and the largest change of road IoU against the first run. With ``--work``
+(run_table.py's, holding the per-frame records) it also says, per cell of the default, on how many frames
+each later run decided otherwise than the first (used the prior where it did not, or another eighth of
+weight: a step of the default's decision crossed) and
+on how many the default's road IoU moved by more than 1.
 """
 
 from __future__ import annotations
@@ -15,7 +20,11 @@ import json
 from pathlib import Path
 from typing import Any
 
+from app.core.calibrated import WEIGHT_GRID
 from benchmarks.accuracy.prepare import RESULTS
+
+#: The method whose decisions (the prior weight) the per-frame count follows.
+DEFAULT = "prior+query"
 
 
 def load(results: Path, tag: str) -> dict[str, Any]:
@@ -26,10 +35,40 @@ def load(results: Path, tag: str) -> dict[str, Any]:
     return networks
 
 
-def compare(runs: list[dict[str, Any]], tags: list[str], methods: list[str] | None = None) -> tuple[str, float]:
+def stepped(a: float | None, b: float | None) -> bool:
+    """Whether the default's decision differs: used against not, or another eighth of weight (step 6's
+    weight is a mean entropy, which any change of the logits moves a little: that is no step)."""
+    a, b = a or 0.0, b or 0.0
+    return (a == 0) != (b == 0) or abs(a - b) > 0.5 / WEIGHT_GRID
+
+
+def frame_changes(work: Path, tags: list[str], net: str, col: str) -> str:
+    """``tag: w N, >1 M`` for each later run: frames with another prior weight, frames moved by > 1 IoU."""
+
+    def frames(tag: str) -> dict[str, Any] | None:
+        path = work / f"eval-{tag}" / net / col.replace(" ", "_") / "results.json"
+        if not path.is_file():
+            return None
+        return {f["name"]: f for f in json.loads(path.read_text())["per_frame"]}
+
+    first, out = frames(tags[0]), []
+    for tag in tags[1:]:
+        other = frames(tag)
+        if first is None or other is None:
+            out.append(f"{tag}: no records")
+            continue
+        pairs = [(first[n], other[n]) for n in first if n in other]
+        weight = sum(stepped(a["evidence"].get("prior_weight"), b["evidence"].get("prior_weight")) for a, b in pairs)
+        moved = sum(abs(a[DEFAULT] - b[DEFAULT]) > 1 for a, b in pairs)
+        out.append(f"{tag}: decided otherwise {weight}, moved > 1 IoU {moved} of {len(pairs)}")
+    return "; ".join(out)
+
+
+def compare(runs: list[dict[str, Any]], tags: list[str], methods: list[str] | None = None,
+            work: Path | None = None) -> tuple[str, float]:  # fmt: skip
     """The markdown table and the largest absolute change of road IoU against the first run."""
-    head = "| network | column | method | " + " | ".join(tags) + " | largest change |"
-    lines = [head, "|" + "---|" * (len(tags) + 4)]
+    head = "| network | column | method | " + " | ".join(tags) + " | largest change |" + (" frames |" if work else "")
+    lines = [head, "|" + "---|" * (len(tags) + 4 + bool(work))]
     worst = 0.0
     first = runs[0]
     for net, cols in first.items():
@@ -48,7 +87,10 @@ def compare(runs: list[dict[str, Any]], tags: list[str], methods: list[str] | No
                     values.append(f"{v:.2f} (mIoU {float(other['miou']):.2f})")
                     change = max(change, abs(v - base))
                 worst = max(worst, change)
-                lines.append(f"| {net} | {col} | {method} | " + " | ".join(values) + f" | {change:.2f} |")
+                row = f"| {net} | {col} | {method} | " + " | ".join(values) + f" | {change:.2f} |"
+                if work:
+                    row += f" {frame_changes(work, tags, net, col) if method == DEFAULT else ''} |"
+                lines.append(row)
     return "\n".join(lines) + "\n", worst
 
 
@@ -57,11 +99,13 @@ def main() -> None:
     ap.add_argument("--tags", required=True, help="comma-separated run tags; the first is the reference")
     ap.add_argument("--methods", default=None, help="only these methods (comma-separated)")
     ap.add_argument("--results", type=Path, default=RESULTS, help="where results/<tag>/ is")
+    ap.add_argument("--work", type=Path, default=None, help="run_table.py's --work: count the frames that changed")
     args = ap.parse_args()
     tags = args.tags.split(",")
     if len(tags) < 2:
         raise SystemExit("error: --tags needs two runs or more, the first the reference")
-    md, worst = compare([load(args.results, t) for t in tags], tags, args.methods.split(",") if args.methods else None)
+    methods = args.methods.split(",") if args.methods else None
+    md, worst = compare([load(args.results, t) for t in tags], tags, methods, args.work)
     print(md)
     print(f"largest change of road IoU against {tags[0]}: {worst:.2f}")
 

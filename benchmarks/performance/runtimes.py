@@ -4,7 +4,8 @@
 
 For each network: eager PyTorch (the reference), OpenVINO and ONNX Runtime on the product's export
 (``app.models.runtime``), the same export with int8 dynamic quantisation
-(``onnxruntime.quantization.quantize_dynamic``) and ``torch.compile`` (inductor). The runtimes take turns
+(``onnxruntime.quantization.quantize_dynamic``), ``torch.compile`` (inductor) and eager PyTorch in fp16
+(``SIMPLACE_PRECISION=fp16``: on the CPU, PyTorch's half kernels). The runtimes take turns
 frame by frame, so drift on a shared machine hits them alike; each frame's logits are compared with eager's
 (largest difference, share of labels that differ). Prints a table and writes runtimes.json beside this file.
 """
@@ -60,10 +61,12 @@ def network(name: str, frames: list[np.ndarray], weights: Path | None, work: Pat
     assert isinstance(onnx.forward_fn, OnnxForward)
     vino = get_segmenter(name, weights, threads=1, execution=Execution(runtime="openvino", export_dir=work / "exports"))
     assert vino.prepare(*frames[0].shape[:2]), "OpenVINO could not run the export"  # the same file: no export
+    half = get_segmenter(name, weights, threads=1, execution=Execution("cpu", "eager", "fp16"))
     runs: dict[str, Callable[[torch.Tensor], Any]] = {
         "eager": lambda x: eager.forward_fn(x)[0],
         "openvino": lambda x: vino.forward_fn(x)[0],
         "onnx": lambda x: onnx.forward_fn(x)[0],
+        "eager-fp16": lambda x: half.forward_fn(x)[0],
     }
     notes: dict[str, Any] = {"export_s": round(export_s, 1), "input": f"{shape[0]}x{shape[1]}"}
     try:
