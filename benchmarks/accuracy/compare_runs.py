@@ -21,10 +21,11 @@ from pathlib import Path
 from typing import Any
 
 from app.core.calibrated import WEIGHT_GRID
+from app.core.methods import DEFAULT_METHOD
 from benchmarks.accuracy.prepare import RESULTS
 
 #: The method whose decisions (the prior weight) the per-frame count follows.
-DEFAULT = "prior+query"
+DEFAULT = DEFAULT_METHOD
 
 
 def load(results: Path, tag: str) -> dict[str, Any]:

@@ -32,7 +32,7 @@ from app.core.methods import PRODUCT
 from app.engine import Engine
 from app.evaluation.cameras import CAMERAS, query_frame
 from app.evaluation.evaluate import evaluate
-from app.execution import PRECISIONS, RUNTIMES, Precision
+from app.execution import DEFAULT_PRECISION, PRECISIONS, RUNTIMES, Precision
 from app.models.runtime import Execution, RuntimeName
 from app.store.index import MANIFEST, read_manifest, resolve_index
 from benchmarks.accuracy import prepare
@@ -95,7 +95,7 @@ def run(assets: Path, work: Path, networks: list[str], k: int, l: int, severity:
         calibrate_camera: bool = False, runtime: RuntimeName = "eager",
         calibrate_geometry: bool = False, reference_camera: str = "none",
         retrieval_fit: RetrievalFit = DEFAULT_RETRIEVAL_FIT,
-        precision: Precision = "fp32") -> dict[str, Any]:  # fmt: skip
+        precision: Precision = DEFAULT_PRECISION) -> dict[str, Any]:  # fmt: skip
     data = prepare.data_dir(work, protocol)
     prepare.main(assets, data, protocol, every, every_ref)
     refs, refs_labels = _camera_references(data, reference_camera)
@@ -262,7 +262,7 @@ def main() -> None:
     ap.add_argument("--results", type=Path, default=prepare.RESULTS, help="where results/<tag>/ goes")
     ap.add_argument("--runtime", default="eager", choices=RUNTIMES,
                     help="what runs the network on the queries (the indexes are built eagerly)")  # fmt: skip
-    ap.add_argument("--precision", default="fp32", choices=PRECISIONS,
+    ap.add_argument("--precision", default=DEFAULT_PRECISION, choices=PRECISIONS,
                     help="the network's precision on the queries (fp16 runs eagerly; indexes stay fp32)")  # fmt: skip
     args = ap.parse_args()
     columns = args.columns.split(",")
