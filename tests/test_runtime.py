@@ -161,6 +161,9 @@ def test_devices_and_runtimes_that_cannot_run_here_are_refused_with_what_to_use(
     assert "SIMPLACE_DEVICE / SIMPLACE_RUNTIME / SIMPLACE_PRECISION: device 'cuda'" in capsys.readouterr().err
     ex = execution_of(Settings(auth="off", device="auto", max_concurrency=3))
     assert (ex.device, ex.runtime, ex.precision, ex.concurrency) == ("auto", "auto", "fp32", 3)
+    assert execution_of(Settings(auth="off", device="cpu", precision="fp16")).precision == "fp16"  # serves, slowly
+    with pytest.raises(ModelError, match=r"^precision fp16 runs with runtime eager \(or auto\), not openvino$"):
+        execution_of(Settings(auth="off", device="cpu", runtime="openvino", precision="fp16"))  # before any load
     args = type("Args", (), {"device": "cpu", "runtime": "eager", "precision": "fp32"})
     assert Execution.of(args) == Execution("cpu", "eager")
 
@@ -174,7 +177,7 @@ def test_fp16_on_the_cpu_runs_the_network_in_half_precision_and_answers_in_float
         fwd, name, prepare = make_forward(Tiny(), "tiny", SHA, 1, Execution("cpu", "auto", "fp16"))
     assert isinstance(fwd, EagerForward) and prepare is None and name == "eager"
     assert fwd.describe().endswith("on cpu, fp16")
-    assert "several times slower than fp32" in caplog.text  # said once, when the forward is made
+    assert caplog.text.count("several times slower than fp32") == 1  # said once, when the forward is made
     assert next(fwd.module.parameters()).dtype == torch.float16
     x = _x(32, 48)
     half, feats = fwd(x)
