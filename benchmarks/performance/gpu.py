@@ -10,7 +10,9 @@ Run by ``gpu.sh`` on a GPU machine (``--device cpu`` for a dry run anywhere). In
 
 1. **The bare network**, each built-in one, eager PyTorch: ms per frame at batch 1 and images/s at batch
    ``--batch`` (the throughput a dynamic batcher in front of the bare network would reach), in fp32 and,
-   on CUDA, fp16 (with the share of labels fp16 changes against fp32 on the same frames).
+   on CUDA (or with ``--precisions fp32,fp16``), fp16, with the share of labels fp16 changes against fp32;
+   then the default's answers in fp16 against fp32 through the engine (labels changed, frames decided
+   otherwise), by day and at night.
 2. **The priors against the forward**, through the engine on ``--index``: per frame, the forward's
    milliseconds and the rest of a ``prior+query`` answer's (descriptor, search, template, fusion), from
    the engine's own stage timings, by day and at night (where the fusion runs), with the per-pixel passes
@@ -42,10 +44,13 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from app import imaging  # noqa: E402
+from app.core.methods import DEFAULT_METHOD  # noqa: E402
 from app.engine import Engine  # noqa: E402
 from app.evaluation.conditions import apply_condition  # noqa: E402
+from app.execution import PRECISIONS, Precision  # noqa: E402
 from app.models.registry import get_segmenter  # noqa: E402
 from app.models.runtime import Execution, resolve_device, resolve_priors  # noqa: E402
+from benchmarks.accuracy.compare_runs import stepped  # noqa: E402
 
 NETWORKS = ("espnetv2-s2.0-cityscapes", "espnet-camvid", "espnet-cityscapes")
 
@@ -55,13 +60,12 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def bare_network(name: str, frames: list[np.ndarray], weights: Path | None, device: str, batch: int) -> dict[str, Any]:
-    dev = resolve_device(device)
-    precisions = ("fp32", "fp16") if dev.type == "cuda" else ("fp32",)
+def bare_network(name: str, frames: list[np.ndarray], weights: Path | None, device: str, batch: int,
+                 precisions: tuple[Precision, ...]) -> dict[str, Any]:  # fmt: skip
     out: dict[str, Any] = {}
     labels: dict[str, list[np.ndarray]] = {}
     for prec in precisions:
-        seg = get_segmenter(name, weights, threads=1, execution=Execution(device, "eager", prec))  # type: ignore[arg-type]
+        seg = get_segmenter(name, weights, threads=1, execution=Execution(device, "eager", prec))
         xs = [seg.preprocessing.to_tensor([f]) for f in frames]
         xb = torch.cat([xs[i % len(xs)] for i in range(batch)])
         with torch.inference_mode():
@@ -131,6 +135,26 @@ def priors(index: Path, frames: list[np.ndarray], weights: Path | None, device: 
     return out
 
 
+def half_precision(index: Path, frames: list[np.ndarray], weights: Path | None, device: str) -> dict[str, Any]:
+    """The default's answers with the network in fp16 against fp32 on the same frames, by day and at night:
+    the share of labels that differ, and the frames whose decision differs (the prior used where it was not,
+    or another eighth of weight: ``compare_runs.stepped``), as TABLE.md's "Half precision" counts them."""
+    engines = {p: Engine.from_index(index, weights, threads=1, verify=False, execution=Execution(device, "eager", p))
+               for p in PRECISIONS}  # fmt: skip
+    out: dict[str, Any] = {}
+    for condition in ("none", "night"):
+        seen = [apply_condition(f, condition, 4, seed=1) if condition != "none" else f for f in frames]
+        differing, decided = [], 0
+        for f in seen:
+            answers = {p: e.apply(e.analyse(f), DEFAULT_METHOD) for p, e in engines.items()}
+            full, half = answers["fp32"], answers["fp16"]
+            differing.append(float((full.labels != half.labels).mean()))
+            decided += stepped(full.extra.get("prior_weight"), half.extra.get("prior_weight"))
+        out[condition] = {"frames": len(seen), "labels_differing": float(np.mean(differing)),
+                          "decided_otherwise": int(decided)}  # fmt: skip
+    return out
+
+
 def service(index: Path, images: Path, weights: Path | None, device: str, batch: int, seconds: float) -> dict[str, Any]:
     out = HERE / f"_throughput_{os.getpid()}.json"
     cmd = [sys.executable, str(HERE / "throughput.py"), "--index", str(index), "--images", str(images),
@@ -155,6 +179,11 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=16, help="frames per measurement")
     ap.add_argument("--batch", type=int, default=8, help="the batch size compared with batch 1")
     ap.add_argument("--seconds", type=float, default=10.0, help="seconds per service measurement")
+    ap.add_argument(
+        "--precisions",
+        default=None,
+        help="comma-separated (default: fp32,fp16 on CUDA, fp32 elsewhere; fp16 on a CPU runs slowly)",
+    )
     ap.add_argument("--skip-service", action="store_true")
     ap.add_argument("--out", type=Path, default=HERE / "gpu.json")
     args = ap.parse_args()
@@ -164,9 +193,16 @@ def main() -> None:
     card = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "CPU (dry run)"
     result: dict[str, Any] = {"command": " ".join(sys.argv), "device": str(dev), "card": card,
                               "torch": torch.__version__, "frames": len(frames), "networks": {}}  # fmt: skip
+    asked = args.precisions.split(",") if args.precisions else PRECISIONS if dev.type == "cuda" else ("fp32",)
+    if not set(asked) <= set(PRECISIONS):
+        raise SystemExit(f"error: --precisions takes {', '.join(PRECISIONS)}")
+    precisions = tuple(p for p in PRECISIONS if p in asked)
     for name in args.networks.split(","):
-        result["networks"][name] = r = bare_network(name, frames, args.weights_dir, args.device, args.batch)
+        result["networks"][name] = r = bare_network(name, frames, args.weights_dir, args.device, args.batch, precisions)
         print(name, json.dumps(r), flush=True)
+    if "fp16" in precisions:
+        result["half_precision"] = half_precision(args.index, frames, args.weights_dir, args.device)
+        print("half precision", json.dumps(result["half_precision"]), flush=True)
     result["priors"] = priors(args.index, frames, args.weights_dir, args.device)
     print("priors", json.dumps(result["priors"]), flush=True)
     if not args.skip_service:
