@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from app.core.calibrated import DEFAULT_ALPHA
+from benchmarks.accuracy.compare_runs import load
 from benchmarks.accuracy.prepare import RESULTS
 
 
@@ -67,12 +68,9 @@ def main() -> None:
     ap.add_argument("--against-label", default="against", help="what the --against runs' default is called")
     args = ap.parse_args()
     tags = args.tag.split(",")
-
-    def load(tag: str) -> dict[str, Any]:
-        return dict(json.loads((args.results / tag / "summary.json").read_text())["networks"])
-
-    runs = {tag: load(tag) for tag in tags}
-    against = dict(zip(tags, [load(t) for t in args.against.split(",")], strict=True)) if args.against else {}
+    runs = {tag: load(args.results, tag) for tag in tags}
+    others = [load(args.results, t) for t in args.against.split(",")] if args.against else None
+    against = dict(zip(tags, others, strict=True)) if others is not None else {}
     columns = list(next(iter(next(iter(runs.values())).values())))
     first = "run / network" if len(tags) > 1 else "network"
     print(f"| {first} | " + " | ".join(columns) + " |")
