@@ -1,4 +1,4 @@
-"""The house rules (docs/ARCHITECTURE in README's layout): what may import what, and no import circles.
+"""The house rules (docs/LAYOUT.md): what may import what, and no import circles.
 
 Read from the source with ``ast``, imports inside functions included, so that a lazy import cannot hide
 a circle or a layer broken upwards.
