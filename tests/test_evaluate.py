@@ -287,4 +287,5 @@ def test_compare_runs_puts_each_cell_beside_its_counterpart_and_finds_the_larges
     framed = compare("--tags", "fp32,fp16", "--work", str(tmp_path / "work"))
     assert framed.returncode == 0, framed.stderr
     assert "| 0.03 | fp16: decided otherwise 2, moved > 1 IoU 2 of 4 |" in framed.stdout
-    assert "| net | night | prior+query | 10.09 (mIoU 9.00) | - | 0.00 | fp16: no records |" in framed.stdout
+    night = "| net | night | prior+query | 10.09 (mIoU 9.00) | - | 0.00 | fp16: no records of fp32 and fp16 in --work |"
+    assert night in framed.stdout

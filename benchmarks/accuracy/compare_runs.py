@@ -55,8 +55,9 @@ def frame_changes(work: Path, tags: list[str], net: str, col: str) -> str:
     first, out = frames(tags[0]), []
     for tag in tags[1:]:
         other = frames(tag)
-        if first is None or other is None:
-            out.append(f"{tag}: no records")
+        if first is None or other is None:  # say whose per-frame records are missing (--work is per machine)
+            missing = [t for t, got in ((tags[0], first), (tag, other)) if got is None]
+            out.append(f"{tag}: no records of {' and '.join(missing)} in --work")
             continue
         pairs = [(first[n], other[n]) for n in first if n in other]
         weight = sum(stepped(a["evidence"].get("prior_weight"), b["evidence"].get("prior_weight")) for a, b in pairs)
