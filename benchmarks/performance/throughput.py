@@ -7,7 +7,7 @@ One torch thread per computation. Layouts: one worker computing one request at a
 workers of one computation each; one worker computing two requests at once (the defaults, and the
 Kubernetes manifest's). Each layout is run under each runtime (SIMPLACE_RUNTIME) at 1, 2, 4 and 8 clients,
 which keep their connections alive, and with each dynamic batching size (SIMPLACE_BATCH_MAX; 1 = off).
-Writes throughput.json beside this file.
+Each cell's requests per second, p50, p95 and p99 latency. Writes throughput.json beside this file.
 """
 
 from __future__ import annotations
@@ -61,6 +61,9 @@ async def drive(url: str, bodies: list[bytes], concurrency: int, seconds: float)
         "rps": round(codes.get(200, 0) / elapsed, 2),
         "p50_ms": round(1e3 * float(np.median(lat)), 1),
         "p95_ms": round(1e3 * float(np.percentile(lat, 95)), 1),
+        # the tail a fleet's timeouts are set by; from 100-200 requests a cell, it is the slowest one or two
+        "p99_ms": round(1e3 * float(np.percentile(lat, 99)), 1),
+        "requests": len(lat),
         "statuses": codes,
     }
 
