@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -12,6 +17,8 @@ from torch import Tensor, nn
 from app.models.batching import BatchingForward, batch_size_for
 from app.models.runtime import EagerForward, Execution, make_forward
 from app.settings import Settings
+from tests.conftest import REPO
+from tests.helpers import synthetic_torchscript, write_scenes
 
 #: A batched convolution sums in the same order per image as a single one on this CPU; the bound allows
 #: for a BLAS that blocks a batch differently (float32 rounding of 8 products).
@@ -125,3 +132,32 @@ def test_batching_is_on_by_default_on_a_gpu_only_and_refuses_nonsense() -> None:
     assert runtime == "eager" and isinstance(fwd, BatchingForward) and fwd.max_batch == 4
     plain, _, _ = make_forward(net, "net", "0" * 64, 1, Execution(runtime="eager", batch_max="auto"))
     assert isinstance(plain, EagerForward)  # auto on this CPU: no batching
+
+
+def _padding(frames: Path, segmenter: str, weights_dir: Path | None, pads: str, out: Path) -> dict[str, Any]:
+    cmd = [sys.executable, str(REPO / "benchmarks" / "performance" / "batching.py"), "--images", str(frames),
+           "--segmenter", segmenter, "--padding", pads, "--out", str(out)]  # fmt: skip
+    if weights_dir:
+        cmd += ["--weights-dir", str(weights_dir)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return dict(json.loads(out.read_text())["padding"])
+
+
+def test_the_padding_measurement_cuts_its_padding_off_exactly(tmp_path: Path) -> None:
+    """A network whose every pixel sees only itself: padding, cut off again, changes no label."""
+    frames = write_scenes(tmp_path / "frames", 2, "place", 0, 48, 64)
+    pads = _padding(frames, str(synthetic_torchscript(tmp_path / "net")), None, "0,8,24", tmp_path / "p.json")
+    for pad in ("0", "8", "24"):
+        assert pads[pad]["labels_changed_max"] == 0.0 and pads[pad]["road_labels_changed"] == 0.0
+
+
+def test_padding_moves_a_real_networks_labels(camvid: Path, weights_dir: Path, tmp_path: Path) -> None:
+    """Why the batcher keeps one bucket per input size (benchmarks/performance/batching.py --padding)."""
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for f in sorted((camvid / "test").glob("Seq05VD_*.png"))[:2]:
+        (frames / f.name).symlink_to(f)
+    pads = _padding(frames, "espnet-camvid", weights_dir, "0,32", tmp_path / "p.json")
+    assert pads["0"]["labels_changed_max"] == 0.0
+    assert pads["32"]["labels_changed"] > 1e-4

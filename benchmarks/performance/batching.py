@@ -1,11 +1,18 @@
 """Would server-side micro-batching pay on CPU? Forward throughput against batch size, in one run.
 
     python benchmarks/performance/batching.py --images DIR [--segmenter NAME] [--weights-dir W] [--threads 1]
+    python benchmarks/performance/batching.py --images DIR --padding 16,64,256 --out batching_padding.json
 
 Micro-batching trades latency (waiting for a batch to fill) for throughput; it is worth a setting only
 if a batch of B frames runs clearly faster than B single forwards. Measures images/s of
 ``Segmenter.run`` for batch sizes 1, 2 and 4 on the same frames, interleaved round by round so that
 drift on a shared machine hits every size alike. Writes batching.json beside this file.
+
+``--padding``: what batching frames of different sizes by padding would cost instead of one bucket per
+size (``app/models/batching.py``). Each frame's network input is padded at the bottom and right by each
+amount with zeros (the mean colour after standardising, as the stride's padding is), run eagerly, and the
+padding cut off again; the labels are compared with the unpadded forward's, everywhere and on its road,
+with the padded forward's time against the unpadded one's.
 """
 
 from __future__ import annotations
@@ -21,10 +28,45 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
 from app import imaging  # noqa: E402
 from app.models.registry import get_segmenter  # noqa: E402
+from app.models.segmenter import Segmenter  # noqa: E402
 
 SIZES = (1, 2, 4)
+
+
+def padding(seg: Segmenter, imgs: list[np.ndarray], pads: list[int]) -> dict[str, object]:
+    """Per padding: the share of labels and of road labels that padding changes, and its forward's time."""
+    xs = [seg.preprocessing.to_tensor([im]) for im in imgs]
+    with torch.inference_mode():
+        seg.forward_fn(xs[0])  # warm-up
+        out: dict[str, object] = {"input": "x".join(map(str, xs[0].shape[2:]))}
+        plain, t_plain = [], []
+        for x in xs:
+            t0 = time.perf_counter()
+            plain.append(seg.forward_fn(x)[0].argmax(1))
+            t_plain.append(time.perf_counter() - t0)
+        for pad in pads:
+            changed, road_changed, t_pad = [], [], []
+            for x, ref in zip(xs, plain, strict=True):
+                t0 = time.perf_counter()
+                logits = seg.forward_fn(F.pad(x, (0, pad, 0, pad)))[0]
+                t_pad.append(time.perf_counter() - t0)
+                got = logits[:, :, : x.shape[2], : x.shape[3]].argmax(1)
+                road = (ref == seg.road_class) | (got == seg.road_class)
+                changed.append(float((got != ref).float().mean()))
+                road_changed.append(float((got != ref)[road].float().mean()) if road.any() else 0.0)
+            out[str(pad)] = {
+                "labels_changed": round(statistics.mean(changed), 5),
+                "labels_changed_max": round(max(changed), 5),
+                "road_labels_changed": round(statistics.mean(road_changed), 5),
+                "time_over_unpadded": round(statistics.median(t_pad) / statistics.median(t_plain), 3),
+            }
+    return out
 
 
 def main() -> None:
@@ -34,10 +76,18 @@ def main() -> None:
     ap.add_argument("--weights-dir", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the service's default is 1)")
     ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--padding", default=None, help="comma-separated pixels: measure padding instead of batching")
     ap.add_argument("--out", type=Path, default=HERE / "batching.json")
     args = ap.parse_args()
     seg = get_segmenter(args.segmenter, args.weights_dir, args.threads)
     imgs = [imaging.decode(f) for f in imaging.list_images(args.images)[:8]]
+    if args.padding:
+        res = {"segmenter": args.segmenter, "threads": args.threads, "frames": len(imgs),
+               "padding": padding(seg, imgs, [int(p) for p in args.padding.split(",")]),
+               "command": " ".join(sys.argv)}  # fmt: skip
+        print(json.dumps(res, indent=2))
+        args.out.write_text(json.dumps(res, indent=2))
+        return
     seg.run(imgs[:4])  # warm-up
     per_size: dict[int, list[float]] = {b: [] for b in SIZES}
     for _ in range(args.rounds):
