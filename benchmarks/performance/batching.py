@@ -42,30 +42,33 @@ SIZES = (1, 2, 4)
 def padding(seg: Segmenter, imgs: list[np.ndarray], pads: list[int]) -> dict[str, object]:
     """Per padding: the share of labels and of road labels that padding changes, and its forward's time."""
     xs = [seg.preprocessing.to_tensor([im]) for im in imgs]
+    times: dict[int, list[float]] = {p: [] for p in (0, *pads)}
+    changed: dict[int, list[tuple[float, float]]] = {p: [] for p in pads}
     with torch.inference_mode():
-        seg.forward_fn(xs[0])  # warm-up
-        out: dict[str, object] = {"input": "x".join(map(str, xs[0].shape[2:]))}
-        plain, t_plain = [], []
-        for x in xs:
-            t0 = time.perf_counter()
-            plain.append(seg.forward_fn(x)[0].argmax(1))
-            t_plain.append(time.perf_counter() - t0)
-        for pad in pads:
-            changed, road_changed, t_pad = [], [], []
-            for x, ref in zip(xs, plain, strict=True):
+        for pad in times:  # warm-up: each input shape once
+            seg.forward_fn(F.pad(xs[0], (0, pad, 0, pad)))
+        for x in xs:  # frame by frame, every padding in turn: drift hits them alike
+            h, w = x.shape[2:]
+            labels = {}
+            for pad in times:
                 t0 = time.perf_counter()
                 logits = seg.forward_fn(F.pad(x, (0, pad, 0, pad)))[0]
-                t_pad.append(time.perf_counter() - t0)
-                got = logits[:, :, : x.shape[2], : x.shape[3]].argmax(1)
+                times[pad].append(time.perf_counter() - t0)
+                labels[pad] = logits[:, :, :h, :w].argmax(1)  # the padding cut off again
+            ref = labels[0]
+            for pad in pads:
+                got = labels[pad]
                 road = (ref == seg.road_class) | (got == seg.road_class)
-                changed.append(float((got != ref).float().mean()))
-                road_changed.append(float((got != ref)[road].float().mean()) if road.any() else 0.0)
-            out[str(pad)] = {
-                "labels_changed": round(statistics.mean(changed), 5),
-                "labels_changed_max": round(max(changed), 5),
-                "road_labels_changed": round(statistics.mean(road_changed), 5),
-                "time_over_unpadded": round(statistics.median(t_pad) / statistics.median(t_plain), 3),
-            }
+                road_share = float((got != ref)[road].float().mean()) if road.any() else 0.0
+                changed[pad].append((float((got != ref).float().mean()), road_share))
+    out: dict[str, object] = {"input": "x".join(map(str, xs[0].shape[2:]))}
+    for pad in pads:
+        out[str(pad)] = {
+            "labels_changed": round(statistics.mean(c for c, _ in changed[pad]), 5),
+            "labels_changed_max": round(max(c for c, _ in changed[pad]), 5),
+            "road_labels_changed": round(statistics.mean(r for _, r in changed[pad]), 5),
+            "time_over_unpadded": round(statistics.median(times[pad]) / statistics.median(times[0]), 3),
+        }
     return out
 
 
