@@ -24,9 +24,6 @@ from app.core.calibrated import WEIGHT_GRID
 from app.core.methods import DEFAULT_METHOD
 from benchmarks.accuracy.prepare import RESULTS
 
-#: The method whose decisions (the prior weight) the per-frame count follows.
-DEFAULT = DEFAULT_METHOD
-
 
 def load(results: Path, tag: str) -> dict[str, Any]:
     path = results / tag / "summary.json"
@@ -61,7 +58,7 @@ def frame_changes(work: Path, tags: list[str], net: str, col: str) -> str:
             continue
         pairs = [(first[n], other[n]) for n in first if n in other]
         weight = sum(stepped(a["evidence"].get("prior_weight"), b["evidence"].get("prior_weight")) for a, b in pairs)
-        moved = sum(abs(a[DEFAULT] - b[DEFAULT]) > 1 for a, b in pairs)
+        moved = sum(abs(a[DEFAULT_METHOD] - b[DEFAULT_METHOD]) > 1 for a, b in pairs)
         out.append(f"{tag}: decided otherwise {weight}, moved > 1 IoU {moved} of {len(pairs)}")
     return "; ".join(out)
 
@@ -91,7 +88,7 @@ def compare(runs: list[dict[str, Any]], tags: list[str], methods: list[str] | No
                 worst = max(worst, change)
                 row = f"| {net} | {col} | {method} | " + " | ".join(values) + f" | {change:.2f} |"
                 if work:
-                    row += f" {frame_changes(work, tags, net, col) if method == DEFAULT else ''} |"
+                    row += f" {frame_changes(work, tags, net, col) if method == DEFAULT_METHOD else ''} |"
                 lines.append(row)
     return "\n".join(lines) + "\n", worst
 

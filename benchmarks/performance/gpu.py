@@ -96,7 +96,17 @@ def bare_network(name: str, frames: list[np.ndarray], weights: Path | None, devi
     return out
 
 
-def priors(index: Path, frames: list[np.ndarray], weights: Path | None, device: str) -> dict[str, Any]:
+#: The conditions the priors and half precision are measured in: clean, and night (where the fusion runs).
+CONDITIONS = ("none", "night")
+
+
+def conditioned(frames: list[np.ndarray]) -> dict[str, list[np.ndarray]]:
+    """The frames as each of ``CONDITIONS`` shows them (night rendered once, for every measurement)."""
+    return {c: frames if c == "none" else [apply_condition(f, c, 4, seed=1) for f in frames] for c in CONDITIONS}
+
+
+def priors(index: Path, seen_in: dict[str, list[np.ndarray]], weights: Path | None,
+           device: str) -> dict[str, Any]:  # fmt: skip
     """The priors against the forward, with their per-pixel passes in NumPy on the host and in torch on the
     network's device (``SIMPLACE_PRIORS_BACKEND``), the two taking turns frame by frame, by day and at night
     (where the fusion runs); each frame's two answers must be equal."""
@@ -106,8 +116,7 @@ def priors(index: Path, frames: list[np.ndarray], weights: Path | None, device: 
     for e in engines.values():
         e.prepare()
     out: dict[str, Any] = {"auto": resolve_priors("auto", resolve_device(device))}
-    for condition in ("none", "night"):
-        seen = [apply_condition(f, condition, 4, seed=1) if condition != "none" else f for f in frames]
+    for condition, seen in seen_in.items():
         rows: dict[str, list[dict[str, float]]] = {b: [] for b in engines}
         fused = 0
         for i, f in enumerate([seen[0], *seen]):
@@ -131,19 +140,19 @@ def priors(index: Path, frames: list[np.ndarray], weights: Path | None, device: 
         out[condition] = {"frames": len(seen), "fused": int(fused), "answers_equal": True, **medians}
     chosen = out["auto"]
     out["target_share"] = 0.10
-    out["met"] = all(out[c][chosen]["share"] <= 0.10 for c in ("none", "night"))
+    out["met"] = all(out[c][chosen]["share"] <= 0.10 for c in CONDITIONS)
     return out
 
 
-def half_precision(index: Path, frames: list[np.ndarray], weights: Path | None, device: str) -> dict[str, Any]:
+def half_precision(index: Path, seen_in: dict[str, list[np.ndarray]], weights: Path | None,
+                   device: str) -> dict[str, Any]:  # fmt: skip
     """The default's answers with the network in fp16 against fp32 on the same frames, by day and at night:
     the share of labels that differ, and the frames whose decision differs (the prior used where it was not,
     or another eighth of weight: ``compare_runs.stepped``), as TABLE.md's "Half precision" counts them."""
     engines = {p: Engine.from_index(index, weights, threads=1, verify=False, execution=Execution(device, "eager", p))
                for p in PRECISIONS}  # fmt: skip
     out: dict[str, Any] = {}
-    for condition in ("none", "night"):
-        seen = [apply_condition(f, condition, 4, seed=1) if condition != "none" else f for f in frames]
+    for condition, seen in seen_in.items():
         differing, decided = [], 0
         for f in seen:
             answers = {p: e.apply(e.analyse(f), DEFAULT_METHOD) for p, e in engines.items()}
@@ -200,10 +209,11 @@ def main() -> None:
     for name in args.networks.split(","):
         result["networks"][name] = r = bare_network(name, frames, args.weights_dir, args.device, args.batch, precisions)
         print(name, json.dumps(r), flush=True)
+    seen_in = conditioned(frames)
     if "fp16" in precisions:
-        result["half_precision"] = half_precision(args.index, frames, args.weights_dir, args.device)
+        result["half_precision"] = half_precision(args.index, seen_in, args.weights_dir, args.device)
         print("half precision", json.dumps(result["half_precision"]), flush=True)
-    result["priors"] = priors(args.index, frames, args.weights_dir, args.device)
+    result["priors"] = priors(args.index, seen_in, args.weights_dir, args.device)
     print("priors", json.dumps(result["priors"]), flush=True)
     if not args.skip_service:
         result["service"] = service(args.index, args.images, args.weights_dir, args.device, args.batch, args.seconds)
