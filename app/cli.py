@@ -41,6 +41,7 @@ def _cmd_models(args: argparse.Namespace) -> int:
         print(f"  classes ({len(e.class_names)}): {', '.join(e.class_names)}; road = {s['road_class']}")
         print(f"  input: {s['input_size']}, {p.channel_order}, mean {p.mean}, std {p.std}")
         print(f"  weights: {e.weights.filename} sha256 {e.weights.sha256 or 'not pinned'}")
+        print(f"  label maps (--label-map): {', '.join(e.label_maps)}")
         print(f"  reference accuracy (CamVid): {acc}")
         if e.notes:
             print(f"  {e.notes}")
@@ -84,6 +85,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return serve(args)
 
 
+LABEL_MAP_HELP = (
+    "camvid: CamVid's ids, 11 = void; cityscapes: Cityscapes labelIds, as in gtFine *_labelIds.png and KITTI's "
+    "semantic labels; cityscapes-trainids: 255 = ignore; a label value no class maps to counts as void. "
+    "A network of your own has its sidecar's maps; `simplace models` lists them"
+)
 WEIGHTS_HELP = (
     "local folder of weight files, checked before the cache and any download (default: $SIMPLACE_WEIGHTS_DIR; "
     "a file found there once is found again without it)"
@@ -186,7 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="a built-in network's working scale: frames run at their own aspect with this shorter side "
         "(default: the network's, 352 for ESPNetv2, 360 for ESPNet); queries run the same way",
     )
-    b.add_argument("--label-map", default=None, help="label set the --labels use (default: the segmenter's only map)")
+    b.add_argument("--label-map", default=None,
+                   help=f"the --labels' encoding ({LABEL_MAP_HELP}; default: the network's first, camvid for a "
+                   "built-in one; none for a network of your own without maps: its class ids)")  # fmt: skip
     b.add_argument("--search", default="auto", help="FAISS index type: auto, flat, hnsw, ivf, ivfpq")
     b.add_argument("--no-thumbnails", action="store_true", help="do not keep reference thumbnails")
     b.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
@@ -276,10 +284,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--l", type=int, default=20, help="references retrieved for the statistics")
     e.add_argument("--methods", default=None, help="comma-separated method names (default: all)")
     e.add_argument("--limit", type=int, default=None, help="only the first N queries")
-    e.add_argument("--label-map", default="camvid",
-                   help="the labels' encoding: camvid (CamVid's 11 classes, 11 = void; every built-in network "
-                   "has it), or a map a bring-your-own network's sidecar names (`simplace models` lists "
-                   "them)")  # fmt: skip
+    e.add_argument("--label-map", default=None,
+                   help=f"the labels' encoding ({LABEL_MAP_HELP}; default: the network's first, camvid for a "
+                   "built-in one)")  # fmt: skip
     e.add_argument("--out", type=Path, default=Path("evaluation"), help="folder for results.json, results.md, figures")
     e.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
     e.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")

@@ -30,7 +30,7 @@ from app.errors import UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import get_segmenter
 from app.models.runtime import EAGER, Execution
-from app.models.segmenter import Segmenter
+from app.models.segmenter import ModelError, Segmenter
 from app.progress import Progress
 from app.store.index import (
     MANIFEST,
@@ -188,15 +188,14 @@ def _check_label(path: Path, size: tuple[int, int], n_classes: int | None) -> No
 
 
 def _label_map(seg: Segmenter, name: str | None) -> tuple[str | None, NDArray[np.int64] | None, int]:
-    """(map name, network class -> label id table, number of label values)."""
+    """(map name, network class -> label id table, number of label values); no table: the class ids."""
+    try:
+        name, values = seg.label_map(name)
+    except ModelError as e:
+        raise BuildError(str(e)) from e
     if name is None:
-        if len(seg.label_maps) == 1:
-            name = next(iter(seg.label_maps))
-        else:
-            return None, None, seg.num_classes
-    if name not in seg.label_maps:
-        raise BuildError(f"{seg.name} has no label map {name!r}; it has: {', '.join(seg.label_maps) or 'none'}")
-    table = np.asarray(seg.label_maps[name], dtype=np.int64)
+        return None, None, seg.num_classes
+    table = np.asarray(values, dtype=np.int64)
     return name, table, int(table.max()) + 1
 
 

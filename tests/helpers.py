@@ -99,7 +99,8 @@ def synthetic_torchscript(folder: Path) -> Path:
             "input_scale": 1 / 255,
             "stride": 4,
             "input_size": None,
-            "label_maps": {"synthetic": [0, 1, 2, 3]},
+            # "sparse": the same classes at other values, the values between them unscored (as Cityscapes' labelIds)
+            "label_maps": {"synthetic": [0, 1, 2, 3], "sparse": [1, 3, 5, 7]},
             "features": "pooled logits",
         }
         path.with_suffix(".json").write_text(json.dumps(sidecar))

@@ -14,7 +14,7 @@ from PIL import Image
 
 from app.engine import Engine
 from app.evaluation.conditions import CONDITIONS, UNSEEDED, ConditionError, apply_condition
-from app.evaluation.evaluate import Scores, evaluate
+from app.evaluation.evaluate import EvaluationError, Scores, evaluate, scored_truth
 from index_builder.build import build_index
 from tests.conftest import needs_assets
 from tests.helpers import link_frames, scene_and_truth, synthetic_scene, synthetic_torchscript, write_scenes
@@ -30,6 +30,16 @@ def test_scores_pool_road_iou_and_ignore_void() -> None:
     assert f1 == pytest.approx(0.5) and f2 == pytest.approx(2 / 3)
     assert s.road_iou == pytest.approx(100 * 3 / 5)
     assert s.per_frame == [f1, f2]
+
+
+def test_a_label_value_no_class_maps_to_is_void() -> None:
+    table = np.array([1, 3, 5, 7])  # classes 0..3 at odd values; 7 is the void class's
+    truth = np.array([[0, 1, 2, 3, 7, 9, 300, -1]])
+    assert scored_truth(truth, table, void=7).tolist() == [[7, 1, 7, 3, 7, 7, 7, 7]]
+    assert scored_truth(truth, table, void=None).tolist() == [[-1, 1, -1, 3, 7, -1, -1, -1]]
+    # without a void class, an unscored pixel is neither road nor a miss
+    s = Scores(n_classes=8, void=None, road=1)
+    assert s.add(np.array([[1, 1, 1, 0]]), np.array([[1, -1, 0, 1]])) == pytest.approx(1 / 3)
 
 
 @pytest.mark.parametrize("condition", [c for c in CONDITIONS if c != "none"])
@@ -139,6 +149,32 @@ def test_known_answers_from_the_drawn_scenes(tmp_path: Path) -> None:
     assert iou["fog"]["prior+query"] == pytest.approx(77.3, abs=0.5)
 
 
+def test_labels_in_another_encoding_score_the_same_and_unscored_values_count_for_nothing(tmp_path: Path) -> None:
+    eng, q, lab = _synthetic_set(tmp_path, 800)
+    sparse, dense = tmp_path / "lab-sparse", tmp_path / "lab-dense"
+    sparse.mkdir()
+    dense.mkdir()
+    for f in sorted(lab.iterdir()):
+        truth = np.asarray(Image.open(f), dtype=np.uint8).copy()
+        hole = (truth == 0) & (np.arange(truth.shape[1]) < truth.shape[1] // 2)  # half the road, unscored
+        assert hole.any()
+        Image.fromarray(np.where(hole, 3, truth).astype(np.uint8)).save(dense / f.name)  # void
+        Image.fromarray(np.where(hole, 2, 2 * truth + 1).astype(np.uint8)).save(sparse / f.name)  # no class's value
+    methods = ["base", "prior", "paper", "prior+query"]
+    encodings = (("dense", dense, "synthetic"), ("sparse", sparse, "sparse"), ("first", dense, None))
+    run = {
+        name: evaluate(eng, q, labels, tmp_path / name, methods, k=2, l=4, label_map=m, figures=False, progress=False)
+        for name, labels, m in encodings
+    }
+    assert run["sparse"]["settings"]["label_map"] == "sparse" and run["first"]["settings"]["label_map"] == "synthetic"
+    for m in methods:
+        assert run["sparse"]["methods"][m] == run["dense"]["methods"][m] == run["first"]["methods"][m], m
+    assert [fr["base"] for fr in run["sparse"]["per_frame"]] == [fr["base"] for fr in run["dense"]["per_frame"]]
+    assert run["dense"]["methods"]["base"]["road_iou"] == 100.0  # the network's own labels, half the road unscored
+    with pytest.raises(EvaluationError, match="no label map 'kitti'; it has: synthetic, sparse"):
+        evaluate(eng, q, dense, tmp_path / "x", methods, label_map="kitti", figures=False, progress=False)
+
+
 def test_evaluation_scores_every_class_the_fusion_updates(tmp_path: Path) -> None:
     eng, q, lab = _synthetic_set(tmp_path, 700, fusion_classes=["sky"])
     res = evaluate(eng, q, lab, tmp_path / "out", ["base", "paper"], k=2, l=4, label_map="synthetic",
@@ -170,6 +206,58 @@ def test_evaluate_five_real_frames_writes_every_file(tmp_path: Path, camvid: Pat
     assert res["settings"]["condition"] == "night" and res["settings"]["n_queries"] == 5
     assert res["model"]["segmenter"]["weights_sha256"].startswith("9412a86a")
     assert "| prior+query |" in (out / "results.md").read_text()
+
+
+def _encoded(labels: Path, out: Path, values: tuple[int, ...], unscored: int | None = None) -> Path:
+    """CamVid label PNGs written in another encoding; with ``unscored``, the bottom 5 rows of road get that value."""
+    from app.models.classes import CAMVID_ROAD
+
+    out.mkdir()
+    for f in sorted(labels.iterdir()):
+        truth = np.asarray(Image.open(f), dtype=np.int64)
+        coded = np.asarray(values, dtype=np.int64)[truth]
+        if unscored is not None:
+            rows = np.nonzero((truth == CAMVID_ROAD).any(axis=1))[0][-5:]
+            coded[rows] = np.where(truth[rows] == CAMVID_ROAD, unscored, coded[rows])
+        Image.fromarray(coded.astype(np.uint8)).save(out / f.name)
+    return out
+
+
+@needs_assets
+@pytest.mark.parametrize("network", ["espnetv2-s0.5-cityscapes", "espnet-camvid"])
+def test_real_labels_in_the_cityscapes_encodings_score_as_in_camvids(
+    network: str, tmp_path: Path, camvid: Path, weights_dir: Path
+) -> None:
+    # The same frames with their labels in Cityscapes' labelIds (as gtFine and KITTI store them) and trainIds
+    # score as in CamVid's ids, frame by frame. A stretch of road relabelled "parking" (labelId 9, which no
+    # class maps to) is left out, as CamVid's void is.
+    from app.models import classes as cls
+
+    refs = tmp_path / "refs"
+    link_frames(camvid, refs, "0006R0_*.png", 4)
+    link_frames(camvid, refs, "0016E5_*.png", 4)
+    index = build_index(refs, tmp_path / "idx", network, weights_dir=weights_dir, progress=False)
+    eng = Engine.from_index(index, weights_dir)
+    q = link_frames(camvid, tmp_path / "q", "Seq05VD_*.png", 3, split="test")
+    lab = link_frames(camvid, tmp_path / "lab", "Seq05VD_*.png", 3, split="test", labels=True)
+    runs = {
+        "camvid": ("camvid", lab),
+        "camvid, road rows void": ("camvid", _encoded(lab, tmp_path / "v", tuple(range(12)), cls.CAMVID_VOID)),
+        "labelIds": ("cityscapes", _encoded(lab, tmp_path / "c", cls.CAMVID_TO_LABEL_IDS)),
+        "labelIds, road rows parking": ("cityscapes", _encoded(lab, tmp_path / "p", cls.CAMVID_TO_LABEL_IDS, 9)),
+        "trainIds": ("cityscapes-trainids", _encoded(lab, tmp_path / "t", cls.CAMVID_TO_TRAIN_IDS)),
+    }
+    methods = ["base", "prior+query"]
+    res = {}
+    for i, (name, (m, labels)) in enumerate(runs.items()):
+        res[name] = evaluate(eng, q, labels, tmp_path / f"out{i}", methods, k=2, l=4, label_map=m, figures=False,
+                             progress=False)  # fmt: skip
+    road = {name: [r["methods"][x]["road_iou"] for x in methods] for name, r in res.items()}
+    frames = {name: [fr["base"] for fr in r["per_frame"]] for name, r in res.items()}
+    assert road["labelIds"] == road["trainIds"] == road["camvid"] and 0 < road["camvid"][0] < 100
+    assert frames["labelIds"] == frames["trainIds"] == frames["camvid"]
+    assert road["labelIds, road rows parking"] == road["camvid, road rows void"] != road["camvid"]
+    assert frames["labelIds, road rows parking"] == frames["camvid, road rows void"]
 
 
 @needs_assets

@@ -38,6 +38,24 @@ def _score(seg: registry.Segmenter, camvid: Path) -> tuple[float, float]:
     return 100 * float(acc.iou()[3]), 100 * acc.miou()
 
 
+def test_the_cityscapes_label_maps_agree_with_the_camvid_mapping_and_each_other() -> None:
+    from app.models import classes as cls
+
+    # trainId 255 is the background class (19) of the Cityscapes networks
+    train = [19 if t == 255 else t for t in cls.CAMVID_TO_TRAIN_IDS]
+    # each CamVid class goes to a Cityscapes class the assets' Cityscapes -> CamVid mapping sends back to it
+    assert [cls.CITYSCAPES_TO_CAMVID[t] for t in train] == list(range(12))
+    assert list(cls.CAMVID_TO_LABEL_IDS) == [cls.CITYSCAPES_TO_LABEL_IDS[t] for t in train]
+    assert cls.CITYSCAPES_TO_LABEL_IDS[cls.CITYSCAPES_ROAD] == 7 and cls.CITYSCAPES_TO_LABEL_IDS[-1] == 0
+    for name in registry.names():  # every built-in network scores against the three, camvid the default
+        e = registry.get_entry(name)
+        assert list(e.label_maps) == ["camvid", "cityscapes", "cityscapes-trainids"], name
+        assert e.label_maps["cityscapes"][e.road_class] == 7 and e.label_maps["cityscapes-trainids"][e.road_class] == 0
+        assert e.void_class is not None and e.label_maps["cityscapes-trainids"][e.void_class] == 255
+        for m in ("cityscapes", "cityscapes-trainids"):  # no two classes share a value: each is scored apart
+            assert len(set(e.label_maps[m])) == len(e.class_names), (name, m)
+
+
 @pytest.mark.parametrize(
     ("name", "road", "miou"),
     [("espnet-camvid", 93.8, 54.3), ("espnet-cityscapes", 74.2, None), ("espnetv2-s2.0-cityscapes", 85.6, None)],

@@ -27,6 +27,7 @@ from app.engine import Engine
 from app.errors import UserError
 from app.evaluation.cameras import query_frame
 from app.models.runtime import Execution
+from app.models.segmenter import ModelError
 from app.progress import Progress
 
 #: A frame counts as "made worse" when its road IoU drops by more than this many points.
@@ -53,7 +54,7 @@ class Scores:
         self.acc = IoUAccumulator(self.n_classes, self.void)
 
     def add(self, pred: NDArray[np.int64], truth: NDArray[np.int64]) -> float:
-        valid = truth != self.void if self.void is not None else np.ones(truth.shape, bool)
+        valid = (truth >= 0) if self.void is None else (truth >= 0) & (truth != self.void)
         p, t = (pred == self.road) & valid, (truth == self.road) & valid
         self.road_inter += int(np.count_nonzero(p & t))
         self.road_union += int(np.count_nonzero(p | t))
@@ -65,6 +66,20 @@ class Scores:
     @property
     def road_iou(self) -> float:
         return 100.0 * self.road_inter / self.road_union if self.road_union else float("nan")
+
+
+def scored_truth(truth: NDArray[np.int64], table: NDArray[np.int64], void: int | None) -> NDArray[np.int64]:
+    """``truth`` with every label value no class maps to (through ``table``) made void (-1 without one).
+
+    Such values are the ones a dataset leaves out of its scores (Cityscapes' parking, ego vehicle, ...; any
+    value past CamVid's void), so a prediction there is neither right nor wrong.
+    """
+    known = np.zeros(int(table.max()) + 1, dtype=bool)
+    known[table] = True
+    inside = (truth >= 0) & (truth < known.size)
+    keep = np.zeros(truth.shape, dtype=bool)
+    keep[inside] = known[truth[inside]]
+    return np.where(keep, truth, void if void is not None else -1)
 
 
 def labelled_queries(queries: Path, labels: Path, limit: int | None) -> list[tuple[Path, Path]]:
@@ -105,7 +120,7 @@ def evaluate(
     seed: int = 0,
     k: int = 5,
     l: int = 20,
-    label_map: str = "camvid",
+    label_map: str | None = None,
     limit: int | None = None,
     figures: bool = True,
     progress: bool = True,
@@ -113,14 +128,15 @@ def evaluate(
 ) -> dict[str, Any]:
     """Score ``methods`` on the labelled ``queries``; write results.json, results.md and figures to ``out``.
 
+    ``label_map``: the labels' encoding (``Segmenter.label_map``; None: the network's first).
     ``camera``: the queries as another camera would take them (``cameras``), before the condition.
     """
     seg = engine.segmenter
-    if label_map not in seg.label_maps:
-        raise EvaluationError(
-            f"{seg.name} has no label map {label_map!r}; it has {', '.join(seg.label_maps) or 'none'}"
-        )
-    table = np.asarray(seg.label_maps[label_map], dtype=np.int64)
+    try:
+        label_map, label_values = seg.label_map(label_map)
+    except ModelError as e:
+        raise EvaluationError(str(e)) from e
+    table = np.asarray(label_values, dtype=np.int64)
     n_labels = int(table.max()) + 1
     void = int(table[seg.void_class]) if seg.void_class is not None else None
     road = int(table[seg.road_class])
@@ -155,7 +171,7 @@ def evaluate(
     for f, lab_path in pairs:
         name = f.relative_to(queries).as_posix()
         img, truth = query_frame(f, lab_path, name, camera, condition, severity, seed)
-        truth = np.where(truth >= n_labels, void if void is not None else -1, truth)
+        truth = scored_truth(truth, table, void)
         a = engine.analyse(img, k, l, place=place_of(engine, name))
         row: dict[str, Any] = {"name": name, "neighbours": [n.id for n in a.neighbours[:k]],
                                "top1_similarity": round(a.neighbours[0].similarity, 4),

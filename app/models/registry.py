@@ -70,6 +70,7 @@ class ModelEntry:
                 "url": self.weights.url,
                 "sha256": self.weights.sha256,
             },
+            "label_maps": list(self.label_maps),
             "reference_accuracy": self.reference_accuracy,
             "notes": self.notes,
         }
@@ -97,7 +98,19 @@ _V2_SHA = {
 _V2_ACC = {
     2.0: {"seq05vd_road_iou": 85.6, "seq05vd_miou": 51.7, "0001TP_dusk_road_iou": 67.4},
 }
-_CITY_MAP = {"camvid": cls.CITYSCAPES_TO_CAMVID}
+#: The label encodings every built-in network scores against, the first the default (``Segmenter.label_map``):
+#: CamVid's ids (the assets'), Cityscapes' labelIds (gtFine ``*_labelIds.png``, KITTI's semantic labels) and
+#: Cityscapes' trainIds (255 = ignore).
+_CITY_MAP = {
+    "camvid": cls.CITYSCAPES_TO_CAMVID,
+    "cityscapes": cls.CITYSCAPES_TO_LABEL_IDS,
+    "cityscapes-trainids": cls.CITYSCAPES_TO_TRAIN_IDS,
+}
+_CAMVID_MAP = {
+    "camvid": tuple(range(12)),
+    "cityscapes": cls.CAMVID_TO_LABEL_IDS,
+    "cityscapes-trainids": cls.CAMVID_TO_TRAIN_IDS,
+}
 
 
 def _v2(scale: float) -> ModelEntry:
@@ -136,7 +149,7 @@ ENTRIES: dict[str, ModelEntry] = {
         road_class=cls.CAMVID_ROAD,
         void_class=cls.CAMVID_VOID,
         preprocessing=_espnet_pre((110.331, 108.409, 105.033), (72.126, 72.691, 69.904)),
-        label_maps={"camvid": tuple(range(12))},
+        label_maps=_CAMVID_MAP,
         reference_accuracy={"seq05vd_road_iou": 93.8, "seq05vd_miou": 54.3, "0001TP_dusk_road_iou": 90.2},
         feature_info="encoder b3, 256 channels at 1/8",
         notes="Trained on CamVid train (which includes 62 dusk 0001TP frames).",

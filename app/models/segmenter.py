@@ -179,6 +179,18 @@ class Segmenter:
     def num_classes(self) -> int:
         return len(self.class_names)
 
+    def label_map(self, name: str | None = None) -> tuple[str | None, tuple[int, ...]]:
+        """(name, each class's label value) of the label encoding ``name``.
+
+        None: the network's first map (camvid for a built-in network), or, for a network without maps, its
+        own class ids (name None). A label value no class maps to is one the dataset leaves unscored.
+        """
+        if name is None:
+            return next(iter(self.label_maps.items()), (None, tuple(range(self.num_classes))))
+        if name not in self.label_maps:
+            raise ModelError(f"{self.name} has no label map {name!r}; it has: {', '.join(self.label_maps) or 'none'}")
+        return name, self.label_maps[name]
+
     def run(self, images: Sequence[Image]) -> SegmenterOutput:
         """Run a batch of same-size images; logits at their size, plus encoder features if any."""
         logits, features = self.run_on_device(images)
