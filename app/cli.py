@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -308,13 +309,18 @@ def main(argv: list[str] | None = None) -> int:
     from app.errors import UserError
 
     try:
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        sys.stdout.flush()  # here, where a closed pipe is caught, not at the interpreter's exit
+        return rc
     except UserError as e:
         print(f"simplace: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("simplace: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader left (`simplace models | head`): stop quietly, as other tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit's flush cannot fail again
+        return 141
 
 
 if __name__ == "__main__":

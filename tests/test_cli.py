@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from app.models import registry
 from index_builder.build import build_index
 from tests.conftest import REPO
 from tests.helpers import synthetic_torchscript, write_scenes
@@ -80,6 +81,16 @@ def test_models_lists_every_builtin() -> None:
     for name in ("espnet-camvid", "espnet-cityscapes", "espnetv2-s0.5-cityscapes", "espnetv2-s2.0-cityscapes"):
         assert name in r.stdout
     assert "road = road" in r.stdout and "thumbnail, encoder-grid" in r.stdout
+    assert r.stdout.count("label maps (--label-map): camvid, cityscapes, cityscapes-trainids") == len(registry.names())
+
+
+def test_a_reader_that_leaves_early_gets_no_traceback() -> None:
+    # `simplace models | head -0`: the pipe is closed before the command writes (it takes a second to start)
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", "models"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert p.stdout is not None
+    p.stdout.close()
+    err = p.communicate(timeout=60)[1].decode()
+    assert p.returncode == 141 and "Traceback" not in err and "BrokenPipe" not in err, err
 
 
 def test_evaluate_help_names_every_condition() -> None:
