@@ -261,6 +261,29 @@ def test_real_labels_in_the_cityscapes_encodings_score_as_in_camvids(
 
 
 @needs_assets
+def test_ground_truth_priors_from_labelids_are_those_from_camvids_ids(
+    tmp_path: Path, camvid: Path, weights_dir: Path
+) -> None:
+    from app.models.classes import CAMVID_TO_LABEL_IDS
+    from app.store.index import ReferenceIndex
+
+    refs = link_frames(camvid, tmp_path / "refs", "0006R0_*.png", 4)
+    link_frames(camvid, refs, "0016E5_*.png", 4)
+    lab = link_frames(camvid, tmp_path / "lab", "0006R0_*.png", 4, labels=True)
+    link_frames(camvid, lab, "0016E5_*.png", 4, labels=True)
+    coded = _encoded(lab, tmp_path / "labelids", CAMVID_TO_LABEL_IDS)
+    built = {}
+    for m, labels in (("camvid", lab), ("cityscapes", coded)):
+        out = build_index(refs, tmp_path / m, "espnetv2-s0.5-cityscapes", labels=labels, gt_priors=True, label_map=m,
+                          weights_dir=weights_dir, progress=False)  # fmt: skip
+        built[m] = ReferenceIndex(out)
+    a, b = built["camvid"], built["cityscapes"]
+    assert a.gt_logits is not None and b.gt_logits is not None and a.gt_logits.shape[0] == 8
+    assert np.array_equal(a.gt_logits, b.gt_logits)  # the same pixels per label, so the same class means
+    assert a.manifest["label_map"] == "camvid" and b.manifest["label_map"] == "cityscapes"
+
+
+@needs_assets
 @pytest.mark.parametrize("protocol", ["main", "queries-0006R0", "queries-0016E5"])
 def test_accuracy_protocols_never_index_a_query_drive(protocol: str, assets: Path, tmp_path: Path) -> None:
     import importlib.util
