@@ -217,6 +217,33 @@ def load_label(path: Path | str) -> NDArray[np.int64]:
         return np.asarray(im, dtype=np.int64)
 
 
+#: A dataset's own names for an image's labels, by the label map that reads them: (the image stem's ending,
+#: the label file's ending in its place). Cityscapes names an image x_leftImg8bit.png and its labels
+#: x_gtFine_labelIds.png (x_gtFine_labelTrainIds.png once converted to trainIds), in the same city folder.
+LABEL_NAMES: dict[str, tuple[str, str]] = {
+    "cityscapes": ("_leftImg8bit", "_gtFine_labelIds.png"),
+    "cityscapes-trainids": ("_leftImg8bit", "_gtFine_labelTrainIds.png"),
+}
+
+
+def find_label(labels: Path, rel: str, label_map: str | None = None) -> Path:
+    """The label file of the image ``rel`` (relative to its folder) under ``labels``.
+
+    The same relative name, or it as PNG; or the dataset's own name for it (``LABEL_NAMES``).
+    """
+    same = labels / rel
+    candidates = [same, same.with_suffix(".png")]
+    if label_map in LABEL_NAMES:
+        image_end, label_end = LABEL_NAMES[label_map]
+        if same.stem.endswith(image_end):
+            candidates.append(same.with_name(same.stem[: -len(image_end)] + label_end))
+    found = next((c for c in candidates if c.is_file()), None)
+    if found is None:
+        names = ", ".join(c.relative_to(labels).as_posix() for c in dict.fromkeys(candidates))
+        raise ImageError("label_not_found", f"no label for {rel} under {labels}: looked for {names}")
+    return found
+
+
 def list_images(folder: Path | str) -> list[Path]:
     """Image files under ``folder`` (recursively), sorted by relative path for deterministic ids."""
     root = Path(folder)

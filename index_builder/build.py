@@ -129,8 +129,10 @@ def scan_sources(
     meta: Path | None,
     place_pattern: str | None,
     n_label_classes: int | None,
+    label_map: str | None = None,
 ) -> tuple[list[Source], list[dict[str, str]]]:
-    """Every readable image under ``images`` (sorted), with place ids and labels; and those skipped."""
+    """Every readable image under ``images`` (sorted), with place ids and labels (in ``label_map``'s
+    encoding and naming); and those skipped."""
     if not images.is_dir():
         raise BuildError(f"--images {images} is not a folder")
     files = sorted(
@@ -162,19 +164,15 @@ def scan_sources(
             place, lat, lon = (m.group(1) if m and m.groups() else p.stem), None, None
         label = None
         if labels is not None:
-            label = _find_label(labels, rel)
+            try:
+                label = imaging.find_label(labels, rel, label_map)
+            except imaging.ImageError as e:
+                raise BuildError(str(e)) from e
             _check_label(label, (h, w), n_label_classes)
         sources.append(Source(p, rel, place, lat, lon, label, (h, w)))
     if not sources:
         raise BuildError(f"none of the {len(files)} files under {images} is a readable image")
     return sources, skipped
-
-
-def _find_label(labels: Path, rel: str) -> Path:
-    for cand in (labels / rel, (labels / rel).with_suffix(".png")):
-        if cand.is_file():
-            return cand
-    raise BuildError(f"no label for {rel} under {labels} (expected the same relative name, as PNG)")
 
 
 def _check_label(path: Path, size: tuple[int, int], n_classes: int | None) -> None:
@@ -266,7 +264,8 @@ def build_index(
     targets = fusion_targets(seg.class_names, seg.road_class, fusion_classes)
     desc = desc or get_descriptor(descriptor, seg)
     map_name, table, n_label = _label_map(seg, label_map) if labels is not None else (None, None, seg.num_classes)
-    sources, skipped = scan_sources(images, labels, meta, place_pattern, n_label if labels is not None else None)
+    sources, skipped = scan_sources(images, labels, meta, place_pattern, n_label if labels is not None else None,
+                                    map_name)  # fmt: skip
     h0, w0 = sources[0].size
     res = store_resolution or (max(1, h0 // DEFAULT_STORE_DIVISOR), max(1, w0 // DEFAULT_STORE_DIVISOR))
     thumb = (max(1, round(THUMBNAIL_WIDTH * h0 / w0)), THUMBNAIL_WIDTH) if thumbnails else None

@@ -99,8 +99,8 @@ def synthetic_torchscript(folder: Path) -> Path:
             "input_scale": 1 / 255,
             "stride": 4,
             "input_size": None,
-            # "sparse": the same classes at other values, the values between them unscored (as Cityscapes' labelIds)
-            "label_maps": {"synthetic": [0, 1, 2, 3], "sparse": [1, 3, 5, 7]},
+            # "cityscapes": the classes at Cityscapes' labelIds (road 7, building 11, sky 23, unlabeled 0)
+            "label_maps": {"synthetic": [0, 1, 2, 3], "cityscapes": [7, 11, 23, 0]},
             "features": "pooled logits",
         }
         path.with_suffix(".json").write_text(json.dumps(sidecar))

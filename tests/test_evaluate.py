@@ -13,6 +13,7 @@ import pytest
 from PIL import Image
 
 from app.engine import Engine
+from app.errors import UserError
 from app.evaluation.conditions import CONDITIONS, UNSEEDED, ConditionError, apply_condition
 from app.evaluation.evaluate import EvaluationError, Scores, evaluate, scored_truth
 from index_builder.build import build_index
@@ -149,30 +150,63 @@ def test_known_answers_from_the_drawn_scenes(tmp_path: Path) -> None:
     assert iou["fog"]["prior+query"] == pytest.approx(77.3, abs=0.5)
 
 
-def test_labels_in_another_encoding_score_the_same_and_unscored_values_count_for_nothing(tmp_path: Path) -> None:
+def test_labels_in_another_encoding_and_naming_score_the_same_and_unscored_values_count_for_nothing(
+    tmp_path: Path,
+) -> None:
+    # The same labels in the network's class ids and in Cityscapes' labelIds under Cityscapes' file names
+    # (x_leftImg8bit.png, x_gtFine_labelIds.png); half the road is void in the one and "parking" (9, which
+    # no class maps to) in the other.
     eng, q, lab = _synthetic_set(tmp_path, 800)
-    sparse, dense = tmp_path / "lab-sparse", tmp_path / "lab-dense"
-    sparse.mkdir()
-    dense.mkdir()
+    city_q, city, dense = tmp_path / "q-city", tmp_path / "lab-city", tmp_path / "lab-dense"
+    for d in (city_q, city, dense):
+        d.mkdir()
+    label_ids = np.array([7, 11, 23, 0], dtype=np.uint8)
     for f in sorted(lab.iterdir()):
         truth = np.asarray(Image.open(f), dtype=np.uint8).copy()
-        hole = (truth == 0) & (np.arange(truth.shape[1]) < truth.shape[1] // 2)  # half the road, unscored
+        hole = (truth == 0) & (np.arange(truth.shape[1]) < truth.shape[1] // 2)
         assert hole.any()
-        Image.fromarray(np.where(hole, 3, truth).astype(np.uint8)).save(dense / f.name)  # void
-        Image.fromarray(np.where(hole, 2, 2 * truth + 1).astype(np.uint8)).save(sparse / f.name)  # no class's value
+        Image.fromarray(np.where(hole, 3, truth).astype(np.uint8)).save(dense / f.name)
+        (city_q / f"{f.stem}_leftImg8bit.png").write_bytes((q / f.name).read_bytes())
+        Image.fromarray(np.where(hole, 9, label_ids[truth])).save(city / f"{f.stem}_gtFine_labelIds.png")
     methods = ["base", "prior", "paper", "prior+query"]
-    encodings = (("dense", dense, "synthetic"), ("sparse", sparse, "sparse"), ("first", dense, None))
+    encodings = (("dense", q, dense, "synthetic"), ("city", city_q, city, "cityscapes"), ("first", q, dense, None))
     run = {
-        name: evaluate(eng, q, labels, tmp_path / name, methods, k=2, l=4, label_map=m, figures=False, progress=False)
-        for name, labels, m in encodings
+        name: evaluate(eng, qs, labels, tmp_path / name, methods, k=2, l=4, label_map=m, figures=False, progress=False)
+        for name, qs, labels, m in encodings
     }
-    assert run["sparse"]["settings"]["label_map"] == "sparse" and run["first"]["settings"]["label_map"] == "synthetic"
+    assert run["city"]["settings"]["label_map"] == "cityscapes" and run["first"]["settings"]["label_map"] == "synthetic"
     for m in methods:
-        assert run["sparse"]["methods"][m] == run["dense"]["methods"][m] == run["first"]["methods"][m], m
-    assert [fr["base"] for fr in run["sparse"]["per_frame"]] == [fr["base"] for fr in run["dense"]["per_frame"]]
+        assert run["city"]["methods"][m] == run["dense"]["methods"][m] == run["first"]["methods"][m], m
+    assert [fr["base"] for fr in run["city"]["per_frame"]] == [fr["base"] for fr in run["dense"]["per_frame"]]
     assert run["dense"]["methods"]["base"]["road_iou"] == 100.0  # the network's own labels, half the road unscored
-    with pytest.raises(EvaluationError, match="no label map 'kitti'; it has: synthetic, sparse"):
+    with pytest.raises(EvaluationError, match="no label map 'kitti'; it has: synthetic, cityscapes"):
         evaluate(eng, q, dense, tmp_path / "x", methods, label_map="kitti", figures=False, progress=False)
+    # Cityscapes' names are looked for only where the labels are read as Cityscapes'
+    with pytest.raises(EvaluationError, match=r"no label for placeQ_0_leftImg8bit\.png under .*: looked for "
+                       r"placeQ_0_leftImg8bit\.png$"):  # fmt: skip
+        evaluate(eng, city_q, city, tmp_path / "y", methods, label_map="synthetic", figures=False, progress=False)
+
+
+def test_a_build_finds_labels_by_cityscapes_names(tmp_path: Path) -> None:
+    refs = write_scenes(tmp_path / "refs", 3, "placeA", 0)
+    write_scenes(refs, 3, "placeB", 100)
+    city_refs, city_labels = tmp_path / "city", tmp_path / "city-labels"
+    city_refs.mkdir()
+    city_labels.mkdir()
+    label_ids = np.array([7, 11, 23, 0], dtype=np.uint8)
+    for seed, f in zip((0, 1, 2, 100, 101, 102), sorted(refs.iterdir()), strict=True):  # as write_scenes drew them
+        (city_refs / f"{f.stem}_leftImg8bit.png").write_bytes(f.read_bytes())
+        truth = scene_and_truth(seed)[1]
+        Image.fromarray(label_ids[truth]).save(city_labels / f"{f.stem}_gtFine_labelIds.png")
+    net = str(synthetic_torchscript(tmp_path / "net"))
+    out = build_index(city_refs, tmp_path / "idx", net, labels=city_labels, gt_priors=True, label_map="cityscapes",
+                      progress=False)  # fmt: skip
+    assert Engine.from_index(out).index.gt_logits is not None
+    (city_labels / f"{sorted(refs.iterdir())[0].stem}_gtFine_labelIds.png").unlink()
+    with pytest.raises(UserError, match=r"no label for placeA_0000_leftImg8bit\.png under .*: looked for "
+                       r"placeA_0000_leftImg8bit\.png, placeA_0000_gtFine_labelIds\.png"):  # fmt: skip
+        build_index(city_refs, tmp_path / "idx2", net, labels=city_labels, gt_priors=True, label_map="cityscapes",
+                    progress=False)  # fmt: skip
 
 
 def test_evaluation_scores_every_class_the_fusion_updates(tmp_path: Path) -> None:

@@ -82,18 +82,20 @@ def scored_truth(truth: NDArray[np.int64], table: NDArray[np.int64], void: int |
     return np.where(keep, truth, void if void is not None else -1)
 
 
-def labelled_queries(queries: Path, labels: Path, limit: int | None) -> list[tuple[Path, Path]]:
+def labelled_queries(
+    queries: Path, labels: Path, limit: int | None, label_map: str | None = None
+) -> list[tuple[Path, Path]]:
+    """Each query image with its label file (``imaging.find_label``), the first ``limit`` of them."""
     files = imaging.list_images(queries)
     if not files:
         raise EvaluationError(f"--queries {queries} holds no images")
     pairs = []
-    for f in files:
-        rel = f.relative_to(queries)
-        lab = next((c for c in (labels / rel, (labels / rel).with_suffix(".png")) if c.is_file()), None)
-        if lab is None:
-            raise EvaluationError(f"no label for {rel} under {labels}")
-        pairs.append((f, lab))
-    return pairs[:limit] if limit else pairs
+    for f in files[:limit] if limit else files:
+        try:
+            pairs.append((f, imaging.find_label(labels, f.relative_to(queries).as_posix(), label_map)))
+        except imaging.ImageError as e:
+            raise EvaluationError(str(e)) from e
+    return pairs
 
 
 def place_of(engine: Engine, name: str) -> str | None:
@@ -161,7 +163,7 @@ def evaluate(
             raise EvaluationError(
                 "the figures need matplotlib: pip install 'simplace[eval]', or pass --no-figures"
             ) from e
-    pairs = labelled_queries(queries, labels, limit)
+    pairs = labelled_queries(queries, labels, limit, label_map)
     scores = {m: Scores(n_scored, void, road) for m in chosen}
     frames: list[dict[str, Any]] = []
     omegas: list[NDArray[np.float64]] = []
