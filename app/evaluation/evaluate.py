@@ -74,12 +74,7 @@ def scored_truth(truth: NDArray[np.int64], table: NDArray[np.int64], void: int |
     Such values are the ones a dataset leaves out of its scores (Cityscapes' parking, ego vehicle, ...; any
     value past CamVid's void), so a prediction there is neither right nor wrong.
     """
-    known = np.zeros(int(table.max()) + 1, dtype=bool)
-    known[table] = True
-    inside = (truth >= 0) & (truth < known.size)
-    keep = np.zeros(truth.shape, dtype=bool)
-    keep[inside] = known[truth[inside]]
-    return np.where(keep, truth, void if void is not None else -1)
+    return np.where(np.isin(truth, table), truth, void if void is not None else -1)
 
 
 def labelled_queries(
