@@ -62,6 +62,12 @@ def _cmd_index(args: argparse.Namespace) -> int:
     return build.main(args)
 
 
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from index_builder import provenance
+
+    return provenance.main(args)
+
+
 def _cmd_versions(args: argparse.Namespace) -> int:
     from index_builder import grow
 
@@ -112,6 +118,12 @@ def _execution(parser: argparse.ArgumentParser, runtime: str, priors: bool = Tru
     parser.add_argument("--priors", default=DEFAULT_PRIORS, choices=PRIORS_BACKENDS,
                         help="where the priors' passes over every pixel run: numpy (host), torch (the network's "
                         "device), or auto (torch on a GPU, NumPy on the CPU); the answers agree")  # fmt: skip
+
+
+def _wait(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+                        help="where another command is changing the index, wait this long for it (default 0: refuse at "
+                        "once, exit status 75, naming what holds the index's writer lock)")  # fmt: skip
 
 
 def _keep_versions(parser: argparse.ArgumentParser) -> None:
@@ -207,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local instance)")
     _execution(b, "eager", priors=False)  # the references' logits come from the reference runtime
     _keep_versions(b)
+    _wait(b)
     b.set_defaults(func=_cmd_index)
     add = isub.add_parser("add", help="a new version with more references: only the new images run the network")
     add.add_argument("--index", required=True, type=Path, help="the versioned index (the folder build wrote)")
@@ -224,12 +237,14 @@ def build_parser() -> argparse.ArgumentParser:
     add.add_argument("--workers", type=int, default=None, help="Ray actors, each with the network loaded (default 2)")
     add.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local instance)")
     _keep_versions(add)
+    _wait(add)
     add.set_defaults(func=_cmd_versions)
     rm = isub.add_parser("remove", help="a new version without some references (no network runs)")
     rm.add_argument("--index", required=True, type=Path, help="the versioned index")
     rm.add_argument("--places", nargs="+", default=None, help="remove every reference of these places")
     rm.add_argument("--references", nargs="+", default=None, help="remove these references (ids or names)")
     _keep_versions(rm)
+    _wait(rm)
     rm.set_defaults(func=_cmd_versions)
     ver = isub.add_parser("versions", help="list an index's versions (* marks the current one)")
     ver.add_argument("index", type=Path, help="the versioned index")
@@ -238,10 +253,12 @@ def build_parser() -> argparse.ArgumentParser:
     rb = isub.add_parser("rollback", help="make an earlier (or later) version current, after verifying it")
     rb.add_argument("--index", required=True, type=Path, help="the versioned index")
     rb.add_argument("--to", required=True, type=int, help="the version to serve")
+    _wait(rb)
     rb.set_defaults(func=_cmd_versions)
     pr = isub.add_parser("prune", help="delete old versions (never the current one or one a server holds)")
     pr.add_argument("index", type=Path, help="the versioned index")
     _keep_versions(pr)
+    _wait(pr)
     pr.set_defaults(func=_cmd_versions)
     inf = isub.add_parser("info", help="summarise an index")
     inf.add_argument("index", type=Path, help="the index folder")
@@ -249,7 +266,19 @@ def build_parser() -> argparse.ArgumentParser:
     inf.set_defaults(func=_cmd_index)
     v = isub.add_parser("verify", help="recompute every checksum and check shapes against the manifest")
     v.add_argument("index", type=Path, help="the index folder")
-    v.set_defaults(func=_cmd_index)
+    v.add_argument("--deep", action="store_true",
+                   help="also run the index's network on a sample of the reference images again and check "
+                   "that each row is its own image's (the images must be reachable: where they were read, or "
+                   "--images)")  # fmt: skip
+    v.add_argument("--sample", type=int, default=64, help="references recomputed by --deep; 0: every one")
+    v.add_argument("--seed", type=int, default=0, help="which references --deep samples")
+    v.add_argument("--images", type=Path, default=None,
+                   help="look for the reference images here (by their names in the index) before where they "
+                   "were read")  # fmt: skip
+    v.add_argument("--json", action="store_true", help="machine-readable report of --deep")
+    v.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
+    v.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
+    v.set_defaults(func=_cmd_verify)
     cal = isub.add_parser("calibrate", help="measure the default's tests on your own camera's ordinary frames")
     cal.add_argument("--index", required=True, type=Path, help="the index to calibrate (a new version of it)")
     cal.add_argument("--images", type=Path, default=None,
@@ -264,6 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--clear", action="store_true", help="remove the camera calibration: back to the references'")
     cal.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
     cal.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
+    _wait(cal)
     cal.set_defaults(func=_cmd_calibrate)
 
     e = sub.add_parser("evaluate", help="score methods on labelled queries (road IoU, per frame)")
@@ -314,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
         return rc
     except UserError as e:
         print(f"simplace: error: {e}", file=sys.stderr)
-        return 2
+        return int(getattr(e, "exit_status", 2))
     except KeyboardInterrupt:
         print("simplace: interrupted", file=sys.stderr)
         return 130

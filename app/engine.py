@@ -38,8 +38,9 @@ from app.models.device_logits import DeviceLogits
 from app.models.registry import ENTRIES, get_segmenter
 from app.models.runtime import EAGER, Execution, resolve_device, resolve_priors
 from app.models.segmenter import Image, Segmenter
-from app.store import index as store
-from app.store.index import Neighbour, ReferenceIndex, StoreError
+from app.store import reader as store_reader
+from app.store.format import Neighbour, StoreError
+from app.store.reader import ReferenceIndex
 
 
 class EngineError(UserError):
@@ -212,10 +213,10 @@ class Engine:
             raise EngineError(
                 f"retrieval fit must be one of {', '.join(geometry.RETRIEVAL_FITS)}, got {retrieval_fit!r}"
             )
-        if retrieval_fit == "window" and len(index) > store.WINDOW_SEARCH_MAX:
+        if retrieval_fit == "window" and len(index) > store_reader.WINDOW_SEARCH_MAX:
             raise EngineError(
-                f"retrieval fit 'window' searches exactly, for at most {store.WINDOW_SEARCH_MAX} references; the "
-                f"index holds {len(index)}: use retrieval fit 'frame'"
+                f"retrieval fit 'window' searches exactly, for at most {store_reader.WINDOW_SEARCH_MAX} references; "
+                f"the index holds {len(index)}: use retrieval fit 'frame'"
             )
         self.retrieval_fit: geometry.RetrievalFit = retrieval_fit
         if priors not in ("numpy", "torch"):

@@ -31,7 +31,7 @@ from app.engine import Engine
 from app.models.runtime import Execution, resolve_device, resolve_runtime
 from app.models.segmenter import ModelError
 from app.settings import Settings
-from app.store.index import MANIFEST, resolve_index
+from app.store.format import MANIFEST, resolve_index
 
 log = logging.getLogger("simplace")
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import csv
 import errno
+import hashlib
 import json
 import re
 import sys
@@ -32,22 +33,22 @@ from app.models.registry import get_segmenter
 from app.models.runtime import EAGER, Execution
 from app.models.segmenter import ModelError, Segmenter
 from app.progress import Progress
-from app.store.index import (
+from app.store.failpoints import failpoint
+from app.store.format import (
     MANIFEST,
-    BuildPlan,
-    IndexWriter,
+    VERSIONS,
     Reference,
     StoreError,
     descriptor_sha256,
     is_versioned,
-    keep_versions_setting,
-    next_version_dir,
-    prune_versions,
     read_manifest,
     resolve_index,
-    set_current,
+    sha256_file,
     verify_files,
 )
+from app.store.locks import LOCK_FILE, writer_lock
+from app.store.versions import keep_versions_setting, next_version_dir, prune_versions, set_current
+from app.store.writer import BuildPlan, IndexWriter
 from index_builder.rows import downsample_logits, process_batch
 from index_builder.statistics import (
     CALIBRATION_K,
@@ -97,6 +98,19 @@ class Source:
     lon: float | None
     label: Path | None
     size: tuple[int, int]
+    #: the sha256 of the file's bytes when it was scanned: the row is computed from exactly these bytes
+    sha256: str | None = None
+
+    def reference(self, i: int) -> Reference:
+        """Reference ``i`` of an index, with its provenance (the image's sha256 and where it was read)."""
+        return Reference(i, self.name, self.place, self.lat, self.lon, self.sha256, str(self.path.resolve()))
+
+    def decode(self) -> NDArray[np.uint8]:
+        """The image, from bytes whose sha256 is the one scanned (a file changed since is refused, not indexed)."""
+        data = self.path.read_bytes()
+        if self.sha256 is not None and hashlib.sha256(data).hexdigest() != self.sha256:
+            raise BuildError(f"{self.path} changed while the index was being written; run the command again")
+        return imaging.decode(data)
 
 
 def _read_meta(meta: Path) -> dict[str, dict[str, str]]:
@@ -169,7 +183,7 @@ def scan_sources(
             except imaging.ImageError as e:
                 raise BuildError(str(e)) from e
             _check_label(label, (h, w), n_label_classes)
-        sources.append(Source(p, rel, place, lat, lon, label, (h, w)))
+        sources.append(Source(p, rel, place, lat, lon, label, (h, w), sha256_file(p)))
     if not sources:
         raise BuildError(f"none of the {len(files)} files under {images} is a readable image")
     return sources, skipped
@@ -238,6 +252,7 @@ def build_index(
     input_short_side: int | None = None,
     keep_versions: int | None = None,
     execution: Execution = EAGER,
+    wait_s: float = 0.0,
 ) -> Path:
     """Build (or resume building) an index at ``out``; returns its path.
 
@@ -247,6 +262,9 @@ def build_index(
     ``fusion_classes``: the segmenter's class names the fusion updates (METHOD.md's multi-class extension,
     for example ``["road", "sky"]``); the road class is always one of them and comes first. The index's
     calibration is made with the same classes, so they are fixed at build time.
+
+    The build holds ``out``'s writer lock throughout (``app.store.locks``): where another writer holds it, it
+    waits up to ``wait_s`` seconds, then raises ``WriterBusy``.
 
     ``engine="ray"`` runs the network batches on a Ray Data actor pool of ``workers`` (``index_builder.distributed``);
     the index is identical to the local engine's. ``execution``: the local engine's device and runtime (the
@@ -283,7 +301,7 @@ def build_index(
         "input_short_side": input_short_side,
     }
     plan = BuildPlan(
-        references=[Reference(i, s.name, s.place, s.lat, s.lon) for i, s in enumerate(sources)],
+        references=[s.reference(i) for i, s in enumerate(sources)],
         class_names=list(seg.class_names),
         road_class=seg.road_class,
         void_class=seg.void_class,
@@ -295,30 +313,31 @@ def build_index(
         fusion_classes=targets,
         reference_size=(h0, w0),
     )
-    writer = IndexWriter(versioned_target(out), plan)
     engine_opts = EngineOptions(engine, workers, ray_address, weights_dir, threads)
     try:
-        return _run(
-            writer,
-            plan,
-            sources,
-            seg,
-            desc,
-            batch_size,
-            every,
-            progress,
-            skipped,
-            table,
-            n_label,
-            map_name,
-            search,
-            engine_opts,
-            keep_versions,
-        )
+        with writer_lock(out, "build", wait_s):
+            writer = IndexWriter(versioned_target(out), plan)
+            return _run(
+                writer,
+                plan,
+                sources,
+                seg,
+                desc,
+                batch_size,
+                every,
+                progress,
+                skipped,
+                table,
+                n_label,
+                map_name,
+                search,
+                engine_opts,
+                keep_versions,
+            )
     except OSError as e:
         if e.errno in (errno.ENOSPC, errno.EDQUOT):
             raise BuildError(
-                f"the disk under {writer.partial} is full ({e.strerror}); free space and run the same command "
+                f"the disk under {out} is full ({e.strerror}); free space and run the same command "
                 f"again to resume (no index was written at {out})"
             ) from e
         raise
@@ -351,6 +370,7 @@ def _run(
                 engine.workers, engine.address, progress=progress)  # fmt: skip
     else:
         run_local(writer, plan, sources, seg, desc, batch_size, every, progress, done)
+    failpoint("rows")
     return _finish(writer, plan, sources, seg, desc, skipped, table, n_label, map_name, search,
                    time.perf_counter() - started, done, engine, keep_versions, progress)  # fmt: skip
 
@@ -363,7 +383,7 @@ def run_local(writer: IndexWriter, plan: BuildPlan, sources: Sequence[Source], s
     since_ckpt = 0
     for start in range(max(done, first), n, batch_size):
         batch = sources[start - first : start - first + batch_size]
-        imgs = [imaging.decode(s.path) for s in batch]
+        imgs = [s.decode() for s in batch]
         rows = process_batch(imgs, seg, desc, plan)
         writer.write(start, rows)
         since_ckpt += len(batch)
@@ -381,6 +401,7 @@ def _finish(writer: IndexWriter, plan: BuildPlan, sources: list[Source], seg: Se
             progress: bool) -> Path:  # fmt: skip
     n = len(sources)
     extra = _derive(writer, plan, sources, table, n_label, progress)
+    failpoint("statistics")
     manifest = manifest_extra(seg.describe(), desc.info(), extra, map_name, forward_s, n - done, engine.manifest())
     return publish(writer, extra, manifest, search, skipped, None, keep_versions)
 
@@ -432,9 +453,14 @@ def versioned_target(out: Path) -> Path:
         )
     if out.exists() and not out.is_dir():
         raise BuildError(f"--out {out} is a file, not a folder")
-    if out.is_dir() and not is_versioned(out) and any(p.name != "versions" for p in out.iterdir()):
+    if out.is_dir() and not is_versioned(out) and any(not _ours(p.name) for p in out.iterdir()):
         raise BuildError(f"--out {out} is a folder that holds other files; name a new or empty folder")
     return next_version_dir(out)
+
+
+def _ours(name: str) -> bool:
+    """A name a versioned root holds before its first version: its versions folder and its writer lock's files."""
+    return name in (VERSIONS, LOCK_FILE) or name.startswith(f".{LOCK_FILE}.") or name.startswith(f"{LOCK_FILE}.")
 
 
 def _derive(
@@ -458,7 +484,7 @@ def _derive(
 
 
 def statistics_arrays(sums: LogitSums, cal: Calibration, n: int) -> dict[str, NDArray[Any]]:
-    """The files an index keeps of its set-wide statistics (app.store.index: the derived and the per-reference)."""
+    """The files an index keeps of its set-wide statistics (app.store: the derived and the per-reference)."""
     calibration, corrections = cal.sorted_values()
     return {
         "sigma_ref": sums.sigma_ref(),
@@ -574,6 +600,7 @@ def main(args: argparse.Namespace) -> int:
             input_short_side=args.input_short_side,
             keep_versions=args.keep_versions,
             execution=Execution.of(args),
+            wait_s=args.wait,
         )
         summary = info(out)
         print(
@@ -596,13 +623,5 @@ def main(args: argparse.Namespace) -> int:
         else:
             for k, v in summary.items():
                 print(f"{k}: {v}")
-        return 0
-    if cmd == "verify":
-        problems = verify_files(args.index)
-        if problems:
-            for p in problems:
-                print(f"FAIL {args.index}/{p}", file=sys.stderr)
-            return 1
-        print(f"OK {args.index}: every checksum and shape matches the manifest")
         return 0
     raise StoreError(f"unknown index command {cmd!r}")

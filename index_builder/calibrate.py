@@ -40,7 +40,11 @@ from app.core.fusion import argmax_labels
 from app.engine import Engine
 from app.errors import UserError
 from app.progress import Progress
-from app.store.index import ReferenceIndex, window_entry, write_camera_calibration
+from app.store.failpoints import failpoint
+from app.store.format import window_entry
+from app.store.locks import writer_lock
+from app.store.reader import ReferenceIndex
+from app.store.writer import write_camera_calibration
 from index_builder.build import scan_sources
 from index_builder.rows import downsample_logits
 from index_builder.statistics import (
@@ -79,8 +83,15 @@ def frame_row(eng: Engine, image: NDArray[np.uint8], window: tuple[slice, slice]
 
 def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern: str | None = None,
               name: str | None = None, weights_dir: Path | None = None, threads: int | None = None,
-              progress: bool = True) -> dict[str, Any]:  # fmt: skip
-    """Measure the null statistics on ``images`` and store them in ``index``; returns the manifest's entry."""
+              progress: bool = True, wait_s: float = 0.0) -> dict[str, Any]:  # fmt: skip
+    """Measure the null statistics on ``images`` and store them in ``index`` (a new version, under the index's
+    writer lock, waiting up to ``wait_s`` for another writer); returns the manifest's entry."""
+    with writer_lock(index, "calibrate", wait_s):
+        return _calibrate(index, images, meta, place_pattern, name, weights_dir, threads, progress)
+
+
+def _calibrate(index: Path, images: Path, meta: Path | None, place_pattern: str | None, name: str | None,
+               weights_dir: Path | None, threads: int | None, progress: bool) -> dict[str, Any]:  # fmt: skip
     eng = Engine.from_index(index, weights_dir, threads)
     sources, skipped = scan_sources(images, None, meta, place_pattern, None)
     if len(sources) < MIN_FRAMES:
@@ -111,6 +122,7 @@ def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern
     frames = FrameRows(np.stack([r[0] for r in kept]), np.stack([r[1] for r in kept]), np.stack([r[2] for r in kept]),
                        np.asarray(places, dtype=np.str_))  # fmt: skip
     dev, corr = frames_null(frames, StoredSet.of_index(eng.index), window, progress)
+    failpoint("calibration")
     info = {
         "name": name or images.name,
         "images": len(sources),
@@ -142,8 +154,13 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def calibrate_geometry(index: Path, size: tuple[int, int], name: str | None = None,
-                       progress: bool = True) -> dict[str, Any]:  # fmt: skip
+                       progress: bool = True, wait_s: float = 0.0) -> dict[str, Any]:  # fmt: skip
     """The null for queries of ``size`` (H, W) from the stored references (no frames); returns the manifest's entry."""
+    with writer_lock(index, "calibrate --geometry", wait_s):
+        return _calibrate_geometry(index, size, name, progress)
+
+
+def _calibrate_geometry(index: Path, size: tuple[int, int], name: str | None, progress: bool) -> dict[str, Any]:
     idx = ReferenceIndex(index)
     rows = idx.statistics_rows()
     if rows is None:
@@ -153,26 +170,28 @@ def calibrate_geometry(index: Path, size: tuple[int, int], name: str | None = No
     cal = Calibration(rows["calibration_rows"], rows["calibration_neighbours"], rows["calibration_coverages"])
     arrays, info = geometry_null(idx.logits, idx.reference_null[2], cal, idx.fusion_classes, grid,
                                  idx.reference_aspect, size, name, progress)  # fmt: skip
+    failpoint("calibration")
     write_camera_calibration(index, arrays, info)
     return info
 
 
 def main(args: argparse.Namespace) -> int:
     if args.clear:
-        write_camera_calibration(args.index, None, {})
+        with writer_lock(args.index, "calibrate --clear", args.wait):
+            write_camera_calibration(args.index, None, {})
         print(f"{args.index}: camera calibration removed; the tests use the references' own statistics")
         return 0
     if getattr(args, "geometry", None) is not None:
         if args.images is not None:
             raise CalibrationError("give --images (the camera's frames) or --geometry (its frame size), not both")
-        info = calibrate_geometry(args.index, parse_size(args.geometry), args.name)
+        info = calibrate_geometry(args.index, parse_size(args.geometry), args.name, wait_s=args.wait)
         print(f"{args.index}: calibrated for {info['image_size'][1]}x{info['image_size'][0]} frames from "
               f"{info['tested']} references ({info['name']}); reload the service (SIGHUP) to use it")  # fmt: skip
         return 0
     if args.images is None:
         raise CalibrationError("give --images (the fleet camera's ordinary frames), --geometry HxW, or --clear")
     info = calibrate(args.index, args.images, args.meta, args.place_pattern, args.name, args.weights_dir,
-                     args.threads)  # fmt: skip
+                     args.threads, wait_s=args.wait)  # fmt: skip
     print(f"{args.index}: calibrated on {info['images']} frames of {info['image_size'][1]}x{info['image_size'][0]} "
           f"({info['name']}); reload the service (SIGHUP) to use it")  # fmt: skip
     return 0

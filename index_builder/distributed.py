@@ -25,7 +25,7 @@ from app.errors import UserError
 from app.models.descriptors import get_descriptor
 from app.models.registry import get_segmenter
 from app.progress import Progress
-from app.store.index import BuildPlan, IndexWriter, read_shard, write_shard
+from app.store.writer import BuildPlan, IndexWriter, read_shard, write_shard
 from index_builder.rows import process_batch  # the very function the local engine runs
 
 #: Network batches per shard (each shard is one ``map_batches`` batch and one folder on disk).

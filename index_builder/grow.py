@@ -15,6 +15,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -25,28 +26,32 @@ from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import get_segmenter
 from app.models.segmenter import Segmenter
 from app.progress import Progress
-from app.store.index import (
+from app.store.failpoints import failpoint
+from app.store.format import (
     CAMERA_FILES,
     CAMERA_FRAME_FILES,
+    CHANGES,
     MANIFEST,
-    BuildPlan,
-    IndexWriter,
     Reference,
-    ReferenceIndex,
     StoreError,
     calibration_window,
     current_version,
     descriptor_sha256,
     is_versioned,
+    version_dir,
+)
+from app.store.locks import writer_lock
+from app.store.reader import ReferenceIndex
+from app.store.versions import (
     lineage,
     next_version_dir,
     prune_versions,
     set_current,
     unswitched_version,
-    version_dir,
     version_numbers,
     version_summary,
 )
+from app.store.writer import BuildPlan, IndexWriter
 from index_builder.build import (
     DEFAULT_RAY_WORKERS,
     ENGINES,
@@ -86,7 +91,8 @@ def _open_versioned(index: Path) -> ReferenceIndex:
     return ReferenceIndex(index)  # verified: a change never starts from a damaged version
 
 
-def _plan(parent: ReferenceIndex, references: list[Reference], lineage: dict[str, Any]) -> BuildPlan:
+def plan_like(parent: ReferenceIndex, references: list[Reference], lineage: dict[str, Any] | None) -> BuildPlan:
+    """A plan for rows like ``parent``'s (its classes, grid, thumbnails and settings) of ``references``."""
     m = parent.manifest
     return BuildPlan(
         references=references,
@@ -137,7 +143,7 @@ def _previous(parent: ReferenceIndex) -> tuple[LogitSums, Calibration] | None:
     return LogitSums(rows["logit_sums"], rows["logit_moments"]), cal
 
 
-def _check_networks(parent: ReferenceIndex, seg: Segmenter, desc: Descriptor) -> None:
+def check_networks(parent: ReferenceIndex, seg: Segmenter, desc: Descriptor) -> None:
     """Refuse rows from another network or descriptor than the index's: they would not be comparable."""
     m = parent.manifest
     want_seg = m["segmenter"].get("weights_sha256")
@@ -172,8 +178,19 @@ def add_references(
     workers: int = DEFAULT_RAY_WORKERS,
     ray_address: str | None = None,
     keep_versions: int | None = None,
+    wait_s: float = 0.0,
 ) -> Path:
-    """A new version of ``index`` with the images under ``images`` added (names ``prefix`` + relative path)."""
+    """A new version of ``index`` with the images under ``images`` added (names ``prefix`` + relative path),
+    under the index's writer lock (waiting up to ``wait_s`` seconds for another writer)."""
+    with writer_lock(index, "add", wait_s):
+        return _add(index, images, meta, place_pattern, prefix, batch_size, weights_dir, threads, checkpoint_every,
+                    progress, seg, desc, engine, workers, ray_address, keep_versions)  # fmt: skip
+
+
+def _add(index: Path, images: Path, meta: Path | None, place_pattern: str | None, prefix: str, batch_size: int,
+         weights_dir: Path | None, threads: int | None, checkpoint_every: int, progress: bool, seg: Segmenter | None,
+         desc: Descriptor | None, engine: str, workers: int, ray_address: str | None,
+         keep_versions: int | None) -> Path:  # fmt: skip
     if batch_size < 1:
         raise BuildError("--batch-size must be at least 1")
     if engine not in ENGINES:
@@ -183,10 +200,13 @@ def add_references(
     settings = parent.manifest["build_settings"]
     seg = seg or get_segmenter(settings["segmenter"], weights_dir, threads, settings.get("input_short_side"))
     desc = desc or get_descriptor(settings["descriptor"], seg)
-    _check_networks(parent, seg, desc)
+    check_networks(parent, seg, desc)
     sources, skipped = scan_sources(images, None, meta, place_pattern or settings.get("place_pattern"), None)
     for s in sources:
         s.name = prefix + s.name
+    changes = {"added": [s.name for s in sources], "removed": []}
+    if _made_by(parent, "add", {"images": str(images), "prefix": prefix}, changes):
+        return _already_done(index, parent, keep_versions)
     taken = {r.name for r in parent.references}
     clash = [s.name for s in sources if s.name in taken]
     if clash:
@@ -195,15 +215,12 @@ def add_references(
             "give them a --prefix (for example the drive's name and a slash), or remove the old ones first"
         )
     n_old = len(parent)
-    refs = list(parent.references) + [
-        Reference(n_old + j, s.name, s.place, s.lat, s.lon) for j, s in enumerate(sources)
-    ]
+    refs = list(parent.references) + [s.reference(n_old + j) for j, s in enumerate(sources)]
     origin = lineage(parent.version, parent.identity["manifest_sha256"], "add", len(sources), 0, images=str(images),
                      prefix=prefix)  # fmt: skip
-    changes = {"added": [s.name for s in sources], "removed": []}
     if (done_before := _switch_to_unswitched(index, origin, changes, keep_versions)) is not None:
         return done_before
-    plan = _plan(parent, refs, origin)
+    plan = plan_like(parent, refs, origin)
     writer = IndexWriter(next_version_dir(index), plan)
     done = writer.open()
     started = time.perf_counter()
@@ -228,8 +245,10 @@ def add_references(
         )
     else:
         run_local(writer, plan, sources, seg, desc, batch_size, every, progress, max(done, n_old), first=n_old)
+    failpoint("rows")
     forward_s = time.perf_counter() - started
     extra, report = _grown_statistics(parent, writer, plan, n_old, progress)
+    failpoint("statistics")
     manifest = manifest_extra(
         seg.describe(),
         desc.info(),
@@ -241,8 +260,27 @@ def add_references(
         report,
     )
     _carry_camera_calibration(parent, writer, plan, extra, manifest, progress)
+    failpoint("calibration")
     skipped_all = list(parent.manifest.get("skipped", [])) + skipped
     return publish(writer, extra, manifest, parent.manifest["search"]["requested"], skipped_all, changes, keep_versions)
+
+
+def _made_by(parent: ReferenceIndex, operation: str, what: dict[str, Any], changes: dict[str, list[str]]) -> bool:
+    """Whether the current version is the one this very change made (a run stopped after switching CURRENT to
+    it, before it could say so): running the same command again then has nothing left to do."""
+    made = parent.manifest.get("version", {})
+    if made.get("operation") != operation or any(made.get(k) != v for k, v in what.items()):
+        return False
+    try:
+        return bool(json.loads((parent.path / CHANGES).read_text()) == changes)
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def _already_done(index: Path, parent: ReferenceIndex, keep_versions: int | None) -> Path:
+    print(f"version {parent.version} already holds this change (it is current): nothing to do", file=sys.stderr)
+    switch_to(index, int(parent.version or 0), keep_versions)  # and prune, as the run would have
+    return index
 
 
 def _switch_to_unswitched(
@@ -333,13 +371,25 @@ def remove_references(
     references: Sequence[str] = (),
     progress: bool = True,
     keep_versions: int | None = None,
+    wait_s: float = 0.0,
 ) -> Path:
     """A new version of ``index`` without the references of ``places`` and those named in ``references``
-    (ids or names). No network runs: the rows that stay are copied and the statistics updated from them."""
+    (ids or names). No network runs: the rows that stay are copied and the statistics updated from them.
+    Under the index's writer lock (waiting up to ``wait_s`` seconds for another writer)."""
+    with writer_lock(index, "remove", wait_s):
+        return _remove(index, places, references, progress, keep_versions)
+
+
+def _remove(index: Path, places: Sequence[str], references: Sequence[str], progress: bool,
+            keep_versions: int | None) -> Path:  # fmt: skip
     parent = _open_versioned(index)
     _refuse_research_index(parent, "a remove")
     if not places and not references:
         raise BuildError("name what to remove: --places P [P ...] or --references ID|NAME [...]")
+    what = {"places": list(places), "references": list(references)}
+    made = parent.manifest.get("version", {})
+    if made.get("operation") == "remove" and all(made.get(k) == v for k, v in what.items()):
+        return _already_done(index, parent, keep_versions)
     gone = np.zeros(len(parent), dtype=bool)
     known_places = set(parent.places.tolist())
     for p in places:
@@ -355,17 +405,18 @@ def remove_references(
     kept = np.flatnonzero(~gone)
     if len(kept) < 2:
         raise BuildError(f"removing {int(gone.sum())} of {len(parent)} references leaves {len(kept)}; an index needs 2")
-    refs = [Reference(j, r.name, r.place, r.lat, r.lon) for j, r in enumerate(parent.references[i] for i in kept)]
+    refs = [replace(parent.references[i], id=j) for j, i in enumerate(kept)]  # provenance kept
     origin = lineage(parent.version, parent.identity["manifest_sha256"], "remove", 0, int(gone.sum()),
                      places=list(places), references=list(references))  # fmt: skip
     changes = {"added": [], "removed": [parent.references[i].name for i in np.flatnonzero(gone)]}
     if (done_before := _switch_to_unswitched(index, origin, changes, keep_versions)) is not None:
         return done_before
-    plan = _plan(parent, refs, origin)
+    plan = plan_like(parent, refs, origin)
     writer = IndexWriter(next_version_dir(index), plan)
     writer.open()
     started = time.perf_counter()
     _copy_rows(parent, writer, kept, progress)
+    failpoint("rows")
     logits = writer.read("logits")
     n, c, h, w = logits.shape
     stored = StoredSet.of(writer, refs, plan.targets)
@@ -378,6 +429,7 @@ def remove_references(
         else calibrate_shrunk(previous[1], parent.places.tolist(), kept, stored, progress)
     )
     extra = statistics_arrays(sums, cal, n)
+    failpoint("statistics")
     m = parent.manifest
     manifest = manifest_extra(
         m["segmenter"],
@@ -390,11 +442,17 @@ def remove_references(
         cal.report,
     )
     _carry_camera_calibration(parent, writer, plan, extra, manifest, progress)
+    failpoint("calibration")
     return publish(writer, extra, manifest, m["search"]["requested"], m.get("skipped", []), changes, keep_versions)
 
 
-def rollback(index: Path, to: int) -> int:
+def rollback(index: Path, to: int, wait_s: float = 0.0) -> int:
     """Point CURRENT at version ``to`` (after verifying it); returns the version it pointed at before."""
+    with writer_lock(index, "rollback", wait_s):
+        return _rollback(index, to)
+
+
+def _rollback(index: Path, to: int) -> int:
     if not is_versioned(index):
         raise BuildError(f"{index} is not a versioned index (no CURRENT)")
     if to not in version_numbers(index):
@@ -426,11 +484,14 @@ def main(args: argparse.Namespace) -> int:
             workers=args.workers or DEFAULT_RAY_WORKERS,
             ray_address=args.ray_address,
             keep_versions=args.keep_versions,
+            wait_s=args.wait,
         )
         _print_current(root)
         return 0
     if cmd == "remove":
-        root = remove_references(args.index, args.places or (), args.references or (), keep_versions=args.keep_versions)
+        root = remove_references(
+            args.index, args.places or (), args.references or (), keep_versions=args.keep_versions, wait_s=args.wait
+        )
         _print_current(root)
         return 0
     if cmd == "versions":
@@ -447,11 +508,12 @@ def main(args: argparse.Namespace) -> int:
             )
         return 0
     if cmd == "rollback":
-        before = rollback(args.index, args.to)
+        before = rollback(args.index, args.to, args.wait)
         print(f"{args.index}: current version {args.to} (was {before}); a serving process picks it up on reload")
         return 0
     if cmd == "prune":
-        gone = prune_versions(args.index, args.keep_versions)
+        with writer_lock(args.index, "prune", args.wait):
+            gone = prune_versions(args.index, args.keep_versions)
         print(f"{args.index}: pruned {', '.join(map(str, gone)) or 'nothing'}")
         return 0
     raise BuildError(f"unknown index command {cmd!r}")

@@ -14,7 +14,7 @@ from app.core.calibrated import CONFIDENCE_STRIDE, mean_confidence
 from app.core.fusion import argmax_labels, coverage
 from app.models.descriptors import Descriptor
 from app.models.segmenter import Segmenter
-from app.store.index import BuildPlan
+from app.store.writer import BuildPlan
 
 
 def downsample_logits(logits: NDArray[np.float32], size: tuple[int, int]) -> NDArray[np.float16]:

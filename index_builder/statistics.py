@@ -23,7 +23,9 @@ from app.core.calibrated import corrected_coverages, correction_between, coverag
 from app.core.fusion import argmax_labels, template_mean, union_mask
 from app.core.methods import DEFAULT_K, DEFAULT_L
 from app.progress import Progress
-from app.store.index import AUTO_EXACT_MAX, ReferenceIndex, build_search_index, choose_search, window_entry
+from app.store.format import window_entry
+from app.store.reader import ReferenceIndex
+from app.store.search import AUTO_EXACT_MAX, build_search_index, choose_search
 
 #: Neighbours per reference when calibrating the product's fusion (the service's default l), and references
 #: averaged into each one's template for its prior correction (the service's default k).

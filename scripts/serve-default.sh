@@ -15,7 +15,7 @@ mkdir -p .cache
 # the default index, built by this script, is rebuilt when this version reads another index format (or it
 # predates versioned indexes: a manifest at its top)
 if [ "$INDEX" = .cache/default-index ] && { [ -f "$INDEX/manifest.json" ] || { [ -f "$INDEX/CURRENT" ] &&
-  ! .venv/bin/python -c "import sys; from app.store.index import read_manifest; read_manifest(sys.argv[1])" "$INDEX" 2>/dev/null; }; }; then
+  ! .venv/bin/python -c "import sys; from app.store.format import read_manifest; read_manifest(sys.argv[1])" "$INDEX" 2>/dev/null; }; }; then
   echo "Rebuilding $INDEX: it was written in an older index format." >&2
   rm -rf "$INDEX"
 fi

@@ -13,17 +13,17 @@ from PIL import Image
 
 from app import imaging
 from app.engine import Engine
-from app.store.index import (
+from app.store.format import (
     CAMERA_FILES,
     CAMERA_FRAME_FILES,
-    ReferenceIndex,
     StoreError,
     calibration_window,
     read_manifest,
     resolve_index,
     verify_files,
-    write_camera_calibration,
 )
+from app.store.reader import ReferenceIndex
+from app.store.writer import write_camera_calibration
 from index_builder.build import build_index
 from index_builder.calibrate import CalibrationError, calibrate, calibrate_geometry
 from index_builder.grow import add_references, remove_references

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.store.index import BuildPlan, IndexWriter, Reference, StoreError, resolve_index, write_shard
+from app.store.format import Reference, StoreError, resolve_index
+from app.store.writer import BuildPlan, IndexWriter, write_shard
 from index_builder.build import build_index
 from index_builder.grow import add_references
 from tests.helpers import synthetic_torchscript, write_scenes

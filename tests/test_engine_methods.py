@@ -23,7 +23,7 @@ from app.core import geometry
 from app.core.methods import DEFAULT, PRODUCT
 from app.engine import Engine, EngineError
 from app.models.descriptors import ThumbnailDescriptor
-from app.store.index import ReferenceIndex
+from app.store.reader import ReferenceIndex
 from index_builder.build import build_index
 from tests.helpers import synthetic_scene, synthetic_segmenter, write_scenes
 

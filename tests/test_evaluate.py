@@ -299,7 +299,7 @@ def test_ground_truth_priors_from_labelids_are_those_from_camvids_ids(
     tmp_path: Path, camvid: Path, weights_dir: Path
 ) -> None:
     from app.models.classes import CAMVID_TO_LABEL_IDS
-    from app.store.index import ReferenceIndex
+    from app.store.reader import ReferenceIndex
 
     refs = link_frames(camvid, tmp_path / "refs", "0006R0_*.png", 4)
     link_frames(camvid, refs, "0016E5_*.png", 4)

@@ -292,7 +292,7 @@ def test_a_served_index_switches_versions_under_load_without_failing_a_request(t
             t.join(60)
         assert httpx.get(f"{srv.url}/version", headers=hdr).json()["index"]["references"] == 12
         # the server holds a lease on the version it serves (what pruning never removes), moved with each swap
-        from app.store.index import served_versions
+        from app.store.locks import served_versions
 
         assert served_versions(root) == {1: 1}
     finally:

@@ -26,8 +26,11 @@ from app.engine import Engine, EngineError
 from app.models.descriptors import EncoderGridDescriptor, ThumbnailDescriptor, feature_channels, get_descriptor
 from app.models.registry import get_segmenter
 from app.models.segmenter import ModelError
-from app.store import index as store
-from app.store.index import ReferenceIndex, StoreError, resolve_index, verify_files
+from app.store import format as store_format
+from app.store import reader as store_reader
+from app.store import search as store_search
+from app.store.format import StoreError, resolve_index, verify_files
+from app.store.reader import ReferenceIndex
 from index_builder.build import BuildError, build_index
 from research.variants import DOMAIN_BLIND
 from tests.conftest import REAL_SEG, REPO, needs_assets
@@ -442,10 +445,10 @@ def test_exact_search_is_built_from_the_descriptors_and_only_approximate_search_
     # format 3 stored the exact index too: such an index is still read, and from its own file
     old = tmp_path / "old"
     shutil.copytree(flat, old)
-    store.faiss.write_index(store.build_search_index(d, "flat"), str(old / "search.faiss"))
+    store_format.faiss.write_index(store_search.build_search_index(d, "flat"), str(old / "search.faiss"))
     m = json.loads((old / "manifest.json").read_text())
     m["format_version"] = 3
-    m["files"]["search.faiss"] = store.sha256_file(old / "search.faiss")
+    m["files"]["search.faiss"] = store_format.sha256_file(old / "search.faiss")
     (old / "manifest.json").write_text(json.dumps(m))
     assert verify_files(old) == []
     q = d[3]
@@ -475,12 +478,12 @@ def test_partial_build_is_not_an_index(syn_refs: Path, tmp_path: Path) -> None:
 def test_full_disk_is_a_clear_error(syn_refs: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import errno
 
-    from app.store import index as store
+    from app.store import writer
 
     def full(fd: int, offset: int, size: int) -> None:
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(store.os, "posix_fallocate", full)
+    monkeypatch.setattr(writer.os, "posix_fallocate", full)
     with pytest.raises(BuildError, match=r"disk .* is full") as err:
         _syn_build(syn_refs, tmp_path / "idx")
     assert not (tmp_path / "idx" / "CURRENT").exists() and not (tmp_path / "idx" / "versions" / "1").exists()
@@ -494,7 +497,7 @@ def test_descriptor_names_are_checked(weights_dir: Path) -> None:
 
 
 def test_auto_search_type_follows_size_and_replica_memory() -> None:
-    from app.store.index import choose_search
+    from app.store.search import choose_search
 
     assert choose_search(100_000, dim=3072) == "flat"  # 1.2 GB of raw thumbnail descriptors: exact
     assert choose_search(200_000, dim=256) == "hnsw"
@@ -519,7 +522,7 @@ def test_search_effort_is_set_on_opening_and_reported(syn_refs: Path, tmp_path: 
 
 
 def test_large_hnsw_indexes_search_harder(monkeypatch: pytest.MonkeyPatch) -> None:
-    from app.store import index as store
+    from app.store import search as store
 
     x = np.random.default_rng(0).normal(size=(300, 8)).astype(np.float32)
     x /= np.linalg.norm(x, axis=1, keepdims=True)
@@ -838,13 +841,13 @@ def test_a_query_of_another_geometry_is_retrieved_through_its_window_where_asked
     with pytest.raises(StoreError, match="dims must be a boolean mask"):
         idx.search(part[0], 4, dims=np.zeros_like(mask))
     # exact, so bounded: an index beyond the windowed search's size is refused at start-up, and by the store
-    monkeypatch.setattr(store, "WINDOW_SEARCH_MAX", len(idx) - 1)
+    monkeypatch.setattr(store_reader, "WINDOW_SEARCH_MAX", len(idx) - 1)
     with pytest.raises(EngineError, match=f"for at most {len(idx) - 1} references; the index holds {len(idx)}"):
         Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), retrieval_fit="window")
     with pytest.raises(StoreError, match="retrieve by the whole frame"):
         idx.search(part[0], 4, dims=mask)
     assert len(idx.search(part[0], 4)) == 4  # the whole frame's search is not bounded by it
-    monkeypatch.setattr(store, "WINDOW_SEARCH_MAX", len(idx))  # at the bound it serves
+    monkeypatch.setattr(store_reader, "WINDOW_SEARCH_MAX", len(idx))  # at the bound it serves
     assert Engine(idx, synthetic_segmenter(), ThumbnailDescriptor(), retrieval_fit="window").retrieval_fit == "window"
     assert len(idx.search(part[0], 4, dims=mask)) == 4
 

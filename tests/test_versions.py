@@ -16,18 +16,10 @@ import pytest
 
 from app.engine import Engine
 from app.models.descriptors import ThumbnailDescriptor
-from app.store.index import (
-    SERVING,
-    ReferenceIndex,
-    StoreError,
-    current_version,
-    prune_versions,
-    served_versions,
-    verify_files,
-    version_dir,
-    version_numbers,
-    write_lease,
-)
+from app.store.format import SERVING, StoreError, current_version, verify_files, version_dir
+from app.store.locks import served_versions, write_lease
+from app.store.reader import ReferenceIndex
+from app.store.versions import prune_versions, version_numbers
 from index_builder.build import BuildError, build_index
 from index_builder.grow import add_references, remove_references, rollback
 from index_builder.statistics import Calibration, StoredSet, calibrate_grown
@@ -187,7 +179,10 @@ def test_versions_roll_back_and_report_their_lineage(sets: dict[str, Path], tmp_
     _add(root, sets["B"])
     assert current_version(root) == 3 and ReferenceIndex(root).manifest["version"]["parent"] == 1
     with pytest.raises(BuildError, match="names the index already holds"):
-        _add(root, sets["B"])
+        _add(root, sets["AB"])
+    # the very same add again (a retried job) finds its change current and does nothing
+    _add(root, sets["B"])
+    assert version_numbers(root) == [1, 2, 3] and current_version(root) == 3
     _add(root, sets["B"], prefix="drive2/")
     assert ReferenceIndex(root).references[-1].name == "drive2/placeY_0001.png"
 

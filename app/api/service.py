@@ -27,7 +27,8 @@ from app.api.errors import ApiError
 from app.api.schemas import SegmentResponse
 from app.engine import Engine
 from app.settings import Settings
-from app.store.index import is_versioned, resolve_index, write_lease
+from app.store.format import is_versioned, resolve_index
+from app.store.locks import write_lease
 
 log = logging.getLogger("simplace.service")
 #: Per request (set by the middleware): what the answer was computed with, for its X-Simplace-Index-Version.

@@ -34,7 +34,7 @@ from app.evaluation.cameras import CAMERAS, query_frame
 from app.evaluation.evaluate import evaluate
 from app.execution import DEFAULT_PRECISION, PRECISIONS, RUNTIMES, Precision
 from app.models.runtime import Execution, RuntimeName
-from app.store.index import MANIFEST, read_manifest, resolve_index
+from app.store.format import MANIFEST, read_manifest, resolve_index
 from benchmarks.accuracy import prepare
 from index_builder.build import build_index
 from index_builder.calibrate import calibrate, calibrate_geometry

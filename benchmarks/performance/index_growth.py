@@ -34,7 +34,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
 from app import imaging  # noqa: E402
-from app.store.index import CAMERA_FRAME_FILES, ReferenceIndex, calibration_window, resolve_index  # noqa: E402
+from app.store.format import CAMERA_FRAME_FILES, calibration_window, resolve_index  # noqa: E402
+from app.store.reader import ReferenceIndex  # noqa: E402
 from index_builder.build import build_index  # noqa: E402
 from index_builder.calibrate import calibrate  # noqa: E402
 from index_builder.grow import add_references, remove_references  # noqa: E402

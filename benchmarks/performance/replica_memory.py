@@ -26,7 +26,8 @@ sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 
-from app.store.index import BuildPlan, IndexWriter, Reference  # noqa: E402
+from app.store.format import Reference  # noqa: E402
+from app.store.writer import BuildPlan, IndexWriter  # noqa: E402
 
 CLASSES = 20
 PROBE = """
@@ -37,7 +38,7 @@ def rss():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
 import numpy, faiss
-from app.store.index import ReferenceIndex
+from app.store.reader import ReferenceIndex
 before = rss()
 idx = ReferenceIndex(sys.argv[1], verify=False)
 idx.search(idx.descriptors[0], 20)

@@ -27,7 +27,7 @@ sys.path.insert(0, str(HERE.parents[1]))
 import faiss  # noqa: E402
 import numpy as np  # noqa: E402
 
-from app.store.index import build_search_index, choose_search  # noqa: E402
+from app.store.search import build_search_index, choose_search  # noqa: E402
 
 L = 20
 QUERIES = 200

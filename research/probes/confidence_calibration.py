@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from app.core.calibrated import DEFAULT_ALPHA
-from app.store.index import ReferenceIndex
+from app.store.reader import ReferenceIndex
 from research.common import CONDITIONS, p_low
 
 

@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.engine import Analysis, Engine
-from app.store.index import Neighbour
+from app.store.format import Neighbour
 from research.common import PooledRoad, labelled_frames
 
 METHODS = ("base", "prior", "paper")

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.store.index import ReferenceIndex
+from app.store.reader import ReferenceIndex
 from benchmarks.accuracy import prepare
 
 

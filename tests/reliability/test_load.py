@@ -21,7 +21,7 @@ from PIL import Image
 
 from app.main import create_app
 from app.settings import Settings
-from app.store.index import ReferenceIndex
+from app.store.reader import ReferenceIndex
 from index_builder.build import build_index
 from tests.conftest import REPO
 from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes

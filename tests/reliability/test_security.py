@@ -12,7 +12,8 @@ import torch
 
 from app.models import registry
 from app.models.weights import WeightsError
-from app.store.index import ReferenceIndex, StoreError, resolve_index, sha256_file
+from app.store.format import StoreError, resolve_index, sha256_file
+from app.store.reader import ReferenceIndex
 from index_builder.build import build_index
 from tests.helpers import synthetic_torchscript, write_scenes
 from tests.reliability.report import RESULTS, record

@@ -11,7 +11,7 @@ from app.api.schemas import ErrorResponse, NeighbourOut
 from app.api.service import Service
 from app.engine import Engine
 from app.settings import Settings
-from app.store.index import Neighbour
+from app.store.format import Neighbour
 
 
 def get_service(request: Request) -> Service:
