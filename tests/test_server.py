@@ -2,15 +2,9 @@
 
 from __future__ import annotations
 
-import contextlib
 import io
-import os
 import shutil
 import signal
-import socket
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -21,17 +15,9 @@ import pytest
 from PIL import Image
 
 from index_builder.build import build_index
-from tests.conftest import REPO
 from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
 from tests.reliability.report import record
-
-KEY = "server-test-key"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from tests.servers import KEY, Server
 
 
 @pytest.fixture(scope="module")
@@ -45,64 +31,6 @@ def indexes(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     write_scenes(refs, 6, "placeC", 90, 240, 320)
     b = build_index(refs, root / "index_b", str(net), "thumbnail", progress=False)
     return a, b
-
-
-class Server:
-    def __init__(self, index: Path, **env: str) -> None:
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = tempfile.NamedTemporaryFile(prefix="simplace-server-", suffix=".log", delete=False)  # noqa: SIM115
-        e = {
-            **os.environ,
-            "SIMPLACE_API_KEYS": KEY,
-            "SIMPLACE_MAX_CONCURRENCY": "1",
-            "SIMPLACE_MAX_QUEUE": "16",
-            "SIMPLACE_K": "3",
-            "SIMPLACE_L": "6",
-            **env,
-        }
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "app.cli",
-                "serve",
-                "--index",
-                str(index),
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(self.port),
-            ],
-            cwd=REPO,
-            env=e,
-            stdout=self.log,  # a file, never a pipe: an unread pipe fills up and blocks the server's logging
-            stderr=subprocess.STDOUT,
-            start_new_session=True,  # its own process group: the workers go down with it
-        )
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited: {self.stop()}")
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise RuntimeError(f"server did not become ready in 60 s: {self.stop()}")  # its log, now deleted
-
-    def stop(self) -> str:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(self.proc.pid, signal.SIGKILL)
-        self.proc.wait(timeout=30)
-        self.log.close()
-        log = Path(self.log.name)
-        if not log.exists():  # stopped before
-            return ""
-        text = log.read_text(errors="replace")
-        log.unlink()  # the log is returned, not left in the temporary folder
-        return text
 
 
 @pytest.fixture()

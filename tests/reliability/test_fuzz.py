@@ -1,57 +1,101 @@
-"""API fuzzing: schemathesis over the committed openapi.json against the app (ASGI).
+"""API fuzzing: schemathesis's own command, with every check it has, against a live `simplace serve`.
 
-No 5xx, and every answer matches the schema."""
+The document must describe what the service does: no 5xx, every answer as the schema says, schema-invalid
+requests refused, and a schema-valid request refused only by a rule the document states (``x-refusals``:
+the fuzzer expects those statuses there, and schemathesis_hooks.py checks the error code is the stated one)."""
 
 from __future__ import annotations
 
 import json
 import os
-import tempfile
+import re
+import subprocess
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 
-import schemathesis
-from fastapi.testclient import TestClient
-from hypothesis import HealthCheck, seed, settings
-from schemathesis.specs.openapi.checks import positive_data_acceptance
+import httpx
+import pytest
 
-from app.main import create_app
-from app.settings import Settings
 from index_builder.build import build_index
 from tests.conftest import REPO
-from tests.helpers import synthetic_torchscript, write_scenes
+from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
 from tests.reliability.report import record
+from tests.servers import KEY, Server
 
-KEY = "fuzz-key"
 #: Examples per operation: small by default, larger in CI's long run (SIMPLACE_FUZZ_EXAMPLES).
 EXAMPLES = int(os.environ.get("SIMPLACE_FUZZ_EXAMPLES", "30"))
-#: The examples are drawn from a pinned seed, so that a run is repeatable (one unexplained failure in about
-#: 20 runs was reported and not reproduced in 16 more, 4 of them at CI's 100 examples); set
-#: SIMPLACE_FUZZ_SEED to explore other draws, and keep a failing draw here as a regression case.
+#: The examples are drawn from a pinned seed, so that a run is repeatable; set SIMPLACE_FUZZ_SEED to explore
+#: other draws, and keep a failing draw here as a regression case.
 SEED = int(os.environ.get("SIMPLACE_FUZZ_SEED", "20261218"))
-
-_scratch = tempfile.TemporaryDirectory(prefix="simplace-fuzz-")  # removed when the process exits
-_root = Path(_scratch.name)
-_refs = write_scenes(_root / "refs", 5, "placeA", 0)
-write_scenes(_refs, 5, "placeB", 100)
-_index = build_index(_refs, _root / "index", str(synthetic_torchscript(_root / "net")), "thumbnail", progress=False)
-APP = create_app(Settings(index=_index, api_keys=KEY, k=2, l=4, min_side=4, max_queue=64))
-_client = TestClient(APP).__enter__()  # runs the lifespan once: the engine is loaded for every call
-
-schema = schemathesis.openapi.from_dict(json.loads((REPO / "openapi.json").read_text()))
-schema.app = APP
-seen: dict[str, int] = {}
+SCHEMATHESIS = Path(sys.executable).parent / "schemathesis"
+#: What schemathesis expects of a schema-valid request by default (its POSITIVE_DATA_ACCEPTANCE_EXPECTED_STATUSES).
+ACCEPTED = ["2xx", "3xx", "401", "403", "404", "409", "429", "5xx"]
 
 
-@schema.parametrize()
-@seed(SEED)
-@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
-def test_api_never_fails_and_matches_its_schema(case: schemathesis.Case) -> None:
-    # Schema-valid requests may still be refused on purpose (k >= l, a 1x1 image, random bytes as a PNG):
-    # those answer 4xx with the error shape, which the other checks verify; so that check is off.
-    response = case.call_and_validate(
-        headers={"Authorization": f"Bearer {KEY}"}, app=APP, excluded_checks=[positive_data_acceptance]
-    )
-    key = f"{case.method} {case.path} -> {response.status_code}"
-    seen[key] = seen.get(key, 0) + 1
-    assert response.status_code < 500
-    record("fuzzing", seen)
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, str]]:
+    root = tmp_path_factory.mktemp("fuzz")
+    refs = write_scenes(root / "refs", 5, "placeA", 0)
+    write_scenes(refs, 5, "placeB", 100)
+    index = build_index(refs, root / "index", str(synthetic_torchscript(root / "net")), progress=False)
+    server = Server(index, SIMPLACE_K="2", SIMPLACE_L="4", SIMPLACE_MIN_SIDE="16", SIMPLACE_MAX_QUEUE="64")
+    try:
+        import io
+
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(synthetic_scene(7)).save(buf, "PNG")
+        answer = httpx.post(f"{server.url}/segment", content=buf.getvalue(), timeout=60,
+                            headers={"Authorization": f"Bearer {KEY}", "Content-Type": "image/png"})  # fmt: skip
+        assert answer.status_code == 200, answer.text
+        yield server, answer.json()["request_id"]
+    finally:
+        server.stop()
+
+
+def _config(request_id: str) -> str:
+    """schemathesis.toml for the run: per operation, the statuses its x-refusals state join those expected of
+    a schema-valid request; a real request id, so the recent-request operations are tested past their 404."""
+    doc = json.loads((REPO / "openapi.json").read_text())
+    out = []
+    for path, ops in doc["paths"].items():
+        for method, op in ops.items():
+            statuses = sorted({str(r["status"]) for r in op.get("x-refusals", [])})
+            lines = [f'[[operations]]\ninclude-path = "{path}"\ninclude-method = "{method.upper()}"']
+            if statuses:
+                lines.append(f"checks.positive_data_acceptance.expected-statuses = {json.dumps(ACCEPTED + statuses)}")
+            if "{request_id}" in path:
+                lines.append(f'parameters = {{ request_id = "{request_id}" }}')
+            if len(lines) > 1:
+                out.append("\n".join(lines))
+    return "\n\n".join(out) + "\n"
+
+
+def test_schemathesis_with_every_check_finds_no_failure(live: tuple[Server, str], tmp_path: Path) -> None:
+    server, request_id = live
+    config = tmp_path / "schemathesis.toml"
+    config.write_text(_config(request_id))
+    run = subprocess.run(
+        [str(SCHEMATHESIS), "--config-file", str(config), "run", str(REPO / "openapi.json"), "--url", server.url,
+         "--checks", "all", "-H", f"Authorization: Bearer {KEY}", "--max-examples", str(EXAMPLES),
+         "--seed", str(SEED), "--workers", "1", "--no-color"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=900,
+        env={**os.environ, "SCHEMATHESIS_HOOKS": "tests.reliability.schemathesis_hooks", "PYTHONPATH": str(REPO)},
+    )  # fmt: skip
+    assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
+    generated = re.search(r"(\d+) generated", run.stdout)
+    assert generated is not None and int(generated.group(1)) >= 10 * EXAMPLES // 3, run.stdout[-3000:]
+    record("fuzzing", {"generated": int(generated.group(1)), "examples per operation": EXAMPLES, "seed": SEED,
+                       "checks": "all, and refusals_are_documented"})  # fmt: skip
+
+
+def test_the_two_refusals_the_fuzzer_found_are_stated_in_the_document() -> None:
+    doc = json.loads((REPO / "openapi.json").read_text())
+    neighbours = doc["paths"]["/neighbours"]["get"]
+    assert {"status": 422, "code": "invalid_parameter"}.items() <= neighbours["x-refusals"][0].items()
+    assert "exactly one of" in neighbours["description"]
+    segment = doc["paths"]["/segment"]["post"]
+    assert any(r["code"] == "too_small" and "MIN_SIDE" in r["rule"] for r in segment["x-refusals"])
+    assert "MIN_SIDE (16) pixels" in segment["requestBody"]["description"]

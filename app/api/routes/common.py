@@ -1,5 +1,6 @@
 """What every resource's routes share: typed dependencies (service, settings, key), the error table, k and l."""
 
+from dataclasses import dataclass
 from typing import Annotated, Any
 
 import numpy as np
@@ -52,6 +53,47 @@ ERRORS: dict[int | str, dict[str, Any]] = {
         503: "not ready or draining",
     }.items()
 }
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """A request this document's schema admits and the service refuses by a rule the schema language cannot
+    express (a parameter that depends on another, a limit on an image's pixels): its status, error code and
+    rule. Listed in the operation's ``x-refusals`` and in its error responses' descriptions."""
+
+    status: int
+    code: str
+    rule: str
+
+    def entry(self) -> dict[str, Any]:
+        return {"status": self.status, "code": self.code, "rule": self.rule}
+
+
+def default(setting: str) -> Any:
+    """A setting's default, as the document names it (one home: the settings)."""
+    return Settings.model_fields[setting].default
+
+
+#: Refused by k_and_l wherever k and l are taken.
+K_AND_L = Refusal(
+    422, "invalid_parameter", f"k above K_MAX ({default('k_max')} unless set) or l above L_MAX "
+    f"({default('l_max')} unless set), or k not below l once l is clamped to the index's size"
+)  # fmt: skip
+
+
+def responses_for(*refusals: Refusal, extra: dict[int | str, dict[str, Any]] | None = None) -> dict[int | str, Any]:
+    """The error table with each refusal's rule added to its status's description."""
+    out: dict[int | str, Any] = {s: dict(v) for s, v in ERRORS.items()}
+    for r in refusals:
+        out[r.status]["description"] += f"; refused by rule: {r.rule} (code {r.code})"
+    return {**out, **(extra or {})}
+
+
+def refusals_extra(*refusals: Refusal) -> dict[str, Any]:
+    """The operation's ``x-refusals``: what a client (or a fuzzer) should expect a schema-valid request to get."""
+    return {"x-refusals": [r.entry() for r in refusals]}
+
+
 K_HELP = "references averaged into the template (1..K_MAX, 50 unless set; default K)"
 L_HELP = (
     "references retrieved (2..L_MAX, 200 unless set; default L); at most the index's size (a larger l is "

@@ -6,27 +6,39 @@ from fastapi import APIRouter, Query
 
 from app.api.errors import ApiError
 from app.api.routes.common import (
-    ERRORS,
+    K_AND_L,
     K_HELP,
     L_HELP,
     KeyDep,
+    Refusal,
     ServiceDep,
     SettingsDep,
     by_name,
     k_and_l,
     neighbour_out,
+    refusals_extra,
+    responses_for,
 )
 from app.api.schemas import NeighboursResponse
 from app.api.service import note_index_version
 
 router = APIRouter()
 
+#: The rules GET /neighbours refuses a schema-valid request by.
+REFUSALS = (
+    Refusal(422, "invalid_parameter", "neither or both of request_id and reference_id are given: give exactly one"),
+    K_AND_L,
+)
+
 
 @router.get(
     "/neighbours",
     response_model=NeighboursResponse,
-    responses=ERRORS,
+    responses=responses_for(*REFUSALS),
+    openapi_extra=refusals_extra(*REFUSALS),
     summary="The neighbours of a recent request or of an indexed reference",
+    description="Give exactly one of `request_id` (a recent POST /segment answer's, for the key that sent it) "
+    "or `reference_id` (an indexed reference, 0 .. references - 1).",
 )
 async def neighbours(
     service: ServiceDep,

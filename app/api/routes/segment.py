@@ -11,15 +11,19 @@ from app import imaging
 from app.api import rle
 from app.api.errors import ApiError
 from app.api.routes.common import (
-    ERRORS,
+    K_AND_L,
     K_HELP,
     L_HELP,
     KeyDep,
+    Refusal,
     ServiceDep,
     SettingsDep,
     by_name,
+    default,
     k_and_l,
     neighbour_out,
+    refusals_extra,
+    responses_for,
 )
 from app.api.schemas import SegmentResponse
 from app.api.service import Record
@@ -31,10 +35,35 @@ router = APIRouter()
 INCLUDE_ALL = ("mask", "omega", "gain", "coverage", "neighbours")
 #: Width of the query copy kept for the debug view.
 DEBUG_IMAGE_WIDTH = 480
+#: The rules POST /segment refuses a schema-valid request by.
+REFUSALS = (
+    Refusal(422, "invalid_parameter", "lat without lon, or lon without lat"),
+    Refusal(422, "invalid_parameter", "include names a part other than " + ", ".join(INCLUDE_ALL)),
+    Refusal(
+        422,
+        "invalid_parameter",
+        "method is not one this deployment offers (the product's, and those of METHOD_MODULES)",
+    ),
+    K_AND_L,
+    Refusal(422, "too_small", f"an image side shorter than MIN_SIDE pixels ({default('min_side')} unless set)"),
+    Refusal(413, "too_many_pixels", f"an image of more than MAX_PIXELS pixels ({default('max_pixels')} unless set)"),
+    Refusal(
+        413, "body_too_large", f"a body of more than MAX_BODY_BYTES bytes ({default('max_body_bytes')} unless set)"
+    ),
+    Refusal(
+        415, "unsupported_format", f"bytes that are not an image of an accepted format (FORMATS: {default('formats')})"
+    ),
+    Refusal(400, "corrupt", "a truncated or undecodable PNG or JPEG"),
+    Refusal(400, "bad_multipart", "a multipart body that cannot be parsed"),
+)
 #: The raw image bodies the endpoint takes, and the multipart form with a field "image".
 BODY = {
+    **refusals_extra(*REFUSALS),
     "requestBody": {
         "required": True,
+        "description": f"one image ({default('formats')}: FORMATS), each side at least MIN_SIDE "
+        f"({default('min_side')}) pixels and at most MAX_PIXELS ({default('max_pixels')}) pixels in all, the body "
+        f"at most MAX_BODY_BYTES ({default('max_body_bytes')}) bytes",
         "content": {
             "image/png": {"schema": {"type": "string", "format": "binary"}},
             "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
@@ -48,7 +77,7 @@ BODY = {
                 }
             },
         },
-    }
+    },
 }
 
 
@@ -65,7 +94,9 @@ def _small_jpeg(img: np.ndarray) -> bytes:
 @router.post(
     "/segment",
     response_model=SegmentResponse,
-    responses={**ERRORS, 200: {"content": {"image/png": {}}, "description": "the result (JSON, or the mask as PNG)"}},
+    responses=responses_for(
+        *REFUSALS, extra={200: {"content": {"image/png": {}}, "description": "the result (JSON, or the mask as PNG)"}}
+    ),
     openapi_extra=BODY,
     summary="Segment the road in one image with similar place priors",
 )
