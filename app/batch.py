@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
+from typing import IO, Any
 
 import numpy as np
 
 from app import imaging
-from app.errors import UserError
+from app.errors import EXIT_SOME_REFUSED, UserError
 from app.models.runtime import Execution
 from app.progress import Progress
 
@@ -29,7 +31,13 @@ def _inputs(items: list[str]) -> list[Path]:
     return out
 
 
+#: ``segment --index`` writes each frame's answer here, one JSON object a line.
+ANSWERS = "answers.jsonl"
+
+
 def segment_paths(args: argparse.Namespace) -> int:
+    """Masks for every image (255 = road); with ``--index`` also each frame's answer as a JSON line, and with
+    ``--overlay`` pictures to look at. 0 when every image was written, EXIT_SOME_REFUSED when some were refused."""
     files = _inputs(args.inputs)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -50,28 +58,61 @@ def segment_paths(args: argparse.Namespace) -> int:
         seg = get_segmenter(args.segmenter, args.weights_dir, args.threads, execution=Execution.of(args))
     failed = 0
     bs = max(1, args.batch_size)
-    with Progress(len(files), "segmenting") as bar:
-        for start in range(0, len(files), bs):
-            chunk = files[start : start + bs]
-            images = []
-            for f in chunk:
-                try:
-                    images.append((f, imaging.decode(f)))
-                except imaging.ImageError as e:
-                    print(f"skipped {f}: {e}", file=sys.stderr)
-                    failed += 1
-            masks: list[np.ndarray] = []
-            if engine is not None:
-                for _, img in images:
-                    _, res = engine.query(img, method=method, k=k, l=l)
-                    masks.append(res.road_mask)
-            elif seg is not None and images:
-                for lg in seg.logits_batch([im for _, im in images]):
-                    masks.append(lg.argmax(0) == seg.road_class)
-            for (f, img), mask in zip(images, masks, strict=True):
-                (out / f"{f.stem}.png").write_bytes(imaging.mask_png(mask))
-                if args.overlay:
-                    (out / f"{f.stem}_overlay.png").write_bytes(imaging.encode_png(imaging.overlay(img, mask)))
-            bar.update(len(chunk))
-    print(f"wrote {len(files) - failed} masks to {out}" + (f" ({failed} skipped)" if failed else ""))
-    return 1 if failed == len(files) else 0
+    answers = (out / ANSWERS).open("w") if engine is not None else None
+    try:
+        with Progress(len(files), "segmenting") as bar:
+            for start in range(0, len(files), bs):
+                chunk = files[start : start + bs]
+                images = []
+                for f in chunk:
+                    try:
+                        images.append((f, imaging.decode(f)))
+                    except imaging.ImageError as e:
+                        print(f"skipped {f}: {e}", file=sys.stderr)
+                        failed += 1
+                if engine is not None and answers is not None:
+                    for f, img in images:
+                        _answer(engine, f, img, method, k, l, out, args.overlay, answers)
+                elif seg is not None and images:
+                    for (f, img), lg in zip(images, seg.logits_batch([im for _, im in images]), strict=True):
+                        _write_mask(out, f, img, lg.argmax(0) == seg.road_class, args.overlay)
+                bar.update(len(chunk))
+    finally:
+        if answers is not None:
+            answers.close()
+    written = len(files) - failed
+    also = f", their answers to {out / ANSWERS}" if engine is not None else ""
+    print(f"wrote {written} masks to {out}{also}" + (f" ({failed} of {len(files)} refused)" if failed else ""))
+    if failed:
+        print(f"simplace: {failed} of {len(files)} inputs were refused (listed above)", file=sys.stderr)
+        return EXIT_SOME_REFUSED
+    return 0
+
+
+def _write_mask(out: Path, f: Path, img: np.ndarray, mask: np.ndarray, overlay: bool) -> None:
+    (out / f"{f.stem}.png").write_bytes(imaging.mask_png(mask))
+    if overlay:
+        (out / f"{f.stem}_overlay.png").write_bytes(imaging.encode_png(imaging.overlay(img, mask)))
+
+
+def _answer(engine: Any, f: Path, img: np.ndarray, method: str, k: int, l: int, out: Path, overlay: bool,
+            answers: IO[str]) -> None:  # fmt: skip
+    """One frame through the engine: its mask, its answer's JSON line, and with ``overlay`` the debug view's
+    pictures (the fused road over the image, the template's road over it, the prior's weight)."""
+    from app.answer import answer_fields
+
+    a = engine.analyse(img, k, l)
+    r = engine.apply(a, method)
+    _write_mask(out, f, img, r.road_mask, overlay)
+    h, w = img.shape[:2]
+    line = {"file": str(f), "image": {"width": w, "height": h}, "road_fraction": round(float(r.road_mask.mean()), 6),
+            **answer_fields(engine, a, r, method, k)}  # fmt: skip
+    answers.write(json.dumps(line) + "\n")
+    if not overlay:
+        return
+    template = r.template_road_mask()
+    if template is not None:
+        (out / f"{f.stem}_template.png").write_bytes(imaging.encode_png(imaging.overlay(img, template)))
+    weight = r.prior_weight_map()
+    if weight is not None:
+        (out / f"{f.stem}_weight.png").write_bytes(imaging.weight_png(weight))

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from app.defaults import DEFAULT_DESCRIPTOR, DEFAULT_SEGMENTER
 from app.execution import DEFAULT_PRECISION, DEFAULT_PRIORS, PRECISIONS, PRIORS_BACKENDS, RUNTIMES
 
 
@@ -163,8 +164,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("inputs", nargs="+", help="image files or folders")
     s.add_argument("--segmenter", default=None, help="registry name or TorchScript/ONNX file (default: the index's)")
     s.add_argument("-o", "--out", required=True, type=Path, help="output folder")
-    s.add_argument("--overlay", action="store_true", help="also write a colour overlay per image")
-    s.add_argument("--index", type=Path, help="apply similar place priors from this index")
+    s.add_argument("--overlay", action="store_true",
+                   help="also write the road over each image (NAME_overlay.png); with --index also the template's "
+                   "road over it (NAME_template.png) and the prior's weight, white = the prior alone "
+                   "(NAME_weight.png)")  # fmt: skip
+    s.add_argument("--index", type=Path,
+                   help="apply similar place priors from this index, and write each frame's answer (the service's, "
+                   "without the mask) to OUT/answers.jsonl")  # fmt: skip
     s.add_argument("--method", default=None, help="fusion method with --index (default: the product's)")
     s.add_argument("--k", type=int, default=None, help="references averaged into the template (default: 5)")
     s.add_argument("--l", type=int, default=None, help="references retrieved for the statistics (default: 20)")
@@ -185,8 +191,10 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="regex whose first group gives a place id from the file name (default: CamVid's prefix)",
     )
-    b.add_argument("--segmenter", required=True, help="registry name or TorchScript/ONNX file")
-    b.add_argument("--descriptor", default="thumbnail", help="thumbnail, encoder-grid or a TorchScript file")
+    b.add_argument("--segmenter", default=DEFAULT_SEGMENTER,
+                   help=f"registry name or TorchScript/ONNX file (default: {DEFAULT_SEGMENTER})")  # fmt: skip
+    b.add_argument("--descriptor", default=DEFAULT_DESCRIPTOR,
+                   help=f"thumbnail, encoder-grid or a TorchScript file (default: {DEFAULT_DESCRIPTOR})")  # fmt: skip
     b.add_argument(
         "--out",
         required=True,
@@ -351,6 +359,23 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # the reader left (`simplace models | head`): stop quietly, as other tools do
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit's flush cannot fail again
         return 141
+    finally:
+        _finish_background()
+
+
+def _finish_background() -> None:
+    """Wait for work a command started in the background (an export for a new input shape) before the
+    interpreter shuts down under it, which aborts the process (status 134). A second Ctrl-C gives up on it."""
+    runtime = sys.modules.get("app.models.runtime")  # not imported: nothing was started
+    if runtime is None:
+        return
+    try:
+        runtime.finish_background(say=lambda what: print(f"simplace: {what}", file=sys.stderr))
+    except KeyboardInterrupt:
+        print("simplace: interrupted while an export finished; it is left unfinished", file=sys.stderr)
+        sys.stderr.flush()
+        sys.stdout.flush()
+        os._exit(130)  # without the interpreter's shutdown, which the running export would abort
 
 
 if __name__ == "__main__":

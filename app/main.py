@@ -276,6 +276,21 @@ def serve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    # uvicorn drains on SIGTERM, then raises the signal again under the handler it found: this one, so that a
+    # stop asked for ends the process with status 0 once drained (and before the start, at once), not by the signal
+    previous = signal.signal(signal.SIGTERM, _stop_asked)
+    try:
+        _run_uvicorn(uvicorn, s)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return 0
+
+
+def _stop_asked(signum: int, frame: object) -> None:
+    raise SystemExit(0)
+
+
+def _run_uvicorn(uvicorn: Any, s: Settings) -> None:
     uvicorn.run(
         "app.main:create_app",
         factory=True,
@@ -290,7 +305,6 @@ def serve(args: argparse.Namespace) -> int:
         log_level=s.log_level,
         access_log=False,
     )
-    return 0
 
 
 __all__ = ["PRODUCT", "create_app", "serve"]

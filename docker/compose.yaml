@@ -8,8 +8,9 @@ services:
       context: ..
       dockerfile: docker/Dockerfile
     image: simplace:latest
-    command: ["index", "build", "--images", "/references", "--segmenter", "${SIMPLACE_SEGMENTER:-espnetv2-s2.0-cityscapes}",
-              "--descriptor", "thumbnail", "--out", "/index/current", "--if-missing"]
+    # the product's default network and descriptor (app/defaults.py), as the README's default index; add
+    # "--segmenter", "NAME" and "--descriptor", "NAME" here for others
+    command: ["index", "build", "--images", "/references", "--out", "/index/current", "--if-missing"]
     environment:
       SIMPLACE_WEIGHTS_DIR: /weights
     volumes:

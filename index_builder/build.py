@@ -27,7 +27,8 @@ from app import imaging
 from app.core.baselines import class_mean_logits, gt_pseudo_logits
 from app.core.calibrated import DEFAULT_ALPHA, can_reach
 from app.core.fusion import resize_logits
-from app.errors import UserError
+from app.defaults import DEFAULT_DESCRIPTOR
+from app.errors import EXIT_SOME_REFUSED, UserError
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import get_segmenter
 from app.models.runtime import EAGER, Execution
@@ -229,7 +230,7 @@ def build_index(
     images: Path,
     out: Path,
     segmenter: str,
-    descriptor: str = "thumbnail",
+    descriptor: str = DEFAULT_DESCRIPTOR,
     labels: Path | None = None,
     meta: Path | None = None,
     place_pattern: str | None = None,
@@ -570,6 +571,16 @@ def info(path: Path) -> dict[str, Any]:
     }
 
 
+def refused(count: int, total: int, what: str) -> int:
+    """The exit status of a command that wrote its output: 0, or EXIT_SOME_REFUSED saying how many inputs it
+    refused (each is named in the manifest's ``skipped``, with why)."""
+    if not count:
+        return 0
+    print(f"simplace: {count} of {total} {what} were refused (unreadable or not images; the manifest's "
+          "skipped lists each with why)", file=sys.stderr)  # fmt: skip
+    return EXIT_SOME_REFUSED
+
+
 def main(args: argparse.Namespace) -> int:
     cmd = args.index_command
     if cmd == "build":
@@ -615,7 +626,7 @@ def main(args: argparse.Namespace) -> int:
                 "calibration (`simplace index calibrate`), every answer is the network's own",
                 file=sys.stderr,
             )
-        return 0
+        return refused(summary["skipped"], summary["skipped"] + summary["references"], "images")
     if cmd == "info":
         summary = info(args.index)
         if args.json:

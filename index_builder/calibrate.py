@@ -45,7 +45,7 @@ from app.store.format import window_entry
 from app.store.locks import writer_lock
 from app.store.reader import ReferenceIndex
 from app.store.writer import write_camera_calibration
-from index_builder.build import scan_sources
+from index_builder.build import refused, scan_sources
 from index_builder.rows import downsample_logits
 from index_builder.statistics import (
     CALIBRATION_K,
@@ -194,4 +194,4 @@ def main(args: argparse.Namespace) -> int:
                      args.threads, wait_s=args.wait)  # fmt: skip
     print(f"{args.index}: calibrated on {info['images']} frames of {info['image_size'][1]}x{info['image_size'][0]} "
           f"({info['name']}); reload the service (SIGHUP) to use it")  # fmt: skip
-    return 0
+    return refused(int(info["skipped"]), int(info["skipped"]) + int(info["images"]), "frames")

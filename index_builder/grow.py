@@ -38,6 +38,7 @@ from app.store.format import (
     current_version,
     descriptor_sha256,
     is_versioned,
+    read_manifest,
     version_dir,
 )
 from app.store.locks import writer_lock
@@ -59,6 +60,7 @@ from index_builder.build import (
     EngineOptions,
     manifest_extra,
     publish,
+    refused,
     run_local,
     scan_sources,
     statistics_arrays,
@@ -487,7 +489,11 @@ def main(args: argparse.Namespace) -> int:
             wait_s=args.wait,
         )
         _print_current(root)
-        return 0
+        made = read_manifest(root)
+        parent = made["version"].get("parent")
+        before = read_manifest(version_dir(root, parent))["counts"]["skipped"] if parent in version_numbers(root) else 0
+        new_refused = made["counts"]["skipped"] - before
+        return refused(new_refused, made["version"].get("added", 0) + new_refused, "new images")
     if cmd == "remove":
         root = remove_references(
             args.index, args.places or (), args.references or (), keep_versions=args.keep_versions, wait_s=args.wait

@@ -50,10 +50,15 @@ A=("$ASSETS"/camvid/train/0006R0_*.png); B=("$ASSETS"/camvid/train/0016E5_*.png)
 for f in "${A[@]:0:4}" "${B[@]:0:4}"; do
   ln -s "$f" "$W/refs/"
 done
-.venv/bin/simplace index build --images "$W/refs" --segmenter espnetv2-s0.5-cityscapes --descriptor thumbnail \
+.venv/bin/simplace index build --images "$W/refs" --segmenter espnetv2-s0.5-cityscapes \
   --out "$W/my-index" --weights-dir "$ASSETS/weights" || fail "simplace index build"
 .venv/bin/simplace index info "$W/my-index" >/dev/null || fail "simplace index info"
 .venv/bin/simplace index verify "$W/my-index" || fail "simplace index verify"
+.venv/bin/simplace index verify "$W/my-index" --deep --sample 3 --weights-dir "$ASSETS/weights" \
+  || fail "simplace index verify --deep"
+.venv/bin/simplace segment "${A[@]:5:2}" --index "$W/my-index" -o "$W/out" --overlay --k 3 --l 6 \
+  --weights-dir "$ASSETS/weights" || fail "simplace segment --index"
+[ "$(wc -l < "$W/out/answers.jsonl")" = 2 ] || fail "segment --index wrote $(wc -l < "$W/out/answers.jsonl") answers, not 2"
 # your own camera: 20 of its ordinary frames calibrate the index's tests
 mkdir -p "$W/fleet-frames"
 for f in "${FRAMES[@]:0:20}"; do ln -s "$f" "$W/fleet-frames/"; done

@@ -25,8 +25,8 @@ if [ ! -f "$INDEX/CURRENT" ] && [ ! -f "$INDEX/manifest.json" ]; then
     exit 2
   fi
   .venv/bin/python -m benchmarks.accuracy.prepare "$ASSETS" .cache/data
-  .venv/bin/simplace index build --images .cache/data/refs --segmenter espnetv2-s2.0-cityscapes \
-    --descriptor encoder-grid --weights-dir "$ASSETS/weights" --out "$INDEX"
+  # the product's default network and descriptor (app/defaults.py), as the container's index
+  .venv/bin/simplace index build --images .cache/data/refs --weights-dir "$ASSETS/weights" --out "$INDEX"
 fi
 export SIMPLACE_WEIGHTS_DIR=${SIMPLACE_WEIGHTS_DIR:-$ASSETS/weights}
 if [ -z "${SIMPLACE_API_KEYS:-}${SIMPLACE_API_KEYS_FILE:-}" ] && [ "${SIMPLACE_AUTH:-on}" != "off" ]; then

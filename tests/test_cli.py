@@ -25,8 +25,8 @@ def test_segment_writes_masks_and_overlays(tmp_path: Path) -> None:
     (imgs / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
     out = tmp_path / "out"
     r = run("segment", str(imgs), "--segmenter", str(net), "-o", str(out), "--overlay")
-    assert r.returncode == 0, r.stderr
-    assert "skipped" in r.stderr and "broken.png" in r.stderr
+    assert r.returncode == 3, r.stderr  # done, but an input was refused
+    assert "skipped" in r.stderr and "broken.png" in r.stderr and "1 of 4 inputs were refused" in r.stderr
     for i in range(3):
         mask = np.asarray(Image.open(out / f"q_{i:04d}.png"))
         assert mask.shape == (60, 80) and set(np.unique(mask)) <= {0, 255} and (mask == 255).mean() > 0.05

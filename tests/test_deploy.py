@@ -68,3 +68,20 @@ def test_compose_builds_then_serves() -> None:
     assert index["command"][:2] == ["index", "build"] and "--if-missing" in index["command"]
     assert api["restart"] == "unless-stopped" and "readyz" in " ".join(api["healthcheck"]["test"])
     assert any(v.endswith(":/index:ro") for v in api["volumes"])
+
+
+def test_the_container_and_the_readmes_default_index_are_built_alike() -> None:
+    """One default: the compose file's index and scripts/serve-default.sh's take the network and the descriptor
+    from `index build`'s defaults (app/defaults.py), so they cannot drift apart again."""
+    from app.cli import build_parser
+    from app.defaults import DEFAULT_DESCRIPTOR, DEFAULT_SEGMENTER
+
+    command = yaml.safe_load((DOCKER / "compose.yaml").read_text())["services"]["index"]["command"]
+    script = (DOCKER.parent / "scripts" / "serve-default.sh").read_text()
+    build = re.search(r"simplace index build[^\n]*", script)
+    assert build is not None
+    for flag in ("--descriptor", "--segmenter"):
+        assert flag not in command and flag not in build.group(0)
+    args = build_parser().parse_args(["index", "build", "--images", "x", "--out", "y"])
+    assert (args.segmenter, args.descriptor) == (DEFAULT_SEGMENTER, DEFAULT_DESCRIPTOR) == (
+        "espnetv2-s2.0-cityscapes", "encoder-grid")  # fmt: skip

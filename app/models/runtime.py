@@ -31,6 +31,7 @@ import os
 import queue
 import tempfile
 import threading
+import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -76,6 +77,52 @@ EXPORT_AFTER = 3
 #: One export at a time per process: torch.export's tracing modes are process-wide state, and two exports
 #: in two threads break each other.
 _EXPORTING = threading.Lock()
+#: Exports running in the background. They are native work that cannot be cancelled: a process must wait for
+#: them before its interpreter shuts down, or the exporter's threads are torn down under it and the process
+#: aborts ("terminate called without an active exception", status 134). The threads are not daemons, so the
+#: interpreter waits for them in any case; ``finish_background`` waits saying so, as commands do at exit.
+_BACKGROUND: set[threading.Thread] = set()
+_BACKGROUND_GUARD = threading.Lock()
+#: The ONNX exporter's own notices (torchvision's operators it skips, and the like): nothing a user can act
+#: on. Moved to the debug level of this module's log instead of the console.
+QUIET_LOGGERS = ("torch.onnx", "torch.onnx._internal.exporter._registration", "onnxscript")
+
+
+class _ToDebug(logging.Filter):
+    """Passes a third-party record on as one DEBUG line of ours and keeps it off the console."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno < logging.ERROR:
+            log.debug("%s: %s", record.name, record.getMessage())
+            return False
+        return True
+
+
+_QUIET = _ToDebug()
+for _name in QUIET_LOGGERS:
+    logging.getLogger(_name).addFilter(_QUIET)
+
+
+def background_work() -> list[str]:
+    """The names of the exports still running in the background."""
+    with _BACKGROUND_GUARD:
+        return sorted(t.name for t in _BACKGROUND if t.is_alive())
+
+
+def finish_background(say: Callable[[str], None] | None = None, timeout_s: float | None = None) -> bool:
+    """Wait for the background exports (each finishes in 5-25 s and is kept for later runs); True where none
+    is left running. ``say`` is told once what is waited for."""
+    with _BACKGROUND_GUARD:
+        running = [t for t in _BACKGROUND if t.is_alive()]
+    if not running:
+        return True
+    if say is not None:
+        names = ", ".join(t.name.removeprefix("onnx-export-") for t in running)
+        say(f"finishing the runtime's export for input {names} (kept for later runs; seconds each)")
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    for t in running:
+        t.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+    return not any(t.is_alive() for t in running)
 
 
 @dataclass(frozen=True)
@@ -302,7 +349,8 @@ class ExportedForward:
     def _export_later(self, shape: tuple[int, int]) -> None:
         with self._lock:
             self._seen[shape] = seen = self._seen.get(shape, 0) + 1
-            if seen < EXPORT_AFTER or shape in self._pending or shape in self._failed:
+            cached = seen == 1 and self.path_for(shape).is_file()  # an earlier run's export: loaded at once
+            if (seen < EXPORT_AFTER and not cached) or shape in self._pending or shape in self._failed:
                 return
             if len(self._sessions) >= MAX_SHAPES:
                 return
@@ -314,8 +362,13 @@ class ExportedForward:
             finally:
                 with self._lock:
                     self._pending.discard(shape)
+                with _BACKGROUND_GUARD:
+                    _BACKGROUND.discard(threading.current_thread())
 
-        threading.Thread(target=work, name=f"onnx-export-{shape[0]}x{shape[1]}", daemon=True).start()
+        thread = threading.Thread(target=work, name=f"onnx-export-{shape[0]}x{shape[1]}")
+        with _BACKGROUND_GUARD:
+            _BACKGROUND.add(thread)
+        thread.start()
 
     def _load_or_export(self, shape: tuple[int, int]) -> Session:
         path = self.path_for(shape)

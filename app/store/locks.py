@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from app.errors import EXIT_BUSY
 from app.store.format import SERVING, StoreError, write_json_atomic
 
 LOCK_FILE = "writer.lock"
@@ -57,7 +58,7 @@ class WriterBusy(StoreError):
     """Another writer holds the index's lock (exit status 75, EX_TEMPFAIL: try again later)."""
 
     code = "index_busy"
-    exit_status = 75
+    exit_status = EXIT_BUSY
 
     def __init__(self, message: str, holder: dict[str, Any]) -> None:
         super().__init__(message)

@@ -3,10 +3,10 @@
 from dataclasses import dataclass
 from typing import Annotated, Any
 
-import numpy as np
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from app.answer import neighbours_out
 from app.api.errors import ApiError
 from app.api.schemas import ErrorResponse, NeighbourOut
 from app.api.service import Service
@@ -123,29 +123,6 @@ def k_and_l(settings: Settings, k: int | None, l: int | None, references: int) -
     return kk, ll
 
 
-def by_name(names: list[str], values: np.ndarray | None) -> dict[str, float] | None:
-    """A per-class vector as the API shows it, by class name."""
-    if values is None:
-        return None
-    return {n: round(float(v), 6) for n, v in zip(names, values, strict=True)}
-
-
 def neighbour_out(engine: Engine, ns: list[Neighbour], k: int, base_url: str) -> list[NeighbourOut]:
-    """The neighbours as the API shows them; links start with ``base_url`` ("" for relative paths)."""
-    road = engine.road
-    thumbs = engine.index.thumbnails is not None
-    # ids name this version's references: the link says which, so that it never shows another version's
-    pinned = "" if engine.index.version is None else f"?version={engine.index.version}"
-    return [
-        NeighbourOut(
-            rank=i + 1,
-            id=n.id,
-            name=n.name,
-            place=n.place,
-            similarity=round(n.similarity, 6),
-            in_template=i < k,
-            road_coverage=round(float(engine.index.coverage[n.id, road]), 6),
-            thumbnail=f"{base_url}/references/{n.id}/thumbnail{pinned}" if thumbs else None,
-        )
-        for i, n in enumerate(ns)
-    ]
+    """The neighbours as the API shows them (``app.answer.neighbours_out`` as schema values)."""
+    return [NeighbourOut(**n) for n in neighbours_out(engine, ns, k, base_url)]

@@ -4,6 +4,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query
 
+from app.answer import by_name
 from app.api.errors import ApiError
 from app.api.routes.common import (
     K_AND_L,
@@ -13,7 +14,6 @@ from app.api.routes.common import (
     Refusal,
     ServiceDep,
     SettingsDep,
-    by_name,
     k_and_l,
     neighbour_out,
     refusals_extra,

@@ -8,6 +8,7 @@ import numpy as np
 from fastapi import APIRouter, Query, Request, Response
 
 from app import imaging
+from app.answer import answer_fields
 from app.api import rle
 from app.api.errors import ApiError
 from app.api.routes.common import (
@@ -18,10 +19,8 @@ from app.api.routes.common import (
     Refusal,
     ServiceDep,
     SettingsDep,
-    by_name,
     default,
     k_and_l,
-    neighbour_out,
     refusals_extra,
     responses_for,
 )
@@ -170,42 +169,12 @@ async def segment(
             png = imaging.mask_png(road) if format == "png" else None
             mask = rle.encode(road)
             t["encode"] = (time.perf_counter() - t1) * 1e3
-            names = engine.index.class_names
-            cov = None
-            if r.coverage_k is not None:
-                cov = {
-                    "query": by_name(
-                        names, r.coverage_query if r.coverage_query is not None else engine.query_coverage(a)
-                    ),
-                    "top_k": by_name(names, r.coverage_k),
-                    "top_l": by_name(names, r.coverage_l),
-                }
             fields: dict[str, Any] = {
                 "request_id": rid,
-                "road_class": names[engine.road],
                 "image": {"width": width, "height": height},
-                "method": meth,
-                "k": kk,
-                "l": a.l,
                 "mask": {"encoding": "coco_rle", **mask, "road_fraction": round(float(road.mean()), 6)},
-                "omega": by_name(names, r.omega),
-                "gain": by_name(names, r.gain),
-                "coverage": cov,
-                "neighbours": neighbour_out(engine, a.neighbours, kk, links),
-                "model": {
-                    "segmenter": engine.segmenter.name,
-                    "weights_sha256": engine.segmenter.weights_sha256,
-                    "descriptor": engine.descriptor.name,
-                },
-                "index": {
-                    "version": engine.index.version,
-                    "manifest_sha256": engine.index.identity["manifest_sha256"],
-                    "references": len(engine.index),
-                    "created": engine.index.manifest["created"],
-                },
+                **answer_fields(engine, a, r, meth, kk, links),
                 "debug_url": f"{links}/debug/{rid}",
-                "evidence": {k_: round(float(v), 6) for k_, v in r.extra.items()} or None,
-                "reference_domain": engine.reference_domain(a).to_dict(),
             }
 
             def pictures() -> dict[str, bytes]:

@@ -1,0 +1,11 @@
+"""The product's defaults that commands name before anything heavy is imported (``simplace --help`` stays
+instant): the network and the descriptor of the default index. One home: the README's default index
+(scripts/serve-default.sh), the container's (docker/compose.yaml) and `index build` all take them from here."""
+
+from __future__ import annotations
+
+#: The network of the default index (ESPNetv2 s2.0, Cityscapes' classes).
+DEFAULT_SEGMENTER = "espnetv2-s2.0-cityscapes"
+#: The product's descriptor: measured the better of the two with ESPNetv2 s2.0 on real dusk and on the wide
+#: camera's own frames (docs/RESULTS.md); `index build --descriptor thumbnail` keeps the other.
+DEFAULT_DESCRIPTOR = "encoder-grid"
