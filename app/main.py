@@ -146,6 +146,7 @@ def create_app(settings: Settings | None = None, engine_factory: EngineFactory |
         _chain_signal(signal.SIGTERM, on_term)
         _chain_signal(signal.SIGHUP, on_hup)
         await loop.run_in_executor(None, service.start)
+        await _say_where_records_are(service)
         watcher = asyncio.create_task(_watch(service)) if s.index_watch_s > 0 else None
         try:
             yield
@@ -154,6 +155,7 @@ def create_app(settings: Settings | None = None, engine_factory: EngineFactory |
                 watcher.cancel()
             service.draining = True
             await loop.run_in_executor(None, service.shutdown)
+            await service.records.close()
 
     app = FastAPI(
         title="simplace",
@@ -227,6 +229,17 @@ class RequestContext:
                         "timings_ms": state.get("timings"),
                     },
                 )
+
+
+async def _say_where_records_are(service: Service) -> None:
+    """The start-up line naming where answers' records are kept (and whether a shared store answers)."""
+    where = service.records.describe()
+    ping = getattr(service.records, "ping", None)
+    if ping is not None and not await ping():
+        log.warning("request records: the shared store does not answer; answers go out, their records are lost "
+                    "until it does", extra=where)  # fmt: skip
+        return
+    log.info("request records", extra=where)
 
 
 async def _watch(service: Service) -> None:

@@ -162,6 +162,12 @@ class Settings(BaseSettings):
         "2048 beyond 3e5 references; nprobe 128); trades search time for fidelity (RESULTS.md, scale)",
     )
     request_cache: int = Field(256, ge=1, description="recent /segment results kept for /neighbours and /debug")
+    records: str = Field(
+        "memory",
+        description="where recent answers are kept for /neighbours, /requests and /debug: memory (this process, "
+        "the last REQUEST_CACHE), or a redis:// URL that several replicas share (their links then work on any)",
+    )
+    record_ttl_s: float = Field(900.0, gt=0, description="how long a shared record (RECORDS=redis://) is kept")
     index_watch_s: float = Field(
         0.0, ge=0, description="poll the index path for a new index every N s (0: SIGHUP only)"
     )
@@ -169,6 +175,14 @@ class Settings(BaseSettings):
     # logging
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
     drain_timeout_s: float = Field(25.0, ge=0, description="longest wait for in-flight requests on SIGTERM")
+
+    @field_validator("records")
+    @classmethod
+    def _records(cls, v: str) -> str:
+        v = v.strip()
+        if v != "memory" and not v.startswith(("redis://", "rediss://", "unix://")):
+            raise ValueError(f"records must be memory or a redis://host:port/db URL, got {v!r}")
+        return v
 
     @field_validator("batch_max")
     @classmethod

@@ -1,6 +1,7 @@
-# Build an index from a folder of reference images, then serve it.
+# Build an index from a folder of reference images, then serve it: three replicas (SIMPLACE_REPLICAS) behind
+# HAProxy (docker/haproxy.cfg, health-checked on /readyz) sharing their request records in Redis.
 #   REFERENCES_DIR=/path/to/day/images WEIGHTS_DIR=/path/to/weights docker compose -f docker/compose.yaml up
-# API keys: one per line in docker/api_keys.txt (not committed).
+# API keys: one per line in docker/api_keys.txt (not committed). The service answers on SIMPLACE_PORT (8000).
 name: simplace
 services:
   index:
@@ -23,13 +24,18 @@ services:
     depends_on:
       index:
         condition: service_completed_successfully
+      redis:
+        condition: service_started
     command: ["serve", "--index", "/index/current"]
+    deploy:
+      replicas: ${SIMPLACE_REPLICAS:-3}
     environment:
       SIMPLACE_API_KEYS_FILE: /run/secrets/api_keys
       SIMPLACE_WEIGHTS_DIR: /weights
       SIMPLACE_MAX_CONCURRENCY: "2"
-    ports:
-      - "${SIMPLACE_PORT:-8000}:8000"
+      # the multi-replica settings: records every replica reads, and each replica follows a new index version
+      SIMPLACE_RECORDS: redis://redis:6379/0
+      SIMPLACE_INDEX_WATCH_S: "5"
     volumes:
       - "${WEIGHTS_DIR:-./weights}:/weights:ro"
       - index:/index:ro
@@ -42,6 +48,20 @@ services:
       start_period: 120s
       retries: 3
     stop_grace_period: 35s
+    restart: unless-stopped
+  redis:
+    image: redis:7-alpine
+    # nothing on disk (records are a debugging aid that lives RECORD_TTL_S), memory bounded, oldest first out
+    command: ["redis-server", "--save", "", "--appendonly", "no", "--maxmemory", "256mb",
+              "--maxmemory-policy", "volatile-ttl"]
+    restart: unless-stopped
+  lb:
+    image: haproxy:2.8
+    depends_on: [api]
+    ports:
+      - "${SIMPLACE_PORT:-8000}:8000"
+    volumes:
+      - ./haproxy.cfg:/usr/local/etc/haproxy/haproxy.cfg:ro
     restart: unless-stopped
 volumes:
   index: {}

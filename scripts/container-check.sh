@@ -98,3 +98,78 @@ code=$(curl -sS -o /dev/null -w '%{http_code}' -H "Content-Type: image/png" --da
 [ "$($P inspect simplace-check --format '{{.Config.User}}')" = simplace ] || fail "the container does not run as simplace"
 $P stop -t 30 simplace-check >/dev/null
 echo "CONTAINER CHECK PASSED"
+
+# Three replicas of the image behind a real HAProxy (health-checked on /readyz), sharing their request records in
+# a real Redis: the links of every answer work through the balancer and on each replica, and a replica killed
+# is taken out of the rotation. (compose.yaml's redis and haproxy images cannot be pulled here: the same
+# servers run from Debian's packages on the host.)
+if ! command -v haproxy >/dev/null || ! command -v redis-server >/dev/null; then
+  apt-get install -y -qq haproxy redis-server >/dev/null || fail "could not install haproxy and redis-server"
+fi
+RPORT=$(.venv/bin/python -c "import socket; s=socket.socket(); s.bind(('127.0.0.1', 0)); print(s.getsockname()[1])")
+redis-server --port "$RPORT" --bind 127.0.0.1 --save "" --appendonly no --maxmemory 64mb \
+  --maxmemory-policy volatile-ttl --daemonize yes --pidfile "$W/redis.pid" >/dev/null
+PORTS=()
+for i in 1 2 3; do
+  p=$(.venv/bin/python -c "import socket; s=socket.socket(); s.bind(('127.0.0.1', 0)); print(s.getsockname()[1])")
+  PORTS+=("$p")
+  $P run -d --name "simplace-replica-$i" --network=host -v "$W/index:/index:ro" -v "$ASSETS/weights:/weights:ro" \
+    -e SIMPLACE_PORT="$p" -e SIMPLACE_API_KEYS="$KEY" -e SIMPLACE_K=3 -e SIMPLACE_L=6 \
+    -e SIMPLACE_RECORDS="redis://127.0.0.1:$RPORT/0" -e SIMPLACE_INDEX_WATCH_S=2 localhost/simplace:check >/dev/null
+done
+cleanup_replicas() {
+  for i in 1 2 3; do $P rm -f "simplace-replica-$i" >/dev/null 2>&1 || true; done
+  [ -f "$W/redis.pid" ] && kill "$(cat "$W/redis.pid")" 2>/dev/null || true
+  cleanup
+}
+trap cleanup_replicas EXIT
+.venv/bin/python - "$W" "$KEY" "$QUERY" "$P" "${PORTS[@]}" <<'PY' || fail "the multi-replica check"
+import shlex, subprocess, sys, time
+from pathlib import Path
+import httpx
+sys.path.insert(0, "benchmarks/performance")
+from local_server import Balancer
+w, key, query, podman, ports = Path(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4], [int(p) for p in sys.argv[5:]]
+auth = {"Authorization": f"Bearer {key}"}
+for p in ports:
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"http://127.0.0.1:{p}/readyz", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        time.sleep(1)
+    else:
+        sys.exit(f"replica on {p} never ready")
+lb = Balancer(w, ports, inter_ms=1000, fall=2)
+try:
+    body = Path(query).read_bytes()
+    links = 0
+    for _ in range(3):
+        a = httpx.post(f"{lb.url}/segment", content=body, headers={**auth, "Content-Type": "image/png"}, timeout=60)
+        assert a.status_code == 200, a.text
+        answer = a.json()
+        rid = answer["request_id"]
+        paths = [f"/requests/{rid}", f"/neighbours?request_id={rid}", answer["debug_url"],
+                 f"/requests/{rid}/images/query.jpg"] + [n["thumbnail"] for n in answer["neighbours"]]
+        for path in paths:
+            for base in [lb.url] * 3 + [f"http://127.0.0.1:{p}" for p in ports]:
+                r = httpx.get(base + path, headers=auth, timeout=60)
+                assert r.status_code == 200, (base, path, r.status_code, r.text[:200])
+                links += 1
+    subprocess.run([*shlex.split(podman), "kill", "simplace-replica-3"], check=True, capture_output=True)
+    t0 = time.monotonic()
+    while lb.states().get("r2") != "DOWN" and time.monotonic() < t0 + 15:
+        time.sleep(0.1)
+    down_s = time.monotonic() - t0
+    assert lb.states().get("r2") == "DOWN", lb.states()
+    codes = [httpx.post(f"{lb.url}/segment", content=body, headers={**auth, "Content-Type": "image/png"},
+                        timeout=60).status_code for _ in range(6)]
+    assert codes == [200] * 6, codes
+    print(f"replicas: {links} links followed across 3 replicas, all 200; a killed replica out of the rotation "
+          f"after {down_s:.1f} s (checks every 1 s, 2 to fall); then 6 of 6 answered 200")
+finally:
+    lb.stop()
+PY
+echo "MULTI-REPLICA CHECK PASSED"

@@ -14,7 +14,10 @@ from pathlib import Path
 
 import httpx
 
+from benchmarks.performance.local_server import Balancer
 from tests.conftest import REPO
+
+__all__ = ["KEY", "Balancer", "RedisServer", "Server", "free_port"]
 
 KEY = "server-test-key"
 
@@ -81,3 +84,30 @@ class Server:
         text = log.read_text(errors="replace")
         log.unlink()  # the log is returned, not left in the temporary folder
         return text
+
+
+class RedisServer:
+    """A real redis-server on loopback, nothing saved to disk, its memory bounded as the deployment's is."""
+
+    def __init__(self, maxmemory: str = "64mb") -> None:
+        self.port = free_port()
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.proc = subprocess.Popen(
+            ["redis-server", "--port", str(self.port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no",
+             "--maxmemory", maxmemory, "--maxmemory-policy", "volatile-ttl", "--protected-mode", "yes"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", self.port), timeout=0.5) as s:
+                s.sendall(b"PING\r\n")
+                if s.recv(16).startswith(b"+PONG"):
+                    return
+            time.sleep(0.05)
+        self.stop()
+        raise RuntimeError("redis-server did not start")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(timeout=10)

@@ -210,12 +210,12 @@ def test_neighbours_of_a_request_and_of_a_reference(client: TestClient) -> None:
     thumb = client.get(body["neighbours"][0]["thumbnail"].replace("http://testserver", ""), headers=AUTH)
     assert thumb.status_code == 200 and thumb.headers["content-type"] == "image/jpeg"
     assert Image.open(io.BytesIO(thumb.content)).size[0] > 0
-    # the link names the version its id belongs to: one from another version is refused, never shown
+    # the link names the version its id belongs to: a version the index does not keep is not shown
     link = body["neighbours"][0]["thumbnail"].replace("http://testserver", "")
     assert link.endswith(f"/thumbnail?version={body['index_version']}") and body["index_version"] == 1
     stale = client.get(link.replace("?version=1", "?version=2"), headers=AUTH)
-    assert stale.status_code == 409 and stale.json()["error"]["code"] == "index_version_changed"
-    assert "now serves version 1" in stale.json()["error"]["message"]
+    assert stale.status_code == 404 and stale.json()["error"]["code"] == "not_found"
+    assert "version 2 of the index is no longer kept" in stale.json()["error"]["message"]
 
 
 @pytest.mark.parametrize(

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import re
+import shutil
+import subprocess
 from typing import Any
 
 import kubernetes_validate
@@ -85,3 +87,39 @@ def test_the_container_and_the_readmes_default_index_are_built_alike() -> None:
     args = build_parser().parse_args(["index", "build", "--images", "x", "--out", "y"])
     assert (args.segmenter, args.descriptor) == (DEFAULT_SEGMENTER, DEFAULT_DESCRIPTOR) == (
         "espnetv2-s2.0-cityscapes", "encoder-grid")  # fmt: skip
+
+
+def _named(kind: str, name: str) -> dict[str, Any]:
+    return next(d for d in manifests() if d["kind"] == kind and d["metadata"]["name"] == name)
+
+
+def test_the_manifests_share_records_and_keep_replicas_through_disruptions() -> None:
+    api = _named("Deployment", "simplace")["spec"]["template"]["spec"]["containers"][0]
+    env = {e["name"]: e["value"] for e in api["env"]}
+    redis_svc = _named("Service", "simplace-redis")
+    assert (
+        env["SIMPLACE_RECORDS"] == f"redis://{redis_svc['metadata']['name']}:{redis_svc['spec']['ports'][0]['port']}/0"
+    )
+    assert float(env["SIMPLACE_INDEX_WATCH_S"]) > 0  # every replica follows a new version by itself
+    redis = _named("Deployment", "simplace-redis")["spec"]["template"]["spec"]["containers"][0]
+    assert "--maxmemory" in redis["args"] and "volatile-ttl" in redis["args"]
+    pdb = _named("PodDisruptionBudget", "simplace")["spec"]
+    assert pdb["maxUnavailable"] == 1
+    assert pdb["selector"]["matchLabels"] == _named("Deployment", "simplace")["spec"]["selector"]["matchLabels"]
+
+
+def test_compose_runs_replicas_behind_a_health_checked_balancer() -> None:
+    doc = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    api, lb, redis = doc["services"]["api"], doc["services"]["lb"], doc["services"]["redis"]
+    assert api["deploy"]["replicas"] == "${SIMPLACE_REPLICAS:-3}" and "ports" not in api  # reached through lb only
+    assert api["environment"]["SIMPLACE_RECORDS"] == "redis://redis:6379/0"
+    assert "--maxmemory" in redis["command"]
+    assert any(v.startswith("./haproxy.cfg:") for v in lb["volumes"])
+    cfg = (DOCKER / "haproxy.cfg").read_text()
+    assert "option httpchk GET /readyz" in cfg and "server-template api" in cfg and "option redispatch" in cfg
+
+
+@pytest.mark.skipif(shutil.which("haproxy") is None, reason="haproxy is not installed (CI installs it)")
+def test_the_balancers_configuration_is_valid_haproxy() -> None:
+    done = subprocess.run(["haproxy", "-c", "-f", str(DOCKER / "haproxy.cfg")], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr

@@ -127,6 +127,11 @@ class VersionResponse(BaseModel):
         "1/alpha, 20 at 0.05, none can, and every answer is the network's own); index.calibration names the "
         "frames the tests were calibrated on"
     )
+    records: dict[str, object] = Field(
+        default_factory=dict,
+        description="where this replica keeps recent answers for their links (RECORDS): memory, or the redis store "
+        "that every replica shares",
+    )
 
 
 class HealthResponse(BaseModel):

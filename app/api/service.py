@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import asyncio
 import contextvars
-import hmac
 import logging
 import os
 import secrets
@@ -15,26 +14,29 @@ import threading
 from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+from numpy.typing import NDArray
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector
 
 from app.api.access import Admission, BodyHold, Keys
 from app.api.errors import ApiError
-from app.api.schemas import SegmentResponse
+from app.api.records import Recalled, Record, open_records
 from app.engine import Engine
 from app.settings import Settings
-from app.store.format import is_versioned, resolve_index
+from app.store.format import StoreError, is_versioned, resolve_index
 from app.store.locks import write_lease
+from app.store.reader import version_thumbnails
 
 log = logging.getLogger("simplace.service")
 #: Per request (set by the middleware): what the answer was computed with, for its X-Simplace-Index-Version.
 ANSWER_INFO: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("answer_info", default=None)
 T = TypeVar("T")
 
+#: Other index versions whose thumbnails are kept open for links pinned to them (a rollout needs one or two).
+KEPT_VERSIONS_OPEN = 4
 STAGE_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 EngineFactory = Callable[[Path], Engine]
 
@@ -67,21 +69,12 @@ class Metrics:
             "simplace_rejections", "Requests refused before any work", ["reason"], registry=self.registry
         )
         self.reloads = Counter("simplace_index_reloads", "Index reload attempts", ["outcome"], registry=self.registry)
-
-
-@dataclass
-class Record:
-    """A recent /segment result, kept for /neighbours and /debug; readable only with the same key."""
-
-    request_id: str
-    key_id: str
-    created: float
-    answer: SegmentResponse  # in full, whatever the request's include
-    # the query JPEG and the mask PNGs, encoded in the pool once the answer has gone out
-    pictures: Future[dict[str, bytes]]
-
-    async def images(self) -> dict[str, bytes]:
-        return await asyncio.wrap_future(self.pictures)
+        self.record_errors = Counter(
+            "simplace_record_store_errors",
+            "Request records the shared store did not take (write, pictures) or that were skipped while it was down",
+            ["op"],
+            registry=self.registry,
+        )
 
 
 def note_index_version(version: int | None) -> None:
@@ -111,8 +104,10 @@ class Service:
             settings.retry_after_s,
             lambda reason: self.metrics.rejections.labels(reason).inc(),
         )
-        self.cache: OrderedDict[str, Record] = OrderedDict()
-        self._cache_lock = threading.Lock()
+        self._kept: OrderedDict[int, NDArray[np.uint8]] = OrderedDict()  # other versions' thumbnails, by number
+        self._kept_lock = threading.Lock()
+        self.records = open_records(settings.records, settings.request_cache, settings.record_ttl_s,
+                                    lambda op: self.metrics.record_errors.labels(op).inc())  # fmt: skip
         self.ready = False
         self.ready_reason = "starting: the index is not loaded yet"
         self.keys = Keys(settings.api_key_list(), required=settings.auth == "on")
@@ -295,24 +290,31 @@ class Service:
     def new_request_id() -> str:
         return secrets.token_urlsafe(16)  # 128 random bits: ids cannot be guessed
 
-    def remember(self, rec: Record) -> None:
-        with self._cache_lock:
-            self.cache[rec.request_id] = rec
-            while len(self.cache) > self.settings.request_cache:
-                self.cache.popitem(last=False)
+    def kept_thumbnails(self, version: int) -> NDArray[np.uint8]:
+        """Another version's thumbnails (``version_thumbnails``), a few versions kept open; 404 where the
+        version is no longer kept."""
+        with self._kept_lock:
+            thumbs = self._kept.get(version)
+        if thumbs is not None:
+            return thumbs
+        if self.index_path is None:
+            raise ApiError(404, "not_found", f"version {version} of the index is not served here")
+        try:
+            thumbs = version_thumbnails(self.index_path, version)
+        except StoreError as e:
+            raise ApiError(404, "not_found", f"{e}; ask /neighbours or /segment again for current links") from e
+        with self._kept_lock:
+            self._kept[version] = thumbs
+            while len(self._kept) > KEPT_VERSIONS_OPEN:
+                self._kept.popitem(last=False)
+        return thumbs
 
-    def recall(self, request_id: str, key_id: str) -> Record:
-        with self._cache_lock:
-            rec = self.cache.get(request_id)
-        if rec is None or not hmac.compare_digest(rec.key_id, key_id):
-            # another key's request is indistinguishable from an unknown one
-            raise ApiError(
-                404,
-                "not_found",
-                f"no recent request {request_id!r} for this API key (only the last "
-                f"{self.settings.request_cache} are kept)",
-            )
-        return rec
+    async def remember(self, rec: Record) -> None:
+        """Keep an answer for its links (never fails: a store that is down loses the record, not the answer)."""
+        await self.records.remember(rec)
+
+    async def recall(self, request_id: str, key_id: str) -> Recalled:
+        return await self.records.recall(request_id, key_id)
 
     def shutdown(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=False)

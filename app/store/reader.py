@@ -23,10 +23,12 @@ from app.store.format import (
     Neighbour,
     Reference,
     StoreError,
+    is_versioned,
     read_manifest,
     resolve_index,
     sha256_file,
     verify_files,
+    version_dir,
 )
 from app.store.search import AUTO_EXACT_MAX, build_search_index, search_effort, set_search_effort
 
@@ -36,6 +38,8 @@ WINDOWS_KEPT = 4
 #: The most references a windowed search (``search(dims=)``) serves: it is exact and keeps an (N, |dims|)
 #: float32 matrix per window in memory, 0.4 GB for thumbnails' middle third at this size.
 WINDOW_SEARCH_MAX = AUTO_EXACT_MAX
+#: The thumbnails file (also read for versions other than the one served: ``version_thumbnails``).
+THUMBNAILS = "thumbnails.npy"
 
 
 def haversine_m(lat1: float, lon1: float, lat2: NDArray[np.float64], lon2: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -283,3 +287,20 @@ class ReferenceIndex:
         if not 0 <= ref_id < len(self):
             raise StoreError(f"reference id {ref_id} is outside 0..{len(self) - 1}")
         return np.asarray(self.thumbnails[ref_id])
+
+
+def version_thumbnails(root: Path | str, number: int) -> NDArray[np.uint8]:
+    """The thumbnails of version ``number`` of a versioned index (memory-mapped, its file's sha256 checked
+    against that version's manifest): the pictures a link pinned to that version shows, whichever version a
+    server serves now. StoreError where the version is not kept (pruned) or keeps no thumbnails."""
+    root = Path(root)
+    folder = version_dir(root, number)
+    if not is_versioned(root) or not (folder / MANIFEST).is_file():
+        raise StoreError(f"version {number} of the index is no longer kept (pruning keeps the newest few)")
+    manifest = read_manifest(folder)
+    want = manifest.get("files", {}).get(THUMBNAILS)
+    if not manifest.get("thumbnail_size") or want is None:
+        raise StoreError(f"version {number} of the index keeps no thumbnails (built with --no-thumbnails)")
+    if sha256_file(folder / THUMBNAILS) != want:
+        raise StoreError(f"version {number}'s {THUMBNAILS} differs from its manifest: it is not served")
+    return np.load(folder / THUMBNAILS, mmap_mode="r", allow_pickle=False)

@@ -64,6 +64,12 @@ def set_search_effort(index: faiss.Index, effort: int) -> None:
         ivf.nprobe = min(effort, ivf.nlist)
 
 
+def ivf_lists(n: int) -> int:
+    """IVF's number of lists for ``n`` vectors: 4 sqrt(n), and at least 39 training vectors a list (FAISS's
+    own minimum)."""
+    return max(1, min(int(4 * math.sqrt(n)), n // 39 or 1))
+
+
 def build_search_index(descriptors: NDArray[np.float32], kind: str) -> faiss.Index:
     """A FAISS inner-product index of ``kind`` over L2-normalised rows."""
     x = np.ascontiguousarray(descriptors, dtype=np.float32)
@@ -75,7 +81,7 @@ def build_search_index(descriptors: NDArray[np.float32], kind: str) -> faiss.Ind
         index = faiss.IndexHNSWFlat(d, HNSW_M, faiss.METRIC_INNER_PRODUCT)
         index.hnsw.efSearch = HNSW_EF_SEARCH if n <= HNSW_LARGE_FROM else HNSW_EF_SEARCH_LARGE
     elif kind in ("ivf", "ivfpq"):
-        nlist = max(1, min(int(4 * math.sqrt(n)), n // 39 or 1))
+        nlist = ivf_lists(n)
         quantizer = faiss.IndexFlatIP(d)
         if kind == "ivf":
             index = faiss.IndexIVFFlat(quantizer, d, nlist, faiss.METRIC_INNER_PRODUCT)

@@ -1,4 +1,5 @@
-"""A `simplace serve` on 127.0.0.1 for the benchmarks: auth off, one torch thread per computation."""
+"""A `simplace serve` on 127.0.0.1 for the benchmarks (auth off, one torch thread per computation), and HAProxy
+in front of several (``Balancer``, also the multi-replica tests')."""
 
 from __future__ import annotations
 
@@ -60,3 +61,71 @@ def start(
 def stop(proc: subprocess.Popen[bytes]) -> None:
     os.killpg(proc.pid, 9)
     proc.wait()
+
+
+class Balancer:
+    """HAProxy on loopback in front of some servers: round robin, an HTTP health check on /readyz every
+    ``inter_ms`` (a server is out after ``fall`` failed checks), and its stats on a socket."""
+
+    def __init__(self, folder: Path, ports: list[int], inter_ms: int = 500, fall: int = 2) -> None:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = int(s.getsockname()[1])
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.socket = folder / "haproxy.sock"
+        self.inter_ms, self.fall = inter_ms, fall
+        servers = "\n".join(
+            f"    server r{i} 127.0.0.1:{p} check inter {inter_ms}ms fall {fall} rise 2" for i, p in enumerate(ports)
+        )
+        cfg = folder / "haproxy.cfg"
+        cfg.write_text(
+            f"""global
+    stats socket {self.socket} mode 600 level admin
+    maxconn 256
+defaults
+    mode http
+    timeout connect 2s
+    timeout client 60s
+    timeout server 60s
+    retries 2
+    option redispatch
+frontend simplace
+    bind 127.0.0.1:{self.port}
+    default_backend replicas
+backend replicas
+    balance roundrobin
+    option httpchk GET /readyz
+    http-check expect status 200
+{servers}
+"""
+        )
+        self.proc = subprocess.Popen(["haproxy", "-f", str(cfg), "-db"], stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.DEVNULL)  # fmt: skip
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"haproxy exited with {self.proc.returncode}")
+            if all(state == "UP" for state in self.states().values()) and self.states():
+                return
+            time.sleep(0.1)
+        self.stop()
+        raise RuntimeError("haproxy never saw every server up")
+
+    def states(self) -> dict[str, str]:
+        """Each server's state as HAProxy sees it (UP, DOWN, ...), from its stats socket."""
+        try:
+            with socket.socket(socket.AF_UNIX) as s:
+                s.connect(str(self.socket))
+                s.sendall(b"show stat\n")
+                data = b""
+                while chunk := s.recv(65536):
+                    data += chunk
+        except OSError:
+            return {}
+        rows = [line.split(",") for line in data.decode().splitlines() if line and not line.startswith("#")]
+        return {r[1]: r[17].split(" ")[0] for r in rows if r[0] == "replicas" and r[1].startswith("r")}
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        self.proc.wait(timeout=10)

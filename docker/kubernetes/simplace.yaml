@@ -1,6 +1,8 @@
-# simplace on Kubernetes: stateless replicas behind a Service, sharing a read-only index volume.
+# simplace on Kubernetes: stateless replicas behind a Service, sharing a read-only index volume and their
+# request records in Redis (so the links an answer carries work on whichever replica a request reaches).
 # The index is built once (for example with `simplace index build` in a Job) onto the volume
 # "simplace-index"; weights come from the volume "simplace-weights" (or are downloaded to the cache).
+# Each replica follows a new index version by itself (SIMPLACE_INDEX_WATCH_S); sizing: docs/DEPLOYMENT.md.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -32,9 +34,13 @@ spec:
             - {name: SIMPLACE_MAX_CONCURRENCY, value: "2"}
             - {name: SIMPLACE_TORCH_THREADS, value: "1"}
             - {name: SIMPLACE_DRAIN_TIMEOUT_S, value: "25"}
+            - {name: SIMPLACE_RECORDS, value: "redis://simplace-redis:6379/0"}
+            - {name: SIMPLACE_INDEX_WATCH_S, value: "5"}
           resources:
             requests: {cpu: "2", memory: 1Gi}
             limits: {cpu: "2", memory: 2Gi}
+          # /readyz answers 200 only once the index is loaded, verified and has answered a probe query (and 503
+          # again while draining): up to 5 minutes for a large index's first load
           startupProbe:
             httpGet: {path: /readyz, port: http}
             periodSeconds: 5
@@ -114,3 +120,58 @@ spec:
   accessModes: ["ReadOnlyMany"]
   resources:
     requests: {storage: 1Gi}
+---
+# At most one replica away at a time for voluntary disruptions (node drains, upgrades): the others serve.
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: simplace
+spec:
+  maxUnavailable: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: simplace}
+---
+# The shared request records: nothing on disk (they live SIMPLACE_RECORD_TTL_S, 15 minutes), memory bounded,
+# the records closest to expiry evicted first. A restart loses only debug records; answers never depend on it.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: simplace-redis
+  labels: {app.kubernetes.io/name: simplace-redis}
+spec:
+  replicas: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: simplace-redis}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: simplace-redis}
+    spec:
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 999
+      containers:
+        - name: redis
+          image: redis:7-alpine
+          args: ["--save", "", "--appendonly", "no", "--maxmemory", "256mb", "--maxmemory-policy", "volatile-ttl"]
+          ports:
+            - {name: redis, containerPort: 6379}
+          resources:
+            requests: {cpu: 100m, memory: 300Mi}
+            limits: {cpu: "1", memory: 384Mi}
+          readinessProbe:
+            tcpSocket: {port: redis}
+            periodSeconds: 5
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities: {drop: ["ALL"]}
+---
+apiVersion: v1
+kind: Service
+metadata:
+  name: simplace-redis
+  labels: {app.kubernetes.io/name: simplace-redis}
+spec:
+  selector: {app.kubernetes.io/name: simplace-redis}
+  ports:
+    - {name: redis, port: 6379, targetPort: redis}

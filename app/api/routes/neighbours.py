@@ -60,7 +60,7 @@ async def neighbours(
             f"reference_id (an indexed reference{ids})",
         )
     if request_id is not None:
-        p = service.recall(request_id, key).answer
+        p = (await service.recall(request_id, key)).answer
         version = p.index.get("version")
         note_index_version(version if isinstance(version, int) else None)
         return NeighboursResponse(source="request", request_id=request_id, index_version=p.index.get("version"),

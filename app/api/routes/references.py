@@ -2,25 +2,23 @@
 
 from typing import Annotated
 
+import numpy as np
 from fastapi import APIRouter, Query, Response
 
 from app import imaging
 from app.api.errors import ApiError
 from app.api.routes.common import ERRORS, KeyDep, ServiceDep
-from app.api.schemas import ErrorResponse
 
 router = APIRouter()
 
 
 @router.get(
     "/references/{reference_id}/thumbnail",
-    responses={
-        **ERRORS,
-        200: {"content": {"image/jpeg": {}}},
-        409: {"model": ErrorResponse, "description": "the link names an index version no longer served"},
-    },
+    responses={**ERRORS, 200: {"content": {"image/jpeg": {}}}},
     response_class=Response,
     summary="A small JPEG of an indexed reference image",
+    description="`version` pins the id to the index version the link came from: the picture is that version's "
+    "reference whichever version this replica serves now, for as long as the version is kept (then 404).",
 )
 async def thumbnail(
     reference_id: int,
@@ -31,16 +29,13 @@ async def thumbnail(
     ] = None,
 ) -> Response:
     engine = service.engine
-    if version is not None and version != engine.index.version:
-        raise ApiError(
-            409,
-            "index_version_changed",
-            f"reference ids of index version {version} no longer apply: the service now serves version "
-            f"{engine.index.version}; ask /neighbours or /segment again for current links",
-        )
-    if engine.index.thumbnails is None:
-        raise ApiError(404, "not_found", "this index keeps no thumbnails (built with --no-thumbnails)")
-    if not 0 <= reference_id < len(engine.index):
-        raise ApiError(404, "not_found", f"no reference {reference_id}; ids run 0..{len(engine.index) - 1}")
-    data = imaging.encode_jpeg(engine.index.thumbnail(reference_id))
+    if version is None or version == engine.index.version:
+        if engine.index.thumbnails is None:
+            raise ApiError(404, "not_found", "this index keeps no thumbnails (built with --no-thumbnails)")
+        thumbs = engine.index.thumbnails
+    else:  # a link from before a rollout (or from a replica that moved first): that version's own pictures
+        thumbs = await service.run(service.kept_thumbnails, version)
+    if not 0 <= reference_id < len(thumbs):
+        raise ApiError(404, "not_found", f"no reference {reference_id}; ids run 0..{len(thumbs) - 1}")
+    data = imaging.encode_jpeg(np.asarray(thumbs[reference_id]))
     return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=3600"})

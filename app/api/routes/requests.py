@@ -20,7 +20,7 @@ router = APIRouter()
 async def request_result(
     request_id: Annotated[str, Path(max_length=64)], service: ServiceDep, key: KeyDep
 ) -> SegmentResponse:
-    return service.recall(request_id, key).answer
+    return (await service.recall(request_id, key)).answer
 
 
 @router.get(
@@ -36,7 +36,7 @@ async def request_image(
     service: ServiceDep,
     key: KeyDep,
 ) -> Response:
-    images = await service.recall(request_id, key).images()
+    images = await (await service.recall(request_id, key)).images()
     if name not in images:
         why = "the method weighs no prior" if name == "weight.png" else "the method used no template"
         raise ApiError(404, "not_found", f"request {request_id} has no {name} ({why})")

@@ -11,6 +11,7 @@ from app import imaging
 from app.answer import answer_fields
 from app.api import rle
 from app.api.errors import ApiError
+from app.api.records import Record
 from app.api.routes.common import (
     K_AND_L,
     K_HELP,
@@ -25,7 +26,6 @@ from app.api.routes.common import (
     responses_for,
 )
 from app.api.schemas import SegmentResponse
-from app.api.service import Record
 from app.api.upload import drain, image_bytes
 from app.core.methods import product_names
 
@@ -206,7 +206,7 @@ async def segment(
             service.metrics.stage.labels(st).observe(ms / 1e3)
     answer = SegmentResponse(**fields, timings_ms={kk_: round(v, 2) for kk_, v in stage_ms.items()})
     request.state.timings = answer.timings_ms
-    service.remember(Record(rid, key, time.time(), answer, service.later(pictures)))
+    await service.remember(Record(rid, key, time.time(), answer, service.later(pictures)))
     if format == "png":
         headers = {"X-Request-Id": rid, "X-Method": meth, "X-Timing-Total-Ms": f"{stage_ms['total']:.1f}"}
         road_name = answer.road_class

@@ -63,6 +63,7 @@ async def version(service: ServiceDep, key: KeyDep) -> VersionResponse:
             "tests_can_fire": engine.tests_can_fire,
             "priors_backend": engine.priors,  # where the passes over every pixel run (SIMPLACE_PRIORS_BACKEND)
         },
+        records=service.records.describe(),
     )
 
 
