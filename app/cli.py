@@ -63,6 +63,12 @@ def _cmd_index(args: argparse.Namespace) -> int:
     return build.main(args)
 
 
+def _cmd_ingest(args: argparse.Namespace) -> int:
+    from index_builder import ingest
+
+    return ingest.main(args)
+
+
 def _cmd_verify(args: argparse.Namespace) -> int:
     from index_builder import provenance
 
@@ -268,6 +274,24 @@ def build_parser() -> argparse.ArgumentParser:
     _keep_versions(pr)
     _wait(pr)
     pr.set_defaults(func=_cmd_versions)
+    ing = isub.add_parser("ingest", help="judge the frames proposed by POST /references and add the accepted ones")
+    ing.add_argument("--index", required=True, type=Path, help="the versioned index the service serves")
+    ing.add_argument("--spool", required=True, type=Path, help="the service's SIMPLACE_INGEST_DIR")
+    ing.add_argument("--alpha", type=float, default=0.05,
+                     help="the gate's family-wise level: a proposal the default's coverage or confidence test finds "
+                     "failing at alpha/2 is refused")  # fmt: skip
+    ing.add_argument("--keep-per-place", type=int, default=0, help="ingested references kept per place, newest "
+                     "first (0: all)")  # fmt: skip
+    ing.add_argument("--keep-per-cell", type=int, default=0, help="ingested references kept per GPS cell, newest "
+                     "first (0: all)")  # fmt: skip
+    ing.add_argument("--cell-m", type=float, default=100.0, help="the side of a GPS cell in metres")
+    ing.add_argument("--max", type=int, default=None, help="judge at most this many proposals (oldest first)")
+    ing.add_argument("--every", type=float, default=0.0, metavar="SECONDS",
+                     help="keep running, a batch every SECONDS (a worker; 0: one batch, then exit)")  # fmt: skip
+    ing.add_argument("--weights-dir", type=Path, default=None, help=WEIGHTS_HELP)
+    ing.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
+    _wait(ing)
+    ing.set_defaults(func=_cmd_ingest)
     inf = isub.add_parser("info", help="summarise an index")
     inf.add_argument("index", type=Path, help="the index folder")
     inf.add_argument("--json", action="store_true", help="machine-readable output")

@@ -168,6 +168,11 @@ class Settings(BaseSettings):
         "the last REQUEST_CACHE), or a redis:// URL that several replicas share (their links then work on any)",
     )
     record_ttl_s: float = Field(900.0, gt=0, description="how long a shared record (RECORDS=redis://) is kept")
+    ingest_dir: Path | None = Field(
+        None,
+        description="the spool folder POST /references keeps proposed frames in until `simplace index ingest` "
+        "decides (unset: the service takes no proposals)",
+    )
     index_watch_s: float = Field(
         0.0, ge=0, description="poll the index path for a new index every N s (0: SIGHUP only)"
     )

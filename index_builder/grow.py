@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from app.core.geometry import same_geometry
 from app.models.descriptors import Descriptor, get_descriptor
 from app.models.registry import get_segmenter
 from app.models.segmenter import Segmenter
@@ -58,6 +59,7 @@ from index_builder.build import (
     ENGINES,
     BuildError,
     EngineOptions,
+    Source,
     manifest_extra,
     publish,
     refused,
@@ -204,6 +206,7 @@ def _add(index: Path, images: Path, meta: Path | None, place_pattern: str | None
     desc = desc or get_descriptor(settings["descriptor"], seg)
     check_networks(parent, seg, desc)
     sources, skipped = scan_sources(images, None, meta, place_pattern or settings.get("place_pattern"), None)
+    sources, skipped = _of_the_references_geometry(parent, sources, skipped)
     for s in sources:
         s.name = prefix + s.name
     changes = {"added": [s.name for s in sources], "removed": []}
@@ -265,6 +268,26 @@ def _add(index: Path, images: Path, meta: Path | None, place_pattern: str | None
     failpoint("calibration")
     skipped_all = list(parent.manifest.get("skipped", [])) + skipped
     return publish(writer, extra, manifest, parent.manifest["search"]["requested"], skipped_all, changes, keep_versions)
+
+
+def _of_the_references_geometry(
+    parent: ReferenceIndex, sources: list[Source], skipped: list[dict[str, str]]
+) -> tuple[list[Source], list[dict[str, str]]]:
+    """The sources of the references' camera geometry; the others refused (every row is stored on the
+    references' grid: a frame of another aspect would be stored as if it were of theirs)."""
+    grid = (int(parent.manifest["store_resolution"][0]), int(parent.manifest["store_resolution"][1]))
+    keep, refused = [], list(skipped)
+    for s in sources:
+        if same_geometry(grid, parent.reference_aspect, s.size):
+            keep.append(s)
+        else:
+            h, w = s.size
+            refused.append({"name": s.name, "reason": f"{w}x{h} is not of the references' geometry (aspect "
+                            f"{parent.reference_aspect:.3f}): build an index of that camera's frames"})  # fmt: skip
+    if not keep:
+        raise BuildError(f"none of the new images is of the index's geometry (aspect {parent.reference_aspect:.3f}):"
+                         f" first refused: {refused[-1]['name']}: {refused[-1]['reason']}")  # fmt: skip
+    return keep, refused
 
 
 def _made_by(parent: ReferenceIndex, operation: str, what: dict[str, Any], changes: dict[str, list[str]]) -> bool:

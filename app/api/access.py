@@ -13,16 +13,33 @@ from collections.abc import Callable
 
 from app.api.errors import ApiError
 
+#: What a key may do: ``segment`` (POST /segment and everything that reads answers, references and the index:
+#: what every key could do before scopes), ``ingest`` (POST /references and looking proposals up).
+SCOPES = ("segment", "ingest")
+DEFAULT_SCOPES = frozenset({"segment"})
+
+
+def parse_key(entry: str) -> tuple[str, frozenset[str]]:
+    """``KEY`` (scope segment) or ``KEY:scope[+scope]`` -> (key, scopes). A key holding a colon is read whole
+    unless what follows its last colon names scopes only."""
+    key, sep, tail = entry.rpartition(":")
+    scopes = frozenset(tail.split("+")) if sep else frozenset()
+    if sep and key and scopes <= set(SCOPES):
+        return key, scopes
+    return entry, DEFAULT_SCOPES
+
 
 class Keys:
-    """The configured API keys, kept only as SHA-256 digests and compared in constant time."""
+    """The configured API keys, kept only as SHA-256 digests and compared in constant time, each with its scopes."""
 
     def __init__(self, keys: list[str], required: bool = True) -> None:
         self.required = required
-        self._digests = [hashlib.sha256(k.encode()).digest() for k in keys]
+        parsed = [parse_key(k) for k in keys]
+        self._digests = [(hashlib.sha256(k.encode()).digest(), scopes) for k, scopes in parsed]
 
-    def key_id(self, token: str | None) -> str:
-        """The caller's key id (a short hash of the key) if ``token`` is a configured key; 401 otherwise."""
+    def key_id(self, token: str | None, scope: str = "segment") -> str:
+        """The caller's key id (a short hash of the key) if ``token`` is a configured key allowed ``scope``;
+        401 for no key or an unknown one, 403 for a key without that scope."""
         if not self.required:
             return "anonymous"
         if not token:
@@ -33,15 +50,23 @@ class Keys:
                 {"WWW-Authenticate": 'Bearer realm="simplace"'},
             )
         digest = hashlib.sha256(token.encode()).digest()
-        ok = False
-        for d in self._digests:  # no early exit: the time does not depend on which key matched
-            ok |= hmac.compare_digest(d, digest)
-        if not ok:
+        found: frozenset[str] | None = None
+        for d, scopes in self._digests:  # no early exit: the time does not depend on which key matched
+            if hmac.compare_digest(d, digest):
+                found = scopes
+        if found is None:
             raise ApiError(
                 401,
                 "unauthorized",
                 "the API key is not valid",
                 {"WWW-Authenticate": 'Bearer realm="simplace", error="invalid_token"'},
+            )
+        if scope not in found:
+            raise ApiError(
+                403,
+                "forbidden",
+                f"this API key may {' and '.join(sorted(found))}, not {scope}: ask for a key with the {scope} scope "
+                f"(SIMPLACE_API_KEYS entries KEY:{scope} or KEY:segment+ingest)",
             )
         return digest.hex()[:16]
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, Field
 
 from app.core.geometry import RetrievalFit
@@ -137,3 +139,28 @@ class VersionResponse(BaseModel):
 class HealthResponse(BaseModel):
     status: str
     detail: str | None = None
+
+
+class ProposalResponse(BaseModel):
+    """A frame proposed as a reference (POST /references), and what became of it."""
+
+    id: str
+    status: Literal["pending", "accepted", "refused"] = Field(
+        description="pending until the batch writer (`simplace index ingest`) decides; accepted: it went into "
+        "the index (version); refused: the gate's reason"
+    )
+    url: str = Field(description="where to look the proposal up")
+    received: str
+    captured_at: str
+    place: str | None = None
+    lat: float | None = None
+    lon: float | None = None
+    camera: str | None = None
+    width: int
+    height: int
+    sha256: str
+    reason: str | None = Field(
+        None, description="why it was refused: unreadable, geometry, network_fails or duplicate (docs/INDEXES.md)"
+    )
+    details: dict[str, object] | None = Field(None, description="what the gate measured")
+    version: int | None = Field(None, description="the index version an accepted proposal went into")

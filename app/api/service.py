@@ -12,7 +12,7 @@ import os
 import secrets
 import threading
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
@@ -20,12 +20,14 @@ from typing import Any, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector
+from prometheus_client.core import CounterMetricFamily
 
 from app.api.access import Admission, BodyHold, Keys
 from app.api.errors import ApiError
 from app.api.records import Recalled, Record, open_records
 from app.engine import Engine
 from app.settings import Settings
+from app.spool import Spool
 from app.store.format import StoreError, is_versioned, resolve_index
 from app.store.locks import write_lease
 from app.store.reader import version_thumbnails
@@ -69,12 +71,34 @@ class Metrics:
             "simplace_rejections", "Requests refused before any work", ["reason"], registry=self.registry
         )
         self.reloads = Counter("simplace_index_reloads", "Index reload attempts", ["outcome"], registry=self.registry)
+        self.proposals = Counter(
+            "simplace_reference_proposals",
+            "Frames proposed as references and kept (POST /references)",
+            registry=self.registry,
+        )
         self.record_errors = Counter(
             "simplace_record_store_errors",
             "Request records the shared store did not take (write, pictures) or that were skipped while it was down",
             ["op"],
             registry=self.registry,
         )
+
+
+class VerdictCounts:
+    """The batch writer's verdicts on proposed references, by outcome and reason, read from the spool's counts
+    at each scrape (whichever process decided them: `simplace index ingest` runs apart from the service)."""
+
+    def __init__(self, spool: Spool) -> None:
+        self.spool = spool
+
+    def collect(self) -> Iterator[CounterMetricFamily]:
+        counts = self.spool.counts()
+        m = CounterMetricFamily("simplace_ingest_verdicts", "Proposed references decided by the quality gate",
+                                labels=["outcome", "reason"])  # fmt: skip
+        m.add_metric(["accepted", ""], counts.get("accepted", 0))
+        for reason, n in counts.get("refused", {}).items():
+            m.add_metric(["refused", reason], n)
+        yield m
 
 
 def note_index_version(version: int | None) -> None:
@@ -89,6 +113,8 @@ class Service:
         self.settings = settings
         self.engine_factory = engine_factory
         self.metrics = Metrics()
+        if settings.ingest_dir is not None:
+            self.metrics.registry.register(VerdictCounts(Spool(settings.ingest_dir)))
         self._engine: Engine | None = None
         self._engine_lock = threading.Lock()
         self._reload_lock = threading.Lock()
@@ -238,9 +264,9 @@ class Service:
         return self._real_path() != self.index_real
 
     # ------------------------------------------------------------------ auth
-    def key_id(self, token: str | None) -> str:
-        """The caller's key id if the token is a configured key (app.api.access.Keys)."""
-        return self.keys.key_id(token)
+    def key_id(self, token: str | None, scope: str = "segment") -> str:
+        """The caller's key id if the token is a configured key allowed ``scope`` (app.api.access.Keys)."""
+        return self.keys.key_id(token, scope)
 
     # ------------------------------------------------------------------ admission and the pool
     @property

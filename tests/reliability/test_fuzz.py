@@ -34,12 +34,20 @@ ACCEPTED = ["2xx", "3xx", "401", "403", "404", "409", "429", "5xx"]
 
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, str]]:
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, str, str]]:
     root = tmp_path_factory.mktemp("fuzz")
     refs = write_scenes(root / "refs", 5, "placeA", 0)
     write_scenes(refs, 5, "placeB", 100)
     index = build_index(refs, root / "index", str(synthetic_torchscript(root / "net")), progress=False)
-    server = Server(index, SIMPLACE_K="2", SIMPLACE_L="4", SIMPLACE_MIN_SIDE="16", SIMPLACE_MAX_QUEUE="64")
+    server = Server(
+        index,
+        SIMPLACE_K="2",
+        SIMPLACE_L="4",
+        SIMPLACE_MIN_SIDE="16",
+        SIMPLACE_MAX_QUEUE="64",
+        SIMPLACE_API_KEYS=f"{KEY}:segment+ingest",
+        SIMPLACE_INGEST_DIR=str(root / "spool"),
+    )
     try:
         import io
 
@@ -50,12 +58,16 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, str
         answer = httpx.post(f"{server.url}/segment", content=buf.getvalue(), timeout=60,
                             headers={"Authorization": f"Bearer {KEY}", "Content-Type": "image/png"})  # fmt: skip
         assert answer.status_code == 200, answer.text
-        yield server, answer.json()["request_id"]
+        proposed = httpx.post(f"{server.url}/references", content=buf.getvalue(), timeout=60,
+                              params={"place": "placeZ", "captured_at": "2026-12-24T10:00:00Z"},
+                              headers={"Authorization": f"Bearer {KEY}", "Content-Type": "image/png"})  # fmt: skip
+        assert proposed.status_code == 202, proposed.text
+        yield server, answer.json()["request_id"], proposed.json()["id"]
     finally:
         server.stop()
 
 
-def _config(request_id: str) -> str:
+def _config(request_id: str, proposal_id: str) -> str:
     """schemathesis.toml for the run: per operation, the statuses its x-refusals state join those expected of
     a schema-valid request; a real request id, so the recent-request operations are tested past their 404."""
     doc = json.loads((REPO / "openapi.json").read_text())
@@ -68,15 +80,17 @@ def _config(request_id: str) -> str:
                 lines.append(f"checks.positive_data_acceptance.expected-statuses = {json.dumps(ACCEPTED + statuses)}")
             if "{request_id}" in path:
                 lines.append(f'parameters = {{ request_id = "{request_id}" }}')
+            if "{proposal_id}" in path:
+                lines.append(f'parameters = {{ proposal_id = "{proposal_id}" }}')
             if len(lines) > 1:
                 out.append("\n".join(lines))
     return "\n\n".join(out) + "\n"
 
 
-def test_schemathesis_with_every_check_finds_no_failure(live: tuple[Server, str], tmp_path: Path) -> None:
-    server, request_id = live
+def test_schemathesis_with_every_check_finds_no_failure(live: tuple[Server, str, str], tmp_path: Path) -> None:
+    server, request_id, proposal_id = live
     config = tmp_path / "schemathesis.toml"
-    config.write_text(_config(request_id))
+    config.write_text(_config(request_id, proposal_id))
     run = subprocess.run(
         [str(SCHEMATHESIS), "--config-file", str(config), "run", str(REPO / "openapi.json"), "--url", server.url,
          "--checks", "all", "-H", f"Authorization: Bearer {KEY}", "--max-examples", str(EXAMPLES),

@@ -3,7 +3,7 @@ pool, answer with the shapes of ``schemas``."""
 
 from fastapi import APIRouter
 
-from app.api.routes import debug, neighbours, references, requests, segment, system
+from app.api.routes import debug, ingest, neighbours, references, requests, segment, system
 from app.api.routes.system import PRODUCT, VERSION
 
 #: In the order the OpenAPI document lists them.
@@ -11,6 +11,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     segment.router,
     neighbours.router,
     references.router,
+    ingest.router,
     requests.router,
     debug.router,
     system.router,

@@ -37,13 +37,22 @@ def require_key(
     return service.key_id(credentials.credentials.strip() if credentials is not None else None)
 
 
+def require_ingest_key(
+    service: ServiceDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)]
+) -> str:
+    return service.key_id(credentials.credentials.strip() if credentials is not None else None, "ingest")
+
+
 KeyDep = Annotated[str, Depends(require_key)]
+#: A key with the ``ingest`` scope (POST /references).
+IngestKeyDep = Annotated[str, Depends(require_ingest_key)]
 
 ERRORS: dict[int | str, dict[str, Any]] = {
     s: {"model": ErrorResponse, "description": d}
     for s, d in {
         400: "corrupt image",
         401: "missing or unknown API key",
+        403: "the API key lacks this operation's scope (segment or ingest)",
         404: "unknown id",
         408: "the body did not arrive within BODY_TIMEOUT_S",
         413: "body or image too large",

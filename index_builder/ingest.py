@@ -1,0 +1,290 @@
+"""``simplace index ingest``: frames the fleet proposed (POST /references) judged by a quality gate, and the
+accepted ones added to the index as one ``index add`` under its writer lock.
+
+The gate takes a proposal only where it would be a good reference, by the statistics the index already keeps:
+
+- ``unreadable``: the bytes do not decode;
+- ``geometry``: it is not of the references' geometry (``app.core.geometry.same_geometry``, the rule the
+  service's reference domain uses): every row is stored on the references' grid, so a frame of another camera
+  geometry would be stored as if it were of theirs (`index add` refuses such a frame too);
+- ``network_fails``: the default's own tests find the network failing on it: its class coverage deviates from
+  its look-alikes' more than the references' own do (the coverage test against the index's calibration), or
+  it is less confident than the references are (the confidence test against their confidences). The two are
+  tested at a family-wise level ``alpha`` (each at ``alpha / 2``, Bonferroni);
+- ``duplicate``: its bytes are a reference's, or its descriptor is as close to a reference of its own place
+  (or within the GPS exclusion radius) as neighbouring references of one place are to each other (the
+  median of each reference's nearest same-place similarity): it would add nothing.
+
+Accepted frames are added as ``ingest/<id>`` with their place and GPS position; the new version equals a
+build of its set, as every add does. A retention rule (``--keep-per-place``, ``--keep-per-cell``) then removes
+the oldest ingested references beyond it, by capture time. A batch is undone with ``index rollback``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime as _dt
+import hashlib
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app import imaging
+from app.core.calibrated import DEFAULT_ALPHA, can_reach, confidence_p_value
+from app.core.geometry import same_geometry
+from app.engine import DEFAULT_K, DEFAULT_L, Engine
+from app.errors import UserError
+from app.progress import Progress
+from app.spool import Proposal, Spool
+from app.store.format import current_version
+from app.store.locks import writer_lock
+from app.store.reader import ReferenceIndex, haversine_m
+from index_builder.grow import add_references, remove_references
+
+#: Ingested references are named under this prefix (retention touches only them).
+PREFIX = "ingest/"
+#: The GPS radius within which a reference counts as of the proposal's place (the service's exclusion radius).
+DUPLICATE_RADIUS_M = 25.0
+
+
+class IngestError(UserError):
+    code = "ingest_error"
+
+
+@dataclass(frozen=True)
+class Retention:
+    """The most ingested references kept per place and per GPS cell of ``cell_m`` metres (0: no limit)."""
+
+    per_place: int = 0
+    per_cell: int = 0
+    cell_m: float = 100.0
+
+
+@dataclass
+class Gate:
+    """The quality gate over one index (its engine, statistics and duplicate threshold)."""
+
+    engine: Engine
+    alpha: float = DEFAULT_ALPHA
+
+    def __post_init__(self) -> None:
+        idx = self.engine.index
+        for name, values in (("coverage", idx.calibration), ("confidence", idx.confidence)):
+            if not can_reach(values.size, self.alpha / 2):
+                raise IngestError(
+                    f"the index has {values.size} {name} calibration values; the gate tests at {self.alpha / 2:g} "
+                    f"and needs at least {math.ceil(2 / self.alpha)}: grow the index by hand first"
+                )
+        self.aspect = idx.reference_aspect
+        self.grid = (int(idx.manifest["store_resolution"][0]), int(idx.manifest["store_resolution"][1]))
+        self.known = {r.sha256 for r in idx.references if r.sha256}
+        self.duplicate_similarity = nearest_same_place_median(idx)
+
+    def judge(self, p: Proposal, data: bytes, accepted: Sequence[NDArray[np.float32]] = ()) -> dict[str, Any]:
+        """The verdict on one proposal (without its index version): status, reason, what was measured."""
+        if hashlib.sha256(data).hexdigest() in self.known:
+            return refused("duplicate", {"same_bytes_as_a_reference": True})
+        try:
+            img = imaging.decode(data)
+        except imaging.ImageError as e:
+            return refused("unreadable", {"error": str(e)})
+        h, w = img.shape[:2]
+        if not same_geometry(self.grid, self.aspect, (h, w)):
+            return refused("geometry", {"aspect": round(w / h, 4), "references_aspect": round(self.aspect, 4)})
+        eng = self.engine
+        gps = (p.lat, p.lon) if p.lat is not None and p.lon is not None else None
+        k, l = min(DEFAULT_K, len(eng.index) - 1), min(DEFAULT_L, len(eng.index))
+        a = eng.analyse(img, k, l, place=p.place, gps=gps)
+        p_cov = eng.coverage_test(a)[0]
+        p_conf = confidence_p_value(eng.query_confidence(a), eng.index.confidence)
+        details: dict[str, Any] = {"p_coverage": round(p_cov, 6), "p_confidence": round(p_conf, 6),
+                                   "level": self.alpha / 2}  # fmt: skip
+        if min(p_cov, p_conf) < self.alpha / 2:
+            return refused("network_fails", details)
+        similar = self._nearest(a.descriptor, p, accepted)
+        details["nearest_same_place_similarity"] = round(similar, 6)
+        if similar >= self.duplicate_similarity:
+            details["duplicate_from"] = round(self.duplicate_similarity, 6)
+            return refused("duplicate", details)
+        return {"status": "accepted", "reason": None, "details": details, "descriptor": a.descriptor}
+
+    def _nearest(self, d: NDArray[np.float32], p: Proposal, accepted: Sequence[NDArray[np.float32]]) -> float:
+        """The highest cosine similarity to a reference of the proposal's place (or GPS radius), or to a frame
+        accepted earlier in this batch."""
+        idx = self.engine.index
+        near = np.zeros(len(idx), dtype=bool)
+        if p.place is not None:
+            near |= idx.places == p.place
+        if p.lat is not None and p.lon is not None:
+            with np.errstate(invalid="ignore"):
+                near |= haversine_m(p.lat, p.lon, idx.lat, idx.lon) <= DUPLICATE_RADIUS_M
+        best = -1.0
+        ids = np.flatnonzero(near)
+        if ids.size:
+            best = float(np.max(np.asarray(idx.descriptors[ids], np.float32) @ d))
+        for other in accepted:
+            best = max(best, float(other @ d))
+        return best
+
+
+def refused(reason: str, details: dict[str, Any]) -> dict[str, Any]:
+    return {"status": "refused", "reason": reason, "details": details}
+
+
+def nearest_same_place_median(idx: ReferenceIndex) -> float:
+    """The median over references of their highest similarity to another reference of the same place: how
+    alike neighbouring references of one drive are (1.0, never a duplicate, where no place has two)."""
+    best = []
+    for place in np.unique(idx.places):
+        ids = np.flatnonzero(idx.places == place)
+        if ids.size < 2:
+            continue
+        d = np.asarray(idx.descriptors[ids], np.float32)
+        sims = d @ d.T
+        np.fill_diagonal(sims, -np.inf)
+        best.extend(sims.max(axis=1).tolist())
+    return float(np.median(best)) if best else 1.0
+
+
+def ingest(index: Path, spool_dir: Path, alpha: float = DEFAULT_ALPHA, retention: Retention = Retention(),
+           limit: int | None = None, weights_dir: Path | None = None, threads: int | None = None, wait_s: float = 0.0,
+           progress: bool = True) -> dict[str, Any]:  # fmt: skip
+    """Judge the pending proposals and add the accepted ones, all under ``index``'s writer lock; returns what
+    was decided. A run stopped part-way is finished by the next (added frames are found in the index)."""
+    with writer_lock(index, "ingest", wait_s):
+        return _ingest(index, Spool(spool_dir), alpha, retention, limit, weights_dir, threads, progress)
+
+
+def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit: int | None,
+            weights_dir: Path | None, threads: int | None, progress: bool) -> dict[str, Any]:  # fmt: skip
+    pending = list(spool.pending())[:limit]
+    report: dict[str, Any] = {"pending": len(pending), "accepted": 0, "refused": {}, "version": None, "removed": 0}
+    if not pending:
+        return report
+    started = time.perf_counter()
+    eng = Engine.from_index(index, weights_dir, threads)
+    # a run stopped after its add and before its verdicts: those proposals are in the index already
+    present = {r.name.removeprefix(PREFIX): r for r in eng.index.references if r.name.startswith(PREFIX)}
+    gate = Gate(eng, alpha)
+    verdicts: dict[str, dict[str, Any]] = {}
+    accepted: list[Proposal] = []
+    kept: list[NDArray[np.float32]] = []
+    bar = Progress(len(pending), "judging proposals", unit="img", enabled=progress)
+    for p in pending:
+        if p.image in present:
+            verdicts[p.id] = {"status": "accepted", "reason": None, "details": {"found_in_index": True}}
+            bar.update(1)
+            continue
+        data = spool.image_path(p).read_bytes()
+        v = gate.judge(p, data, kept)
+        if v["status"] == "accepted":
+            kept.append(v.pop("descriptor"))
+            accepted.append(p)
+        verdicts[p.id] = v
+        bar.update(1)
+    bar.close()
+    version = current_version(index)
+    if accepted:
+        batch, meta = _batch_folder(spool, accepted)
+        add_references(index, batch, meta=meta, prefix=PREFIX, progress=progress)
+        version = current_version(index)
+    decided = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    for v in verdicts.values():
+        v["decided"] = decided
+        if v["status"] == "accepted":
+            v["version"] = version
+    spool.decide(verdicts)
+    report.update(accepted=sum(v["status"] == "accepted" for v in verdicts.values()), version=version)
+    for v in verdicts.values():
+        if v["status"] == "refused":
+            report["refused"][v["reason"]] = report["refused"].get(v["reason"], 0) + 1
+    gone = retired(ReferenceIndex(index), spool, retention)
+    if gone:
+        remove_references(index, references=gone, progress=progress)
+        report["removed"], report["version"] = len(gone), current_version(index)
+    report["seconds"] = round(time.perf_counter() - started, 1)
+    return report
+
+
+def _batch_folder(spool: Spool, accepted: Sequence[Proposal]) -> tuple[Path, Path]:
+    """The accepted frames as one folder an add reads (hard links to the spool's bytes), and a CSV of their
+    places beside it (outside: an add indexes every file of its folder)."""
+    batch = spool.root / "batches" / _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S%f")
+    batch.mkdir(parents=True)
+    meta = batch.with_name(batch.name + ".csv")
+    with meta.open("w", newline="") as f:
+        out = csv.writer(f)
+        out.writerow(["image", "place", "lat", "lon"])
+        for p in accepted:
+            src = spool.image_path(p)
+            try:
+                (batch / p.image).hardlink_to(src)
+            except OSError:
+                (batch / p.image).write_bytes(src.read_bytes())
+            place = p.place if p.place is not None else gps_cell(p.lat or 0.0, p.lon or 0.0, 100.0)
+            out.writerow([p.image, place, "" if p.lat is None else p.lat, "" if p.lon is None else p.lon])
+    return batch, meta
+
+
+def gps_cell(lat: float, lon: float, cell_m: float) -> str:
+    """A square cell of about ``cell_m`` metres holding a GPS position, as a place id."""
+    dlat = cell_m / 111_320.0
+    dlon = cell_m / (111_320.0 * max(math.cos(math.radians(lat)), 1e-6))
+    return f"cell{math.floor(lat / dlat)}_{math.floor(lon / dlon)}"
+
+
+def retired(idx: ReferenceIndex, spool: Spool, retention: Retention) -> list[str]:
+    """The ingested references beyond the retention rule, oldest first out (by their proposals' capture time)."""
+    if not (retention.per_place or retention.per_cell):
+        return []
+    captured: dict[str, tuple[str, Any]] = {}
+    for r in idx.references:
+        if not r.name.startswith(PREFIX):
+            continue
+        p = spool.proposal(Path(r.name.removeprefix(PREFIX)).stem)
+        captured[r.name] = (p.captured_at if p else "", r)
+    gone: set[str] = set()
+    groups: list[tuple[int, dict[str, list[str]]]] = []
+    if retention.per_place:
+        by_place: dict[str, list[str]] = {}
+        for name, (_, r) in captured.items():
+            by_place.setdefault(r.place, []).append(name)
+        groups.append((retention.per_place, by_place))
+    if retention.per_cell:
+        by_cell: dict[str, list[str]] = {}
+        for name, (_, r) in captured.items():
+            if r.lat is not None and r.lon is not None:
+                by_cell.setdefault(gps_cell(r.lat, r.lon, retention.cell_m), []).append(name)
+        groups.append((retention.per_cell, by_cell))
+    for keep, grouped in groups:
+        for names in grouped.values():
+            newest_first = sorted(names, key=lambda n: captured[n][0], reverse=True)
+            gone.update(newest_first[keep:])
+    return sorted(gone)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def main(args: argparse.Namespace) -> int:
+    retention = Retention(args.keep_per_place, args.keep_per_cell, args.cell_m)
+    while True:
+        report = ingest(args.index, args.spool, args.alpha, retention, args.max, args.weights_dir, args.threads,
+                        args.wait)  # fmt: skip
+        refusals = ", ".join(f"{n} {r}" for r, n in sorted(report["refused"].items())) or "none"
+        if report["pending"] or not args.every:
+            retired_note = f", {report['removed']} older ingested references retired" if report["removed"] else ""
+            print(f"{args.index}: {report['pending']} proposals judged: {report['accepted']} accepted, refused: "
+                  f"{refusals}; version {report['version']}{retired_note}")  # fmt: skip
+            sys.stdout.flush()
+        if not args.every:
+            return 0
+        time.sleep(args.every)

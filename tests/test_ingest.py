@@ -1,0 +1,260 @@
+"""The fleet's own frames become references: POST /references keeps a proposal durably (a SIGKILL loses none
+acknowledged), under a key with the ingest scope; `simplace index ingest` judges each by the quality gate,
+adds the accepted ones as one `index add` (a version equal to a build of its set) under the writer lock, gives
+every refusal its reason (on lookup and on /metrics), trims by the retention rule, and finishes a run stopped
+part-way."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import signal
+import threading
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from PIL import Image
+
+import app.cli
+from app.main import create_app
+from app.settings import Settings
+from app.spool import Spool
+from app.store.format import current_version
+from app.store.locks import WriterBusy, writer_lock
+from app.store.reader import ReferenceIndex
+from index_builder.build import build_index
+from index_builder.ingest import PREFIX, Retention, ingest
+from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
+from tests.servers import Server
+
+SEG, ING, BOTH = "seg-key", "ing-key", "both-key"
+KEYS = f"{SEG},{ING}:ingest,{BOTH}:segment+ingest"
+ROWS = ("logits", "coverage", "descriptors", "confidence", "thumbnails")
+WHEN = "2026-12-24T10:00:00Z"
+
+
+def png(img: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, "PNG")
+    return buf.getvalue()
+
+
+def night(seed: int) -> np.ndarray:
+    return (synthetic_scene(seed).astype(np.float32) * 0.15).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("ingest")
+    net = synthetic_torchscript(root / "net")
+    for j, place in enumerate("ABCDEF"):
+        write_scenes(root / "refs", 8, f"place{place}", 37 * j)
+    return {"root": root, "net": net, "refs": root / "refs",
+            "index": build_index(root / "refs", root / "index", str(net), progress=False)}  # fmt: skip
+
+
+def _copy(base: dict[str, Path], tmp_path: Path) -> Path:
+    index = tmp_path / "index"
+    shutil.copytree(base["index"], index)
+    return index
+
+
+def _post(c: TestClient, body: bytes, key: str = ING, **params: str) -> httpx.Response:
+    return c.post("/references", content=body, headers={"Authorization": f"Bearer {key}", "Content-Type": "image/png"},
+                  params={"captured_at": WHEN, **params})  # fmt: skip
+
+
+def test_keys_have_scopes_and_existing_keys_keep_what_they_could_do(base: dict[str, Path], tmp_path: Path) -> None:
+    settings = Settings(index=base["index"], api_keys=KEYS, ingest_dir=tmp_path / "spool")
+    with TestClient(create_app(settings)) as c:
+        frame = png(synthetic_scene(1))
+        seg = {"Content-Type": "image/png"}
+        assert c.post("/segment", content=frame, headers={**seg, "Authorization": f"Bearer {SEG}"}).status_code == 200
+        assert c.post("/segment", content=frame, headers={**seg, "Authorization": f"Bearer {BOTH}"}).status_code == 200
+        refused = c.post("/segment", content=frame, headers={**seg, "Authorization": f"Bearer {ING}"})
+        assert refused.status_code == 403 and refused.json()["error"]["code"] == "forbidden"
+        assert "may ingest, not segment" in refused.json()["error"]["message"]
+        assert _post(c, frame, SEG, place="p").status_code == 403
+        assert _post(c, frame, BOTH, place="p").status_code == 202
+        assert _post(c, frame, "nobody", place="p").status_code == 401
+
+
+def test_a_proposal_is_acknowledged_durably_and_looked_up_by_its_key(base: dict[str, Path], tmp_path: Path) -> None:
+    spool = tmp_path / "spool"
+    with TestClient(create_app(Settings(index=base["index"], api_keys=KEYS, ingest_dir=spool))) as c:
+        body = png(synthetic_scene(5))
+        r = _post(c, body, place="placeZ", camera="front")
+        assert r.status_code == 202 and r.json()["status"] == "pending"
+        assert r.headers["location"] == r.json()["url"] == f"/references/proposals/{r.json()['id']}"
+        p = Spool(spool).proposal(r.json()["id"])
+        assert p is not None and Spool(spool).image_path(p).read_bytes() == body  # on disk before the answer
+        assert (p.place, p.camera, p.width, p.height) == ("placeZ", "front", 64, 48)
+        got = c.get(r.json()["url"], headers={"Authorization": f"Bearer {ING}"})
+        assert (
+            got.status_code == 200
+            and got.json()["status"] == "pending"
+            and got.json()["captured_at"] == WHEN[:-1] + "+00:00"
+        )
+        assert c.get(r.json()["url"], headers={"Authorization": f"Bearer {BOTH}"}).status_code == 404  # not its key
+        assert _post(c, body).status_code == 422  # neither place nor GPS
+        assert _post(c, body, lat="51.5").status_code == 422  # lat without lon
+        assert _post(c, b"not an image", place="p").status_code == 415
+        assert _post(c, body, lat="51.5", lon="-0.1").status_code == 202
+        no_time = c.post("/references", content=body, params={"place": "p"},
+                         headers={"Authorization": f"Bearer {ING}", "Content-Type": "image/png"})  # fmt: skip
+        assert no_time.status_code == 422  # the capture time is required
+    with TestClient(create_app(Settings(index=base["index"], api_keys=KEYS))) as c:  # no spool configured
+        off = _post(c, png(synthetic_scene(5)), place="p")
+        assert off.status_code == 503 and off.json()["error"]["code"] == "ingestion_disabled"
+
+
+def test_an_acknowledged_proposal_survives_a_sigkill_of_the_service(base: dict[str, Path], tmp_path: Path) -> None:
+    spool = tmp_path / "spool"
+    server = Server(base["index"], SIMPLACE_API_KEYS=KEYS, SIMPLACE_INGEST_DIR=str(spool))
+    acknowledged: list[tuple[str, bytes]] = []
+    lock = threading.Lock()
+    stop = threading.Event()
+
+    def client(i: int) -> None:
+        with httpx.Client(timeout=10) as c:
+            j = 0
+            while not stop.is_set():
+                body = png(synthetic_scene(1000 * i + j))
+                j += 1
+                try:
+                    r = c.post(f"{server.url}/references", content=body, params={"place": "p", "captured_at": WHEN},
+                               headers={"Authorization": f"Bearer {ING}", "Content-Type": "image/png"})  # fmt: skip
+                except httpx.HTTPError:
+                    return
+                if r.status_code == 202:
+                    with lock:
+                        acknowledged.append((r.json()["id"], body))
+
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    try:
+        while len(acknowledged) < 40:
+            threading.Event().wait(0.01)
+        server.proc.send_signal(signal.SIGKILL)
+        stop.set()
+        for t in threads:
+            t.join(30)
+    finally:
+        server.stop()
+    s = Spool(spool)
+    for pid, body in acknowledged:
+        p = s.proposal(pid)
+        assert p is not None and s.image_path(p).read_bytes() == body, pid
+    assert len(list(s.pending())) >= len(acknowledged)
+
+
+def _propose_batch(base: dict[str, Path], spool: Path) -> dict[str, str]:
+    with TestClient(create_app(Settings(index=base["index"], api_keys=KEYS, ingest_dir=spool))) as c:
+        ids = {}
+        cases = [("clear1", png(synthetic_scene(9001)), "placeZ", "2026-12-24T10:00:00Z"),
+                 ("clear2", png(synthetic_scene(9002)), "placeY", "2026-12-24T11:00:00Z"),
+                 ("clear3", png(synthetic_scene(9005)), "placeY", "2026-12-24T12:00:00Z"),
+                 ("night", png(night(9003)), "placeZ", WHEN),
+                 ("wide", png(synthetic_scene(9004, 48, 160)), "placeZ", WHEN),
+                 ("same_bytes", (base["refs"] / "placeA_0000.png").read_bytes(), "placeA", WHEN)]  # fmt: skip
+        for name, body, place, when in cases:
+            r = c.post("/references", content=body, params={"place": place, "captured_at": when},
+                       headers={"Authorization": f"Bearer {ING}", "Content-Type": "image/png"})  # fmt: skip
+            assert r.status_code == 202, r.text
+            ids[name] = r.json()["id"]
+        return ids
+
+
+def test_the_batch_writer_gates_adds_a_version_equal_to_a_build_and_says_why(
+    base: dict[str, Path], tmp_path: Path
+) -> None:
+    index, spool = _copy(base, tmp_path), tmp_path / "spool"
+    ids = _propose_batch(base, spool)
+    report = ingest(index, spool, progress=False)
+    assert report["accepted"] == 3 and report["refused"] == {"network_fails": 1, "geometry": 1, "duplicate": 1}
+    assert report["version"] == current_version(index) == 2
+    s = Spool(spool)
+    verdicts = {name: s.verdict(pid) for name, pid in ids.items()}
+    assert all(
+        verdicts[n]["status"] == "accepted" and verdicts[n]["version"] == 2 for n in ("clear1", "clear2", "clear3")
+    )
+    assert verdicts["night"]["reason"] == "network_fails" and verdicts["night"]["details"]["p_confidence"] < 0.025
+    assert verdicts["wide"]["reason"] == "geometry" and verdicts["same_bytes"]["reason"] == "duplicate"
+    # the version equals a build of its set: the references and the accepted frames under their names
+    whole = tmp_path / "whole"
+    shutil.copytree(base["refs"], whole)
+    (whole / "ingest").mkdir()
+    for n in ("clear1", "clear2", "clear3"):
+        p = s.proposal(ids[n])
+        assert p is not None
+        shutil.copy(s.image_path(p), whole / "ingest" / p.image)
+    built = build_index(whole, tmp_path / "built", str(base["net"]), progress=False)
+    x, y = ReferenceIndex(index), ReferenceIndex(built)
+    rows_x = {r.name: r.id for r in x.references}
+    rows_y = {r.name: r.id for r in y.references}
+    assert sorted(rows_x) == sorted(rows_y)
+    for name in rows_x:
+        for a in ROWS:
+            assert np.array_equal(getattr(x, a)[rows_x[name]], getattr(y, a)[rows_y[name]]), (name, a)
+    assert {r.place for r in x.references if r.name.startswith(PREFIX)} == {"placeY", "placeZ"}
+    np.testing.assert_allclose(x.calibration, y.calibration, atol=1e-6)
+    # the counts the service's /metrics shows, and nothing left to do on a second run
+    with TestClient(create_app(Settings(index=index, api_keys=KEYS, ingest_dir=spool))) as c:
+        metrics = c.get("/metrics").text
+        looked = c.get(f"/references/proposals/{ids['night']}", headers={"Authorization": f"Bearer {ING}"}).json()
+    assert 'simplace_ingest_verdicts_total{outcome="accepted",reason=""} 3.0' in metrics
+    assert 'simplace_ingest_verdicts_total{outcome="refused",reason="network_fails"} 1.0' in metrics
+    assert looked["status"] == "refused" and looked["reason"] == "network_fails"
+    assert ingest(index, spool, progress=False)["pending"] == 0 and current_version(index) == 2
+    # a bad batch is undone by a rollback
+    assert app.cli.main(["index", "rollback", "--index", str(index), "--to", "1"]) == 0
+    assert not any(r.name.startswith(PREFIX) for r in ReferenceIndex(index).references)
+
+
+def test_retention_keeps_the_newest_per_place(base: dict[str, Path], tmp_path: Path) -> None:
+    index, spool = _copy(base, tmp_path), tmp_path / "spool"
+    _propose_batch(base, spool)
+    report = ingest(index, spool, retention=Retention(per_place=1), progress=False)
+    assert report["accepted"] == 3 and report["removed"] == 1 and current_version(index) == 3
+    ingested = {r.place: r.name for r in ReferenceIndex(index).references if r.name.startswith(PREFIX)}
+    newest = Spool(spool)
+    kept = newest.proposal(Path(ingested["placeY"].removeprefix(PREFIX)).stem)
+    assert set(ingested) == {"placeY", "placeZ"} and kept is not None and kept.captured_at.startswith("2026-12-24T12")
+
+
+def test_ingest_works_under_the_writer_lock_and_finishes_a_run_stopped_after_its_add(
+    base: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    index, spool = _copy(base, tmp_path), tmp_path / "spool"
+    ids = _propose_batch(base, spool)
+    with writer_lock(index, "add"), pytest.raises(WriterBusy):
+        # another thread's writer: this thread holds it, so take it from a fresh thread's point of view
+        t_errors: list[BaseException] = []
+
+        def other() -> None:
+            try:
+                ingest(index, spool, progress=False)
+            except BaseException as e:
+                t_errors.append(e)
+
+        t = threading.Thread(target=other)
+        t.start()
+        t.join()
+        raise t_errors[0]
+    # stopped once its version is current, before its verdicts: the next run finds the frames in the index
+    from app.store.failpoints import FAILPOINT_ENV, FailpointError
+
+    monkeypatch.setenv(FAILPOINT_ENV, "current:raise")
+    with pytest.raises(FailpointError):
+        ingest(index, spool, progress=False)
+    monkeypatch.delenv(FAILPOINT_ENV)
+    assert current_version(index) == 2 and len(list(Spool(spool).pending())) == 6
+    report = ingest(index, spool, progress=False)
+    assert current_version(index) == 2 and report["accepted"] == 3  # not added twice
+    assert Spool(spool).verdict(ids["clear1"])["details"] == {"found_in_index": True}
+    assert json.loads((spool / "counts.json").read_text())["accepted"] == 3
