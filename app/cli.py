@@ -277,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
     ing = isub.add_parser("ingest", help="judge the frames proposed by POST /references and add the accepted ones")
     ing.add_argument("--index", required=True, type=Path, help="the versioned index the service serves")
     ing.add_argument("--spool", required=True, type=Path, help="the service's SIMPLACE_INGEST_DIR")
+    ing.add_argument("--seed", type=Path, default=None,
+                     help="an index calibrated for the fleet's camera whose statistics judge while --index cannot "
+                     "(it does not exist yet: its first accepted batch builds it)")  # fmt: skip
     ing.add_argument("--alpha", type=float, default=0.05,
                      help="the gate's family-wise level: a proposal the default's coverage or confidence test finds "
                      "failing at alpha/2 is refused")  # fmt: skip

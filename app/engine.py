@@ -346,19 +346,23 @@ class Engine:
         """Whether the query sees the references through the same window as the frames the tests were
         calibrated on (``geometry`` module): the references themselves, or a camera calibration's frames."""
         if a._domain is None:
-            h, w = self.index.manifest["store_resolution"]
-            grid, ref_aspect, cam = (int(h), int(w)), self.index.reference_aspect, self.index.camera_calibration
+            cam = self.index.camera_calibration
             q_aspect = a.image_size[1] / a.image_size[0]
-            if cam is None:
-                a._domain = ReferenceDomain(geometry.same_geometry(grid, ref_aspect, a.image_size), q_aspect,
-                                            ref_aspect, "references", a.retrieval)  # fmt: skip
-            else:  # the frames the tests were calibrated on saw the references through their own window
-                home = (int(cam["image_size"][0]), int(cam["image_size"][1]))
-                same = geometry.aspect_window(grid, ref_aspect, a.image_size) == geometry.aspect_window(
-                    grid, ref_aspect, home
-                )
-                a._domain = ReferenceDomain(same, q_aspect, home[1] / home[0], str(cam["name"]), a.retrieval)
+            home_aspect, name = self.index.reference_aspect, "references"
+            if cam is not None:
+                home_aspect, name = int(cam["image_size"][1]) / int(cam["image_size"][0]), str(cam["name"])
+            a._domain = ReferenceDomain(self.tests_speak_for(a.image_size), q_aspect, home_aspect, name, a.retrieval)
         return a._domain
+
+    def tests_speak_for(self, size: tuple[int, int]) -> bool:
+        """Whether the tests' null statistics speak for a frame of ``size`` (H, W): it sees the references through
+        the window the frames they were measured on saw them (the references' own, or a camera calibration's)."""
+        h, w = self.index.manifest["store_resolution"]
+        grid, ref_aspect, cam = (int(h), int(w)), self.index.reference_aspect, self.index.camera_calibration
+        if cam is None:
+            return geometry.same_geometry(grid, ref_aspect, size)
+        home = (int(cam["image_size"][0]), int(cam["image_size"][1]))
+        return geometry.aspect_window(grid, ref_aspect, size) == geometry.aspect_window(grid, ref_aspect, home)
 
     def reference_window(self, a: Analysis) -> tuple[slice, slice] | None:
         """The part of the stored grid laid onto this query (``geometry``), or None where it is all of it."""

@@ -36,9 +36,12 @@ services:
       # the multi-replica settings: records every replica reads, and each replica follows a new index version
       SIMPLACE_RECORDS: redis://redis:6379/0
       SIMPLACE_INDEX_WATCH_S: "5"
+      # POST /references keeps proposed frames here; the ingest worker below judges and adds them
+      SIMPLACE_INGEST_DIR: /spool
     volumes:
       - "${WEIGHTS_DIR:-./weights}:/weights:ro"
       - index:/index:ro
+      - spool:/spool
     secrets:
       - api_keys
     healthcheck:
@@ -48,6 +51,23 @@ services:
       start_period: 120s
       retries: 3
     stop_grace_period: 35s
+    restart: unless-stopped
+  ingest:
+    image: simplace:latest
+    depends_on:
+      index:
+        condition: service_completed_successfully
+    # the batch writer: every 5 minutes, the proposals through the quality gate and the accepted ones into a
+    # new index version (under its writer lock; the replicas follow it). Retention: at most 50 ingested frames
+    # per place, the oldest out first
+    command: ["index", "ingest", "--index", "/index/current", "--spool", "/spool", "--every", "300",
+              "--keep-per-place", "50", "--wait", "600"]
+    environment:
+      SIMPLACE_WEIGHTS_DIR: /weights
+    volumes:
+      - "${WEIGHTS_DIR:-./weights}:/weights:ro"
+      - index:/index
+      - spool:/spool
     restart: unless-stopped
   redis:
     image: redis:7-alpine
@@ -65,6 +85,7 @@ services:
     restart: unless-stopped
 volumes:
   index: {}
+  spool: {}
 secrets:
   api_keys:
     file: ./api_keys.txt

@@ -4,9 +4,9 @@ accepted ones added to the index as one ``index add`` under its writer lock.
 The gate takes a proposal only where it would be a good reference, by the statistics the index already keeps:
 
 - ``unreadable``: the bytes do not decode;
-- ``geometry``: it is not of the references' geometry (``app.core.geometry.same_geometry``, the rule the
-  service's reference domain uses): every row is stored on the references' grid, so a frame of another camera
-  geometry would be stored as if it were of theirs (`index add` refuses such a frame too);
+- ``geometry``: the index's tests do not speak for it (the service's reference domain: it is not of the
+  references' geometry, nor of their camera calibration's), or it is not of the geometry of the index it would
+  join: every row is stored on its references' grid (`index add` refuses such a frame too);
 - ``network_fails``: the default's own tests find the network failing on it: its class coverage deviates from
   its look-alikes' more than the references' own do (the coverage test against the index's calibration), or
   it is less confident than the references are (the confidence test against their confidences). The two are
@@ -16,8 +16,12 @@ The gate takes a proposal only where it would be a good reference, by the statis
   median of each reference's nearest same-place similarity): it would add nothing.
 
 Accepted frames are added as ``ingest/<id>`` with their place and GPS position; the new version equals a
-build of its set, as every add does. A retention rule (``--keep-per-place``, ``--keep-per-cell``) then removes
-the oldest ingested references beyond it, by capture time. A batch is undone with ``index rollback``.
+build of its set, as every add does. A fleet whose camera is not its index's starts that camera's own index
+from its traffic: ``--seed INDEX`` names an index calibrated for the camera (``index calibrate``) whose
+statistics judge the proposals until the new index can (its own tests reach the gate's level), and the first
+accepted batch builds the new index, with the seed's network and descriptor. A retention rule
+(``--keep-per-place``, ``--keep-per-cell``) then removes the oldest ingested references beyond it, by capture
+time. A batch is undone with ``index rollback``.
 """
 
 from __future__ import annotations
@@ -44,9 +48,10 @@ from app.engine import DEFAULT_K, DEFAULT_L, Engine
 from app.errors import UserError
 from app.progress import Progress
 from app.spool import Proposal, Spool
-from app.store.format import current_version
+from app.store.format import current_version, is_versioned
 from app.store.locks import writer_lock
 from app.store.reader import ReferenceIndex, haversine_m
+from index_builder.build import build_index
 from index_builder.grow import add_references, remove_references
 
 #: Ingested references are named under this prefix (retention touches only them).
@@ -70,23 +75,25 @@ class Retention:
 
 @dataclass
 class Gate:
-    """The quality gate over one index (its engine, statistics and duplicate threshold)."""
+    """The quality gate: the statistics of ``engine``'s index judge a proposal (its tests, its geometry or its
+    camera calibration's), the index it would join (``target``, None for the first batch of a new index) sets
+    the geometry it must have and what it would duplicate."""
 
     engine: Engine
     alpha: float = DEFAULT_ALPHA
+    target: ReferenceIndex | None = None
 
     def __post_init__(self) -> None:
-        idx = self.engine.index
-        for name, values in (("coverage", idx.calibration), ("confidence", idx.confidence)):
-            if not can_reach(values.size, self.alpha / 2):
-                raise IngestError(
-                    f"the index has {values.size} {name} calibration values; the gate tests at {self.alpha / 2:g} "
-                    f"and needs at least {math.ceil(2 / self.alpha)}: grow the index by hand first"
-                )
-        self.aspect = idx.reference_aspect
-        self.grid = (int(idx.manifest["store_resolution"][0]), int(idx.manifest["store_resolution"][1]))
-        self.known = {r.sha256 for r in idx.references if r.sha256}
-        self.duplicate_similarity = nearest_same_place_median(idx)
+        if not can_judge(self.engine.index, self.alpha):
+            idx = self.engine.index
+            raise IngestError(
+                f"{idx.root} has {min(idx.calibration.size, idx.confidence.size)} calibration values; the gate tests "
+                f"at {self.alpha / 2:g} and needs at least {math.ceil(2 / self.alpha)}: grow the index by hand, or "
+                "judge by another index (--seed)"
+            )
+        dup = self.target if self.target is not None else self.engine.index
+        self.known = {r.sha256 for r in dup.references if r.sha256} if self.target is not None else set()
+        self.duplicate_similarity = nearest_same_place_median(dup)
 
     def judge(self, p: Proposal, data: bytes, accepted: Sequence[NDArray[np.float32]] = ()) -> dict[str, Any]:
         """The verdict on one proposal (without its index version): status, reason, what was measured."""
@@ -96,10 +103,12 @@ class Gate:
             img = imaging.decode(data)
         except imaging.ImageError as e:
             return refused("unreadable", {"error": str(e)})
-        h, w = img.shape[:2]
-        if not same_geometry(self.grid, self.aspect, (h, w)):
-            return refused("geometry", {"aspect": round(w / h, 4), "references_aspect": round(self.aspect, 4)})
-        eng = self.engine
+        eng, size = self.engine, img.shape[:2]
+        if not eng.tests_speak_for(size) or not (self.target is None or of_its_geometry(self.target, size)):
+            joins = self.target if self.target is not None else eng.index
+            by = str((eng.index.camera_calibration or {}).get("name", "references"))
+            measured = {"aspect": round(size[1] / size[0], 4), "references_aspect": round(joins.reference_aspect, 4)}
+            return refused("geometry", {**measured, "judged_by": by})
         gps = (p.lat, p.lon) if p.lat is not None and p.lon is not None else None
         k, l = min(DEFAULT_K, len(eng.index) - 1), min(DEFAULT_L, len(eng.index))
         a = eng.analyse(img, k, l, place=p.place, gps=gps)
@@ -117,22 +126,33 @@ class Gate:
         return {"status": "accepted", "reason": None, "details": details, "descriptor": a.descriptor}
 
     def _nearest(self, d: NDArray[np.float32], p: Proposal, accepted: Sequence[NDArray[np.float32]]) -> float:
-        """The highest cosine similarity to a reference of the proposal's place (or GPS radius), or to a frame
-        accepted earlier in this batch."""
-        idx = self.engine.index
-        near = np.zeros(len(idx), dtype=bool)
-        if p.place is not None:
-            near |= idx.places == p.place
-        if p.lat is not None and p.lon is not None:
-            with np.errstate(invalid="ignore"):
-                near |= haversine_m(p.lat, p.lon, idx.lat, idx.lon) <= DUPLICATE_RADIUS_M
+        """The highest cosine similarity to a reference of the proposal's place (or GPS radius) in the index it
+        would join, or to a frame accepted earlier in this batch."""
         best = -1.0
-        ids = np.flatnonzero(near)
-        if ids.size:
-            best = float(np.max(np.asarray(idx.descriptors[ids], np.float32) @ d))
+        idx = self.target
+        if idx is not None:
+            near = np.zeros(len(idx), dtype=bool)
+            if p.place is not None:
+                near |= idx.places == p.place
+            if p.lat is not None and p.lon is not None:
+                with np.errstate(invalid="ignore"):
+                    near |= haversine_m(p.lat, p.lon, idx.lat, idx.lon) <= DUPLICATE_RADIUS_M
+            ids = np.flatnonzero(near)
+            if ids.size:
+                best = float(np.max(np.asarray(idx.descriptors[ids], np.float32) @ d))
         for other in accepted:
             best = max(best, float(other @ d))
         return best
+
+
+def can_judge(idx: ReferenceIndex, alpha: float = DEFAULT_ALPHA) -> bool:
+    """Whether an index's tests can reach the gate's level (``alpha / 2``) with the values it keeps."""
+    return can_reach(idx.calibration.size, alpha / 2) and can_reach(idx.confidence.size, alpha / 2)
+
+
+def of_its_geometry(idx: ReferenceIndex, size: tuple[int, int]) -> bool:
+    grid = (int(idx.manifest["store_resolution"][0]), int(idx.manifest["store_resolution"][1]))
+    return same_geometry(grid, idx.reference_aspect, size)
 
 
 def refused(reason: str, details: dict[str, Any]) -> dict[str, Any]:
@@ -156,24 +176,34 @@ def nearest_same_place_median(idx: ReferenceIndex) -> float:
 
 def ingest(index: Path, spool_dir: Path, alpha: float = DEFAULT_ALPHA, retention: Retention = Retention(),
            limit: int | None = None, weights_dir: Path | None = None, threads: int | None = None, wait_s: float = 0.0,
-           progress: bool = True) -> dict[str, Any]:  # fmt: skip
+           progress: bool = True, seed: Path | None = None) -> dict[str, Any]:  # fmt: skip
     """Judge the pending proposals and add the accepted ones, all under ``index``'s writer lock; returns what
-    was decided. A run stopped part-way is finished by the next (added frames are found in the index)."""
+    was decided. A run stopped part-way is finished by the next (added frames are found in the index).
+
+    ``seed``: the index whose statistics judge while ``index`` cannot (it does not exist yet, or its tests do
+    not reach the gate's level); the first accepted batch then builds ``index``."""
     with writer_lock(index, "ingest", wait_s):
-        return _ingest(index, Spool(spool_dir), alpha, retention, limit, weights_dir, threads, progress)
+        return _ingest(index, Spool(spool_dir), alpha, retention, limit, weights_dir, threads, progress, seed)
 
 
 def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit: int | None,
-            weights_dir: Path | None, threads: int | None, progress: bool) -> dict[str, Any]:  # fmt: skip
+            weights_dir: Path | None, threads: int | None, progress: bool,
+            seed: Path | None) -> dict[str, Any]:  # fmt: skip
+    if not is_versioned(index) and seed is None:
+        raise IngestError(f"{index} is not an index: build one, or give --seed INDEX to start it from the proposals")
     pending = list(spool.pending())[:limit]
     report: dict[str, Any] = {"pending": len(pending), "accepted": 0, "refused": {}, "version": None, "removed": 0}
     if not pending:
         return report
     started = time.perf_counter()
-    eng = Engine.from_index(index, weights_dir, threads)
+    target = ReferenceIndex(index) if is_versioned(index) else None
+    judge_by = index if target is not None and (seed is None or can_judge(target, alpha)) else seed
+    assert judge_by is not None
+    eng = Engine.from_index(judge_by, weights_dir, threads)
+    report["judged_by"] = str(judge_by)
     # a run stopped after its add and before its verdicts: those proposals are in the index already
-    present = {r.name.removeprefix(PREFIX): r for r in eng.index.references if r.name.startswith(PREFIX)}
-    gate = Gate(eng, alpha)
+    present = {r.name.removeprefix(PREFIX): r for r in target.references if r.name.startswith(PREFIX)} if target else {}
+    gate = Gate(eng, alpha, target)
     verdicts: dict[str, dict[str, Any]] = {}
     accepted: list[Proposal] = []
     kept: list[NDArray[np.float32]] = []
@@ -191,10 +221,16 @@ def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit
         verdicts[p.id] = v
         bar.update(1)
     bar.close()
-    version = current_version(index)
+    version = current_version(index) if target is not None else None
     if accepted:
         batch, meta = _batch_folder(spool, accepted)
-        add_references(index, batch, meta=meta, prefix=PREFIX, progress=progress)
+        if target is not None:
+            add_references(index, batch / PREFIX, meta=meta, prefix=PREFIX, progress=progress)
+        else:  # the first batch of a new index: built from the frames, with the seed's network and descriptor
+            built = eng.index.manifest["build_settings"]
+            build_index(batch, index, str(built["segmenter"]), str(built["descriptor"]), meta=meta,
+                        weights_dir=weights_dir, threads=threads, input_short_side=built.get("input_short_side"),
+                        progress=progress)  # fmt: skip
         version = current_version(index)
     decided = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     for v in verdicts.values():
@@ -206,7 +242,7 @@ def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit
     for v in verdicts.values():
         if v["status"] == "refused":
             report["refused"][v["reason"]] = report["refused"].get(v["reason"], 0) + 1
-    gone = retired(ReferenceIndex(index), spool, retention)
+    gone = retired(ReferenceIndex(index), spool, retention) if version is not None else []
     if gone:
         remove_references(index, references=gone, progress=progress)
         report["removed"], report["version"] = len(gone), current_version(index)
@@ -218,17 +254,17 @@ def _batch_folder(spool: Spool, accepted: Sequence[Proposal]) -> tuple[Path, Pat
     """The accepted frames as one folder an add reads (hard links to the spool's bytes), and a CSV of their
     places beside it (outside: an add indexes every file of its folder)."""
     batch = spool.root / "batches" / _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S%f")
-    batch.mkdir(parents=True)
+    (batch / PREFIX).mkdir(parents=True)
     meta = batch.with_name(batch.name + ".csv")
     with meta.open("w", newline="") as f:
         out = csv.writer(f)
         out.writerow(["image", "place", "lat", "lon"])
         for p in accepted:
-            src = spool.image_path(p)
+            src, dst = spool.image_path(p), batch / PREFIX / p.image
             try:
-                (batch / p.image).hardlink_to(src)
+                dst.hardlink_to(src)
             except OSError:
-                (batch / p.image).write_bytes(src.read_bytes())
+                dst.write_bytes(src.read_bytes())
             place = p.place if p.place is not None else gps_cell(p.lat or 0.0, p.lon or 0.0, 100.0)
             out.writerow([p.image, place, "" if p.lat is None else p.lat, "" if p.lon is None else p.lon])
     return batch, meta
@@ -278,7 +314,7 @@ def main(args: argparse.Namespace) -> int:
     retention = Retention(args.keep_per_place, args.keep_per_cell, args.cell_m)
     while True:
         report = ingest(args.index, args.spool, args.alpha, retention, args.max, args.weights_dir, args.threads,
-                        args.wait)  # fmt: skip
+                        args.wait, seed=args.seed)  # fmt: skip
         refusals = ", ".join(f"{n} {r}" for r, n in sorted(report["refused"].items())) or "none"
         if report["pending"] or not args.every:
             retired_note = f", {report['removed']} older ingested references retired" if report["removed"] else ""

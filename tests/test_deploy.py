@@ -123,3 +123,17 @@ def test_compose_runs_replicas_behind_a_health_checked_balancer() -> None:
 def test_the_balancers_configuration_is_valid_haproxy() -> None:
     done = subprocess.run(["haproxy", "-c", "-f", str(DOCKER / "haproxy.cfg")], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
+
+
+def test_the_deployments_turn_the_fleets_traffic_into_references() -> None:
+    compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())["services"]
+    assert compose["api"]["environment"]["SIMPLACE_INGEST_DIR"] == "/spool"
+    worker = compose["ingest"]["command"]
+    assert worker[:2] == ["index", "ingest"] and "--wait" in worker and "--every" in worker
+    assert "index:/index" in compose["ingest"]["volumes"]  # the writer mounts the index read-write
+    job = _named("CronJob", "simplace-ingest")["spec"]
+    assert job["concurrencyPolicy"] == "Forbid"  # one writer at a time, and the lock besides
+    args = job["jobTemplate"]["spec"]["template"]["spec"]["containers"][0]["args"]
+    assert args[:2] == ["index", "ingest"] and "--wait" in args
+    api = _named("Deployment", "simplace")["spec"]["template"]["spec"]["containers"][0]
+    assert {e["name"]: e["value"] for e in api["env"]}["SIMPLACE_INGEST_DIR"] == "/spool"

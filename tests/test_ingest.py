@@ -258,3 +258,40 @@ def test_ingest_works_under_the_writer_lock_and_finishes_a_run_stopped_after_its
     assert current_version(index) == 2 and report["accepted"] == 3  # not added twice
     assert Spool(spool).verdict(ids["clear1"])["details"] == {"found_in_index": True}
     assert json.loads((spool / "counts.json").read_text())["accepted"] == 3
+
+
+def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
+    base: dict[str, Path], tmp_path: Path
+) -> None:
+    """--seed: an index calibrated for the camera judges its frames, and the first accepted batch builds that
+    camera's own index (the seed's network and descriptor); frames of the seed's own geometry are refused."""
+    from index_builder.calibrate import calibrate
+
+    def band(img: np.ndarray) -> np.ndarray:  # the wide camera: the middle band of a 4:3 frame, 3.4:1
+        top = (img.shape[0] - 14) // 2
+        return img[top : top + 14, 8:56]
+
+    seed = _copy(base, tmp_path)
+    frames = tmp_path / "camera-frames"  # ordinary frames of that camera calibrate the seed for it
+    frames.mkdir()
+    for i in range(48):
+        Image.fromarray(band(synthetic_scene(5000 + i))).save(frames / f"drive{i % 3}_{i:04d}.png")
+    calibrate(seed, frames, name="wide", progress=False)
+
+    spool = tmp_path / "spool"
+    with TestClient(create_app(Settings(index=base["index"], api_keys=KEYS, ingest_dir=spool, min_side=8))) as c:
+        for i in range(12):
+            assert _post(c, png(band(synthetic_scene(7000 + i))), place=f"road{i % 3}").status_code == 202
+        assert _post(c, png(synthetic_scene(7100)), place="road0").status_code == 202  # the seed's own 4:3
+        assert _post(c, png(band(night(7200))), place="road1").status_code == 202
+    wide = tmp_path / "wide-index"
+    report = ingest(wide, spool, seed=seed, progress=False)
+    assert report["judged_by"] == str(seed), report
+    assert report["refused"]["geometry"] == 1 and report["refused"]["network_fails"] == 1  # the 4:3 frame, the night
+    assert report["accepted"] + report["refused"].get("duplicate", 0) == 12 and report["accepted"] >= 6, report
+    assert current_version(wide) == 1
+    built = ReferenceIndex(wide)
+    assert abs(built.reference_aspect - 48 / 14) < 1e-9 and all(r.name.startswith(PREFIX) for r in built.references)
+    assert built.manifest["build_settings"]["segmenter"] == ReferenceIndex(seed).manifest["build_settings"]["segmenter"]
+    with pytest.raises(Exception, match="not an index"):
+        ingest(tmp_path / "nowhere", spool, progress=False)

@@ -23,6 +23,7 @@ def start(
     computations: int = 1,
     runtime: str | None = None,
     batch_max: str | None = None,
+    env: dict[str, str] | None = None,
 ) -> tuple[subprocess.Popen[bytes], str]:
     """Start the server in its own process group and wait for /readyz; returns (process, base URL).
 
@@ -32,6 +33,7 @@ def start(
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
+    extra = env
     env = {**os.environ, "SIMPLACE_AUTH": "off", "SIMPLACE_TORCH_THREADS": "1",
            "SIMPLACE_MAX_CONCURRENCY": str(computations), "SIMPLACE_MAX_QUEUE": "64",
            "SIMPLACE_VERIFY_INDEX": "false", "SIMPLACE_LOG_LEVEL": "warning",
@@ -42,6 +44,7 @@ def start(
         env["SIMPLACE_RUNTIME"] = runtime
     if batch_max:
         env["SIMPLACE_BATCH_MAX"] = batch_max
+    env.update(extra or {})
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--index", str(index), "--port", str(port)],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)  # fmt: skip

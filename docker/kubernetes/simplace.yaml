@@ -36,6 +36,7 @@ spec:
             - {name: SIMPLACE_DRAIN_TIMEOUT_S, value: "25"}
             - {name: SIMPLACE_RECORDS, value: "redis://simplace-redis:6379/0"}
             - {name: SIMPLACE_INDEX_WATCH_S, value: "5"}
+            - {name: SIMPLACE_INGEST_DIR, value: /spool}
           resources:
             requests: {cpu: "2", memory: 1Gi}
             limits: {cpu: "2", memory: 2Gi}
@@ -67,9 +68,12 @@ spec:
             - {name: api-keys, mountPath: /run/secrets/simplace, readOnly: true}
             - {name: cache, mountPath: /home/simplace/.cache}
             - {name: tmp, mountPath: /tmp}
+            - {name: spool, mountPath: /spool}
       volumes:
         - name: index
           persistentVolumeClaim: {claimName: simplace-index, readOnly: true}
+        - name: spool
+          persistentVolumeClaim: {claimName: simplace-spool}
         - name: weights
           persistentVolumeClaim: {claimName: simplace-weights, readOnly: true}
         - name: api-keys
@@ -108,7 +112,8 @@ kind: PersistentVolumeClaim
 metadata:
   name: simplace-index
 spec:
-  accessModes: ["ReadOnlyMany"]
+  # the replicas mount it read-only; the one writer (the ingest CronJob, an index add Job) read-write
+  accessModes: ["ReadWriteMany"]
   resources:
     requests: {storage: 2Gi}
 ---
@@ -175,3 +180,64 @@ spec:
   selector: {app.kubernetes.io/name: simplace-redis}
   ports:
     - {name: redis, port: 6379, targetPort: redis}
+---
+# Frames proposed by the fleet (POST /references), kept until the ingest job decides: every replica writes.
+apiVersion: v1
+kind: PersistentVolumeClaim
+metadata:
+  name: simplace-spool
+spec:
+  accessModes: ["ReadWriteMany"]
+  resources:
+    requests: {storage: 20Gi}
+---
+# The batch writer: the proposals through the quality gate, the accepted ones into a new index version (under
+# the index's writer lock, waiting for another writer up to 10 minutes); the replicas follow the new version.
+apiVersion: batch/v1
+kind: CronJob
+metadata:
+  name: simplace-ingest
+spec:
+  schedule: "*/15 * * * *"
+  concurrencyPolicy: Forbid
+  jobTemplate:
+    spec:
+      backoffLimit: 2
+      template:
+        spec:
+          restartPolicy: OnFailure
+          securityContext:
+            runAsNonRoot: true
+            runAsUser: 10001
+            fsGroup: 10001
+          containers:
+            - name: ingest
+              image: simplace:latest
+              args: ["index", "ingest", "--index", "/index/current", "--spool", "/spool", "--keep-per-place", "50",
+                     "--wait", "600"]
+              env:
+                - {name: SIMPLACE_WEIGHTS_DIR, value: /weights}
+              resources:
+                requests: {cpu: "2", memory: 2Gi}
+                limits: {cpu: "2", memory: 4Gi}
+              securityContext:
+                allowPrivilegeEscalation: false
+                readOnlyRootFilesystem: true
+                capabilities: {drop: ["ALL"]}
+              volumeMounts:
+                - {name: index, mountPath: /index}
+                - {name: spool, mountPath: /spool}
+                - {name: weights, mountPath: /weights, readOnly: true}
+                - {name: cache, mountPath: /home/simplace/.cache}
+                - {name: tmp, mountPath: /tmp}
+          volumes:
+            - name: index
+              persistentVolumeClaim: {claimName: simplace-index}
+            - name: spool
+              persistentVolumeClaim: {claimName: simplace-spool}
+            - name: weights
+              persistentVolumeClaim: {claimName: simplace-weights, readOnly: true}
+            - name: cache
+              emptyDir: {}
+            - name: tmp
+              emptyDir: {}
