@@ -1,0 +1,174 @@
+"""The ingestion protocol (benchmarks/accuracy/TABLE.md, "Ingestion"): the wide stand-in camera's frames
+proposed drive by drive through POST /references, judged by `simplace index ingest`, and the default's cells
+on a held-out drive after each batch.
+
+    python -m benchmarks.accuracy.ingest_protocol --assets ../shared/assets --work /tmp/simplace-ingest
+
+Everything through the product's public interfaces: the service's app (its endpoint, in process), the index
+commands' functions, `evaluate`. Writes <work>/ingest-protocol.json and prints TABLE.md's rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import io
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from fastapi.testclient import TestClient
+from PIL import Image
+
+from app.core.calibrated import can_reach
+from app.engine import Engine
+from app.evaluation.cameras import query_frame
+from app.evaluation.evaluate import evaluate
+from app.main import create_app
+from app.settings import Settings
+from app.spool import Spool
+from app.store.format import MANIFEST, resolve_index
+from app.store.reader import ReferenceIndex
+from benchmarks.accuracy import prepare
+from index_builder.build import build_index
+from index_builder.calibrate import calibrate_geometry
+from index_builder.ingest import ingest
+
+NETWORK = "espnetv2-s2.0-cityscapes"
+CAMERA = "wide"
+BAND = (145, 480)  # a 480x360 frame through the 3.3:1 band
+DRIVES = ("0006R0", "0016E5")
+DECLARED = ("night", "fog", "snow")
+UNSEEN = ("rain", "frost", "motion_blur", "gaussian_noise", "contrast")
+COLUMNS = (("clean day", "none"), ("night", "night"), ("snow", "snow"))
+KEY = "protocol-key"
+
+
+def _png(img: Any) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, "PNG")
+    return buf.getvalue()
+
+
+def proposals(data: Path, drive: str) -> list[tuple[str, str, bytes]]:
+    """(kind, name, PNG) of one drive's proposals: clear, the declared conditions, the unseen ones."""
+    frames = sorted(f for f in (data / "refs").iterdir() if f.name.startswith(drive))
+    out = []
+    for i, f in enumerate(frames):
+        label = data / "refs_labels" / f.name
+        if i % 2 == 0:
+            out.append(("clear", f.name, _png(query_frame(f, label, f.name, CAMERA)[0])))
+            for cond in DECLARED:
+                out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, 0)[0])))
+        if i % 6 == 0:
+            for cond in UNSEEN:
+                out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, 0)[0])))
+    return out
+
+
+def cells(index: Path, data: Path, out: Path, weights: Path) -> dict[str, Any]:
+    """base and default road IoU of the held-out drive through the band, per column."""
+    eng = Engine.from_index(index, weights, verify=False)
+    eng.prepare()
+    res = {}
+    queries = out / "queries"
+    if not queries.is_dir():  # every 3rd day frame of Seq05VD, as TABLE.md's wide sections
+        (out / "queries").mkdir(parents=True)
+        (out / "queries_labels").mkdir(parents=True)
+        for j, f in enumerate(sorted((data / "day").iterdir())):
+            if j % 3 == 0:
+                shutil.copy(f, queries / f.name)
+                shutil.copy(data / "day_labels" / f.name, out / "queries_labels" / f.name)
+    for col, cond in COLUMNS:
+        r = evaluate(eng, queries, out / "queries_labels", out / f"eval-{index.name}" / col.replace(" ", "_"),
+                     methods=["base", "prior+query"], condition=cond, severity=3, seed=0, label_map="camvid",
+                     figures=False, progress=False, camera=CAMERA)  # fmt: skip
+        res[col] = {m: round(float(v["road_iou"]), 1) for m, v in r["methods"].items()}
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--assets", type=Path, required=True)
+    ap.add_argument("--work", type=Path, required=True)
+    args = ap.parse_args()
+    work, weights = args.work, args.assets / "weights"
+    data = work / "data"
+    if not (data / "refs").is_dir():
+        prepare.main(args.assets, data)
+    seed = work / "seed"
+    if not (resolve_index(seed) / MANIFEST).is_file():
+        build_index(data / "refs", seed, NETWORK, "encoder-grid", weights_dir=weights, progress=False)
+        calibrate_geometry(seed, BAND, "wide stand-in", progress=False)
+    result: dict[str, Any] = {"network": NETWORK, "camera": CAMERA, "batches": []}
+    t0 = time.perf_counter()
+    result["before"] = cells(seed, data, work, weights)
+    print("before:", result["before"], flush=True)
+    ingested, spool = work / "ingested", work / "spool"
+    app = create_app(Settings(index=seed, api_keys=f"{KEY}:ingest", ingest_dir=spool, verify_index=False))
+    kinds: dict[str, str] = {}
+    clock = _dt.datetime(2026, 12, 1, 9, 0, tzinfo=_dt.UTC)
+    for b, drive in enumerate(DRIVES, start=1):
+        with TestClient(app) as c:
+            for kind, _, body in proposals(data, drive):
+                clock += _dt.timedelta(seconds=1)
+                where = {"place": drive, "captured_at": clock.isoformat(), "camera": CAMERA}
+                r = c.post("/references", content=body, params=where,
+                           headers={"Authorization": f"Bearer {KEY}", "Content-Type": "image/png"})  # fmt: skip
+                assert r.status_code == 202, r.text
+                kinds[r.json()["id"]] = kind
+        report = ingest(ingested, spool, weights_dir=weights, seed=seed, progress=False)
+        gate: dict[str, dict[str, int]] = {}
+        s = Spool(spool)
+        for pid, kind in kinds.items():
+            v = s.verdict(pid) or {}
+            g = gate.setdefault(kind, {})
+            key = "accepted" if v.get("status") == "accepted" else str(v.get("reason"))
+            g[key] = g.get(key, 0) + 1
+        grown = ReferenceIndex(ingested)
+        # the service's default can use an index whose tests reach its alpha (20 values at 0.05); the seed until then
+        serving = ingested if can_reach(grown.calibration.size) and can_reach(grown.confidence.size) else seed
+        row = {
+            "batch": b,
+            "drive": drive,
+            "report": report,
+            "gate": gate,
+            "serving": serving.name,
+            "references": len(grown),
+            "cells": cells(serving, data, work, weights),
+        }
+        result["batches"].append(row)
+        print(json.dumps(row), flush=True)
+    # by hand: the same accepted frames, built as an index
+    by_hand = work / "by-hand"
+    if not (resolve_index(by_hand) / MANIFEST).is_file():
+        folder = work / "accepted-frames"
+        shutil.rmtree(folder, ignore_errors=True)
+        (folder / "ingest").mkdir(parents=True)
+        rows = ["image,place,lat,lon"]
+        for r in ReferenceIndex(ingested).references:
+            p = s.proposal(Path(r.name).stem)
+            assert p is not None
+            shutil.copy(s.image_path(p), folder / r.name)
+            rows.append(f"{Path(r.name).name},{r.place},,")
+        (work / "accepted-frames.csv").write_text("\n".join(rows) + "\n")
+        build_index(folder, by_hand, NETWORK, "encoder-grid", meta=work / "accepted-frames.csv", weights_dir=weights,
+                    progress=False)  # fmt: skip
+    result["by_hand"] = cells(by_hand, data, work, weights)
+    own = work / "own-camera"
+    if not (resolve_index(own) / MANIFEST).is_file():
+        folder = work / "refs-wide"
+        folder.mkdir(exist_ok=True)
+        for f in sorted((data / "refs").iterdir()):
+            Image.fromarray(query_frame(f, data / "refs_labels" / f.name, f.name, CAMERA)[0]).save(folder / f.name)
+        build_index(folder, own, NETWORK, "encoder-grid", weights_dir=weights, progress=False)
+    result["own_camera"] = {"references": len(ReferenceIndex(own)), "cells": cells(own, data, work, weights)}
+    result["seconds"] = round(time.perf_counter() - t0)
+    (work / "ingest-protocol.json").write_text(json.dumps(result, indent=2))
+    print(json.dumps({k: v for k, v in result.items() if k != "batches"}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
