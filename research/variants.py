@@ -50,7 +50,16 @@ DOMAIN_BLIND = replace(
     checks_domain=False,
 )
 
+TYPICAL = replace(
+    DEFAULT,
+    name="prior+query-typical",
+    description="the product's fusion with the least weight whose answer's coverage deviation is no larger than "
+    "the references' median one, not merely not significant (a candidate, NOTES.md section 17)",
+    rule="typical",
+)
+
 #: What ``SIMPLACE_METHOD_MODULES`` reads from this module.
 METHODS: tuple[Method, ...] = tuple(
-    register(m) for m in (BOTH_TESTS, COVERAGE_TRIGGER, COVERAGE_ONLY, EVIDENCE, PRODUCT_OF_EXPERTS, DOMAIN_BLIND)
+    register(m)
+    for m in (BOTH_TESTS, COVERAGE_TRIGGER, COVERAGE_ONLY, EVIDENCE, PRODUCT_OF_EXPERTS, DOMAIN_BLIND, TYPICAL)
 )

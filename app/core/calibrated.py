@@ -243,7 +243,10 @@ def fused_labels(
 #: not refined further: the exact crossing is where the answer only just passes, with the road still
 #: mostly the failed query's (NOTES.md, section 4), and one step of the grid leaves a margin.
 WEIGHT_GRID = 8
-WEIGHT_RULES = ("least", "both", "evidence")
+WEIGHT_RULES = ("least", "both", "evidence", "typical")
+#: Rule ``"typical"`` (a variant, NOTES.md section 17): the answer's coverage deviation must be no larger than
+#: the references' median one (p >= 1/2), not merely not significant (p >= alpha).
+TYPICAL_LEVEL = 0.5
 
 
 def least_sufficient_weight(
@@ -260,8 +263,13 @@ def least_sufficient_weight(
     use_prior: bool = False,
     reference_corrections: NDArray[np.floating] | None = None,
     template_deviation: float | None = None,
+    level: float | None = None,
 ) -> tuple[float, NDArray[np.int64]]:
     """The least prior weight whose fused labels pass the coverage test at ``alpha``, and those labels.
+
+    ``level``: the p-value the answer must reach (None: ``alpha``). Above ``alpha`` (rule ``"typical"``) a
+    query that passes the test still gets the first weight that reaches the level, and where no weight
+    reaches it the weight whose answer comes nearest (the highest p-value, the least such weight).
 
     Zero when the query passes on its own, unless ``use_prior`` (the correction test fired: the search
     starts at the first step all the same). Otherwise the first weight of the grid ``j / WEIGHT_GRID`` that
@@ -312,13 +320,17 @@ def least_sufficient_weight(
     qh, step = np.ascontiguousarray(qh, dtype=np.float32), np.ascontiguousarray(step, dtype=np.float32)
 
     corr = None if reference_corrections is None else np.asarray(reference_corrections, dtype=np.float64)
+    need = alpha if level is None else level
+    seen: list[tuple[float, float]] = []  # (p, beta) of each try, for the nearest answer where none reaches it
 
     def trial(beta: float) -> tuple[bool, NDArray[np.int64]]:
         """Whether the answer at weight ``beta`` passes, and its labels at the hot pixels."""
         inside = kernels.pooled_argmax(qh, step, np.float32(beta))  # argmax of beta * step + qh, one pass
         cov = (rest + np.bincount(inside, minlength=n_classes)[:n_classes]) / n_pix
         t = coverage_deviation(cov, cl)
-        if p_value(t, ref) < alpha:
+        p = p_value(t, ref)
+        seen.append((p, beta))
+        if p < need:
             return False, inside
         if corr is None or template_deviation is None:
             return True, inside
@@ -334,6 +346,9 @@ def least_sufficient_weight(
         passes, inside = trial(j / WEIGHT_GRID)
         if passes:
             return j / WEIGHT_GRID, labels_for(inside)
+    if level is not None and level > alpha:  # the nearest answer: the highest p-value, at the least weight
+        nearest = max(seen, key=lambda pb: (pb[0], -pb[1]))[1]
+        return nearest, labels_for(trial(nearest)[1])
     return beta_p, labels_for(trial(beta_p)[1])
 
 
@@ -465,8 +480,9 @@ def calibrated_fusion(
             diagnostics); the labels and omega need neither.
         rule: ``"least"`` (the least weight whose answer passes the coverage test, the default),
             ``"both"`` (with ``reference_corrections``: the least weight whose answer passes the coverage
-            test and the correction test, so that the prior no longer explains its anomaly) or
-            ``"evidence"`` (beta straight from the query's p-value, step 3).
+            test and the correction test, so that the prior no longer explains its anomaly),
+            ``"evidence"`` (beta straight from the query's p-value, step 3) or ``"typical"`` (a variant: the
+            least weight whose answer is as typical as the references' median, ``TYPICAL_LEVEL``).
         reference_confidences, query_confidence: the references' ``mean_confidence`` values (stored in the
             index) and the query's, with the same stride. With both, rules ``"least"`` and ``"both"`` run the
             confidence test (step 6) on a query the prior is not used for (``query_confidence`` is
@@ -505,12 +521,14 @@ def calibrated_fusion(
     passes = beta == 0.0  # the coverage test
     union = union_mask(a_q, a_s, targets)
     p_conf, pixel_weights, p_corr = None, None, None
-    searches = rule in ("least", "both")
+    searches = rule in ("least", "both", "typical")
+    level = TYPICAL_LEVEL if rule == "typical" else None
     if not coverage_evidence:  # the tests' null does not hold for this query: no coverage trigger
         passes, beta, labels = True, 0.0, a_q.copy()
     elif searches:
         if reference_corrections is None:  # the coverage test is the trigger
-            beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q)
+            beta, labels = least_sufficient_weight(q, s, union, cl, ref, alpha, pooling, a_q, a_s, cov_q,
+                                                   level=level)  # fmt: skip
         else:  # step 7: the prior is used where it explains the anomaly
             corr = np.asarray(reference_corrections, dtype=np.float64)
             c = prior_correction(a_q, a_s, union, cl, n_classes, cov_q)
@@ -534,6 +552,7 @@ def calibrated_fusion(
                     use_prior=True,
                     reference_corrections=corr if both else None,
                     template_deviation=coverage_deviation(cov_q, cl) - c if both else None,
+                    level=level,
                 )
             )
     else:  # rule "evidence": beta from the p-value

@@ -21,7 +21,7 @@ from app.core.checks import CoreInputError
 Prior = Literal["none", "dataset", "references", "gt"]
 Fusion = Literal["none", "paper", "calibrated"]
 Trigger = Literal["coverage", "correction"]
-Rule = Literal["least", "both", "evidence"]
+Rule = Literal["least", "both", "evidence", "typical"]
 Pooling = Literal["log-linear", "product"]
 PaperForm = Literal["bayes", "paper-literal"]
 
@@ -68,7 +68,7 @@ class Method:
     @property
     def tests_confidence(self) -> bool:
         """Whether the confidence step can run (the calibrated rules that search a weight)."""
-        return self.fusion == "calibrated" and self.confidence_step and self.rule in ("least", "both")
+        return self.fusion == "calibrated" and self.confidence_step and self.rule in ("least", "both", "typical")
 
     @property
     def triggers_on_correction(self) -> bool:

@@ -130,7 +130,13 @@ def image_seed(seed: int, name: str) -> int:
 def apply_condition(
     img: NDArray[np.uint8], condition: str, severity: int = 3, seed: int = 0, name: str = ""
 ) -> NDArray[np.uint8]:
-    """The image as seen in ``condition`` at ``severity`` (1..5); the same inputs give the same bytes."""
+    """The image as seen in ``condition`` at ``severity`` (1..5); the same inputs give the same bytes.
+
+    ``a+b`` combines two conditions, each at ``severity``, in that order (``night+rain``: rain at night)."""
+    if "+" in condition:
+        for part in condition.split("+"):
+            img = apply_condition(img, part, severity, seed, f"{name}+{part}")
+        return img
     if condition not in CONDITIONS:
         raise ConditionError(f"unknown condition {condition!r}; choose one of {', '.join(CONDITIONS)}")
     if severity not in SEVERITIES:

@@ -51,7 +51,8 @@ COLUMNS = (
     ("snow", "day", "snow"),
     ("rain", "day", "rain"),
 )
-#: Conditions the default was never designed on, for held-out checks (``--columns``); not in Table I.
+#: Conditions the default was never designed on, for held-out checks (``--columns``); not in Table I. The last
+#: two combine two conditions, each at the run's severity (the partial-failure protocol, NOTES.md section 17).
 HELD_OUT_COLUMNS = (
     ("frost", "day", "frost"),
     ("spatter", "day", "spatter"),
@@ -69,6 +70,8 @@ HELD_OUT_COLUMNS = (
     ("saturate", "day", "saturate"),
     ("gaussian blur", "day", "gaussian_blur"),
     ("glass blur", "day", "glass_blur"),  # about 3 s a frame for the effect alone
+    ("night and rain", "day", "night+rain"),
+    ("fog and noise", "day", "fog+gaussian_noise"),
 )
 ROWS = (
     ("base", "Base network"),
