@@ -62,7 +62,6 @@ done
 # your own camera: 20 of its ordinary frames calibrate the index's tests
 mkdir -p "$W/fleet-frames"
 for f in "${FRAMES[@]:0:20}"; do ln -s "$f" "$W/fleet-frames/"; done
-.venv/bin/simplace index calibrate --index "$W/my-index" --geometry 375x1242 || fail "simplace index calibrate --geometry"
 .venv/bin/simplace index calibrate --index "$W/my-index" --images "$W/fleet-frames" --weights-dir "$ASSETS/weights" \
   || fail "simplace index calibrate"
 .venv/bin/simplace index verify "$W/my-index" || fail "simplace index verify after calibrate"
