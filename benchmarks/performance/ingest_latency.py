@@ -11,11 +11,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import io
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
@@ -23,37 +21,14 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 sys.path.insert(0, str(REPO))
 
-import httpx  # noqa: E402
 import numpy as np  # noqa: E402
-from PIL import Image  # noqa: E402
-
-from app import imaging  # noqa: E402
 
 sys.path.insert(0, str(HERE))
 import local_server  # noqa: E402
+from throughput import drive, png_bodies  # noqa: E402
 
-
-async def drive(url: str, bodies: list[bytes], clients: int, seconds: float) -> dict[str, Any]:
-    lat: list[float] = []
-    codes: dict[int, int] = {}
-    stop = time.monotonic() + seconds
-
-    async def worker(i: int, c: httpx.AsyncClient) -> None:
-        j = i
-        while time.monotonic() < stop:
-            t0 = time.perf_counter()
-            r = await c.post(f"{url}/references", content=bodies[j % len(bodies)],
-                             params={"place": f"drive{i}", "captured_at": "2026-12-24T10:00:00Z"},
-                             headers={"Content-Type": "image/png"})  # fmt: skip
-            codes[r.status_code] = codes.get(r.status_code, 0) + 1
-            if r.status_code == 202:
-                lat.append(time.perf_counter() - t0)
-            j += clients
-
-    async with httpx.AsyncClient(timeout=60) as c:
-        await asyncio.gather(*(worker(i, c) for i in range(clients)))
-    return {"requests": len(lat), "rps": round(len(lat) / seconds, 1), "p50_ms": round(1e3 * float(np.median(lat)), 1),
-            "p99_ms": round(1e3 * float(np.percentile(lat, 99)), 1), "statuses": codes}  # fmt: skip
+PATH = "/references"
+PARAMS = {"place": "drive", "captured_at": "2026-12-24T10:00:00Z"}
 
 
 def main() -> None:
@@ -65,19 +40,15 @@ def main() -> None:
     ap.add_argument("--clients", default="1,4,8")
     ap.add_argument("--out", type=Path, default=HERE / "ingest_latency.json")
     args = ap.parse_args()
-    bodies = []
-    for f in imaging.list_images(args.images)[:20]:
-        buf = io.BytesIO()
-        Image.fromarray(imaging.decode(f)).save(buf, format="PNG")
-        bodies.append(buf.getvalue())
+    bodies = png_bodies(args.images)
     result: dict[str, Any] = {"command": " ".join(sys.argv), "body_kb": round(np.mean([len(b) for b in bodies]) / 1e3),
                               "cells": {}}  # fmt: skip
     with tempfile.TemporaryDirectory(dir=REPO / ".cache") as spool:
         proc, url = local_server.start(args.index, args.weights_dir, env={"SIMPLACE_INGEST_DIR": spool})
         try:
-            asyncio.run(drive(url, bodies, 2, 3.0))  # warm-up
+            asyncio.run(drive(url, bodies, 2, 3.0, PATH, PARAMS, 202))  # warm-up
             for n in (int(c) for c in args.clients.split(",")):
-                result["cells"][str(n)] = cell = asyncio.run(drive(url, bodies, n, args.seconds))
+                result["cells"][str(n)] = cell = asyncio.run(drive(url, bodies, n, args.seconds, PATH, PARAMS, 202))
                 print(f"{n} clients: {cell}", flush=True)
         finally:
             local_server.stop(proc)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import io
 import json
 import os
 import re
@@ -29,13 +28,10 @@ REPO = HERE.parents[1]
 sys.path.insert(0, str(REPO))
 
 import httpx  # noqa: E402
-from PIL import Image  # noqa: E402
-
-from app import imaging  # noqa: E402
 
 sys.path.insert(0, str(HERE))
 import local_server  # noqa: E402
-from throughput import drive  # noqa: E402
+from throughput import drive, png_bodies  # noqa: E402
 
 
 def resident_mb(url: str) -> float:
@@ -55,11 +51,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--out", type=Path, default=HERE / "replicas.json")
     args = ap.parse_args()
-    bodies = []
-    for f in imaging.list_images(args.images)[:20]:
-        buf = io.BytesIO()
-        Image.fromarray(imaging.decode(f)).save(buf, format="PNG")
-        bodies.append(buf.getvalue())
+    bodies = png_bodies(args.images)
     counts = [int(n) for n in args.replicas.split(",")]
     result: dict[str, Any] = {"cores": os.cpu_count(), "command": " ".join(sys.argv), "rounds": []}
     for r in range(args.rounds):

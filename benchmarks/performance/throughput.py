@@ -36,7 +36,10 @@ sys.path.insert(0, str(HERE))
 import local_server  # noqa: E402
 
 
-async def drive(url: str, bodies: list[bytes], concurrency: int, seconds: float) -> dict[str, Any]:
+async def drive(url: str, bodies: list[bytes], concurrency: int, seconds: float, path: str = "/segment",
+                params: dict[str, str] | None = None, ok: int = 200) -> dict[str, Any]:  # fmt: skip
+    """``concurrency`` clients posting ``bodies`` to ``path`` for ``seconds``: requests/s and latency of the
+    answers with status ``ok``."""
     lat: list[float] = []
     codes: dict[int, int] = {}
     stop = time.monotonic() + seconds
@@ -46,10 +49,10 @@ async def drive(url: str, bodies: list[bytes], concurrency: int, seconds: float)
         while time.monotonic() < stop:
             t0 = time.perf_counter()
             r = await client.post(
-                f"{url}/segment", content=bodies[j % len(bodies)], headers={"Content-Type": "image/png"}
+                f"{url}{path}", content=bodies[j % len(bodies)], headers={"Content-Type": "image/png"}, params=params
             )
             codes[r.status_code] = codes.get(r.status_code, 0) + 1
-            if r.status_code == 200:
+            if r.status_code == ok:
                 lat.append(time.perf_counter() - t0)
             j += concurrency
 
@@ -58,7 +61,7 @@ async def drive(url: str, bodies: list[bytes], concurrency: int, seconds: float)
         await asyncio.gather(*(worker(i, client) for i in range(concurrency)))
     elapsed = time.monotonic() - t0
     return {
-        "rps": round(codes.get(200, 0) / elapsed, 2),
+        "rps": round(codes.get(ok, 0) / elapsed, 2),
         "p50_ms": round(1e3 * float(np.median(lat)), 1),
         "p95_ms": round(1e3 * float(np.percentile(lat, 95)), 1),
         # the tail a fleet's timeouts are set by; from 100-200 requests a cell, it is the slowest one or two
@@ -66,6 +69,16 @@ async def drive(url: str, bodies: list[bytes], concurrency: int, seconds: float)
         "requests": len(lat),
         "statuses": codes,
     }
+
+
+def png_bodies(folder: Path, n: int = 20) -> list[bytes]:
+    """The first ``n`` images of ``folder`` as PNG bodies."""
+    bodies = []
+    for f in imaging.list_images(folder)[:n]:
+        buf = io.BytesIO()
+        Image.fromarray(imaging.decode(f)).save(buf, format="PNG")
+        bodies.append(buf.getvalue())
+    return bodies
 
 
 def main() -> None:
@@ -80,11 +93,7 @@ def main() -> None:
     ap.add_argument("--clients", default="1,2,4,8", help="client concurrencies")
     ap.add_argument("--batching", default="1", help="SIMPLACE_BATCH_MAX values to compare (1 = no batching)")
     args = ap.parse_args()
-    bodies = []
-    for f in imaging.list_images(args.images)[:20]:
-        buf = io.BytesIO()
-        Image.fromarray(imaging.decode(f)).save(buf, format="PNG")
-        bodies.append(buf.getvalue())
+    bodies = png_bodies(args.images)
     result: dict[str, Any] = {"cores": os.cpu_count(), "command": " ".join(sys.argv), "runs": {}}
     layouts = [tuple(int(v) for v in lay.split("x")) for lay in args.layouts.split(",")]
     for workers, computations in layouts:

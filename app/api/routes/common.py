@@ -110,6 +110,13 @@ L_HELP = (
 )
 
 
+def gps_of(lat: float | None, lon: float | None) -> tuple[float, float] | None:
+    """A request's GPS position: both coordinates, or neither (422 for one alone)."""
+    if (lat is None) != (lon is None):
+        raise ApiError(422, "invalid_parameter", "send both lat and lon, or neither")
+    return None if lat is None or lon is None else (lat, lon)
+
+
 def k_and_l(settings: Settings, k: int | None, l: int | None, references: int) -> tuple[int, int]:
     """The request's k and l, the settings' where it gives none; l at most the index's size (the answer says
     which l was used). omega compares top-k with top-l, so k < l."""

@@ -14,7 +14,15 @@ from fastapi.responses import JSONResponse
 from PIL import Image, UnidentifiedImageError
 
 from app.api.errors import ApiError
-from app.api.routes.common import IngestKeyDep, Refusal, ServiceDep, SettingsDep, refusals_extra, responses_for
+from app.api.routes.common import (
+    IngestKeyDep,
+    Refusal,
+    ServiceDep,
+    SettingsDep,
+    gps_of,
+    refusals_extra,
+    responses_for,
+)
 from app.api.routes.segment import BODY
 from app.api.schemas import ProposalResponse
 from app.api.upload import image_bytes
@@ -86,14 +94,12 @@ async def propose(
     lon: Annotated[float | None, Query(ge=-180, le=180, description="longitude, with lat")] = None,
     camera: Annotated[str | None, Query(max_length=100, description="which camera took it")] = None,
 ) -> JSONResponse:
-    if (lat is None) != (lon is None):
-        raise ApiError(422, "invalid_parameter", "send both lat and lon, or neither")
-    if place is None and lat is None:
+    gps = gps_of(lat, lon)
+    if place is None and gps is None:
         raise ApiError(422, "invalid_parameter", "say where the frame was taken: place, or lat and lon")
     spool = spool_of(settings)
     body = await image_bytes(request, settings)
     fmt, size = _header(body, settings)
-    gps = (lat, lon) if lat is not None and lon is not None else None
     when = captured_at.isoformat()
     p = await asyncio.to_thread(spool.ensure().propose, body, fmt, size, key, when, place, gps, camera)
     service.metrics.proposals.inc()

@@ -21,6 +21,7 @@ from app.api.routes.common import (
     ServiceDep,
     SettingsDep,
     default,
+    gps_of,
     k_and_l,
     refusals_extra,
     responses_for,
@@ -118,8 +119,7 @@ async def segment(
     ),
     format: Annotated[Literal["json", "png"], Query(description="json, or png for the mask alone")] = "json",
 ) -> Any:
-    if (lat is None) != (lon is None):
-        raise ApiError(422, "invalid_parameter", "send both lat and lon, or neither")
+    gps = gps_of(lat, lon)
     wanted = {p.strip() for p in include.split(",") if p.strip()}
     unknown = wanted - set(INCLUDE_ALL)
     if unknown:
@@ -150,7 +150,6 @@ async def segment(
     try:
         rid = request.state.request_id
         t_start = time.perf_counter()
-        gps = (lat, lon) if lat is not None and lon is not None else None
 
         def work() -> tuple[dict[str, Any], bytes | None, Callable[[], dict[str, bytes]], dict[str, float]]:
             t: dict[str, float] = {}
