@@ -58,8 +58,24 @@ TYPICAL = replace(
     rule="typical",
 )
 
+TYPICAL_COVERAGE = replace(
+    TYPICAL,
+    name="prior+query-typical-coverage",
+    description="candidate 17 only where the coverage test itself fails (a candidate, NOTES.md section 17)",
+    rule="typical-coverage",
+)
+
 #: What ``SIMPLACE_METHOD_MODULES`` reads from this module.
 METHODS: tuple[Method, ...] = tuple(
     register(m)
-    for m in (BOTH_TESTS, COVERAGE_TRIGGER, COVERAGE_ONLY, EVIDENCE, PRODUCT_OF_EXPERTS, DOMAIN_BLIND, TYPICAL)
+    for m in (
+        BOTH_TESTS,
+        COVERAGE_TRIGGER,
+        COVERAGE_ONLY,
+        EVIDENCE,
+        PRODUCT_OF_EXPERTS,
+        DOMAIN_BLIND,
+        TYPICAL,
+        TYPICAL_COVERAGE,
+    )
 )

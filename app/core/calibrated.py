@@ -243,7 +243,7 @@ def fused_labels(
 #: not refined further: the exact crossing is where the answer only just passes, with the road still
 #: mostly the failed query's (NOTES.md, section 4), and one step of the grid leaves a margin.
 WEIGHT_GRID = 8
-WEIGHT_RULES = ("least", "both", "evidence", "typical")
+WEIGHT_RULES = ("least", "both", "evidence", "typical", "typical-coverage")
 #: Rule ``"typical"`` (a variant, NOTES.md section 17): the answer's coverage deviation must be no larger than
 #: the references' median one (p >= 1/2), not merely not significant (p >= alpha).
 TYPICAL_LEVEL = 0.5
@@ -481,8 +481,9 @@ def calibrated_fusion(
         rule: ``"least"`` (the least weight whose answer passes the coverage test, the default),
             ``"both"`` (with ``reference_corrections``: the least weight whose answer passes the coverage
             test and the correction test, so that the prior no longer explains its anomaly),
-            ``"evidence"`` (beta straight from the query's p-value, step 3) or ``"typical"`` (a variant: the
-            least weight whose answer is as typical as the references' median, ``TYPICAL_LEVEL``).
+            ``"evidence"`` (beta straight from the query's p-value, step 3), ``"typical"`` (a variant: the
+            least weight whose answer is as typical as the references' median, ``TYPICAL_LEVEL``) or
+            ``"typical-coverage"`` (the same only where the coverage test fails).
         reference_confidences, query_confidence: the references' ``mean_confidence`` values (stored in the
             index) and the query's, with the same stride. With both, rules ``"least"`` and ``"both"`` run the
             confidence test (step 6) on a query the prior is not used for (``query_confidence`` is
@@ -521,8 +522,10 @@ def calibrated_fusion(
     passes = beta == 0.0  # the coverage test
     union = union_mask(a_q, a_s, targets)
     p_conf, pixel_weights, p_corr = None, None, None
-    searches = rule in ("least", "both", "typical")
-    level = TYPICAL_LEVEL if rule == "typical" else None
+    searches = rule in ("least", "both", "typical", "typical-coverage")
+    # rule "typical": the answer as typical as the references' median; "typical-coverage": only where the
+    # coverage test itself fails (NOTES.md section 17)
+    level = TYPICAL_LEVEL if rule == "typical" or (rule == "typical-coverage" and not passes) else None
     if not coverage_evidence:  # the tests' null does not hold for this query: no coverage trigger
         passes, beta, labels = True, 0.0, a_q.copy()
     elif searches:

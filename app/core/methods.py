@@ -21,8 +21,10 @@ from app.core.checks import CoreInputError
 Prior = Literal["none", "dataset", "references", "gt"]
 Fusion = Literal["none", "paper", "calibrated"]
 Trigger = Literal["coverage", "correction"]
-Rule = Literal["least", "both", "evidence", "typical"]
+Rule = Literal["least", "both", "evidence", "typical", "typical-coverage"]
 Pooling = Literal["log-linear", "product"]
+#: The rules that search a weight (and so may run the confidence step).
+SEARCHING_RULES = ("least", "both", "typical", "typical-coverage")
 PaperForm = Literal["bayes", "paper-literal"]
 
 #: References averaged into the template (the paper's k) and retrieved for the coverage statistics (l).
@@ -68,7 +70,7 @@ class Method:
     @property
     def tests_confidence(self) -> bool:
         """Whether the confidence step can run (the calibrated rules that search a weight)."""
-        return self.fusion == "calibrated" and self.confidence_step and self.rule in ("least", "both", "typical")
+        return self.fusion == "calibrated" and self.confidence_step and self.rule in SEARCHING_RULES
 
     @property
     def triggers_on_correction(self) -> bool:
