@@ -72,7 +72,7 @@ for f in "${C[@]:0:2}"; do ln -s "$f" "$W/new-drive/"; done
 .venv/bin/simplace index add --index "$W/my-index" --images "$W/new-drive" --prefix drive7/ \
   --weights-dir "$ASSETS/weights" || fail "simplace index add"
 .venv/bin/simplace index remove --index "$W/my-index" --places 0016E5 || fail "simplace index remove"
-.venv/bin/simplace index versions "$W/my-index" | grep -q '^\*   5 .* remove .* 6 references' || fail "simplace index versions"
+.venv/bin/simplace index versions "$W/my-index" | grep -q '^\*   4 .* remove .* 6 references' || fail "simplace index versions"
 # the camera calibration went through the add and the remove, measured again on 6 references
 .venv/bin/simplace index info "$W/my-index" --json | .venv/bin/python -c '
 import json, sys; cam = json.load(sys.stdin)["camera_calibration"]
