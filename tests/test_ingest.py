@@ -295,3 +295,13 @@ def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
     assert built.manifest["build_settings"]["segmenter"] == ReferenceIndex(seed).manifest["build_settings"]["segmenter"]
     with pytest.raises(Exception, match="not an index"):
         ingest(tmp_path / "nowhere", spool, progress=False)
+
+
+def test_a_keys_scopes_are_read_from_its_entry_and_a_colon_in_a_key_is_kept() -> None:
+    from app.api.access import parse_key
+
+    assert parse_key("abc") == ("abc", frozenset({"segment"}))
+    assert parse_key("abc:ingest") == ("abc", frozenset({"ingest"}))
+    assert parse_key("abc:segment+ingest") == ("abc", frozenset({"segment", "ingest"}))
+    assert parse_key("a:b:c") == ("a:b:c", frozenset({"segment"}))  # not scopes: the whole entry is the key
+    assert parse_key("x:y:ingest") == ("x:y", frozenset({"ingest"}))
