@@ -234,8 +234,7 @@ class RequestContext:
 async def _say_where_records_are(service: Service) -> None:
     """The start-up line naming where answers' records are kept (and whether a shared store answers)."""
     where = service.records.describe()
-    ping = getattr(service.records, "ping", None)
-    if ping is not None and not await ping():
+    if not await service.records.ping():
         log.warning("request records: the shared store does not answer; answers go out, their records are lost "
                     "until it does", extra=where)  # fmt: skip
         return

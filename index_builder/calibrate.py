@@ -87,57 +87,52 @@ def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern
     """Measure the null statistics on ``images`` and store them in ``index`` (a new version, under the index's
     writer lock, waiting up to ``wait_s`` for another writer); returns the manifest's entry."""
     with writer_lock(index, "calibrate", wait_s):
-        return _calibrate(index, images, meta, place_pattern, name, weights_dir, threads, progress)
-
-
-def _calibrate(index: Path, images: Path, meta: Path | None, place_pattern: str | None, name: str | None,
-               weights_dir: Path | None, threads: int | None, progress: bool) -> dict[str, Any]:  # fmt: skip
-    eng = Engine.from_index(index, weights_dir, threads)
-    sources, skipped = scan_sources(images, None, meta, place_pattern, None)
-    if len(sources) < MIN_FRAMES:
-        raise CalibrationError(
-            f"{images} has {len(sources)} usable frames; a calibration needs at least {MIN_FRAMES} (the tests' "
-            "p-values start at 1 / (n + 1), so fewer can never reach alpha = 0.05): add ordinary frames"
-        )
-    sizes = {s.size for s in sources}
-    if len(sizes) > 1:
-        raise CalibrationError(f"the frames come in {len(sizes)} sizes ({sorted(sizes)[:3]}...): calibrate one "
-                               "camera at a time, with its frames at one size")  # fmt: skip
-    window = eng.window_for(sources[0].size)  # one size, so one window
-    picked = set(np.linspace(0, len(sources) - 1, min(len(sources), CALIBRATION_SAMPLE)).astype(np.int64).tolist())
-    conf = np.zeros(len(sources), dtype=np.float32)
-    kept: list[tuple[NDArray[Any], ...]] = []
-    places: list[str] = []
-    digest = hashlib.sha256()
-    bar = Progress(len(sources), "segmenting", unit="img", enabled=progress)
-    for i, src in enumerate(sources):
-        img = imaging.decode(src.path)
-        digest.update(src.name.encode() + hashlib.sha256(img.tobytes()).digest())
-        d, cov, lab, conf[i] = frame_row(eng, img, window)
-        if i in picked:
-            kept.append((d, cov, lab))
-            places.append(src.place)
-        bar.update(1)
-    bar.close()
-    frames = FrameRows(np.stack([r[0] for r in kept]), np.stack([r[1] for r in kept]), np.stack([r[2] for r in kept]),
-                       np.asarray(places, dtype=np.str_))  # fmt: skip
-    dev, corr = frames_null(frames, StoredSet.of_index(eng.index), window, progress)
-    failpoint("calibration")
-    info = {
-        "name": name or images.name,
-        "images": len(sources),
-        "tested": len(kept),
-        "measured_against": len(eng.index),
-        "image_size": list(sources[0].size),
-        "window": window_entry(window),
-        "frames_sha256": digest.hexdigest(),
-        "skipped": len(skipped),
-        "l": CALIBRATION_L,
-        "k": CALIBRATION_K,
-        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-    }
-    write_camera_calibration(index, [np.sort(dev), np.sort(corr), conf, *frames.arrays()], info)
-    return info
+        eng = Engine.from_index(index, weights_dir, threads)
+        sources, skipped = scan_sources(images, None, meta, place_pattern, None)
+        if len(sources) < MIN_FRAMES:
+            raise CalibrationError(
+                f"{images} has {len(sources)} usable frames; a calibration needs at least {MIN_FRAMES} (the tests' "
+                "p-values start at 1 / (n + 1), so fewer can never reach alpha = 0.05): add ordinary frames"
+            )
+        sizes = {s.size for s in sources}
+        if len(sizes) > 1:
+            raise CalibrationError(f"the frames come in {len(sizes)} sizes ({sorted(sizes)[:3]}...): calibrate one "
+                                   "camera at a time, with its frames at one size")  # fmt: skip
+        window = eng.window_for(sources[0].size)  # one size, so one window
+        picked = set(np.linspace(0, len(sources) - 1, min(len(sources), CALIBRATION_SAMPLE)).astype(np.int64).tolist())
+        conf = np.zeros(len(sources), dtype=np.float32)
+        kept: list[tuple[NDArray[Any], ...]] = []
+        places: list[str] = []
+        digest = hashlib.sha256()
+        bar = Progress(len(sources), "segmenting", unit="img", enabled=progress)
+        for i, src in enumerate(sources):
+            img = imaging.decode(src.path)
+            digest.update(src.name.encode() + hashlib.sha256(img.tobytes()).digest())
+            d, cov, lab, conf[i] = frame_row(eng, img, window)
+            if i in picked:
+                kept.append((d, cov, lab))
+                places.append(src.place)
+            bar.update(1)
+        bar.close()
+        descs, covs, labs = (np.stack([r[i] for r in kept]) for i in range(3))
+        frames = FrameRows(descs, covs, labs, np.asarray(places, dtype=np.str_))
+        dev, corr = frames_null(frames, StoredSet.of_index(eng.index), window, progress)
+        failpoint("calibration")
+        info = {
+            "name": name or images.name,
+            "images": len(sources),
+            "tested": len(kept),
+            "measured_against": len(eng.index),
+            "image_size": list(sources[0].size),
+            "window": window_entry(window),
+            "frames_sha256": digest.hexdigest(),
+            "skipped": len(skipped),
+            "l": CALIBRATION_L,
+            "k": CALIBRATION_K,
+            "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        }
+        write_camera_calibration(index, [np.sort(dev), np.sort(corr), conf, *frames.arrays()], info)
+        return info
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -157,22 +152,18 @@ def calibrate_geometry(index: Path, size: tuple[int, int], name: str | None = No
                        progress: bool = True, wait_s: float = 0.0) -> dict[str, Any]:  # fmt: skip
     """The null for queries of ``size`` (H, W) from the stored references (no frames); returns the manifest's entry."""
     with writer_lock(index, "calibrate --geometry", wait_s):
-        return _calibrate_geometry(index, size, name, progress)
-
-
-def _calibrate_geometry(index: Path, size: tuple[int, int], name: str | None, progress: bool) -> dict[str, Any]:
-    idx = ReferenceIndex(index)
-    rows = idx.statistics_rows()
-    if rows is None:
-        raise CalibrationError(f"{index} keeps no per-reference statistics (an older build): rebuild it, or "
-                               "calibrate on the camera's frames with --images")  # fmt: skip
-    grid = (int(idx.manifest["store_resolution"][0]), int(idx.manifest["store_resolution"][1]))
-    cal = Calibration(rows["calibration_rows"], rows["calibration_neighbours"], rows["calibration_coverages"])
-    arrays, info = geometry_null(idx.logits, idx.reference_null[2], cal, idx.fusion_classes, grid,
-                                 idx.reference_aspect, size, name, progress)  # fmt: skip
-    failpoint("calibration")
-    write_camera_calibration(index, arrays, info)
-    return info
+        idx = ReferenceIndex(index)
+        rows = idx.statistics_rows()
+        if rows is None:
+            raise CalibrationError(f"{index} keeps no per-reference statistics (an older build): rebuild it, or "
+                                   "calibrate on the camera's frames with --images")  # fmt: skip
+        grid = (int(idx.manifest["store_resolution"][0]), int(idx.manifest["store_resolution"][1]))
+        cal = Calibration(rows["calibration_rows"], rows["calibration_neighbours"], rows["calibration_coverages"])
+        arrays, info = geometry_null(idx.logits, idx.reference_null[2], cal, idx.fusion_classes, grid,
+                                     idx.reference_aspect, size, name, progress)  # fmt: skip
+        failpoint("calibration")
+        write_camera_calibration(index, arrays, info)
+        return info
 
 
 def main(args: argparse.Namespace) -> int:

@@ -187,87 +187,81 @@ def add_references(
     """A new version of ``index`` with the images under ``images`` added (names ``prefix`` + relative path),
     under the index's writer lock (waiting up to ``wait_s`` seconds for another writer)."""
     with writer_lock(index, "add", wait_s):
-        return _add(index, images, meta, place_pattern, prefix, batch_size, weights_dir, threads, checkpoint_every,
-                    progress, seg, desc, engine, workers, ray_address, keep_versions)  # fmt: skip
+        if batch_size < 1:
+            raise BuildError("--batch-size must be at least 1")
+        if engine not in ENGINES:
+            raise BuildError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+        parent = _open_versioned(index)
+        _refuse_research_index(parent, "an add")
+        settings = parent.manifest["build_settings"]
+        seg = seg or get_segmenter(settings["segmenter"], weights_dir, threads, settings.get("input_short_side"))
+        desc = desc or get_descriptor(settings["descriptor"], seg)
+        check_networks(parent, seg, desc)
+        sources, skipped = scan_sources(images, None, meta, place_pattern or settings.get("place_pattern"), None)
+        sources, skipped = _of_the_references_geometry(parent, sources, skipped)
+        for s in sources:
+            s.name = prefix + s.name
+        changes = {"added": [s.name for s in sources], "removed": []}
+        if _made_by(parent, "add", {"images": str(images), "prefix": prefix}, changes):
+            return _already_done(index, parent, keep_versions)
+        taken = {r.name for r in parent.references}
+        clash = [s.name for s in sources if s.name in taken]
+        if clash:
+            raise BuildError(
+                f"{len(clash)} of the new images have names the index already holds (first: {clash[0]}); "
+                "give them a --prefix (for example the drive's name and a slash), or remove the old ones first"
+            )
+        n_old = len(parent)
+        refs = list(parent.references) + [s.reference(n_old + j) for j, s in enumerate(sources)]
+        origin = lineage(parent.version, parent.identity["manifest_sha256"], "add", len(sources), 0, images=str(images),
+                         prefix=prefix)  # fmt: skip
+        if (done_before := _switch_to_unswitched(index, origin, changes, keep_versions)) is not None:
+            return done_before
+        plan = plan_like(parent, refs, origin)
+        writer = IndexWriter(next_version_dir(index), plan)
+        done = writer.open()
+        started = time.perf_counter()
+        _copy_rows(parent, writer, np.arange(n_old), progress)
+        every = max(batch_size, (checkpoint_every // batch_size) * batch_size)
+        if engine == "ray":
+            from index_builder.distributed import run_ray
 
-
-def _add(index: Path, images: Path, meta: Path | None, place_pattern: str | None, prefix: str, batch_size: int,
-         weights_dir: Path | None, threads: int | None, checkpoint_every: int, progress: bool, seg: Segmenter | None,
-         desc: Descriptor | None, engine: str, workers: int, ray_address: str | None,
-         keep_versions: int | None) -> Path:  # fmt: skip
-    if batch_size < 1:
-        raise BuildError("--batch-size must be at least 1")
-    if engine not in ENGINES:
-        raise BuildError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
-    parent = _open_versioned(index)
-    _refuse_research_index(parent, "an add")
-    settings = parent.manifest["build_settings"]
-    seg = seg or get_segmenter(settings["segmenter"], weights_dir, threads, settings.get("input_short_side"))
-    desc = desc or get_descriptor(settings["descriptor"], seg)
-    check_networks(parent, seg, desc)
-    sources, skipped = scan_sources(images, None, meta, place_pattern or settings.get("place_pattern"), None)
-    sources, skipped = _of_the_references_geometry(parent, sources, skipped)
-    for s in sources:
-        s.name = prefix + s.name
-    changes = {"added": [s.name for s in sources], "removed": []}
-    if _made_by(parent, "add", {"images": str(images), "prefix": prefix}, changes):
-        return _already_done(index, parent, keep_versions)
-    taken = {r.name for r in parent.references}
-    clash = [s.name for s in sources if s.name in taken]
-    if clash:
-        raise BuildError(
-            f"{len(clash)} of the new images have names the index already holds (first: {clash[0]}); "
-            "give them a --prefix (for example the drive's name and a slash), or remove the old ones first"
+            run_ray(
+                writer,
+                plan,
+                [s.path for s in sources],
+                str(settings["segmenter"]),
+                str(settings["descriptor"]),
+                weights_dir,
+                threads,
+                batch_size,
+                workers,
+                ray_address,
+                progress=progress,
+                first=n_old,
+            )
+        else:
+            run_local(writer, plan, sources, seg, desc, batch_size, every, progress, max(done, n_old), first=n_old)
+        failpoint("rows")
+        forward_s = time.perf_counter() - started
+        extra, report = _grown_statistics(parent, writer, plan, n_old, progress)
+        failpoint("statistics")
+        manifest = manifest_extra(
+            seg.describe(),
+            desc.info(),
+            extra,
+            parent.manifest.get("label_map"),
+            forward_s,
+            len(sources),
+            EngineOptions(engine, workers).manifest(),
+            report,
         )
-    n_old = len(parent)
-    refs = list(parent.references) + [s.reference(n_old + j) for j, s in enumerate(sources)]
-    origin = lineage(parent.version, parent.identity["manifest_sha256"], "add", len(sources), 0, images=str(images),
-                     prefix=prefix)  # fmt: skip
-    if (done_before := _switch_to_unswitched(index, origin, changes, keep_versions)) is not None:
-        return done_before
-    plan = plan_like(parent, refs, origin)
-    writer = IndexWriter(next_version_dir(index), plan)
-    done = writer.open()
-    started = time.perf_counter()
-    _copy_rows(parent, writer, np.arange(n_old), progress)
-    every = max(batch_size, (checkpoint_every // batch_size) * batch_size)
-    if engine == "ray":
-        from index_builder.distributed import run_ray
-
-        run_ray(
-            writer,
-            plan,
-            [s.path for s in sources],
-            str(settings["segmenter"]),
-            str(settings["descriptor"]),
-            weights_dir,
-            threads,
-            batch_size,
-            workers,
-            ray_address,
-            progress=progress,
-            first=n_old,
+        _carry_camera_calibration(parent, writer, plan, extra, manifest, progress)
+        failpoint("calibration")
+        skipped_all = list(parent.manifest.get("skipped", [])) + skipped
+        return publish(
+            writer, extra, manifest, parent.manifest["search"]["requested"], skipped_all, changes, keep_versions
         )
-    else:
-        run_local(writer, plan, sources, seg, desc, batch_size, every, progress, max(done, n_old), first=n_old)
-    failpoint("rows")
-    forward_s = time.perf_counter() - started
-    extra, report = _grown_statistics(parent, writer, plan, n_old, progress)
-    failpoint("statistics")
-    manifest = manifest_extra(
-        seg.describe(),
-        desc.info(),
-        extra,
-        parent.manifest.get("label_map"),
-        forward_s,
-        len(sources),
-        EngineOptions(engine, workers).manifest(),
-        report,
-    )
-    _carry_camera_calibration(parent, writer, plan, extra, manifest, progress)
-    failpoint("calibration")
-    skipped_all = list(parent.manifest.get("skipped", [])) + skipped
-    return publish(writer, extra, manifest, parent.manifest["search"]["requested"], skipped_all, changes, keep_versions)
 
 
 def _of_the_references_geometry(
@@ -402,91 +396,86 @@ def remove_references(
     (ids or names). No network runs: the rows that stay are copied and the statistics updated from them.
     Under the index's writer lock (waiting up to ``wait_s`` seconds for another writer)."""
     with writer_lock(index, "remove", wait_s):
-        return _remove(index, places, references, progress, keep_versions)
-
-
-def _remove(index: Path, places: Sequence[str], references: Sequence[str], progress: bool,
-            keep_versions: int | None) -> Path:  # fmt: skip
-    parent = _open_versioned(index)
-    _refuse_research_index(parent, "a remove")
-    if not places and not references:
-        raise BuildError("name what to remove: --places P [P ...] or --references ID|NAME [...]")
-    what = {"places": list(places), "references": list(references)}
-    made = parent.manifest.get("version", {})
-    if made.get("operation") == "remove" and all(made.get(k) == v for k, v in what.items()):
-        return _already_done(index, parent, keep_versions)
-    gone = np.zeros(len(parent), dtype=bool)
-    known_places = set(parent.places.tolist())
-    for p in places:
-        if p not in known_places:
-            raise BuildError(f"the index has no place {p!r}; it has {len(known_places)} (see `simplace index info`)")
-        gone |= parent.places == p
-    by_name = {r.name: r.id for r in parent.references}
-    for ref in references:
-        rid = int(ref) if ref.isdigit() and ref not in by_name else by_name.get(ref)
-        if rid is None or not 0 <= rid < len(parent):
-            raise BuildError(f"the index has no reference {ref!r} (give an id 0..{len(parent) - 1} or a name)")
-        gone[rid] = True
-    kept = np.flatnonzero(~gone)
-    if len(kept) < 2:
-        raise BuildError(f"removing {int(gone.sum())} of {len(parent)} references leaves {len(kept)}; an index needs 2")
-    refs = [replace(parent.references[i], id=j) for j, i in enumerate(kept)]  # provenance kept
-    origin = lineage(parent.version, parent.identity["manifest_sha256"], "remove", 0, int(gone.sum()),
-                     places=list(places), references=list(references))  # fmt: skip
-    changes = {"added": [], "removed": [parent.references[i].name for i in np.flatnonzero(gone)]}
-    if (done_before := _switch_to_unswitched(index, origin, changes, keep_versions)) is not None:
-        return done_before
-    plan = plan_like(parent, refs, origin)
-    writer = IndexWriter(next_version_dir(index), plan)
-    writer.open()
-    started = time.perf_counter()
-    _copy_rows(parent, writer, kept, progress)
-    failpoint("rows")
-    logits = writer.read("logits")
-    n, c, h, w = logits.shape
-    stored = StoredSet.of(writer, refs, plan.targets)
-    sums = LogitSums.empty(c, h, w)  # summed again over the rows that stay: exactly what a build of them sums
-    sums.add(logits, 0, n, Progress(n, "summing", enabled=progress))
-    previous = _previous(parent)
-    cal = (
-        calibrate_all(stored, progress)
-        if previous is None
-        else calibrate_shrunk(previous[1], parent.places.tolist(), kept, stored, progress)
-    )
-    extra = statistics_arrays(sums, cal, n)
-    failpoint("statistics")
-    m = parent.manifest
-    manifest = manifest_extra(
-        m["segmenter"],
-        {k: v for k, v in m["descriptor"].items() if k != "sha256"},
-        extra,
-        m.get("label_map"),
-        time.perf_counter() - started,
-        0,
-        {"engine": "local"},
-        cal.report,
-    )
-    _carry_camera_calibration(parent, writer, plan, extra, manifest, progress)
-    failpoint("calibration")
-    return publish(writer, extra, manifest, m["search"]["requested"], m.get("skipped", []), changes, keep_versions)
+        parent = _open_versioned(index)
+        _refuse_research_index(parent, "a remove")
+        if not places and not references:
+            raise BuildError("name what to remove: --places P [P ...] or --references ID|NAME [...]")
+        what = {"places": list(places), "references": list(references)}
+        made = parent.manifest.get("version", {})
+        if made.get("operation") == "remove" and all(made.get(k) == v for k, v in what.items()):
+            return _already_done(index, parent, keep_versions)
+        gone = np.zeros(len(parent), dtype=bool)
+        known_places = set(parent.places.tolist())
+        for p in places:
+            if p not in known_places:
+                raise BuildError(
+                    f"the index has no place {p!r}; it has {len(known_places)} (see `simplace index info`)"
+                )
+            gone |= parent.places == p
+        by_name = {r.name: r.id for r in parent.references}
+        for ref in references:
+            rid = int(ref) if ref.isdigit() and ref not in by_name else by_name.get(ref)
+            if rid is None or not 0 <= rid < len(parent):
+                raise BuildError(f"the index has no reference {ref!r} (give an id 0..{len(parent) - 1} or a name)")
+            gone[rid] = True
+        kept = np.flatnonzero(~gone)
+        if len(kept) < 2:
+            raise BuildError(
+                f"removing {int(gone.sum())} of {len(parent)} references leaves {len(kept)}; an index needs 2"
+            )
+        refs = [replace(parent.references[i], id=j) for j, i in enumerate(kept)]  # provenance kept
+        origin = lineage(parent.version, parent.identity["manifest_sha256"], "remove", 0, int(gone.sum()),
+                         places=list(places), references=list(references))  # fmt: skip
+        changes = {"added": [], "removed": [parent.references[i].name for i in np.flatnonzero(gone)]}
+        if (done_before := _switch_to_unswitched(index, origin, changes, keep_versions)) is not None:
+            return done_before
+        plan = plan_like(parent, refs, origin)
+        writer = IndexWriter(next_version_dir(index), plan)
+        writer.open()
+        started = time.perf_counter()
+        _copy_rows(parent, writer, kept, progress)
+        failpoint("rows")
+        logits = writer.read("logits")
+        n, c, h, w = logits.shape
+        stored = StoredSet.of(writer, refs, plan.targets)
+        sums = LogitSums.empty(c, h, w)  # summed again over the rows that stay: exactly what a build of them sums
+        sums.add(logits, 0, n, Progress(n, "summing", enabled=progress))
+        previous = _previous(parent)
+        cal = (
+            calibrate_all(stored, progress)
+            if previous is None
+            else calibrate_shrunk(previous[1], parent.places.tolist(), kept, stored, progress)
+        )
+        extra = statistics_arrays(sums, cal, n)
+        failpoint("statistics")
+        m = parent.manifest
+        manifest = manifest_extra(
+            m["segmenter"],
+            {k: v for k, v in m["descriptor"].items() if k != "sha256"},
+            extra,
+            m.get("label_map"),
+            time.perf_counter() - started,
+            0,
+            {"engine": "local"},
+            cal.report,
+        )
+        _carry_camera_calibration(parent, writer, plan, extra, manifest, progress)
+        failpoint("calibration")
+        return publish(writer, extra, manifest, m["search"]["requested"], m.get("skipped", []), changes, keep_versions)
 
 
 def rollback(index: Path, to: int, wait_s: float = 0.0) -> int:
     """Point CURRENT at version ``to`` (after verifying it); returns the version it pointed at before."""
     with writer_lock(index, "rollback", wait_s):
-        return _rollback(index, to)
-
-
-def _rollback(index: Path, to: int) -> int:
-    if not is_versioned(index):
-        raise BuildError(f"{index} is not a versioned index (no CURRENT)")
-    if to not in version_numbers(index):
-        have = ", ".join(map(str, version_numbers(index))) or "none"
-        raise BuildError(f"{index} has no version {to}; it has: {have}")
-    ReferenceIndex(version_dir(index, to))  # verifies: never point the service at a damaged version
-    before = current_version(index)
-    set_current(index, to)
-    return before
+        if not is_versioned(index):
+            raise BuildError(f"{index} is not a versioned index (no CURRENT)")
+        if to not in version_numbers(index):
+            have = ", ".join(map(str, version_numbers(index))) or "none"
+            raise BuildError(f"{index} has no version {to}; it has: {have}")
+        ReferenceIndex(version_dir(index, to))  # verifies: never point the service at a damaged version
+        before = current_version(index)
+        set_current(index, to)
+        return before
 
 
 # ----------------------------------------------------------------------------- CLI

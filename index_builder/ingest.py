@@ -91,9 +91,9 @@ class Gate:
                 f"at {self.alpha / 2:g} and needs at least {math.ceil(2 / self.alpha)}: grow the index by hand, or "
                 "judge by another index (--seed)"
             )
-        dup = self.target if self.target is not None else self.engine.index
-        self.known = {r.sha256 for r in dup.references if r.sha256} if self.target is not None else set()
-        self.duplicate_similarity = nearest_same_place_median(dup)
+        joins = self.target
+        self.known = set() if joins is None else {r.sha256 for r in joins.references if r.sha256}
+        self.duplicate_similarity = nearest_same_place_median(joins if joins is not None else self.engine.index)
 
     def judge(self, p: Proposal, data: bytes, accepted: Sequence[NDArray[np.float32]] = ()) -> dict[str, Any]:
         """The verdict on one proposal (without its index version): status, reason, what was measured."""

@@ -32,10 +32,11 @@ from index_builder.rows import process_batch
 #: References recomputed by default (each runs the network once); 0 recomputes every one.
 DEFAULT_SAMPLE = 64
 #: The most a recomputed row may differ from the stored one and still be its image's, per array. The rows
-#: are stored in float16 (logits) and recomputed one image at a time where the build ran batches: measured on
-#: ESPNetv2 and ESPNet (tests/test_provenance.py), the largest difference is 0.016 on logits of magnitude
-#: up to 30 (float16's step there), 1e-6 on descriptors, one pixel in 10^4 of coverage; another image's
-#: row differs by whole logits. Thumbnails are computed without a network: exactly equal.
+#: are stored in float16 (logits) and recomputed one image at a time where the build ran batches: on
+#: ESPNetv2 s0.5 and ESPNet CamVid the largest difference was 0.016 on logits (float16's step), under 1e-5 on
+#: descriptors and coverage (``index verify --deep --json``: ``largest_difference``); tests/test_provenance.py
+#: holds them under a tenth of these and a swap of two neighbouring frames over ten times them. Thumbnails
+#: are computed without a network: exactly equal.
 TOLERANCE = {"logits": 0.25, "descriptors": 2e-3, "coverage": 5e-3, "confidence": 2e-3, "thumbnails": 0.0}
 ROW_ARRAYS = tuple(TOLERANCE)
 
@@ -162,8 +163,7 @@ def deep_verify(
 def _rows(idx: ReferenceIndex, name: str) -> NDArray[Any] | None:
     if name == "confidence":
         return idx.reference_null[2]  # the references' own (a camera calibration's are the frames')
-    value = getattr(idx, name)
-    return None if value is None else value
+    return getattr(idx, name)  # None: thumbnails of an index built without them
 
 
 def _stored(stored: dict[str, NDArray[Any] | None], i: int) -> dict[str, NDArray[Any]]:

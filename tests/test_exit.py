@@ -8,7 +8,6 @@ import io
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -172,4 +171,3 @@ def test_the_answers_json_lines_are_the_services_answers(tmp_path: Path, capsys:
             assert round(float(mask.mean()), 6) == line["road_fraction"]
     assert (tmp_path / "out" / "q500_overlay.png").is_file()
     assert all(set(line) >= {"omega", "gain", "evidence", "neighbours", "reference_domain", "index"} for line in lines)
-    shutil.rmtree(tmp_path / "out")

@@ -82,6 +82,9 @@ class MemoryRecords:
     def describe(self) -> dict[str, Any]:
         return {"store": "memory", "kept": f"the last {self.size} in this process"}
 
+    async def ping(self) -> bool:
+        return True
+
     async def remember(self, rec: Record) -> None:
         with self._lock:
             self._records[rec.request_id] = rec
@@ -217,7 +220,9 @@ class RedisRecords:
         self._sync.close()
 
 
-def open_records(store: str, size: int, ttl_s: float, on_error: Callable[[str], None] | None = None) -> Any:
+def open_records(
+    store: str, size: int, ttl_s: float, on_error: Callable[[str], None] | None = None
+) -> MemoryRecords | RedisRecords:
     """``memory`` or a ``redis://`` / ``rediss://`` URL (SIMPLACE_RECORDS) -> the store."""
     if store == "memory":
         return MemoryRecords(size)

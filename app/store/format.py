@@ -79,6 +79,8 @@ FORMAT_VERSION = 4
 #: Formats this build reads: 3 differs from 4 only in storing the exact search's index, which is still read.
 READABLE_FORMATS = (3, 4)
 SEARCH_FILE = "search.faiss"
+#: The thumbnails file (also read for versions other than the one served: ``reader.version_thumbnails``).
+THUMBNAILS = "thumbnails.npy"
 MANIFEST = "manifest.json"
 REFERENCES = "references.json"
 PROGRESS = "progress.json"
@@ -235,7 +237,7 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
     if m.get("gt_priors"):
         expect["gt_logits.npy"] = (n, c, h, w)
     if m.get("thumbnail_size"):
-        expect["thumbnails.npy"] = (n, *m["thumbnail_size"], 3)
+        expect[THUMBNAILS] = (n, *m["thumbnail_size"], 3)
     if "calibration_rows.npy" in files:
         ll = np.load(root / "calibration_neighbours.npy", mmap_mode="r", allow_pickle=False).shape[-1:]
         expect.update({"logit_sums.npy": (c, h, w), "logit_moments.npy": (3, c), "calibration_rows.npy": (n, 2),

@@ -20,6 +20,7 @@ from app.store.format import (
     REFERENCES,
     SEARCH_FILE,
     STATISTICS_FILES,
+    THUMBNAILS,
     Neighbour,
     Reference,
     StoreError,
@@ -38,8 +39,6 @@ WINDOWS_KEPT = 4
 #: The most references a windowed search (``search(dims=)``) serves: it is exact and keeps an (N, |dims|)
 #: float32 matrix per window in memory, 0.4 GB for thumbnails' middle third at this size.
 WINDOW_SEARCH_MAX = AUTO_EXACT_MAX
-#: The thumbnails file (also read for versions other than the one served: ``version_thumbnails``).
-THUMBNAILS = "thumbnails.npy"
 
 
 def haversine_m(lat1: float, lon1: float, lat2: NDArray[np.float64], lon2: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -87,7 +86,7 @@ class ReferenceIndex:
             else None
         )
         self.thumbnails = (
-            np.load(root / "thumbnails.npy", mmap_mode="r", allow_pickle=False)
+            np.load(root / THUMBNAILS, mmap_mode="r", allow_pickle=False)
             if self.manifest.get("thumbnail_size")
             else None
         )

@@ -39,7 +39,7 @@ from app.store.format import (
     sha256_files,
     write_json_atomic,
 )
-from app.store.locks import WriterLock, writer_lock
+from app.store.locks import writer_lock
 from app.store.search import build_search_index, choose_search
 from app.store.versions import derive_version
 
@@ -96,34 +96,31 @@ class IndexWriter:
     def open(self) -> int:
         """Create the partial folder, or reopen a matching one; returns how many rows are already done."""
         with self._locked("write"):
-            return self._open()
+            fp = self.fingerprint
+            prog_path = self.partial / PROGRESS
+            if prog_path.is_file():
+                try:
+                    prog = json.loads(prog_path.read_text())
+                except (OSError, json.JSONDecodeError):
+                    prog = {}
+                if prog.get("fingerprint") == fp and all((self.partial / f"{a}.npy").is_file() for a in self._names()):
+                    self.done = int(prog.get("done", 0))
+                    self._arrays = {a: np.load(self.partial / f"{a}.npy", mmap_mode="r+") for a in self._names()}
+                    return self.done
+            if self.partial.exists():
+                shutil.rmtree(self.partial)  # different settings or unreadable state: start over
+            self.partial.mkdir(parents=True)
+            for name, shape, dtype in self._shapes():
+                path = self.partial / f"{name}.npy"
+                arr = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
+                _reserve(path)
+                self._arrays[name] = arr
+            self._save_progress({})
+            return 0
 
     def _locked(self, operation: str) -> contextlib.AbstractContextManager[Any]:
         """The versioned root's writer lock (reentrant: the command that made this writer holds it already)."""
         return writer_lock(self.root, operation) if self.root is not None else contextlib.nullcontext()
-
-    def _open(self) -> int:
-        fp = self.fingerprint
-        prog_path = self.partial / PROGRESS
-        if prog_path.is_file():
-            try:
-                prog = json.loads(prog_path.read_text())
-            except (OSError, json.JSONDecodeError):
-                prog = {}
-            if prog.get("fingerprint") == fp and all((self.partial / f"{a}.npy").is_file() for a in self._names()):
-                self.done = int(prog.get("done", 0))
-                self._arrays = {a: np.load(self.partial / f"{a}.npy", mmap_mode="r+") for a in self._names()}
-                return self.done
-        if self.partial.exists():
-            shutil.rmtree(self.partial)  # different settings or unreadable state: start over
-        self.partial.mkdir(parents=True)
-        for name, shape, dtype in self._shapes():
-            path = self.partial / f"{name}.npy"
-            arr = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
-            _reserve(path)
-            self._arrays[name] = arr
-        self._save_progress({})
-        return 0
 
     def _names(self) -> list[str]:
         return [s[0] for s in self._shapes()]
@@ -231,85 +228,74 @@ class IndexWriter:
 
         ``changes``: the reference names a version added and removed (written to changes.json)."""
         with self._locked("write") as lock:
-            return self._finish(extra_arrays, manifest_extra, search, skipped, changes, lock)
-
-    def _finish(
-        self,
-        extra_arrays: dict[str, NDArray[Any]],
-        manifest_extra: dict[str, Any],
-        search: str,
-        skipped: Sequence[dict[str, str]],
-        changes: dict[str, list[str]] | None,
-        lock: WriterLock | None,
-    ) -> Path:
-        p = self.plan
-        n = len(p.references)
-        if self.done != n:
-            raise StoreError(f"cannot finish: {self.done} of {n} references written")
-        for arr in self._arrays.values():
-            arr.flush()
-        for name, values in extra_arrays.items():
-            np.save(self.partial / f"{name}.npy", np.ascontiguousarray(values), allow_pickle=False)
-        kind = choose_search(n, search, p.descriptor_dim)
-        desc = np.asarray(self._arrays["descriptors"])
-        if kind != "flat":  # an exact index is its descriptors: ReferenceIndex builds it from them
-            faiss.write_index(build_search_index(desc, kind), str(self.partial / SEARCH_FILE))
-        write_json_atomic(self.partial / REFERENCES, [asdict(r) for r in p.references])
-        if changes is not None:
-            write_json_atomic(self.partial / CHANGES, changes)
-        self._arrays.clear()
-        (self.partial / PROGRESS).unlink(missing_ok=True)
-        shutil.rmtree(self.shard_dir, ignore_errors=True)  # an interrupted distributed run's leftovers
-        names = sorted(f for f in self.partial.iterdir() if f.is_file())
-        files = {f.name: digest for f, digest in zip(names, sha256_files(names), strict=True)}
-        cov = np.load(self.partial / "coverage.npy", allow_pickle=False)
-        manifest = {
-            "format_version": FORMAT_VERSION,
-            "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-            **manifest_extra,
-            "class_names": p.class_names,
-            "road_class": p.road_class,
-            "fusion_classes": p.targets,
-            "void_class": p.void_class,
-            "store_resolution": list(p.store_resolution),
-            "reference_size": list(p.reference_size) if p.reference_size else None,
-            "counts": {
-                "references": n,
-                "places": len({r.place for r in p.references}),
-                "skipped": len(skipped),
-                "classes": len(p.class_names),
-                "descriptor_dim": p.descriptor_dim,
-            },
-            "search": {"type": kind, "requested": search, "metric": "inner_product"},
-            "gt_priors": p.gt_priors,
-            "thumbnail_size": list(p.thumbnail_size) if p.thumbnail_size else None,
-            "road_coverage": {
-                "mean": float(cov[:, p.road_class].mean()),
-                "min": float(cov[:, p.road_class].min()),
-                "max": float(cov[:, p.road_class].max()),
-            },
-            "build_settings": p.settings,
-            "version": {
-                "number": int(self.out.name) if self.out.name.isdigit() else None,
-                **(p.lineage or {"parent": None, "operation": "build", "added": n, "removed": 0}),
-            },
-            "skipped": list(skipped),
-            "files": files,
-        }
-        write_json_atomic(self.partial / MANIFEST, manifest)
-        fsync_dir(self.partial)
-        failpoint("files")
-        if lock is not None:
-            lock.check()  # a writer whose lease ran out must not put its version in place
-        if self.out.exists():
-            old = self.out.with_name(self.out.name + ".old")
-            shutil.rmtree(old, ignore_errors=True)
-            self.out.replace(old)
-            self.partial.replace(self.out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            self.partial.replace(self.out)
-        return self.out
+            p = self.plan
+            n = len(p.references)
+            if self.done != n:
+                raise StoreError(f"cannot finish: {self.done} of {n} references written")
+            for arr in self._arrays.values():
+                arr.flush()
+            for name, values in extra_arrays.items():
+                np.save(self.partial / f"{name}.npy", np.ascontiguousarray(values), allow_pickle=False)
+            kind = choose_search(n, search, p.descriptor_dim)
+            desc = np.asarray(self._arrays["descriptors"])
+            if kind != "flat":  # an exact index is its descriptors: ReferenceIndex builds it from them
+                faiss.write_index(build_search_index(desc, kind), str(self.partial / SEARCH_FILE))
+            write_json_atomic(self.partial / REFERENCES, [asdict(r) for r in p.references])
+            if changes is not None:
+                write_json_atomic(self.partial / CHANGES, changes)
+            self._arrays.clear()
+            (self.partial / PROGRESS).unlink(missing_ok=True)
+            shutil.rmtree(self.shard_dir, ignore_errors=True)  # an interrupted distributed run's leftovers
+            names = sorted(f for f in self.partial.iterdir() if f.is_file())
+            files = {f.name: digest for f, digest in zip(names, sha256_files(names), strict=True)}
+            cov = np.load(self.partial / "coverage.npy", allow_pickle=False)
+            manifest = {
+                "format_version": FORMAT_VERSION,
+                "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+                **manifest_extra,
+                "class_names": p.class_names,
+                "road_class": p.road_class,
+                "fusion_classes": p.targets,
+                "void_class": p.void_class,
+                "store_resolution": list(p.store_resolution),
+                "reference_size": list(p.reference_size) if p.reference_size else None,
+                "counts": {
+                    "references": n,
+                    "places": len({r.place for r in p.references}),
+                    "skipped": len(skipped),
+                    "classes": len(p.class_names),
+                    "descriptor_dim": p.descriptor_dim,
+                },
+                "search": {"type": kind, "requested": search, "metric": "inner_product"},
+                "gt_priors": p.gt_priors,
+                "thumbnail_size": list(p.thumbnail_size) if p.thumbnail_size else None,
+                "road_coverage": {
+                    "mean": float(cov[:, p.road_class].mean()),
+                    "min": float(cov[:, p.road_class].min()),
+                    "max": float(cov[:, p.road_class].max()),
+                },
+                "build_settings": p.settings,
+                "version": {
+                    "number": int(self.out.name) if self.out.name.isdigit() else None,
+                    **(p.lineage or {"parent": None, "operation": "build", "added": n, "removed": 0}),
+                },
+                "skipped": list(skipped),
+                "files": files,
+            }
+            write_json_atomic(self.partial / MANIFEST, manifest)
+            fsync_dir(self.partial)
+            failpoint("files")
+            if lock is not None:
+                lock.check()  # a writer whose lease ran out must not put its version in place
+            if self.out.exists():
+                old = self.out.with_name(self.out.name + ".old")
+                shutil.rmtree(old, ignore_errors=True)
+                self.out.replace(old)
+                self.partial.replace(self.out)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                self.partial.replace(self.out)
+            return self.out
 
 
 def write_shard(shard_dir: Path, ids: NDArray[np.integer], rows: dict[str, NDArray[Any]]) -> Path:
