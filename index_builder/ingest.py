@@ -9,11 +9,16 @@ The gate takes a proposal only where it would be a good reference, by the statis
   join: every row is stored on its references' grid (`index add` refuses such a frame too);
 - ``network_fails``: the default's own tests find the network failing on it: its class coverage deviates from
   its look-alikes' more than the references' own do (the coverage test against the index's calibration), or
-  it is less confident than the references are (the confidence test against their confidences). The two are
-  tested at a family-wise level ``alpha`` (each at ``alpha / 2``, Bonferroni);
-- ``duplicate``: its bytes are a reference's, or its descriptor is as close to a reference of its own place
-  (or within the GPS exclusion radius) as neighbouring references of one place are to each other (the
-  median of each reference's nearest same-place similarity): it would add nothing.
+  it is less confident than the references are (the confidence test against their confidences);
+- ``conditions``: the frame itself does not look like the references: its brightness, contrast, haze and
+  colourfulness lie further from the references' than theirs from each other (``app.core.photometry``; the
+  references' thumbnails, through the proposal's window). A network that segments fog well still makes a
+  foggy frame a bad reference: foggy and snowy queries retrieve it;
+- ``duplicate``: its bytes are a reference's, or a reference of its own place (or within the GPS exclusion
+  radius), or a frame accepted before it in the batch, is as alike to it as the frame is to its own next
+  exposure (the frame moved by one pixel and saved again as a JPEG at quality 75): it would add nothing.
+
+The three tests are taken at a family-wise level ``alpha`` (each at ``alpha / 3``, Bonferroni).
 
 Accepted frames are added as ``ingest/<id>`` with their place and GPS position; the new version equals a
 build of its set, as every add does. A fleet whose camera is not its index's starts that camera's own index
@@ -30,6 +35,7 @@ import argparse
 import csv
 import datetime as _dt
 import hashlib
+import io
 import math
 import sys
 import time
@@ -40,10 +46,12 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from PIL import Image as PILImage
 
 from app import imaging
 from app.core.calibrated import DEFAULT_ALPHA, can_reach, confidence_p_value
-from app.core.geometry import same_geometry
+from app.core.geometry import aspect_window, same_geometry
+from app.core.photometry import STATISTICS, frame_p_value, frame_statistics, reference_scores
 from app.engine import DEFAULT_K, DEFAULT_L, Engine
 from app.errors import UserError
 from app.progress import Progress
@@ -53,6 +61,7 @@ from app.store.locks import writer_lock
 from app.store.reader import ReferenceIndex, haversine_m
 from index_builder.build import build_index
 from index_builder.grow import add_references, remove_references
+from index_builder.rows import thumbnail
 
 #: Ingested references are named under this prefix (retention touches only them).
 PREFIX = "ingest/"
@@ -73,27 +82,41 @@ class Retention:
     cell_m: float = 100.0
 
 
+#: The gate's tests (coverage, confidence, the frame's photometry), each at ``alpha / TESTS``.
+TESTS = 3
+#: The next exposure of a standing camera, against which a duplicate is measured: moved by this many pixels
+#: and saved again as a JPEG of this quality (the common encoders' default).
+RECAPTURE_SHIFT_PX = 1
+RECAPTURE_JPEG_QUALITY = 75
+
+
 @dataclass
 class Gate:
     """The quality gate: the statistics of ``engine``'s index judge a proposal (its tests, its geometry or its
-    camera calibration's), the index it would join (``target``, None for the first batch of a new index) sets
-    the geometry it must have and what it would duplicate."""
+    camera calibration's, its references' thumbnails), the index it would join (``target``, None for the
+    first batch of a new index) sets the geometry it must have and what it would duplicate."""
 
     engine: Engine
     alpha: float = DEFAULT_ALPHA
     target: ReferenceIndex | None = None
 
     def __post_init__(self) -> None:
-        if not can_judge(self.engine.index, self.alpha):
-            idx = self.engine.index
+        idx = self.engine.index
+        if not can_judge(idx, self.alpha):
             raise IngestError(
-                f"{idx.root} has {min(idx.calibration.size, idx.confidence.size)} calibration values; the gate tests "
-                f"at {self.alpha / 2:g} and needs at least {math.ceil(2 / self.alpha)}: grow the index by hand, or "
-                "judge by another index (--seed)"
+                f"{idx.root} has {judge_size(idx)} calibration values and thumbnails; the gate tests at "
+                f"{self.alpha / TESTS:g} and needs at least {math.ceil(TESTS / self.alpha)}: grow the index by "
+                "hand, or judge by another index (--seed)"
             )
-        joins = self.target
-        self.known = set() if joins is None else {r.sha256 for r in joins.references if r.sha256}
-        self.duplicate_similarity = nearest_same_place_median(joins if joins is not None else self.engine.index)
+        if idx.thumbnails is None:
+            raise IngestError(f"{idx.root} keeps no thumbnails (built with --no-thumbnails), which the gate's frame "
+                              "test needs: rebuild it with them, or judge by another index (--seed)")  # fmt: skip
+        self.known = set() if self.target is None else {r.sha256 for r in self.target.references if r.sha256}
+        self._photometry: dict[tuple[int, int], tuple[tuple[int, int], NDArray[np.float64], NDArray[np.float64]]] = {}
+
+    @property
+    def level(self) -> float:
+        return self.alpha / TESTS
 
     def judge(self, p: Proposal, data: bytes, accepted: Sequence[NDArray[np.float32]] = ()) -> dict[str, Any]:
         """The verdict on one proposal (without its index version): status, reason, what was measured."""
@@ -115,19 +138,41 @@ class Gate:
         p_cov = eng.coverage_test(a)[0]
         p_conf = confidence_p_value(eng.query_confidence(a), eng.index.confidence)
         details: dict[str, Any] = {"p_coverage": round(p_cov, 6), "p_confidence": round(p_conf, 6),
-                                   "level": self.alpha / 2}  # fmt: skip
-        if min(p_cov, p_conf) < self.alpha / 2:
+                                   "level": round(self.level, 6)}  # fmt: skip
+        if min(p_cov, p_conf) < self.level:
             return refused("network_fails", details)
+        stats, p_frame = self.frame_test(img)
+        details["p_frame"] = round(p_frame, 6)
+        details["frame"] = {name: round(float(v), 4) for name, v in zip(STATISTICS, stats, strict=True)}
+        if p_frame < self.level:
+            return refused("conditions", details)
         similar = self._nearest(a.descriptor, p, accepted)
         details["nearest_same_place_similarity"] = round(similar, 6)
-        if similar >= self.duplicate_similarity:
-            details["duplicate_from"] = round(self.duplicate_similarity, 6)
-            return refused("duplicate", details)
+        if similar > -1.0:  # something to duplicate: measure the frame against its own next exposure
+            itself = float(eng.analyse(recaptured(img), k, l, place=p.place, gps=gps).descriptor @ a.descriptor)
+            details["recapture_similarity"] = round(itself, 6)
+            if similar >= itself:
+                return refused("duplicate", details)
         return {"status": "accepted", "reason": None, "details": details, "descriptor": a.descriptor}
+
+    def frame_test(self, img: NDArray[np.uint8]) -> tuple[NDArray[np.float64], float]:
+        """The frame's photometric statistics and their p-value against the references' thumbnails, seen
+        through the window the frame sees them through (the whole thumbnail for the references' geometry)."""
+        idx, size = self.engine.index, (int(img.shape[0]), int(img.shape[1]))
+        if size not in self._photometry:
+            thumbs = idx.thumbnails
+            assert thumbs is not None
+            rows, cols = aspect_window((int(thumbs.shape[1]), int(thumbs.shape[2])), idx.reference_aspect, size)
+            ref = np.stack([frame_statistics(np.asarray(t[rows, cols])) for t in thumbs])
+            shape = (rows.stop - rows.start, cols.stop - cols.start)
+            self._photometry[size] = (shape, ref, reference_scores(ref))
+        shape, ref, scores = self._photometry[size]
+        stats = frame_statistics(thumbnail(img, shape))
+        return stats, frame_p_value(stats, ref, scores)
 
     def _nearest(self, d: NDArray[np.float32], p: Proposal, accepted: Sequence[NDArray[np.float32]]) -> float:
         """The highest cosine similarity to a reference of the proposal's place (or GPS radius) in the index it
-        would join, or to a frame accepted earlier in this batch."""
+        would join, or to a frame accepted earlier in this batch (-1 where there is none)."""
         best = -1.0
         idx = self.target
         if idx is not None:
@@ -145,9 +190,25 @@ class Gate:
         return best
 
 
+def recaptured(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """The frame's next exposure from a standing camera: moved by ``RECAPTURE_SHIFT_PX`` and saved again as
+    a JPEG at ``RECAPTURE_JPEG_QUALITY``."""
+    s = RECAPTURE_SHIFT_PX
+    moved = np.concatenate([img[:, s:], np.repeat(img[:, -1:], s, axis=1)], axis=1)
+    buf = io.BytesIO()
+    PILImage.fromarray(moved).save(buf, "JPEG", quality=RECAPTURE_JPEG_QUALITY)
+    return imaging.decode(buf.getvalue())
+
+
+def judge_size(idx: ReferenceIndex) -> int:
+    """The fewest values any of the gate's tests has: calibration, confidences, thumbnails."""
+    thumbs = 0 if idx.thumbnails is None else len(idx.thumbnails)
+    return min(idx.calibration.size, idx.confidence.size, thumbs)
+
+
 def can_judge(idx: ReferenceIndex, alpha: float = DEFAULT_ALPHA) -> bool:
-    """Whether an index's tests can reach the gate's level (``alpha / 2``) with the values it keeps."""
-    return can_reach(idx.calibration.size, alpha / 2) and can_reach(idx.confidence.size, alpha / 2)
+    """Whether an index's tests can reach the gate's level (``alpha / TESTS``) with the values it keeps."""
+    return can_reach(judge_size(idx), alpha / TESTS)
 
 
 def of_its_geometry(idx: ReferenceIndex, size: tuple[int, int]) -> bool:
@@ -157,21 +218,6 @@ def of_its_geometry(idx: ReferenceIndex, size: tuple[int, int]) -> bool:
 
 def refused(reason: str, details: dict[str, Any]) -> dict[str, Any]:
     return {"status": "refused", "reason": reason, "details": details}
-
-
-def nearest_same_place_median(idx: ReferenceIndex) -> float:
-    """The median over references of their highest similarity to another reference of the same place: how
-    alike neighbouring references of one drive are (1.0, never a duplicate, where no place has two)."""
-    best = []
-    for place in np.unique(idx.places):
-        ids = np.flatnonzero(idx.places == place)
-        if ids.size < 2:
-            continue
-        d = np.asarray(idx.descriptors[ids], np.float32)
-        sims = d @ d.T
-        np.fill_diagonal(sims, -np.inf)
-        best.extend(sims.max(axis=1).tolist())
-    return float(np.median(best)) if best else 1.0
 
 
 def ingest(index: Path, spool_dir: Path, alpha: float = DEFAULT_ALPHA, retention: Retention = Retention(),

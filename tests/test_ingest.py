@@ -51,7 +51,7 @@ def night(seed: int) -> np.ndarray:
 def base(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("ingest")
     net = synthetic_torchscript(root / "net")
-    for j, place in enumerate("ABCDEF"):
+    for j, place in enumerate("ABCDEFGHI"):  # 72 references: the gate tests at 0.05 / 3
         write_scenes(root / "refs", 8, f"place{place}", 37 * j)
     return {"root": root, "net": net, "refs": root / "refs",
             "index": build_index(root / "refs", root / "index", str(net), progress=False)}  # fmt: skip
@@ -274,7 +274,7 @@ def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
     seed = _copy(base, tmp_path)
     frames = tmp_path / "camera-frames"  # ordinary frames of that camera calibrate the seed for it
     frames.mkdir()
-    for i in range(48):
+    for i in range(72):
         Image.fromarray(band(synthetic_scene(5000 + i))).save(frames / f"drive{i % 3}_{i:04d}.png")
     calibrate(seed, frames, name="wide", progress=False)
 
@@ -288,7 +288,8 @@ def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
     report = ingest(wide, spool, seed=seed, progress=False)
     assert report["judged_by"] == str(seed), report
     assert report["refused"]["geometry"] == 1 and report["refused"]["network_fails"] == 1  # the 4:3 frame, the night
-    assert report["accepted"] + report["refused"].get("duplicate", 0) == 12 and report["accepted"] >= 6, report
+    clear_refused = report["refused"].get("duplicate", 0) + report["refused"].get("conditions", 0)
+    assert report["accepted"] + clear_refused == 12 and report["accepted"] >= 9, report
     assert current_version(wide) == 1
     built = ReferenceIndex(wide)
     assert abs(built.reference_aspect - 48 / 14) < 1e-9 and all(r.name.startswith(PREFIX) for r in built.references)
