@@ -15,8 +15,11 @@ The gate takes a proposal only where it would be a good reference, by the statis
   references' thumbnails, through the proposal's window). A network that segments fog well still makes a
   foggy frame a bad reference: foggy and snowy queries retrieve it;
 - ``duplicate``: its bytes are a reference's, or a reference of its own place (or within the GPS exclusion
-  radius), or a frame accepted before it in the batch, is as alike to it as the frame is to its own next
-  exposure (the frame moved by one pixel and saved again as a JPEG at quality 75): it would add nothing.
+  radius), or a frame accepted before it in the batch, is as alike to it as two exposures of one scene from a
+  standing camera: it would add nothing. The frame against its own next exposure (moved by one pixel and
+  saved again as a JPEG at quality 75) measures one exposure's noise, ``1 - cos``; two exposures each carry
+  their own, so they lie ``2 (1 - cos)`` apart (for unit descriptors ``1 - cos`` is half the squared distance,
+  and independent noises add).
 
 The three tests are taken at a family-wise level ``alpha`` (each at ``alpha / 3``, Bonferroni).
 
@@ -151,7 +154,8 @@ class Gate:
         if similar > -1.0:  # something to duplicate: measure the frame against its own next exposure
             itself = float(eng.analyse(recaptured(img), k, l, place=p.place, gps=gps).descriptor @ a.descriptor)
             details["recapture_similarity"] = round(itself, 6)
-            if similar >= itself:
+            details["duplicate_from"] = round(1.0 - 2.0 * (1.0 - itself), 6)
+            if similar >= details["duplicate_from"]:
                 return refused("duplicate", details)
         return {"status": "accepted", "reason": None, "details": details, "descriptor": a.descriptor}
 

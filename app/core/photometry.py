@@ -45,12 +45,15 @@ def frame_statistics(image: NDArray[np.uint8]) -> NDArray[np.float64]:
 
 
 def _inverse_covariances(centred: NDArray[np.float64], dof: int) -> NDArray[np.float64]:
-    """Inverse of ``centred.T @ centred / dof`` (batched over leading axes), with a ridge of 1e-9 of its
-    trace so that a constant statistic does not make it singular (a numerical guard, not a scale)."""
-    cov = np.einsum("...ni,...nj->...ij", centred, centred) / dof
-    d = cov.shape[-1]
-    ridge = 1e-9 * np.trace(cov, axis1=-2, axis2=-1)[..., None, None] + 1e-18
-    inv: NDArray[np.float64] = np.linalg.inv(cov + ridge * np.eye(d))
+    """Inverse of ``centred.T @ centred / dof``."""
+    return _guarded_inverse(np.einsum("ni,nj->ij", centred, centred) / dof)
+
+
+def _guarded_inverse(cov: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Inverse of covariances (batched over leading axes), each variance raised by 1e-9 of itself (and 1e-18)
+    so that a constant statistic does not make it singular: a numerical guard, not a scale."""
+    diag = np.diagonal(cov, axis1=-2, axis2=-1)
+    inv: NDArray[np.float64] = np.linalg.inv(cov + (1e-9 * diag + 1e-18)[..., None] * np.eye(cov.shape[-1]))
     return inv
 
 
@@ -66,9 +69,7 @@ def reference_scores(stats: NDArray[np.floating]) -> NDArray[np.float64]:
     scatter = dev.T @ dev
     # without reference i: mean_i = mean - dev_i / (n - 1); scatter_i = scatter - n / (n - 1) dev_i dev_i^T
     scatter_i = scatter[None] - (n / (n - 1)) * np.einsum("ni,nj->nij", dev, dev)
-    cov_i = scatter_i / (n - 2)
-    ridge = 1e-9 * np.trace(cov_i, axis1=1, axis2=2)[:, None, None] + 1e-18
-    inv = np.linalg.inv(cov_i + ridge * np.eye(d))
+    inv = _guarded_inverse(scatter_i / (n - 2))
     away = dev * (n / (n - 1))  # x_i - mean_i
     scores: NDArray[np.float64] = np.einsum("ni,nij,nj->n", away, inv, away)
     return scores

@@ -5,7 +5,7 @@ on a held-out drive after each batch.
     python -m benchmarks.accuracy.ingest_protocol --assets ../shared/assets --work /tmp/simplace-ingest
 
 Everything through the product's public interfaces: the service's app (its endpoint, in process), the index
-commands' functions, `evaluate`. Writes <work>/ingest-protocol.json and prints TABLE.md's rows.
+commands' functions, `evaluate`. Writes <work>/ingest-protocol.json (``--out``) and prints TABLE.md's rows.
 """
 
 from __future__ import annotations
@@ -42,6 +42,8 @@ BAND = (145, 480)  # a 480x360 frame through the 3.3:1 band
 DRIVES = ("0006R0", "0016E5")
 DECLARED = ("night", "fog", "snow")
 UNSEEN = ("rain", "frost", "motion_blur", "gaussian_noise", "contrast")
+#: Held out from both gates' design (TABLE.md, "The second gate"): proposed every 6th frame as well.
+HELD_OUT = ("spatter", "defocus_blur", "brightness", "zoom_blur")
 COLUMNS = (("clean day", "none"), ("night", "night"), ("snow", "snow"))
 KEY = "protocol-key"
 
@@ -63,7 +65,7 @@ def proposals(data: Path, drive: str) -> list[tuple[str, str, bytes]]:
             for cond in DECLARED:
                 out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, 0)[0])))
         if i % 6 == 0:
-            for cond in UNSEEN:
+            for cond in (*UNSEEN, *HELD_OUT):
                 out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, 0)[0])))
     return out
 
@@ -93,6 +95,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--assets", type=Path, required=True)
     ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--out", default="ingest-protocol.json", help="the results file's name, in --work")
     args = ap.parse_args()
     work, weights = args.work, args.assets / "weights"
     data = work / "data"
@@ -166,7 +169,7 @@ def main() -> None:
         build_index(folder, own, NETWORK, "encoder-grid", weights_dir=weights, progress=False)
     result["own_camera"] = {"references": len(ReferenceIndex(own)), "cells": cells(own, data, work, weights)}
     result["seconds"] = round(time.perf_counter() - t0)
-    (work / "ingest-protocol.json").write_text(json.dumps(result, indent=2))
+    (work / args.out).write_text(json.dumps(result, indent=2))
     print(json.dumps({k: v for k, v in result.items() if k != "batches"}, indent=2))
 
 
