@@ -53,8 +53,8 @@ def _guarded_inverse(cov: NDArray[np.float64]) -> NDArray[np.float64]:
     """Inverse of covariances (batched over leading axes), each variance raised by 1e-9 of itself (and 1e-18)
     so that a constant statistic does not make it singular: a numerical guard, not a scale."""
     diag = np.diagonal(cov, axis1=-2, axis2=-1)
-    inv: NDArray[np.float64] = np.linalg.inv(cov + (1e-9 * diag + 1e-18)[..., None] * np.eye(cov.shape[-1]))
-    return inv
+    guarded = cov + (1e-9 * diag + 1e-18)[..., None] * np.eye(cov.shape[-1])
+    return np.asarray(np.linalg.inv(guarded), dtype=np.float64)
 
 
 def reference_scores(stats: NDArray[np.floating]) -> NDArray[np.float64]:
