@@ -20,6 +20,7 @@ from fastapi.testclient import TestClient
 from PIL import Image
 
 import app.cli
+from app.engine import Engine
 from app.main import create_app
 from app.settings import Settings
 from app.spool import Spool
@@ -27,7 +28,7 @@ from app.store.format import current_version
 from app.store.locks import WriterBusy, writer_lock
 from app.store.reader import ReferenceIndex
 from index_builder.build import build_index
-from index_builder.ingest import PREFIX, Retention, ingest
+from index_builder.ingest import PREFIX, Gate, Retention, ingest
 from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
 from tests.servers import Server
 
@@ -306,3 +307,35 @@ def test_a_keys_scopes_are_read_from_its_entry_and_a_colon_in_a_key_is_kept() ->
     assert parse_key("abc:segment+ingest") == ("abc", frozenset({"segment", "ingest"}))
     assert parse_key("a:b:c") == ("a:b:c", frozenset({"segment"}))  # not scopes: the whole entry is the key
     assert parse_key("x:y:ingest") == ("x:y", frozenset({"ingest"}))
+
+
+def test_a_frame_unlike_the_references_fails_the_frame_test_and_a_next_exposure_is_a_duplicate(
+    base: dict[str, Path], tmp_path: Path
+) -> None:
+    """The frame's own test: a hazy frame is refused (this network already fails on it; on ESPNetv2 fog passes
+    the network's tests, TABLE.md) and the frame test alone refuses it too, while ordinary frames pass it; the
+    same scene exposed again (fresh sensor noise) is a duplicate of the frame accepted before it, while another
+    scene of that place is not."""
+    index, spool = _copy(base, tmp_path), tmp_path / "spool"
+    clear = synthetic_scene(9100)
+    rng = np.random.default_rng(0)
+    again = np.clip(clear.astype(np.int64) + rng.integers(-3, 4, size=clear.shape), 0, 255).astype(np.uint8)
+    hazy = (0.7 * synthetic_scene(9101) + 0.3 * 210).astype(np.uint8)  # airlight over another scene
+    with TestClient(create_app(Settings(index=index, api_keys=KEYS, ingest_dir=spool))) as c:
+        ids = {name: _post(c, png(img), place="placeW").json()["id"]
+               for name, img in (("clear", clear), ("again", again), ("hazy", hazy),
+                                 ("other", synthetic_scene(9102)))}  # fmt: skip
+    report = ingest(index, spool, progress=False)
+    s = Spool(spool)
+    v = {name: s.verdict(pid) for name, pid in ids.items()}
+    assert v["clear"]["status"] == "accepted" and v["other"]["status"] == "accepted", report
+    assert v["hazy"]["status"] == "refused"
+    gate = Gate(Engine.from_index(index))
+    assert gate.frame_test(hazy)[1] < gate.level
+    assert all(gate.frame_test(synthetic_scene(9200 + i))[1] >= gate.level for i in range(10))
+    assert v["clear"]["details"]["p_frame"] >= gate.level
+    assert v["again"]["reason"] == "duplicate", v["again"]
+    d = v["again"]["details"]
+    assert d["duplicate_from"] == round(1 - 2 * (1 - d["recapture_similarity"]), 6)  # two exposures' noise
+    assert d["nearest_same_place_similarity"] >= d["duplicate_from"]
+    assert v["other"]["details"]["nearest_same_place_similarity"] < v["other"]["details"]["duplicate_from"]
