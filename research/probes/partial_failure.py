@@ -61,7 +61,8 @@ def rows(tag: str, results: Path, work: Path | None, candidate: str) -> list[str
                                "-" if cand is None else f"{cand:.1f} ({share(cand, base, paper)})",
                                "-" if gt is None else f"{gt:.1f}"]  # fmt: skip
             if means is not None:
-                cell.append(f"{means['better']:.1f} / {means['default']:.1f} / {means['candidate']:.1f}")
+                cell.append(" / ".join(f"{means[m]:.1f}" if np.isfinite(means[m]) else "-"
+                                       for m in ("better", "default", "candidate")))  # fmt: skip
             out.append("| " + " | ".join(str(c) for c in cell) + " |")
     return out
 
