@@ -14,12 +14,14 @@ The gate takes a proposal only where it would be a good reference, by the statis
   colourfulness lie further from the references' than theirs from each other (``app.core.photometry``; the
   references' thumbnails, through the proposal's window). A network that segments fog well still makes a
   foggy frame a bad reference: foggy and snowy queries retrieve it;
-- ``duplicate``: its bytes are a reference's, or a reference of its own place (or within the GPS exclusion
-  radius), or a frame accepted before it in the batch, is as alike to it as two exposures of one scene from a
-  standing camera: it would add nothing. The frame against its own next exposure (moved by one pixel and
-  saved again as a JPEG at quality 75) measures one exposure's noise, ``1 - cos``; two exposures each carry
-  their own, so they lie ``2 (1 - cos)`` apart (for unit descriptors ``1 - cos`` is half the squared distance,
-  and independent noises add).
+- ``duplicate``: its bytes are a reference's, or its picture is one: a reference of its own place (or within
+  the GPS exclusion radius), or a frame accepted before it in the batch, differs from it (the thumbnails' RMS
+  difference) no more than two exposures of one scene from a standing camera do. The frame against its own
+  next exposure (moved by one pixel and saved again as a JPEG at quality 75) measures one exposure's noise;
+  two exposures each carry their own, so they lie sqrt(2) times that apart (independent noises add in
+  squares). The picture, not the descriptor: a place descriptor is made to call different frames of one
+  place alike (the encoder grid's cosine to the frame's own next exposure is about 0.98, as far as two
+  frames two seconds apart).
 
 The three tests are taken at a family-wise level ``alpha`` (each at ``alpha / 3``, Bonferroni).
 
@@ -62,7 +64,7 @@ from app.spool import Proposal, Spool
 from app.store.format import current_version, is_versioned
 from app.store.locks import writer_lock
 from app.store.reader import ReferenceIndex, haversine_m
-from index_builder.build import build_index
+from index_builder.build import THUMBNAIL_WIDTH, build_index
 from index_builder.grow import add_references, remove_references
 from index_builder.rows import thumbnail
 
@@ -114,6 +116,9 @@ class Gate:
         if idx.thumbnails is None:
             raise IngestError(f"{idx.root} keeps no thumbnails (built with --no-thumbnails), which the gate's frame "
                               "test needs: rebuild it with them, or judge by another index (--seed)")  # fmt: skip
+        if self.target is not None and self.target.thumbnails is None:
+            raise IngestError(f"{self.target.root} keeps no thumbnails (built with --no-thumbnails), against which "
+                              "the gate finds duplicates: rebuild it with them")  # fmt: skip
         self.known = set() if self.target is None else {r.sha256 for r in self.target.references if r.sha256}
         self._photometry: dict[tuple[int, int], tuple[tuple[int, int], NDArray[np.float64], NDArray[np.float64]]] = {}
 
@@ -149,15 +154,23 @@ class Gate:
         details["frame"] = {name: round(float(v), 4) for name, v in zip(STATISTICS, stats, strict=True)}
         if p_frame < self.level:
             return refused("conditions", details)
-        similar = self._nearest(a.descriptor, p, accepted)
-        details["nearest_same_place_similarity"] = round(similar, 6)
-        if similar > -1.0:  # something to duplicate: measure the frame against its own next exposure
-            itself = float(eng.analyse(recaptured(img), k, l, place=p.place, gps=gps).descriptor @ a.descriptor)
-            details["recapture_similarity"] = round(itself, 6)
-            details["duplicate_from"] = round(1.0 - 2.0 * (1.0 - itself), 6)
-            if similar >= details["duplicate_from"]:
+        small = self._small(img)
+        nearest = self._nearest(small, p, accepted)
+        if nearest is not None:  # something to duplicate: measure the frame against its own next exposure
+            itself = rms(small, self._small(recaptured(img)))
+            details.update(nearest_same_place_difference=round(nearest, 6), recapture_difference=round(itself, 6),
+                           duplicate_within=round(math.sqrt(2.0) * itself, 6))  # fmt: skip
+            if nearest <= details["duplicate_within"]:
                 return refused("duplicate", details)
-        return {"status": "accepted", "reason": None, "details": details, "descriptor": a.descriptor}
+        return {"status": "accepted", "reason": None, "details": details, "thumbnail": small}
+
+    def _small(self, img: NDArray[np.uint8]) -> NDArray[np.float32]:
+        """The frame's thumbnail as the index it would join keeps them, in [0, 1]."""
+        if self.target is not None and self.target.thumbnails is not None:
+            size = (int(self.target.thumbnails.shape[1]), int(self.target.thumbnails.shape[2]))
+        else:  # the first batch of a new index: the size its build will keep
+            size = (max(1, round(THUMBNAIL_WIDTH * img.shape[0] / img.shape[1])), THUMBNAIL_WIDTH)
+        return thumbnail(img, size).astype(np.float32) / 255.0
 
     def frame_test(self, img: NDArray[np.uint8]) -> tuple[NDArray[np.float64], float]:
         """The frame's photometric statistics and their p-value against the references' thumbnails, seen
@@ -174,24 +187,30 @@ class Gate:
         stats = frame_statistics(thumbnail(img, shape))
         return stats, frame_p_value(stats, ref, scores)
 
-    def _nearest(self, d: NDArray[np.float32], p: Proposal, accepted: Sequence[NDArray[np.float32]]) -> float:
-        """The highest cosine similarity to a reference of the proposal's place (or GPS radius) in the index it
-        would join, or to a frame accepted earlier in this batch (-1 where there is none)."""
-        best = -1.0
+    def _nearest(self, small: NDArray[np.float32], p: Proposal,
+                 accepted: Sequence[NDArray[np.float32]]) -> float | None:  # fmt: skip
+        """The least RMS difference of the frame's thumbnail to a reference of its place (or GPS radius) in the
+        index it would join, or to a frame accepted earlier in this batch (None where there is none)."""
+        best: float | None = None
         idx = self.target
-        if idx is not None:
+        if idx is not None and idx.thumbnails is not None:
             near = np.zeros(len(idx), dtype=bool)
             if p.place is not None:
                 near |= idx.places == p.place
             if p.lat is not None and p.lon is not None:
                 with np.errstate(invalid="ignore"):
                     near |= haversine_m(p.lat, p.lon, idx.lat, idx.lon) <= DUPLICATE_RADIUS_M
-            ids = np.flatnonzero(near)
-            if ids.size:
-                best = float(np.max(np.asarray(idx.descriptors[ids], np.float32) @ d))
+            for i in np.flatnonzero(near):
+                d = rms(small, np.asarray(idx.thumbnails[i], np.float32) / 255.0)
+                best = d if best is None else min(best, d)
         for other in accepted:
-            best = max(best, float(other @ d))
+            d = rms(small, other)
+            best = d if best is None else min(best, d)
         return best
+
+
+def rms(a: NDArray[np.float32], b: NDArray[np.float32]) -> float:
+    return float(np.sqrt(np.mean(np.square(a - b))))
 
 
 def recaptured(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
@@ -266,7 +285,7 @@ def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit
         data = spool.image_path(p).read_bytes()
         v = gate.judge(p, data, kept)
         if v["status"] == "accepted":
-            kept.append(v.pop("descriptor"))
+            kept.append(v.pop("thumbnail"))
             accepted.append(p)
         verdicts[p.id] = v
         bar.update(1)

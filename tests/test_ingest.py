@@ -44,8 +44,8 @@ def png(img: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def night(seed: int) -> np.ndarray:
-    return (synthetic_scene(seed).astype(np.float32) * 0.15).astype(np.uint8)
+def night(seed: int, h: int = 48, w: int = 64) -> np.ndarray:
+    return (synthetic_scene(seed, h, w).astype(np.float32) * 0.15).astype(np.uint8)
 
 
 @pytest.fixture(scope="module")
@@ -269,28 +269,31 @@ def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
     from index_builder.calibrate import calibrate
 
     def band(img: np.ndarray) -> np.ndarray:  # the wide camera: the middle band of a 4:3 frame, 3.4:1
-        top = (img.shape[0] - 14) // 2
-        return img[top : top + 14, 8:56]
+        h, w = img.shape[:2]
+        rows, cols = h * 14 // 48, w * 48 // 64
+        top, left = (h - rows) // 2, (w - cols) // 2
+        return img[top : top + rows, left : left + cols]
 
     seed = _copy(base, tmp_path)
     frames = tmp_path / "camera-frames"  # ordinary frames of that camera calibrate the seed for it
     frames.mkdir()
     for i in range(72):
-        Image.fromarray(band(synthetic_scene(5000 + i))).save(frames / f"drive{i % 3}_{i:04d}.png")
+        Image.fromarray(band(synthetic_scene(5000 + i, 96, 128))).save(frames / f"drive{i % 3}_{i:04d}.png")
     calibrate(seed, frames, name="wide", progress=False)
 
     spool = tmp_path / "spool"
     with TestClient(create_app(Settings(index=base["index"], api_keys=KEYS, ingest_dir=spool, min_side=8))) as c:
-        for i in range(12):
-            assert _post(c, png(band(synthetic_scene(7000 + i))), place=f"road{i % 3}").status_code == 202
-        assert _post(c, png(synthetic_scene(7100)), place="road0").status_code == 202  # the seed's own 4:3
-        assert _post(c, png(band(night(7200))), place="road1").status_code == 202
+        for i in range(12):  # 28x96: 1 px is as small a share of a frame as the camera's noise should be
+            frame = band(synthetic_scene(7000 + i, 96, 128))
+            assert _post(c, png(frame), place=f"road{i % 3}").status_code == 202
+        four_three = _post(c, png(synthetic_scene(7100)), place="road0").json()["id"]  # the seed's own geometry
+        dark = _post(c, png(band(night(7200, 96, 128))), place="road1").json()["id"]
     wide = tmp_path / "wide-index"
     report = ingest(wide, spool, seed=seed, progress=False)
     assert report["judged_by"] == str(seed), report
-    assert report["refused"]["geometry"] == 1 and report["refused"]["network_fails"] == 1  # the 4:3 frame, the night
-    clear_refused = report["refused"].get("duplicate", 0) + report["refused"].get("conditions", 0)
-    assert report["accepted"] + clear_refused == 12 and report["accepted"] >= 9, report
+    s = Spool(spool)
+    assert s.verdict(four_three)["reason"] == "geometry" and s.verdict(dark)["reason"] == "network_fails"
+    assert report["accepted"] >= 9, report  # of the 12 ordinary frames
     assert current_version(wide) == 1
     built = ReferenceIndex(wide)
     assert abs(built.reference_aspect - 48 / 14) < 1e-9 and all(r.name.startswith(PREFIX) for r in built.references)
@@ -336,6 +339,6 @@ def test_a_frame_unlike_the_references_fails_the_frame_test_and_a_next_exposure_
     assert v["clear"]["details"]["p_frame"] >= gate.level
     assert v["again"]["reason"] == "duplicate", v["again"]
     d = v["again"]["details"]
-    assert d["duplicate_from"] == round(1 - 2 * (1 - d["recapture_similarity"]), 6)  # two exposures' noise
-    assert d["nearest_same_place_similarity"] >= d["duplicate_from"]
-    assert v["other"]["details"]["nearest_same_place_similarity"] < v["other"]["details"]["duplicate_from"]
+    assert d["duplicate_within"] == pytest.approx(2**0.5 * d["recapture_difference"], abs=2e-6)  # two exposures
+    assert d["nearest_same_place_difference"] <= d["duplicate_within"]
+    assert v["other"]["details"]["nearest_same_place_difference"] > v["other"]["details"]["duplicate_within"]
