@@ -6,12 +6,15 @@ on a held-out drive after each batch.
 
 Everything through the product's public interfaces: the service's app (its endpoint, in process), the index
 commands' functions, `evaluate`. Writes <work>/ingest-protocol.json (``--out``) and prints TABLE.md's rows.
+``--leaks`` then measures what the condition frames that passed the gate do, on a finished run's folder
+(<work>/ingest-leaks.json).
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import hashlib
 import io
 import json
 import shutil
@@ -34,6 +37,7 @@ from app.store.reader import ReferenceIndex
 from benchmarks.accuracy import prepare
 from index_builder.build import build_index
 from index_builder.calibrate import calibrate_geometry
+from index_builder.grow import remove_references
 from index_builder.ingest import ingest
 
 NETWORK = "espnetv2-s2.0-cityscapes"
@@ -91,13 +95,73 @@ def cells(index: Path, data: Path, out: Path, weights: Path) -> dict[str, Any]:
     return res
 
 
+def kinds_of(work: Path, index: ReferenceIndex) -> dict[str, str]:
+    """Reference name -> the kind of frame it was proposed as (clear, or its condition)."""
+    by_hash = {hashlib.sha256(body).hexdigest(): kind for d in DRIVES for kind, _, body in proposals(work / "data", d)}
+    spool = Spool(work / "spool")
+    out = {}
+    for r in index.references:
+        p = spool.proposal(Path(r.name).stem)
+        out[r.name] = by_hash.get(p.sha256, "unknown") if p is not None else "not ingested"
+    return out
+
+
+def top_k_shares(work: Path, index_path: Path, kinds: dict[str, str], weights: Path) -> dict[str, Any]:
+    """Per column, the share of the queries' top-k neighbours that were ingested under a condition."""
+    eng = Engine.from_index(index_path, weights, verify=False)
+    queries = sorted((work / "queries").iterdir())
+    res: dict[str, Any] = {}
+    for col, cond in COLUMNS:
+        counts: dict[str, int] = {}
+        total = 0
+        for f in queries:
+            img = query_frame(f, work / "queries_labels" / f.name, f.name, CAMERA, cond, 3, 0)[0]
+            for n in eng.analyse(img).top_k:
+                kind = kinds[eng.index.references[n.id].name]
+                counts[kind] = counts.get(kind, 0) + 1
+                total += 1
+        res[col] = {"top_k": total, "by_kind": dict(sorted(counts.items())),
+                    "condition_share": round(1 - counts.get("clear", 0) / total, 3)}  # fmt: skip
+    return res
+
+
+def leaks(work: Path, weights: Path) -> dict[str, Any]:
+    """What the condition frames that passed the gate do (TABLE.md, "The third gate"): the kinds of the ingested
+    references (recovered from their bytes), the share of each column's queries' top k that are condition
+    frames, and the cells of a copy of the ingested index without them (a further version: the clear frames)."""
+    ingested = ReferenceIndex(work / "ingested")
+    kinds = kinds_of(work, ingested)
+    mix: dict[str, int] = {}
+    for k in kinds.values():
+        mix[k] = mix.get(k, 0) + 1
+    result: dict[str, Any] = {"references": dict(sorted(mix.items())),
+                              "ingested": top_k_shares(work, work / "ingested", kinds, weights)}  # fmt: skip
+    clear_only = work / "ingested-clear-only"
+    shutil.rmtree(clear_only, ignore_errors=True)
+    shutil.copytree(work / "ingested", clear_only)
+    remove_references(clear_only, references=[n for n, k in kinds.items() if k != "clear"], progress=False)
+    result["clear_only"] = {"references": len(ReferenceIndex(clear_only)),
+                            "cells": cells(clear_only, work / "data", work, weights)}  # fmt: skip
+    return result
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--assets", type=Path, required=True)
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--out", default="ingest-protocol.json", help="the results file's name, in --work")
+    ap.add_argument(
+        "--leaks",
+        action="store_true",
+        help="only what the ingested condition frames do, on a finished run's --work (ingest-leaks.json)",
+    )
     args = ap.parse_args()
     work, weights = args.work, args.assets / "weights"
+    if args.leaks:
+        found = leaks(work, weights)
+        (work / "ingest-leaks.json").write_text(json.dumps(found, indent=2))
+        print(json.dumps(found, indent=2))
+        return
     data = work / "data"
     if not (data / "refs").is_dir():
         prepare.main(args.assets, data)
