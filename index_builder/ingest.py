@@ -200,8 +200,10 @@ class Gate:
             if p.lat is not None and p.lon is not None:
                 with np.errstate(invalid="ignore"):
                     near |= haversine_m(p.lat, p.lon, idx.lat, idx.lon) <= DUPLICATE_RADIUS_M
-            for i in np.flatnonzero(near):
-                d = rms(small, np.asarray(idx.thumbnails[i], np.float32) / 255.0)
+            ids = np.flatnonzero(near)
+            for start in range(0, ids.size, 1024):  # in chunks: a place may hold many references
+                thumbs = np.asarray(idx.thumbnails[ids[start : start + 1024]], np.float32) / 255.0
+                d = float(np.sqrt(np.mean(np.square(thumbs - small), axis=(1, 2, 3))).min())
                 best = d if best is None else min(best, d)
         for other in accepted:
             d = rms(small, other)
