@@ -20,8 +20,8 @@ The gate takes a proposal only where it would be a good reference, by the statis
   next exposure (moved by one pixel and saved again as a JPEG at quality 75) measures one exposure's noise;
   two exposures each carry their own, so they lie sqrt(2) times that apart (independent noises add in
   squares). The picture, not the descriptor: a place descriptor is made to call different frames of one
-  place alike (the encoder grid's cosine to the frame's own next exposure is about 0.98, as far as two
-  frames two seconds apart).
+  place alike (benchmarks/accuracy/TABLE.md, the second gate: the encoder grid put a frame's own next
+  exposure as far from it as a frame two seconds apart).
 
 The three tests are taken at a family-wise level ``alpha`` (each at ``alpha / 3``, Bonferroni).
 
@@ -56,7 +56,7 @@ from PIL import Image as PILImage
 from app import imaging
 from app.core.calibrated import DEFAULT_ALPHA, can_reach, confidence_p_value
 from app.core.geometry import aspect_window, same_geometry
-from app.core.photometry import STATISTICS, frame_p_value, frame_statistics, reference_scores
+from app.core.photometry import STATISTICS, PhotometryNull, fit_null, frame_statistics
 from app.engine import DEFAULT_K, DEFAULT_L, Engine
 from app.errors import UserError
 from app.progress import Progress
@@ -120,7 +120,7 @@ class Gate:
             raise IngestError(f"{self.target.root} keeps no thumbnails (built with --no-thumbnails), against which "
                               "the gate finds duplicates: rebuild it with them")  # fmt: skip
         self.known = set() if self.target is None else {r.sha256 for r in self.target.references if r.sha256}
-        self._photometry: dict[tuple[int, int], tuple[tuple[int, int], NDArray[np.float64], NDArray[np.float64]]] = {}
+        self._photometry: dict[tuple[int, int], tuple[tuple[int, int], PhotometryNull]] = {}  # by frame size
 
     @property
     def level(self) -> float:
@@ -181,11 +181,10 @@ class Gate:
             assert thumbs is not None
             rows, cols = aspect_window((int(thumbs.shape[1]), int(thumbs.shape[2])), idx.reference_aspect, size)
             ref = np.stack([frame_statistics(np.asarray(t[rows, cols])) for t in thumbs])
-            shape = (rows.stop - rows.start, cols.stop - cols.start)
-            self._photometry[size] = (shape, ref, reference_scores(ref))
-        shape, ref, scores = self._photometry[size]
+            self._photometry[size] = ((rows.stop - rows.start, cols.stop - cols.start), fit_null(ref))
+        shape, null = self._photometry[size]
         stats = frame_statistics(thumbnail(img, shape))
-        return stats, frame_p_value(stats, ref, scores)
+        return stats, null.p_value(stats)
 
     def _nearest(self, small: NDArray[np.float32], p: Proposal,
                  accepted: Sequence[NDArray[np.float32]]) -> float | None:  # fmt: skip

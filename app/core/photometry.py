@@ -19,9 +19,12 @@ scale, and the level is the gate's.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 
+from app.core.calibrated import p_value
 from app.core.checks import CoreInputError
 
 #: The statistics' names, in their order in ``frame_statistics``.
@@ -42,11 +45,6 @@ def frame_statistics(image: NDArray[np.uint8]) -> NDArray[np.float64]:
     brightest = x.max(axis=2)
     saturation = np.where(brightest > 0, (brightest - darkest) / np.maximum(brightest, 1e-12), 0.0)
     return np.array([luma.mean(), luma.std(), float(np.median(dark)), saturation.mean()])
-
-
-def _inverse_covariances(centred: NDArray[np.float64], dof: int) -> NDArray[np.float64]:
-    """Inverse of ``centred.T @ centred / dof``."""
-    return _guarded_inverse(np.einsum("ni,nj->ij", centred, centred) / dof)
 
 
 def _guarded_inverse(cov: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -75,17 +73,33 @@ def reference_scores(stats: NDArray[np.floating]) -> NDArray[np.float64]:
     return scores
 
 
-def frame_p_value(stats: NDArray[np.floating], reference_stats: NDArray[np.floating],
-                  scores: NDArray[np.floating] | None = None) -> float:  # fmt: skip
-    """``(1 + #{s_ref >= s}) / (n + 1)``: the share of references at least as far from the others as the frame
-    is from them all (``scores``: ``reference_scores(reference_stats)``, computed once per index)."""
+@dataclass(frozen=True)
+class PhotometryNull:
+    """The references' statistics as the frame test needs them, fitted once per index and window."""
+
+    mean: NDArray[np.float64]
+    inverse: NDArray[np.float64]  # of the references' covariance
+    scores: NDArray[np.float64]  # ``reference_scores``
+
+    def p_value(self, stats: NDArray[np.floating]) -> float:
+        """``(1 + #{s_ref >= s}) / (n + 1)``: the share of references at least as far from the others as the
+        frame is from them all."""
+        x = np.asarray(stats, dtype=np.float64)
+        if x.shape != self.mean.shape:
+            raise CoreInputError(f"need {self.mean.shape} statistics against the references', got {x.shape}")
+        away = x - self.mean
+        return p_value(float(away @ self.inverse @ away), self.scores)
+
+
+def fit_null(reference_stats: NDArray[np.floating]) -> PhotometryNull:
+    """The frame test's null from (N, d) reference statistics."""
     ref = np.asarray(reference_stats, dtype=np.float64)
-    x = np.asarray(stats, dtype=np.float64)
-    if ref.ndim != 2 or x.shape != (ref.shape[1],):
-        raise CoreInputError(f"need (d,) statistics against (N, d) references, got {x.shape} and {ref.shape}")
-    ref_scores = reference_scores(ref) if scores is None else np.asarray(scores, dtype=np.float64)
+    scores = reference_scores(ref)  # checks the shape
     dev = ref - ref.mean(axis=0)
-    inv = _inverse_covariances(dev, ref.shape[0] - 1)
-    away = x - ref.mean(axis=0)
-    s = float(away @ inv @ away)
-    return (1.0 + float(np.count_nonzero(ref_scores >= s))) / (ref_scores.size + 1.0)
+    return PhotometryNull(ref.mean(axis=0), _guarded_inverse(dev.T @ dev / (ref.shape[0] - 1)), scores)
+
+
+def frame_p_value(stats: NDArray[np.floating], reference_stats: NDArray[np.floating]) -> float:
+    """The frame test's p-value against (N, d) reference statistics (``fit_null`` once where many frames are
+    tested against the same references)."""
+    return fit_null(reference_stats).p_value(stats)
