@@ -45,8 +45,8 @@ from app.store.format import window_entry
 from app.store.locks import writer_lock
 from app.store.reader import ReferenceIndex
 from app.store.writer import write_camera_calibration
-from index_builder.build import refused, scan_sources
-from index_builder.rows import downsample_logits
+from index_builder.build import THUMBNAIL_WIDTH, refused, scan_sources
+from index_builder.rows import downsample_logits, thumbnail
 from index_builder.statistics import (
     CALIBRATION_K,
     CALIBRATION_L,
@@ -103,6 +103,9 @@ def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern
         conf = np.zeros(len(sources), dtype=np.float32)
         kept: list[tuple[NDArray[Any], ...]] = []
         places: list[str] = []
+        h0, w0 = sources[0].size
+        thumb_size = (max(1, round(THUMBNAIL_WIDTH * h0 / w0)), THUMBNAIL_WIDTH)  # as a build keeps references'
+        thumbs: list[NDArray[np.uint8]] = []
         digest = hashlib.sha256()
         bar = Progress(len(sources), "segmenting", unit="img", enabled=progress)
         for i, src in enumerate(sources):
@@ -112,6 +115,7 @@ def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern
             if i in picked:
                 kept.append((d, cov, lab))
                 places.append(src.place)
+                thumbs.append(thumbnail(img, thumb_size))
             bar.update(1)
         bar.close()
         descs, covs, labs = (np.stack([r[i] for r in kept]) for i in range(3))
@@ -125,13 +129,14 @@ def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern
             "measured_against": len(eng.index),
             "image_size": list(sources[0].size),
             "window": window_entry(window),
+            "thumbnail_size": list(thumb_size),
             "frames_sha256": digest.hexdigest(),
             "skipped": len(skipped),
             "l": CALIBRATION_L,
             "k": CALIBRATION_K,
             "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         }
-        write_camera_calibration(index, [np.sort(dev), np.sort(corr), conf, *frames.arrays()], info)
+        write_camera_calibration(index, [np.sort(dev), np.sort(corr), conf, *frames.arrays(), np.stack(thumbs)], info)
         return info
 
 

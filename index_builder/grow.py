@@ -31,6 +31,7 @@ from app.store.failpoints import failpoint
 from app.store.format import (
     CAMERA_FILES,
     CAMERA_FRAME_FILES,
+    CAMERA_FRAME_THUMBNAILS,
     CHANGES,
     MANIFEST,
     Reference,
@@ -349,6 +350,8 @@ def _carry_camera_calibration(
         dev, corr = frames_null(FrameRows(*rows), StoredSet.of(writer, plan.references, plan.targets),
                                 calibration_window(cam), progress)  # fmt: skip
         arrays = [np.sort(dev), np.sort(corr), parent.confidence, *rows]  # the frames' own confidences
+        if (thumbs := parent.camera_thumbnails()) is not None:
+            arrays.append(thumbs)
         info = {**cam, "measured_against": len(plan.references),
                 "measured": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}  # fmt: skip
         what = "camera calibration"
@@ -359,7 +362,7 @@ def _carry_camera_calibration(
             file=sys.stderr,
         )
         return
-    names = (CAMERA_FILES + CAMERA_FRAME_FILES)[: len(arrays)]  # a geometry calibration keeps no frames' rows
+    names = (*CAMERA_FILES, *CAMERA_FRAME_FILES, CAMERA_FRAME_THUMBNAILS)[: len(arrays)]  # a geometry one keeps none
     extra.update({name.removesuffix(".npy"): values for name, values in zip(names, arrays, strict=True)})
     manifest["camera_calibration"] = info
     print(f"the {what} {cam['name']!r} was measured again on the changed references", file=sys.stderr)

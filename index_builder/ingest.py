@@ -173,15 +173,22 @@ class Gate:
         return thumbnail(img, size).astype(np.float32) / 255.0
 
     def frame_test(self, img: NDArray[np.uint8]) -> tuple[NDArray[np.float64], float]:
-        """The frame's photometric statistics and their p-value against the references' thumbnails, seen
-        through the window the frame sees them through (the whole thumbnail for the references' geometry)."""
+        """The frame's photometric statistics and their p-value against those of the judge's camera calibration's
+        frames where it keeps their thumbnails (the camera's own ordinary frames: its resolution, optics and
+        colour are theirs; the geometry test has matched the frame to them), else against the references'
+        thumbnails seen through the frame's window (the whole thumbnail for the references' geometry)."""
         idx, size = self.engine.index, (int(img.shape[0]), int(img.shape[1]))
         if size not in self._photometry:
-            thumbs = idx.thumbnails
-            assert thumbs is not None
-            rows, cols = aspect_window((int(thumbs.shape[1]), int(thumbs.shape[2])), idx.reference_aspect, size)
-            ref = np.stack([frame_statistics(np.asarray(t[rows, cols])) for t in thumbs])
-            self._photometry[size] = ((rows.stop - rows.start, cols.stop - cols.start), fit_null(ref))
+            own = idx.camera_thumbnails()
+            if own is not None and self.engine.tests_speak_for(size):
+                ref = np.stack([frame_statistics(t) for t in own])
+                self._photometry[size] = ((int(own.shape[1]), int(own.shape[2])), fit_null(ref))
+            else:
+                thumbs = idx.thumbnails
+                assert thumbs is not None
+                rows, cols = aspect_window((int(thumbs.shape[1]), int(thumbs.shape[2])), idx.reference_aspect, size)
+                ref = np.stack([frame_statistics(np.asarray(t[rows, cols])) for t in thumbs])
+                self._photometry[size] = ((rows.stop - rows.start, cols.stop - cols.start), fit_null(ref))
         shape, null = self._photometry[size]
         stats = frame_statistics(thumbnail(img, shape))
         return stats, null.p_value(stats)

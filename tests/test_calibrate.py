@@ -220,6 +220,10 @@ def test_an_add_or_a_remove_measures_a_frames_calibration_again_as_calibrating_t
     assert grown.identity["calibration"]["measured_against"] == 36
     assert cam["frames_sha256"] == first.manifest["camera_calibration"]["frames_sha256"]
     np.testing.assert_array_equal(grown.confidence, first.confidence)  # the frames' own, not the references'
+    # the frames' thumbnails (the gate's frame test for that camera), as a build keeps references': 96 wide
+    thumbs = first.camera_thumbnails()
+    assert thumbs is not None and thumbs.shape == (24, 24, 96, 3) and cam["thumbnail_size"] == [24, 96]
+    np.testing.assert_array_equal(grown.camera_thumbnails(), thumbs)  # carried by the add
     assert not np.array_equal(grown.calibration, first.calibration)  # the new place entered some neighbourhoods
     calibrate(index, fleet, progress=False)  # the frames read again, against the grown set
     again = ReferenceIndex(index)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from PIL import Image, ImageFilter
 
 from app.core.checks import CoreInputError
 from app.core.photometry import STATISTICS, frame_p_value, frame_statistics, reference_scores
@@ -26,7 +27,30 @@ def test_each_statistic_follows_its_condition() -> None:
     assert _stat(fog, "colourfulness") < 0.6 * _stat(clear, "colourfulness")
     assert _stat(dark, "brightness") < 0.25 * _stat(clear, "brightness")
     grey = np.full((8, 8, 3), 128, np.uint8)
-    np.testing.assert_allclose(frame_statistics(grey), [128 / 255, 0.0, 128 / 255, 0.0], atol=1e-9)
+    np.testing.assert_allclose(frame_statistics(grey), [128 / 255, 0.0, 128 / 255, 0.0, 0, 0, 0, 0, 0], atol=1e-9)
+
+
+def test_the_fine_structure_statistics_see_blur_and_noise_and_not_exposure() -> None:
+    # a natural picture's neighbouring pixels are correlated (the synthetic scene's texture alone is not)
+    clear = np.asarray(Image.fromarray(synthetic_scene(3, 72, 96)).filter(ImageFilter.GaussianBlur(1)))
+    blurred = np.asarray(Image.fromarray(clear).filter(ImageFilter.GaussianBlur(2)))
+    noise = np.random.default_rng(0).normal(0, 25, clear.shape)
+    noisy = np.clip(clear + noise, 0, 255).astype(np.uint8)
+    # noise decorrelates neighbouring coefficients and adds detail; blur removes detail
+    for name in ("mscn_horizontal", "mscn_vertical"):
+        assert _stat(noisy, name) < _stat(clear, name) - 0.3
+    assert _stat(noisy, "mscn_variance") > 2 * _stat(clear, "mscn_variance")
+    assert _stat(noisy, "gradient") > 2 * _stat(clear, "gradient")
+    assert _stat(blurred, "mscn_variance") < 0.5 * _stat(clear, "mscn_variance")
+    assert _stat(blurred, "gradient") < 0.7 * _stat(clear, "gradient")
+    # the MSCN coefficients are normalised by the local contrast: an exposure change moves the global four, and
+    # their shape and correlations hardly (their variance does, where the local contrast nears the floor)
+    exposed = (0.6 * clear.astype(np.float64) + 80).astype(np.uint8)
+    assert _stat(exposed, "brightness") > _stat(clear, "brightness") + 0.1
+    assert _stat(exposed, "contrast") < 0.7 * _stat(clear, "contrast")
+    assert _stat(exposed, "mscn_kurtosis") == pytest.approx(_stat(clear, "mscn_kurtosis"), rel=0.1)
+    for name in ("mscn_horizontal", "mscn_vertical"):
+        assert _stat(exposed, name) == pytest.approx(_stat(clear, name), abs=0.1)
 
 
 def test_reference_scores_are_leave_one_out_mahalanobis_distances() -> None:

@@ -280,6 +280,8 @@ def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
     for i in range(72):
         Image.fromarray(band(synthetic_scene(5000 + i, 96, 128))).save(frames / f"drive{i % 3}_{i:04d}.png")
     calibrate(seed, frames, name="wide", progress=False)
+    # its frame test compares proposals with these frames, not with the references (another pixel scale)
+    assert ReferenceIndex(seed).camera_thumbnails() is not None
 
     spool = tmp_path / "spool"
     with TestClient(create_app(Settings(index=base["index"], api_keys=KEYS, ingest_dir=spool, min_side=8))) as c:
@@ -317,12 +319,11 @@ def test_a_frame_unlike_the_references_fails_the_frame_test_and_a_next_exposure_
 ) -> None:
     """The frame's own test: a hazy frame is refused (this network already fails on it; on ESPNetv2 fog passes
     the network's tests, TABLE.md) and the frame test alone refuses it too, while ordinary frames pass it; the
-    same scene exposed again (fresh sensor noise) is a duplicate of the frame accepted before it, while another
-    scene of that place is not."""
+    same scene taken again a pixel over is a duplicate of the frame accepted before it, while another scene of
+    that place is not."""
     index, spool = _copy(base, tmp_path), tmp_path / "spool"
     clear = synthetic_scene(9100)
-    rng = np.random.default_rng(0)
-    again = np.clip(clear.astype(np.int64) + rng.integers(-3, 4, size=clear.shape), 0, 255).astype(np.uint8)
+    again = np.concatenate([clear[:, :1], clear[:, :-1]], axis=1)  # the camera moved by a pixel
     hazy = (0.7 * synthetic_scene(9101) + 0.3 * 210).astype(np.uint8)  # airlight over another scene
     with TestClient(create_app(Settings(index=index, api_keys=KEYS, ingest_dir=spool))) as c:
         ids = {name: _post(c, png(img), place="placeW").json()["id"]

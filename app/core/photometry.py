@@ -11,6 +11,18 @@ a small copy of the frame, each the physical trace of a condition:
   patches hold a pixel dark in some channel; airlight, snow and frost lift every channel);
 - **colourfulness**: the mean saturation (fog and rain wash colour out).
 
+and five of the picture's fine structure, which the global four cannot see (drops on the lens, flakes, blur,
+noise): the natural-scene statistics of no-reference image quality (Mittal, Moorthy and Bovik's BRISQUE and
+NIQE, 2012-13), in moments rather than fitted distributions. The luma's mean-subtracted contrast-normalised
+(MSCN) coefficients, ``(I - mu) / (sigma + 1/255)`` over a 7x7 Gaussian window (sigma 7/6), are close to
+unit-variance and Gaussian-like in a natural picture, and each degradation moves them its own way:
+
+- **mscn_variance** and **mscn_kurtosis**: their spread and peakedness (blur flattens them; drops and flakes
+  make them heavy-tailed);
+- **mscn_horizontal**, **mscn_vertical**: the correlation of neighbouring coefficients (blur raises it, noise
+  lowers it);
+- **gradient**: the mean absolute luma difference between neighbouring pixels (the picture's detail).
+
 The test is conformal, like the coverage and confidence tests: the frame's Mahalanobis distance to the
 references' statistics against each reference's own distance to the others (leave one out),
 ``p = (1 + #{s_ref >= s}) / (n + 1)``. Nothing is fitted to a condition: the references' spread is the
@@ -28,11 +40,50 @@ from app.core.calibrated import p_value
 from app.core.checks import CoreInputError
 
 #: The statistics' names, in their order in ``frame_statistics``.
-STATISTICS = ("brightness", "contrast", "haze", "colourfulness")
+STATISTICS = (
+    "brightness", "contrast", "haze", "colourfulness",
+    "mscn_variance", "mscn_kurtosis", "mscn_horizontal", "mscn_vertical", "gradient",
+)  # fmt: skip
+#: BRISQUE's local window: 7x7 taps of a Gaussian of this standard deviation (pixels).
+MSCN_SIGMA = 7 / 6
+#: ... and the constant that keeps the normalisation finite on flat patches (one grey level).
+MSCN_FLOOR = 1 / 255
+
+
+def _gaussian_blur(x: NDArray[np.float64], sigma: float = MSCN_SIGMA, radius: int = 3) -> NDArray[np.float64]:
+    """A separable Gaussian over (2 radius + 1)^2 taps, edges repeated."""
+    taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    taps /= taps.sum()
+    h, w = x.shape
+    p = np.pad(x, radius, mode="edge")
+    rows = np.zeros((h, w + 2 * radius))
+    for i, t in enumerate(taps):
+        rows += t * p[i : i + h, :]
+    out = np.zeros((h, w))
+    for j, t in enumerate(taps):
+        out += t * rows[:, j : j + w]
+    return out
+
+
+def _structure(luma: NDArray[np.float64]) -> list[float]:
+    """The five fine-structure statistics of a luma plane (``STATISTICS[4:]``); zeros for a flat one."""
+    mu = _gaussian_blur(luma)
+    sigma = np.sqrt(np.abs(_gaussian_blur(luma * luma) - mu * mu))
+    m = (luma - mu) / (sigma + MSCN_FLOOR)
+    var = float((m * m).mean())
+    gradient = float(np.abs(np.diff(luma, axis=1)).mean() if luma.shape[1] > 1 else 0.0) + float(
+        np.abs(np.diff(luma, axis=0)).mean() if luma.shape[0] > 1 else 0.0
+    )
+    if var <= 1e-12:  # a flat picture: no structure to normalise
+        return [0.0, 0.0, 0.0, 0.0, gradient]
+    kurtosis = float((m**4).mean()) / var**2
+    horizontal = float((m[:, 1:] * m[:, :-1]).mean()) / var if m.shape[1] > 1 else 0.0
+    vertical = float((m[1:] * m[:-1]).mean()) / var if m.shape[0] > 1 else 0.0
+    return [var, kurtosis, horizontal, vertical, gradient]
 
 
 def frame_statistics(image: NDArray[np.uint8]) -> NDArray[np.float64]:
-    """(4,) the ``STATISTICS`` of an (H, W, 3) uint8 picture (a thumbnail: they are global)."""
+    """(9,) the ``STATISTICS`` of an (H, W, 3) uint8 picture (a thumbnail: they are global)."""
     if image.ndim != 3 or image.shape[2] != 3 or min(image.shape[:2]) < 1:
         raise CoreInputError(f"need an (H, W, 3) picture, got shape {image.shape}")
     x = image.astype(np.float64) / 255.0
@@ -44,7 +95,7 @@ def frame_statistics(image: NDArray[np.uint8]) -> NDArray[np.float64]:
     dark = np.min([padded[i : i + h, j : j + w] for i in range(3) for j in range(3)], axis=0)
     brightest = x.max(axis=2)
     saturation = np.where(brightest > 0, (brightest - darkest) / np.maximum(brightest, 1e-12), 0.0)
-    return np.array([luma.mean(), luma.std(), float(np.median(dark)), saturation.mean()])
+    return np.array([luma.mean(), luma.std(), float(np.median(dark)), saturation.mean(), *_structure(luma)])
 
 
 def _guarded_inverse(cov: NDArray[np.float64]) -> NDArray[np.float64]:

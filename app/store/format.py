@@ -102,6 +102,9 @@ CAMERA_FRAME_FILES = (
     "camera_frame_labels.npy",
     "camera_frame_places.npy",
 )
+#: ... and their thumbnails (as the references' are kept): the ingestion gate's frame test for that camera
+#: compares a proposal with the camera's own ordinary frames, not with another camera's references.
+CAMERA_FRAME_THUMBNAILS = "camera_frame_thumbnails.npy"
 
 
 class StoreError(UserError):
@@ -252,6 +255,8 @@ def verify_files(path: Path, manifest: dict[str, Any] | None = None) -> list[str
                            CAMERA_FRAME_FILES[1]: (cam["tested"], c),
                            CAMERA_FRAME_FILES[2]: (cam["tested"], rows.stop - rows.start, cols.stop - cols.start),
                            CAMERA_FRAME_FILES[3]: (cam["tested"],)})  # fmt: skip
+        if CAMERA_FRAME_THUMBNAILS in files:
+            expect[CAMERA_FRAME_THUMBNAILS] = (cam["tested"], *cam["thumbnail_size"], 3)
     for name, shape in expect.items():
         try:
             arr = np.load(root / name, mmap_mode="r", allow_pickle=False)

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from app.store.format import (
     CAMERA_FILES,
     CAMERA_FRAME_FILES,
+    CAMERA_FRAME_THUMBNAILS,
     MANIFEST,
     REFERENCES,
     SEARCH_FILE,
@@ -279,6 +280,13 @@ class ReferenceIndex:
         if not self.camera_calibration or CAMERA_FRAME_FILES[0] not in self.manifest["files"]:
             return None
         return [np.load(self.path / name, allow_pickle=False) for name in CAMERA_FRAME_FILES]
+
+    def camera_thumbnails(self) -> NDArray[np.uint8] | None:
+        """(t, th, tw, 3) thumbnails of a camera calibration's frames (None: no calibration on frames, or one
+        written before they were kept)."""
+        if not self.camera_calibration or CAMERA_FRAME_THUMBNAILS not in self.manifest["files"]:
+            return None
+        return np.asarray(np.load(self.path / CAMERA_FRAME_THUMBNAILS, allow_pickle=False), dtype=np.uint8)
 
     def thumbnail(self, ref_id: int) -> NDArray[np.uint8]:
         if self.thumbnails is None:

@@ -22,6 +22,7 @@ from app.store.failpoints import failpoint
 from app.store.format import (
     CAMERA_FILES,
     CAMERA_FRAME_FILES,
+    CAMERA_FRAME_THUMBNAILS,
     CHANGES,
     FORMAT_VERSION,
     MANIFEST,
@@ -358,15 +359,16 @@ def _reserve(path: Path) -> None:
 
 def write_camera_calibration(path: Path | str, arrays: Sequence[NDArray[Any]] | None, info: dict[str, Any]) -> None:
     """Give an index a camera calibration, or remove it (None). ``arrays``: the ``CAMERA_FILES``' three, then
-    for a calibration on frames the ``CAMERA_FRAME_FILES``' four.
+    for a calibration on frames the ``CAMERA_FRAME_FILES``' four and, optionally, ``CAMERA_FRAME_THUMBNAILS``.
 
     A versioned index gets a new version holding them (the other files hard-linked), made current in one
     rename. An index folder from before versions is changed in place: the files are written under temporary
     names, then the manifest, which lists them with their sha256, replaces the old one in one rename.
     """
-    names = CAMERA_FILES + CAMERA_FRAME_FILES
-    if arrays is not None and len(arrays) not in (len(CAMERA_FILES), len(names)):
-        raise ValueError(f"a camera calibration has {len(CAMERA_FILES)} or {len(names)} arrays, got {len(arrays)}")
+    names = (*CAMERA_FILES, *CAMERA_FRAME_FILES, CAMERA_FRAME_THUMBNAILS)
+    allowed = (len(CAMERA_FILES), len(names) - 1, len(names))
+    if arrays is not None and len(arrays) not in allowed:
+        raise ValueError(f"a camera calibration has {allowed} arrays, got {len(arrays)}")
     given = dict(zip(names[: len(arrays)], arrays, strict=True)) if arrays is not None else {}
     if is_versioned(path):  # versions are immutable: the calibrated index is a new version
         replace: dict[str, NDArray[Any] | None] = {name: None for name in names}

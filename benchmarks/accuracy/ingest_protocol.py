@@ -48,6 +48,9 @@ DECLARED = ("night", "fog", "snow")
 UNSEEN = ("rain", "frost", "motion_blur", "gaussian_noise", "contrast")
 #: Held out from both gates' design (TABLE.md, "The second gate"): proposed every 6th frame as well.
 HELD_OUT = ("spatter", "defocus_blur", "brightness", "zoom_blur")
+#: Held out from the fourth gate's design (TABLE.md, "The fourth gate"): the library's conditions no gate was run on.
+HELD_OUT_4 = ("jpeg_compression", "pixelate", "elastic_transform", "shot_noise", "speckle_noise", "saturate",
+              "gaussian_blur", "glass_blur")  # fmt: skip
 COLUMNS = (("clean day", "none"), ("night", "night"), ("snow", "snow"))
 KEY = "protocol-key"
 
@@ -69,7 +72,7 @@ def proposals(data: Path, drive: str) -> list[tuple[str, str, bytes]]:
             for cond in DECLARED:
                 out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, 0)[0])))
         if i % 6 == 0:
-            for cond in (*UNSEEN, *HELD_OUT):
+            for cond in (*UNSEEN, *HELD_OUT, *HELD_OUT_4):
                 out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, 0)[0])))
     return out
 
