@@ -65,6 +65,14 @@ TYPICAL_COVERAGE = replace(
     rule="typical-coverage",
 )
 
+RELATIVE = replace(
+    DEFAULT,
+    name="prior+query-relative",
+    description="the product's fusion, and where it leaves a frame as the network gave it, each union pixel pooled "
+    "with the prior's weight H_q / (H_q + H_s) (a candidate, NOTES.md section 18)",
+    rule="relative",
+)
+
 #: What ``SIMPLACE_METHOD_MODULES`` reads from this module.
 METHODS: tuple[Method, ...] = tuple(
     register(m)
@@ -77,5 +85,6 @@ METHODS: tuple[Method, ...] = tuple(
         DOMAIN_BLIND,
         TYPICAL,
         TYPICAL_COVERAGE,
+        RELATIVE,
     )
 )

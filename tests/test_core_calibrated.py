@@ -26,6 +26,7 @@ from app.core.calibrated import (
     p_value,
     prior_correction,
     prior_weight,
+    relative_labels,
     uncertainty_labels,
     uncertainty_update,
 )
@@ -322,6 +323,35 @@ def test_uncertainty_labels_keep_the_sure_pixels() -> None:
     np.testing.assert_allclose(fused[:, 0, 1], log_softmax(s)[:, 0, 1], rtol=1e-6)  # w = 1: the prior alone
     empty, w0 = uncertainty_labels(q, s, np.zeros((1, 3), bool))
     assert np.array_equal(empty, q.argmax(0)) and not w0.any()
+
+
+def test_rule_relative_weighs_each_map_by_the_others_uncertainty_where_the_default_leaves_the_frame() -> None:
+    # 3 classes, 1x4 pixels. Pixel 0: the query is sure of class 0, the template unsure (keeps 0); pixel 1: the
+    # query uniform, the template sure of 2 (takes 2); pixel 2: both sure and disagree (the surer, the template,
+    # decides); pixel 3: outside the mask.
+    q = np.array([[[20.0, 0.0, 1.0, 0.0]], [[0.0, 0.0, 0.0, 0.0]], [[0.0, 0.0, 0.0, 0.0]]], np.float32)
+    q[0, 0, 2] = 12.0
+    s = np.array([[[0.0, 0.0, 0.0, 0.0]], [[0.3, 0.0, 0.0, 0.0]], [[0.0, 20.0, 20.0, 0.0]]], np.float32)
+    mask = np.array([[True, True, True, False]])
+    labels, wmap = relative_labels(q, s, mask)
+    h_q, h_s = normalised_entropy(q.reshape(3, -1)[:, :3]), normalised_entropy(s.reshape(3, -1)[:, :3])
+    np.testing.assert_allclose(wmap[0, :3], h_q / (h_q + h_s), rtol=1e-5)
+    assert wmap[0, 3] == 0.0 and wmap[0, 0] < 1e-6 and wmap[0, 1] > 1 - 1e-6
+    assert labels.tolist() == [[0, 2, 2, 0]]
+    # in the fusion: a query the trigger and step 6 leave (as confident as the references) is pooled so
+    rng = np.random.default_rng(5)
+    qq = rng.normal(size=(3, 12, 16)).astype(np.float32)
+    ss = rng.normal(size=(3, 12, 16)).astype(np.float32) * 3
+    cov = np.bincount(qq.argmax(0).ravel(), minlength=3) / qq[0].size
+    conf = mean_confidence(qq)
+    refs = np.linspace(conf - 0.1, conf + 0.1, 50)
+    r = calibrated_fusion(qq, ss, cov, cov, 0, REF, reference_confidences=refs, query_confidence=conf,
+                          rule="relative")  # fmt: skip
+    want, w = relative_labels(qq, ss, r.union)
+    assert np.array_equal(r.labels, want) and r.prior_weight == pytest.approx(float(w[r.union].mean()))
+    assert r.logits is not None and np.array_equal(r.logits.argmax(0), r.labels)
+    least = calibrated_fusion(qq, ss, cov, cov, 0, REF, reference_confidences=refs, query_confidence=conf)
+    assert least.prior_weight == 0.0 and np.array_equal(least.labels, qq.argmax(0))  # the default leaves it
 
 
 def test_the_confidence_test_acts_only_on_a_passing_query_less_sure_than_every_reference() -> None:

@@ -243,7 +243,7 @@ def fused_labels(
 #: not refined further: the exact crossing is where the answer only just passes, with the road still
 #: mostly the failed query's (NOTES.md, section 4), and one step of the grid leaves a margin.
 WEIGHT_GRID = 8
-WEIGHT_RULES = ("least", "both", "evidence", "typical", "typical-coverage")
+WEIGHT_RULES = ("least", "both", "evidence", "typical", "typical-coverage", "relative")
 #: Rule ``"typical"`` (a variant, NOTES.md section 17): the answer's coverage deviation must be no larger than
 #: the references' median one (p >= 1/2), not merely not significant (p >= alpha).
 TYPICAL_LEVEL = 0.5
@@ -404,15 +404,21 @@ def _entropy_at(
 
 
 def uncertainty_update(
-    query_logits: NDArray[np.floating], template_logits: NDArray[np.floating], mask: NDArray[np.bool_]
+    query_logits: NDArray[np.floating],
+    template_logits: NDArray[np.floating],
+    mask: NDArray[np.bool_],
+    weights: NDArray[np.floating] | None = None,
 ) -> NDArray[np.float32]:
-    """The fused log-probabilities of ``uncertainty_labels`` inside ``mask``; ``Q`` elsewhere."""
+    """The fused log-probabilities of ``uncertainty_labels`` inside ``mask`` (or of the given (H, W) per-pixel
+    ``weights`` there, as ``relative_labels`` returns them); ``Q`` elsewhere."""
     q = np.asarray(query_logits, dtype=np.float32)
     out = q.copy()
     if not mask.any():
         return out
     n_classes = q.shape[0]
     idx, qm, w = _entropy_at(q, mask)
+    if weights is not None:
+        w = np.asarray(weights, dtype=np.float32).reshape(-1)[idx]
     sm = np.take(np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1), idx, axis=1)
     fused = (1 - w) * log_softmax(qm[:, :, None])[:, :, 0] + w * log_softmax(sm[:, :, None])[:, :, 0]
     out.reshape(n_classes, -1)[:, idx] = fused
@@ -440,6 +446,34 @@ def uncertainty_labels(
         return labels, weights
     idx, qm, w = _entropy_at(q, mask)
     scores = logit_columns(template_logits, idx)
+    scores -= qm
+    scores *= w
+    scores += qm  # (1 - w) Q + w S
+    labels.reshape(-1)[idx] = argmax_labels(scores)
+    weights.reshape(-1)[idx] = w
+    return labels, weights
+
+
+def relative_labels(
+    query_logits: QueryLogits,
+    template_logits: Logits,
+    mask: NDArray[np.bool_],
+    query_labels: NDArray[np.integer] | None = None,
+) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+    """Rule ``"relative"`` (a candidate, NOTES.md section 18): ``uncertainty_labels`` with the prior's weight
+    ``w = H_q / (H_q + H_s)`` at each pixel, the query's normalised entropy over the sum of both maps' (0 where
+    both are sure): each source weighted by the other's uncertainty. Returns the labels and the weights."""
+    q = query_logits
+    base = argmax_labels(query_dense(q)) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
+    labels = base.copy()
+    weights = np.zeros(q.shape[1:], dtype=np.float32)
+    if not mask.any():
+        return labels, weights
+    idx, qm, h_q = _entropy_at(q, mask)
+    scores = logit_columns(template_logits, idx)
+    h_s = normalised_entropy(scores)
+    total = h_q + h_s
+    w = np.divide(h_q, total, out=np.zeros_like(h_q), where=total > 0)
     scores -= qm
     scores *= w
     scores += qm  # (1 - w) Q + w S
@@ -483,7 +517,8 @@ def calibrated_fusion(
             test and the correction test, so that the prior no longer explains its anomaly),
             ``"evidence"`` (beta straight from the query's p-value, step 3), ``"typical"`` (a variant: the
             least weight whose answer is as typical as the references' median, ``TYPICAL_LEVEL``) or
-            ``"typical-coverage"`` (the same only where the coverage test fails).
+            ``"typical-coverage"`` (the same only where the coverage test fails), ``"relative"`` (a
+            variant: ``"least"``, and a query it would leave is pooled per pixel by ``relative_labels``).
         reference_confidences, query_confidence: the references' ``mean_confidence`` values (stored in the
             index) and the query's, with the same stride. With both, rules ``"least"`` and ``"both"`` run the
             confidence test (step 6) on a query the prior is not used for (``query_confidence`` is
@@ -522,7 +557,7 @@ def calibrated_fusion(
     passes = beta == 0.0  # the coverage test
     union = union_mask(a_q, a_s, targets)
     p_conf, pixel_weights, p_corr = None, None, None
-    searches = rule in ("least", "both", "typical", "typical-coverage")
+    searches = rule in ("least", "both", "typical", "typical-coverage", "relative")
     # rule "typical": the answer as typical as the references' median; "typical-coverage": only where the
     # coverage test itself fails (NOTES.md section 17)
     level = TYPICAL_LEVEL if rule == "typical" or (rule == "typical-coverage" and not passes) else None
@@ -565,11 +600,14 @@ def calibrated_fusion(
         if confidence_fails(p_conf, np.asarray(reference_confidences).size):
             labels, pixel_weights = uncertainty_labels(q, s, union, a_q)
             beta = float(pixel_weights[union].mean()) if union.any() else 0.0
+        elif rule == "relative":  # where the default leaves the frame: each source by the other's uncertainty
+            labels, pixel_weights = relative_labels(q, s, union, a_q)
+            beta = float(pixel_weights[union].mean()) if union.any() else 0.0
     q_dense = query_dense(q) if with_logits else None  # the whole map, only for the paper's diagnostics
     if q_dense is None:
         fused = None
     elif pixel_weights is not None:
-        fused = uncertainty_update(q_dense, dense_logits(s), union)
+        fused = uncertainty_update(q_dense, dense_logits(s), union, pixel_weights)
     else:
         fused = log_prob_update(q_dense, dense_logits(s), beta, union, pooling)
     sigma_q = None if q_dense is None else class_sigma(q_dense, a_q, fallback)
