@@ -29,6 +29,9 @@ Layout of an index folder (format version 3)::
                        optional, with a calibration on a camera's frames: per tested frame its descriptor,
                        class coverage, labels at the stored resolution over its window, and place, so
                        that ``index add|remove`` measures the calibration again without the frames
+    camera_frame_thumbnails.npy
+                       optional, with those: (t, th, tw, 3) uint8 thumbnails of the tested frames (the
+                       ingestion gate's frame test for that camera; ``thumbnail_size`` in the calibration)
 
 Arrays are plain ``.npy`` files read with ``allow_pickle=False``; the large ones are memory-mapped, so
 an index may be larger than RAM. A build writes into ``<out>.partial/`` (with ``progress.json`` for
