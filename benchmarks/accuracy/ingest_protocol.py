@@ -198,8 +198,10 @@ def main() -> None:
             key = "accepted" if v.get("status") == "accepted" else str(v.get("reason"))
             g[key] = g.get(key, 0) + 1
         grown = ReferenceIndex(ingested)
-        # the service's default can use an index whose tests reach its alpha (20 values at 0.05); the seed until then
-        serving = ingested if can_reach(grown.calibration.size) and can_reach(grown.confidence.size) else seed
+        # as declared (TABLE.md, "Ingestion"): the ingested index serves once its tests reach alpha (20 values at
+        # 0.05) and it holds two places (each reference's null is measured against other places); the seed until then
+        ready = can_reach(grown.calibration.size) and can_reach(grown.confidence.size) and len(set(grown.places)) >= 2
+        serving = ingested if ready else seed
         row = {
             "batch": b,
             "drive": drive,
