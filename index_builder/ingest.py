@@ -251,6 +251,18 @@ def refused(reason: str, details: dict[str, Any]) -> dict[str, Any]:
     return {"status": "refused", "reason": reason, "details": details}
 
 
+def not_ready(idx: ReferenceIndex, alpha: float = DEFAULT_ALPHA) -> str | None:
+    """Why the default cannot yet answer well with ``idx`` (None: it can). Its tests must reach ``alpha``, and
+    it must hold two places: each reference's null is measured against references of *other* places, so an
+    index of one drive measures it against that drive's own frames, a null far tighter than a query's (on the
+    ingestion protocol's one-drive index the default fell 12-14 below the seed at night, TABLE.md)."""
+    if not (can_reach(idx.calibration.size, alpha) and can_reach(idx.confidence.size, alpha)):
+        return f"its tests have {min(idx.calibration.size, idx.confidence.size)} values and cannot reach {alpha:g}"
+    if len(set(idx.places.tolist())) < 2:
+        return "it holds one place, and its references' nulls need others"
+    return None
+
+
 def ingest(index: Path, spool_dir: Path, alpha: float = DEFAULT_ALPHA, retention: Retention = Retention(),
            limit: int | None = None, weights_dir: Path | None = None, threads: int | None = None, wait_s: float = 0.0,
            progress: bool = True, seed: Path | None = None) -> dict[str, Any]:  # fmt: skip
@@ -323,6 +335,8 @@ def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit
     if gone:
         remove_references(index, references=gone, progress=progress)
         report["removed"], report["version"] = len(gone), current_version(index)
+    if version is not None:
+        report["not_ready"] = not_ready(ReferenceIndex(index), alpha)
     report["seconds"] = round(time.perf_counter() - started, 1)
     return report
 
@@ -397,6 +411,9 @@ def main(args: argparse.Namespace) -> int:
             retired_note = f", {report['removed']} older ingested references retired" if report["removed"] else ""
             print(f"{args.index}: {report['pending']} proposals judged: {report['accepted']} accepted, refused: "
                   f"{refusals}; version {report['version']}{retired_note}")  # fmt: skip
+            if report.get("not_ready"):
+                keep = "the seed" if args.seed else "the index it served before"
+                print(f"{args.index} is not ready to serve: {report['not_ready']}; keep the service on {keep}")
             sys.stdout.flush()
         if not args.every:
             return 0

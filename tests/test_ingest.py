@@ -179,6 +179,7 @@ def test_the_batch_writer_gates_adds_a_version_equal_to_a_build_and_says_why(
     report = ingest(index, spool, progress=False)
     assert report["accepted"] == 3 and report["refused"] == {"network_fails": 1, "geometry": 1, "duplicate": 1}
     assert report["version"] == current_version(index) == 2
+    assert report["not_ready"] is None  # 72 references of several places: the default can answer with it
     s = Spool(spool)
     verdicts = {name: s.verdict(pid) for name, pid in ids.items()}
     assert all(
@@ -296,6 +297,7 @@ def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
     s = Spool(spool)
     assert s.verdict(four_three)["reason"] == "geometry" and s.verdict(dark)["reason"] == "network_fails"
     assert report["accepted"] >= 9, report  # of the 12 ordinary frames
+    assert "cannot reach 0.05" in report["not_ready"]  # too few to serve yet: the seed answers meanwhile
     assert current_version(wide) == 1
     built = ReferenceIndex(wide)
     assert abs(built.reference_aspect - 48 / 14) < 1e-9 and all(r.name.startswith(PREFIX) for r in built.references)
@@ -343,3 +345,18 @@ def test_a_frame_unlike_the_references_fails_the_frame_test_and_a_next_exposure_
     assert d["duplicate_within"] == pytest.approx(2**0.5 * d["recapture_difference"], abs=2e-6)  # two exposures
     assert d["nearest_same_place_difference"] <= d["duplicate_within"]
     assert v["other"]["details"]["nearest_same_place_difference"] > v["other"]["details"]["duplicate_within"]
+
+
+def test_an_index_of_one_place_is_not_ready_to_serve_however_many_frames_it_holds(
+    base: dict[str, Path], tmp_path: Path
+) -> None:
+    """Each reference's null is measured against other places': an index of one drive is refused as not ready
+    (the protocol's one-drive index took the default 12-14 below the seed at night), two places are enough."""
+    from index_builder.ingest import not_ready
+
+    one = build_index(write_scenes(tmp_path / "drive", 24, "driveA"), tmp_path / "one", str(base["net"]),
+                      progress=False)  # fmt: skip
+    idx = ReferenceIndex(one)
+    assert idx.calibration.size == 24 and "one place" in (not_ready(idx) or "")
+    assert "cannot reach" in (not_ready(idx, alpha=0.01) or "")  # 24 values cannot reach 0.01
+    assert not_ready(ReferenceIndex(base["index"])) is None

@@ -25,7 +25,6 @@ from typing import Any
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from app.core.calibrated import can_reach
 from app.engine import Engine
 from app.evaluation.cameras import query_frame
 from app.evaluation.evaluate import evaluate
@@ -38,7 +37,7 @@ from benchmarks.accuracy import prepare
 from index_builder.build import build_index
 from index_builder.calibrate import calibrate_geometry
 from index_builder.grow import remove_references
-from index_builder.ingest import ingest
+from index_builder.ingest import ingest, not_ready
 
 NETWORK = "espnetv2-s2.0-cityscapes"
 CAMERA = "wide"
@@ -199,9 +198,8 @@ def main() -> None:
             g[key] = g.get(key, 0) + 1
         grown = ReferenceIndex(ingested)
         # as declared (TABLE.md, "Ingestion"): the ingested index serves once its tests reach alpha (20 values at
-        # 0.05) and it holds two places (each reference's null is measured against other places); the seed until then
-        ready = can_reach(grown.calibration.size) and can_reach(grown.confidence.size) and len(set(grown.places)) >= 2
-        serving = ingested if ready else seed
+        # 0.05) and it holds two places (the product's ``not_ready``); the seed until then
+        serving = ingested if not_ready(grown) is None else seed
         row = {
             "batch": b,
             "drive": drive,
