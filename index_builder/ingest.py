@@ -120,7 +120,8 @@ class Gate:
             raise IngestError(f"{self.target.root} keeps no thumbnails (built with --no-thumbnails), against which "
                               "the gate finds duplicates: rebuild it with them")  # fmt: skip
         self.known = set() if self.target is None else {r.sha256 for r in self.target.references if r.sha256}
-        self._photometry: dict[tuple[int, int], tuple[tuple[int, int], PhotometryNull]] = {}  # by frame size
+        # by frame size: the thumbnail shape, the null, and what it was made of ("camera frames", "references")
+        self._photometry: dict[tuple[int, int], tuple[tuple[int, int], PhotometryNull, str]] = {}
 
     @property
     def level(self) -> float:
@@ -151,6 +152,7 @@ class Gate:
             return refused("network_fails", details)
         stats, p_frame = self.frame_test(img)
         details["p_frame"] = round(p_frame, 6)
+        details["frame_null"] = self._photometry[(int(img.shape[0]), int(img.shape[1]))][2]
         details["frame"] = {name: round(float(v), 4) for name, v in zip(STATISTICS, stats, strict=True)}
         if p_frame < self.level:
             return refused("conditions", details)
@@ -182,14 +184,14 @@ class Gate:
             own = idx.camera_thumbnails()
             if own is not None and self.engine.tests_speak_for(size):
                 ref = np.stack([frame_statistics(t) for t in own])
-                self._photometry[size] = ((int(own.shape[1]), int(own.shape[2])), fit_null(ref))
+                self._photometry[size] = ((int(own.shape[1]), int(own.shape[2])), fit_null(ref), "camera frames")
             else:
                 thumbs = idx.thumbnails
                 assert thumbs is not None
                 rows, cols = aspect_window((int(thumbs.shape[1]), int(thumbs.shape[2])), idx.reference_aspect, size)
                 ref = np.stack([frame_statistics(np.asarray(t[rows, cols])) for t in thumbs])
-                self._photometry[size] = ((rows.stop - rows.start, cols.stop - cols.start), fit_null(ref))
-        shape, null = self._photometry[size]
+                self._photometry[size] = ((rows.stop - rows.start, cols.stop - cols.start), fit_null(ref), "references")
+        shape, null, _ = self._photometry[size]
         stats = frame_statistics(thumbnail(img, shape))
         return stats, null.p_value(stats)
 

@@ -286,9 +286,12 @@ def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
 
     spool = tmp_path / "spool"
     with TestClient(create_app(Settings(index=base["index"], api_keys=KEYS, ingest_dir=spool, min_side=8))) as c:
+        ordinary = []
         for i in range(12):  # 28x96: 1 px is as small a share of a frame as the camera's noise should be
             frame = band(synthetic_scene(7000 + i, 96, 128))
-            assert _post(c, png(frame), place=f"road{i % 3}").status_code == 202
+            r = _post(c, png(frame), place=f"road{i % 3}")
+            assert r.status_code == 202
+            ordinary.append(r.json()["id"])
         four_three = _post(c, png(synthetic_scene(7100)), place="road0").json()["id"]  # the seed's own geometry
         dark = _post(c, png(band(night(7200, 96, 128))), place="road1").json()["id"]
     wide = tmp_path / "wide-index"
@@ -298,6 +301,8 @@ def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
     assert s.verdict(four_three)["reason"] == "geometry" and s.verdict(dark)["reason"] == "network_fails"
     assert report["accepted"] >= 9, report  # of the 12 ordinary frames
     assert "cannot reach 0.05" in report["not_ready"]  # too few to serve yet: the seed answers meanwhile
+    taken = [v for v in map(s.verdict, ordinary) if v is not None and v["status"] == "accepted"]
+    assert {v["details"]["frame_null"] for v in taken} == {"camera frames"}  # the camera's own, not the references'
     assert current_version(wide) == 1
     built = ReferenceIndex(wide)
     assert abs(built.reference_aspect - 48 / 14) < 1e-9 and all(r.name.startswith(PREFIX) for r in built.references)
