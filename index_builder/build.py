@@ -66,6 +66,13 @@ DEFAULT_PLACE_PATTERN = r"^(.+?)_"
 DEFAULT_STORE_DIVISOR = 4
 #: Width of the stored reference thumbnails (height follows the first image's aspect).
 THUMBNAIL_WIDTH = 96
+
+
+def thumbnail_size(size: tuple[int, int]) -> tuple[int, int]:
+    """(th, tw) of the thumbnail a build keeps of an (H, W) image: ``THUMBNAIL_WIDTH`` wide, its aspect."""
+    return max(1, round(THUMBNAIL_WIDTH * size[0] / size[1])), THUMBNAIL_WIDTH
+
+
 #: Build engines: the in-process loop, or a Ray Data actor pool (``index_builder.distributed``).
 ENGINES = ("local", "ray")
 #: Ray actors (each loads the network once) when ``--engine ray`` is given without ``--workers``.
@@ -287,7 +294,7 @@ def build_index(
                                     map_name)  # fmt: skip
     h0, w0 = sources[0].size
     res = store_resolution or (max(1, h0 // DEFAULT_STORE_DIVISOR), max(1, w0 // DEFAULT_STORE_DIVISOR))
-    thumb = (max(1, round(THUMBNAIL_WIDTH * h0 / w0)), THUMBNAIL_WIDTH) if thumbnails else None
+    thumb = thumbnail_size((h0, w0)) if thumbnails else None
     every = max(batch_size, (checkpoint_every // batch_size) * batch_size)  # batches align across resumes
     settings = {
         "segmenter": segmenter,

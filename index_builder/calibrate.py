@@ -45,7 +45,7 @@ from app.store.format import window_entry
 from app.store.locks import writer_lock
 from app.store.reader import ReferenceIndex
 from app.store.writer import write_camera_calibration
-from index_builder.build import THUMBNAIL_WIDTH, refused, scan_sources
+from index_builder.build import refused, scan_sources, thumbnail_size
 from index_builder.rows import downsample_logits, thumbnail
 from index_builder.statistics import (
     CALIBRATION_K,
@@ -103,8 +103,7 @@ def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern
         conf = np.zeros(len(sources), dtype=np.float32)
         kept: list[tuple[NDArray[Any], ...]] = []
         places: list[str] = []
-        h0, w0 = sources[0].size
-        thumb_size = (max(1, round(THUMBNAIL_WIDTH * h0 / w0)), THUMBNAIL_WIDTH)  # as a build keeps references'
+        thumb_size = thumbnail_size(sources[0].size)  # as a build keeps references'
         thumbs: list[NDArray[np.uint8]] = []
         digest = hashlib.sha256()
         bar = Progress(len(sources), "segmenting", unit="img", enabled=progress)

@@ -64,7 +64,7 @@ from app.spool import Proposal, Spool
 from app.store.format import current_version, is_versioned
 from app.store.locks import writer_lock
 from app.store.reader import ReferenceIndex, haversine_m
-from index_builder.build import THUMBNAIL_WIDTH, build_index
+from index_builder.build import build_index, thumbnail_size
 from index_builder.grow import add_references, remove_references
 from index_builder.rows import thumbnail
 
@@ -150,9 +150,8 @@ class Gate:
                                    "level": round(self.level, 6)}  # fmt: skip
         if min(p_cov, p_conf) < self.level:
             return refused("network_fails", details)
-        stats, p_frame = self.frame_test(img)
+        stats, p_frame, details["frame_null"] = self.frame_test(img)
         details["p_frame"] = round(p_frame, 6)
-        details["frame_null"] = self._photometry[(int(img.shape[0]), int(img.shape[1]))][2]
         details["frame"] = {name: round(float(v), 4) for name, v in zip(STATISTICS, stats, strict=True)}
         if p_frame < self.level:
             return refused("conditions", details)
@@ -171,14 +170,15 @@ class Gate:
         if self.target is not None and self.target.thumbnails is not None:
             size = (int(self.target.thumbnails.shape[1]), int(self.target.thumbnails.shape[2]))
         else:  # the first batch of a new index: the size its build will keep
-            size = (max(1, round(THUMBNAIL_WIDTH * img.shape[0] / img.shape[1])), THUMBNAIL_WIDTH)
+            size = thumbnail_size((int(img.shape[0]), int(img.shape[1])))
         return thumbnail(img, size).astype(np.float32) / 255.0
 
-    def frame_test(self, img: NDArray[np.uint8]) -> tuple[NDArray[np.float64], float]:
+    def frame_test(self, img: NDArray[np.uint8]) -> tuple[NDArray[np.float64], float, str]:
         """The frame's photometric statistics and their p-value against those of the judge's camera calibration's
         frames where it keeps their thumbnails (the camera's own ordinary frames: its resolution, optics and
         colour are theirs; the geometry test has matched the frame to them), else against the references'
-        thumbnails seen through the frame's window (the whole thumbnail for the references' geometry)."""
+        thumbnails seen through the frame's window (the whole thumbnail for the references' geometry). Returns
+        the statistics, the p-value and what the null was made of ("camera frames" or "references")."""
         idx, size = self.engine.index, (int(img.shape[0]), int(img.shape[1]))
         if size not in self._photometry:
             own = idx.camera_thumbnails()
@@ -191,9 +191,9 @@ class Gate:
                 rows, cols = aspect_window((int(thumbs.shape[1]), int(thumbs.shape[2])), idx.reference_aspect, size)
                 ref = np.stack([frame_statistics(np.asarray(t[rows, cols])) for t in thumbs])
                 self._photometry[size] = ((rows.stop - rows.start, cols.stop - cols.start), fit_null(ref), "references")
-        shape, null, _ = self._photometry[size]
+        shape, null, source = self._photometry[size]
         stats = frame_statistics(thumbnail(img, shape))
-        return stats, null.p_value(stats)
+        return stats, null.p_value(stats), source
 
     def _nearest(self, small: NDArray[np.float32], p: Proposal,
                  accepted: Sequence[NDArray[np.float32]]) -> float | None:  # fmt: skip

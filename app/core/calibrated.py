@@ -64,6 +64,7 @@ from app.core.fusion import (
     query_dense,
     union_mask,
 )
+from app.core.methods import SEARCHING_RULES
 
 #: Significance level above which a query is taken as segmented normally (the prior is not used).
 DEFAULT_ALPHA = 0.05
@@ -416,13 +417,41 @@ def uncertainty_update(
     if not mask.any():
         return out
     n_classes = q.shape[0]
-    idx, qm, w = _entropy_at(q, mask)
-    if weights is not None:
-        w = np.asarray(weights, dtype=np.float32).reshape(-1)[idx]
+    if weights is None:
+        idx, qm, w = _entropy_at(q, mask)
+    else:
+        idx = np.flatnonzero(mask)
+        qm, w = query_columns(q, idx), np.asarray(weights, dtype=np.float32).reshape(-1)[idx]
     sm = np.take(np.asarray(template_logits, dtype=np.float32).reshape(n_classes, -1), idx, axis=1)
     fused = (1 - w) * log_softmax(qm[:, :, None])[:, :, 0] + w * log_softmax(sm[:, :, None])[:, :, 0]
     out.reshape(n_classes, -1)[:, idx] = fused
     return out
+
+
+def _entropy_pooled(
+    q: QueryLogits,
+    template_logits: Logits,
+    mask: NDArray[np.bool_],
+    query_labels: NDArray[np.integer] | None,
+    relative: bool,
+) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+    """``uncertainty_labels`` (``relative`` False) and ``relative_labels`` (True): one pooling, two weights."""
+    base = argmax_labels(query_dense(q)) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
+    labels = base.copy()
+    weights = np.zeros(q.shape[1:], dtype=np.float32)
+    if not mask.any():
+        return labels, weights
+    idx, qm, w = _entropy_at(q, mask)
+    scores = logit_columns(template_logits, idx)
+    if relative:  # H_q / (H_q + H_s), 0 where both are sure
+        total = w + normalised_entropy(scores)
+        w = np.divide(w, total, out=np.zeros_like(w), where=total > 0)
+    scores -= qm
+    scores *= w
+    scores += qm  # (1 - w) Q + w S
+    labels.reshape(-1)[idx] = argmax_labels(scores)
+    weights.reshape(-1)[idx] = w
+    return labels, weights
 
 
 def uncertainty_labels(
@@ -438,20 +467,7 @@ def uncertainty_labels(
     The two logsumexps are one number per pixel, so the labels need only ``(1 - w) Q + w S``. Returns the
     labels and the (H, W) weights (0 outside ``mask``).
     """
-    q = query_logits
-    base = argmax_labels(query_dense(q)) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
-    labels = base.copy()
-    weights = np.zeros(q.shape[1:], dtype=np.float32)
-    if not mask.any():
-        return labels, weights
-    idx, qm, w = _entropy_at(q, mask)
-    scores = logit_columns(template_logits, idx)
-    scores -= qm
-    scores *= w
-    scores += qm  # (1 - w) Q + w S
-    labels.reshape(-1)[idx] = argmax_labels(scores)
-    weights.reshape(-1)[idx] = w
-    return labels, weights
+    return _entropy_pooled(query_logits, template_logits, mask, query_labels, relative=False)
 
 
 def relative_labels(
@@ -463,23 +479,7 @@ def relative_labels(
     """Rule ``"relative"`` (a candidate, NOTES.md section 18): ``uncertainty_labels`` with the prior's weight
     ``w = H_q / (H_q + H_s)`` at each pixel, the query's normalised entropy over the sum of both maps' (0 where
     both are sure): each source weighted by the other's uncertainty. Returns the labels and the weights."""
-    q = query_logits
-    base = argmax_labels(query_dense(q)) if query_labels is None else np.asarray(query_labels, dtype=np.int64)
-    labels = base.copy()
-    weights = np.zeros(q.shape[1:], dtype=np.float32)
-    if not mask.any():
-        return labels, weights
-    idx, qm, h_q = _entropy_at(q, mask)
-    scores = logit_columns(template_logits, idx)
-    h_s = normalised_entropy(scores)
-    total = h_q + h_s
-    w = np.divide(h_q, total, out=np.zeros_like(h_q), where=total > 0)
-    scores -= qm
-    scores *= w
-    scores += qm  # (1 - w) Q + w S
-    labels.reshape(-1)[idx] = argmax_labels(scores)
-    weights.reshape(-1)[idx] = w
-    return labels, weights
+    return _entropy_pooled(query_logits, template_logits, mask, query_labels, relative=True)
 
 
 def calibrated_fusion(
@@ -557,7 +557,7 @@ def calibrated_fusion(
     passes = beta == 0.0  # the coverage test
     union = union_mask(a_q, a_s, targets)
     p_conf, pixel_weights, p_corr = None, None, None
-    searches = rule in ("least", "both", "typical", "typical-coverage", "relative")
+    searches = rule in SEARCHING_RULES
     # rule "typical": the answer as typical as the references' median; "typical-coverage": only where the
     # coverage test itself fails (NOTES.md section 17)
     level = TYPICAL_LEVEL if rule == "typical" or (rule == "typical-coverage" and not passes) else None

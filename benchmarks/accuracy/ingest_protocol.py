@@ -45,7 +45,7 @@ BAND = (145, 480)  # a 480x360 frame through the 3.3:1 band
 DRIVES = ("0006R0", "0016E5")
 DECLARED = ("night", "fog", "snow")
 UNSEEN = ("rain", "frost", "motion_blur", "gaussian_noise", "contrast")
-#: Held out from both gates' design (TABLE.md, "The second gate"): proposed every 6th frame as well.
+#: Held out from the second and third gates' design (TABLE.md, "The second gate"; seen since): every 6th frame too.
 HELD_OUT = ("spatter", "defocus_blur", "brightness", "zoom_blur")
 #: Held out from the fourth gate's design (TABLE.md, "The fourth gate"): the library's conditions no gate was run on.
 HELD_OUT_4 = ("jpeg_compression", "pixelate", "elastic_transform", "shot_noise", "speckle_noise", "saturate",
