@@ -7,7 +7,8 @@ on a held-out drive after each batch.
 Everything through the product's public interfaces: the service's app (its endpoint, in process), the index
 commands' functions, `evaluate`. Writes <work>/ingest-protocol.json (``--out``) and prints TABLE.md's rows.
 ``--leaks`` then measures what the condition frames that passed the gate do, on a finished run's folder
-(<work>/ingest-leaks.json).
+(<work>/ingest-leaks.json), and ``--without night,saturate`` what each named kind does alone
+(<work>/ingest-without.json).
 """
 
 from __future__ import annotations
@@ -147,6 +148,26 @@ def leaks(work: Path, weights: Path) -> dict[str, Any]:
     return result
 
 
+def without(work: Path, weights: Path, kinds_out: list[str]) -> dict[str, Any]:
+    """Which leaked kind does what: per named kind, the cells of a copy of the ingested index without the
+    references proposed as that kind (the others kept)."""
+    ingested = ReferenceIndex(work / "ingested")
+    kinds = kinds_of(work, ingested)
+    result: dict[str, Any] = {}
+    for kind in kinds_out:
+        gone = [n for n, k in kinds.items() if k == kind]
+        if not gone:
+            raise SystemExit(f"no ingested reference was proposed as {kind!r}: {sorted(set(kinds.values()))}")
+        copy = work / f"ingested-without-{kind}"
+        shutil.rmtree(copy, ignore_errors=True)
+        shutil.copytree(work / "ingested", copy)
+        remove_references(copy, references=gone, progress=False)
+        result[kind] = {"removed": len(gone), "references": len(ReferenceIndex(copy)),
+                        "cells": cells(copy, work / "data", work, weights)}  # fmt: skip
+        print(kind, json.dumps(result[kind]), flush=True)
+    return result
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--assets", type=Path, required=True)
@@ -157,8 +178,18 @@ def main() -> None:
         action="store_true",
         help="only what the ingested condition frames do, on a finished run's --work (ingest-leaks.json)",
     )
+    ap.add_argument(
+        "--without",
+        metavar="KINDS",
+        help="only the cells of a finished run's ingested index without each named kind (comma-separated, e.g. "
+        "night,saturate), one at a time (ingest-without.json)",
+    )
     args = ap.parse_args()
     work, weights = args.work, args.assets / "weights"
+    if args.without:
+        found = without(work, weights, [k.strip() for k in args.without.split(",") if k.strip()])
+        (work / "ingest-without.json").write_text(json.dumps(found, indent=2))
+        return
     if args.leaks:
         found = leaks(work, weights)
         (work / "ingest-leaks.json").write_text(json.dumps(found, indent=2))
