@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.defaults import DEFAULT_DESCRIPTOR, DEFAULT_SEGMENTER
+from app.defaults import DEFAULT_DESCRIPTOR, DEFAULT_GATE_TESTS, DEFAULT_SEGMENTER, GATE_TESTS
 from app.execution import DEFAULT_PRECISION, DEFAULT_PRIORS, PRECISIONS, PRIORS_BACKENDS, RUNTIMES
 
 
@@ -281,8 +281,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="an index calibrated for the fleet's camera whose statistics judge while --index cannot "
                      "(it does not exist yet: its first accepted batch builds it)")  # fmt: skip
     ing.add_argument("--alpha", type=float, default=0.05,
-                     help="the gate's family-wise level: a proposal the default's coverage or confidence test finds "
-                     "failing at alpha/2 is refused")  # fmt: skip
+                     help="the gate's level: a proposal its tests (coverage, confidence, the frame's look) find "
+                     "unlike the references at alpha is refused")  # fmt: skip
+    ing.add_argument("--tests", choices=GATE_TESTS, default=DEFAULT_GATE_TESTS,
+                     help="joint: the three tests as one conformal Fisher test (where the null's frames carry all "
+                     "three); separate: each at alpha/3")  # fmt: skip
     ing.add_argument("--keep-per-place", type=int, default=0, help="ingested references kept per place, newest "
                      "first (0: all)")  # fmt: skip
     ing.add_argument("--keep-per-cell", type=int, default=0, help="ingested references kept per GPS cell, newest "

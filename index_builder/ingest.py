@@ -23,7 +23,12 @@ The gate takes a proposal only where it would be a good reference, by the statis
   place alike (benchmarks/accuracy/TABLE.md, the second gate: the encoder grid put a frame's own next
   exposure as far from it as a frame two seconds apart).
 
-The three tests are taken at a family-wise level ``alpha`` (each at ``alpha / 3``, Bonferroni).
+The three tests are one test at the level ``alpha`` (``tests="joint"``, the default): Fisher's score
+``-sum log p`` of the proposal's three p-values, ranked among the same score of each frame of the tests' null
+(``app.core.combination``), so a frame a little unusual in every test is refused, as one extreme in one test
+is. Where the null's three statistics are not of the same frames (a camera calibration written before its
+frames' thumbnails were kept), and with ``tests="separate"``, each test is taken at ``alpha / 3``
+(Bonferroni). A refusal's reason is then the test with the smallest p-value.
 
 Accepted frames are added as ``ingest/<id>`` with their place and GPS position; the new version equals a
 build of its set, as every add does. A fleet whose camera is not its index's starts that camera's own index
@@ -55,8 +60,10 @@ from PIL import Image as PILImage
 
 from app import imaging
 from app.core.calibrated import DEFAULT_ALPHA, can_reach, confidence_p_value
+from app.core.combination import joint_p_value, own_p_values
 from app.core.geometry import aspect_window, same_geometry
 from app.core.photometry import STATISTICS, PhotometryNull, fit_null, frame_statistics
+from app.defaults import DEFAULT_GATE_TESTS, GATE_TESTS
 from app.engine import DEFAULT_K, DEFAULT_L, Engine
 from app.errors import UserError
 from app.progress import Progress
@@ -87,7 +94,7 @@ class Retention:
     cell_m: float = 100.0
 
 
-#: The gate's tests (coverage, confidence, the frame's photometry), each at ``alpha / TESTS``.
+#: The gate's tests (coverage, confidence, the frame's photometry), each at ``alpha / TESTS`` where taken apart.
 TESTS = 3
 #: The next exposure of a standing camera, against which a duplicate is measured: moved by this many pixels
 #: and saved again as a JPEG of this quality (the common encoders' default).
@@ -104,8 +111,11 @@ class Gate:
     engine: Engine
     alpha: float = DEFAULT_ALPHA
     target: ReferenceIndex | None = None
+    tests: str = DEFAULT_GATE_TESTS
 
     def __post_init__(self) -> None:
+        if self.tests not in GATE_TESTS:
+            raise IngestError(f"tests must be one of {', '.join(GATE_TESTS)}, got {self.tests!r}")
         idx = self.engine.index
         if not can_judge(idx, self.alpha):
             raise IngestError(
@@ -122,10 +132,30 @@ class Gate:
         self.known = set() if self.target is None else {r.sha256 for r in self.target.references if r.sha256}
         # by frame size: the thumbnail shape, the null, and what it was made of ("camera frames", "references")
         self._photometry: dict[tuple[int, int], tuple[tuple[int, int], PhotometryNull, str]] = {}
+        self._joint: dict[tuple[int, int], NDArray[np.float64] | None] = {}
 
     @property
     def level(self) -> float:
+        """The level of each test taken apart."""
         return self.alpha / TESTS
+
+    def joint_null(self, size: tuple[int, int]) -> NDArray[np.float64] | None:
+        """(n, 3) each null frame's coverage, confidence and frame p-values against the other frames, for a
+        proposal of ``size`` (None: the tests are taken apart, by choice or because the frame test's null is
+        not made of the frames the network's tests' are)."""
+        if self.tests != "joint":
+            return None
+        if size not in self._joint:
+            idx = self.engine.index
+            _, null, _ = self._frame_null(size)
+            n = null.scores.size
+            aligned = idx.calibration.size == n and idx.confidence.size == n
+            self._joint[size] = (
+                np.stack([own_p_values(idx.calibration, "upper"), own_p_values(idx.confidence, "lower"),
+                          own_p_values(null.scores, "upper")], axis=1)
+                if aligned else None
+            )  # fmt: skip
+        return self._joint[size]
 
     def judge(self, p: Proposal, data: bytes, accepted: Sequence[NDArray[np.float32]] = ()) -> dict[str, Any]:
         """The verdict on one proposal (without its index version): status, reason, what was measured."""
@@ -146,15 +176,20 @@ class Gate:
         a = eng.analyse(img, k, l, place=p.place, gps=gps)
         p_cov = eng.coverage_test(a)[0]
         p_conf = confidence_p_value(eng.query_confidence(a), eng.index.confidence)
+        stats, p_frame, frame_null = self.frame_test(img)
+        frame = {name: round(float(v), 4) for name, v in zip(STATISTICS, stats, strict=True)}
         details: dict[str, Any] = {"p_coverage": round(p_cov, 6), "p_confidence": round(p_conf, 6),
-                                   "level": round(self.level, 6)}  # fmt: skip
-        if min(p_cov, p_conf) < self.level:
-            return refused("network_fails", details)
-        stats, p_frame, details["frame_null"] = self.frame_test(img)
-        details["p_frame"] = round(p_frame, 6)
-        details["frame"] = {name: round(float(v), 4) for name, v in zip(STATISTICS, stats, strict=True)}
-        if p_frame < self.level:
-            return refused("conditions", details)
+                                   "p_frame": round(p_frame, 6), "frame_null": frame_null, "frame": frame}  # fmt: skip
+        joint = self.joint_null(size)
+        if joint is not None:
+            p_joint = joint_p_value([p_cov, p_conf, p_frame], joint)
+            details.update(tests="joint", p_joint=round(p_joint, 6), level=round(self.alpha, 6))
+            fails = p_joint < self.alpha
+        else:
+            details.update(tests="separate", level=round(self.level, 6))
+            fails = min(p_cov, p_conf, p_frame) < self.level
+        if fails:
+            return refused("network_fails" if min(p_cov, p_conf) <= p_frame else "conditions", details)
         small = self._small(img)
         nearest = self._nearest(small, p, accepted)
         if nearest is not None:  # something to duplicate: measure the frame against its own next exposure
@@ -179,7 +214,13 @@ class Gate:
         colour are theirs; the geometry test has matched the frame to them), else against the references'
         thumbnails seen through the frame's window (the whole thumbnail for the references' geometry). Returns
         the statistics, the p-value and what the null was made of ("camera frames" or "references")."""
-        idx, size = self.engine.index, (int(img.shape[0]), int(img.shape[1]))
+        shape, null, source = self._frame_null((int(img.shape[0]), int(img.shape[1])))
+        stats = frame_statistics(thumbnail(img, shape))
+        return stats, null.p_value(stats), source
+
+    def _frame_null(self, size: tuple[int, int]) -> tuple[tuple[int, int], PhotometryNull, str]:
+        """The frame test's null for a proposal of ``size``: (thumbnail shape, null, what it is made of)."""
+        idx = self.engine.index
         if size not in self._photometry:
             own = idx.camera_thumbnails()
             if own is not None and self.engine.tests_speak_for(size):
@@ -191,9 +232,7 @@ class Gate:
                 rows, cols = aspect_window((int(thumbs.shape[1]), int(thumbs.shape[2])), idx.reference_aspect, size)
                 ref = np.stack([frame_statistics(np.asarray(t[rows, cols])) for t in thumbs])
                 self._photometry[size] = ((rows.stop - rows.start, cols.stop - cols.start), fit_null(ref), "references")
-        shape, null, source = self._photometry[size]
-        stats = frame_statistics(thumbnail(img, shape))
-        return stats, null.p_value(stats), source
+        return self._photometry[size]
 
     def _nearest(self, small: NDArray[np.float32], p: Proposal,
                  accepted: Sequence[NDArray[np.float32]]) -> float | None:  # fmt: skip
@@ -267,19 +306,21 @@ def not_ready(idx: ReferenceIndex, alpha: float = DEFAULT_ALPHA) -> str | None:
 
 def ingest(index: Path, spool_dir: Path, alpha: float = DEFAULT_ALPHA, retention: Retention = Retention(),
            limit: int | None = None, weights_dir: Path | None = None, threads: int | None = None, wait_s: float = 0.0,
-           progress: bool = True, seed: Path | None = None) -> dict[str, Any]:  # fmt: skip
+           progress: bool = True, seed: Path | None = None,
+           tests: str = DEFAULT_GATE_TESTS) -> dict[str, Any]:  # fmt: skip
     """Judge the pending proposals and add the accepted ones, all under ``index``'s writer lock; returns what
     was decided. A run stopped part-way is finished by the next (added frames are found in the index).
 
     ``seed``: the index whose statistics judge while ``index`` cannot (it does not exist yet, or its tests do
-    not reach the gate's level); the first accepted batch then builds ``index``."""
+    not reach the gate's level); the first accepted batch then builds ``index``. ``tests``: how the gate takes
+    its three tests (``GATE_TESTS``)."""
     with writer_lock(index, "ingest", wait_s):
-        return _ingest(index, Spool(spool_dir), alpha, retention, limit, weights_dir, threads, progress, seed)
+        return _ingest(index, Spool(spool_dir), alpha, retention, limit, weights_dir, threads, progress, seed, tests)
 
 
 def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit: int | None,
             weights_dir: Path | None, threads: int | None, progress: bool,
-            seed: Path | None) -> dict[str, Any]:  # fmt: skip
+            seed: Path | None, tests: str = DEFAULT_GATE_TESTS) -> dict[str, Any]:  # fmt: skip
     if not is_versioned(index) and seed is None:
         raise IngestError(f"{index} is not an index: build one, or give --seed INDEX to start it from the proposals")
     pending = list(spool.pending())[:limit]
@@ -294,7 +335,7 @@ def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit
     report["judged_by"] = str(judge_by)
     # a run stopped after its add and before its verdicts: those proposals are in the index already
     present = {r.name.removeprefix(PREFIX): r for r in target.references if r.name.startswith(PREFIX)} if target else {}
-    gate = Gate(eng, alpha, target)
+    gate = Gate(eng, alpha, target, tests)
     verdicts: dict[str, dict[str, Any]] = {}
     accepted: list[Proposal] = []
     kept: list[NDArray[np.float32]] = []
@@ -407,7 +448,7 @@ def main(args: argparse.Namespace) -> int:
     retention = Retention(args.keep_per_place, args.keep_per_cell, args.cell_m)
     while True:
         report = ingest(args.index, args.spool, args.alpha, retention, args.max, args.weights_dir, args.threads,
-                        args.wait, seed=args.seed)  # fmt: skip
+                        args.wait, seed=args.seed, tests=args.tests)  # fmt: skip
         refusals = ", ".join(f"{n} {r}" for r, n in sorted(report["refused"].items())) or "none"
         if report["pending"] or not args.every:
             retired_note = f", {report['removed']} older ingested references retired" if report["removed"] else ""

@@ -51,6 +51,8 @@ HELD_OUT = ("spatter", "defocus_blur", "brightness", "zoom_blur")
 #: Held out from the fourth gate's design (TABLE.md, "The fourth gate"): the library's conditions no gate was run on.
 HELD_OUT_4 = ("jpeg_compression", "pixelate", "elastic_transform", "shot_noise", "speckle_noise", "saturate",
               "gaussian_blur", "glass_blur")  # fmt: skip
+#: Held out from the fifth gate's design (TABLE.md, "The fifth gate"): the combined conditions no gate was run on.
+HELD_OUT_5 = ("night+rain", "fog+gaussian_noise")
 COLUMNS = (("clean day", "none"), ("night", "night"), ("snow", "snow"))
 KEY = "protocol-key"
 
@@ -72,7 +74,7 @@ def proposals(data: Path, drive: str) -> list[tuple[str, str, bytes]]:
             for cond in DECLARED:
                 out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, 0)[0])))
         if i % 6 == 0:
-            for cond in (*UNSEEN, *HELD_OUT, *HELD_OUT_4):
+            for cond in (*UNSEEN, *HELD_OUT, *HELD_OUT_4, *HELD_OUT_5):
                 out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, 0)[0])))
     return out
 
