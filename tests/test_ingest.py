@@ -20,15 +20,17 @@ from fastapi.testclient import TestClient
 from PIL import Image
 
 import app.cli
+from app.core.calibrated import p_value
+from app.core.combination import joint_p_value
 from app.engine import Engine
 from app.main import create_app
 from app.settings import Settings
-from app.spool import Spool
+from app.spool import Proposal, Spool
 from app.store.format import current_version
 from app.store.locks import WriterBusy, writer_lock
 from app.store.reader import ReferenceIndex
 from index_builder.build import build_index
-from index_builder.ingest import PREFIX, Gate, Retention, ingest
+from index_builder.ingest import PREFIX, Gate, IngestError, Retention, ingest
 from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
 from tests.servers import Server
 
@@ -365,3 +367,36 @@ def test_an_index_of_one_place_is_not_ready_to_serve_however_many_frames_it_hold
     assert idx.calibration.size == 24 and "one place" in (not_ready(idx) or "")
     assert "cannot reach" in (not_ready(idx, alpha=0.01) or "")  # 24 values cannot reach 0.01
     assert not_ready(ReferenceIndex(base["index"])) is None
+
+
+def test_the_gate_takes_its_three_tests_as_one_measured_on_the_references_own(
+    base: dict[str, Path], tmp_path: Path
+) -> None:
+    """By default the gate ranks a proposal's Fisher score among the references' own (each reference's three
+    p-values against the others); `--tests separate` takes each test at alpha / 3. Both report what they did."""
+    index = _copy(base, tmp_path)
+    eng = Engine.from_index(index)
+    idx = eng.index
+    joint, separate = Gate(eng), Gate(eng, tests="separate")
+    size = (48, 64)
+    null = joint.joint_null(size)
+    assert null is not None and null.shape == (len(idx), 3)
+    # each reference's coverage p-value is the one a query with its deviation would get against the others
+    i = 5
+    assert null[i, 0] == pytest.approx(p_value(float(idx.calibration[i]), np.delete(idx.calibration, i)))
+    assert separate.joint_null(size) is None
+    p = Proposal("x", WHEN, "k", WHEN, "x.png", "0" * 64, 48, 64, place="placeZ")
+    clear, dark = png(synthetic_scene(9300)), png(night(9301))
+    v = joint.judge(p, clear)
+    d = v["details"]
+    assert v["status"] == "accepted" and d["tests"] == "joint" and d["level"] == 0.05
+    want = joint_p_value([d["p_coverage"], d["p_confidence"], d["p_frame"]], null)
+    assert d["p_joint"] == pytest.approx(want, abs=1e-6) and d["p_joint"] >= 0.05
+    s = separate.judge(p, clear)
+    assert s["status"] == "accepted" and s["details"]["tests"] == "separate" and "p_joint" not in s["details"]
+    assert s["details"]["level"] == pytest.approx(0.05 / 3, abs=1e-6)
+    for g in (joint, separate):  # the night frame fails, for the network's reason
+        r = g.judge(p, dark)
+        assert r["status"] == "refused" and r["reason"] == "network_fails", r
+    with pytest.raises(IngestError, match="tests must be one of joint, separate"):
+        Gate(eng, tests="both")
