@@ -74,6 +74,7 @@ from app.store.reader import ReferenceIndex, haversine_m
 from index_builder.build import build_index, thumbnail_size
 from index_builder.grow import add_references, remove_references
 from index_builder.rows import thumbnail
+from index_builder.statistics import null_frame_deviations
 
 #: Ingested references are named under this prefix (retention touches only them).
 PREFIX = "ingest/"
@@ -133,6 +134,8 @@ class Gate:
         # by frame size: the thumbnail shape, the null, and what it was made of ("camera frames", "references")
         self._photometry: dict[tuple[int, int], tuple[tuple[int, int], PhotometryNull, str]] = {}
         self._joint: dict[tuple[int, int], NDArray[np.float64] | None] = {}
+        self._deviations: tuple[NDArray[np.float64], str] | None = None
+        self._measured = False  # the null frames' deviations: the store keeps them sorted, not by frame
 
     @property
     def level(self) -> float:
@@ -147,14 +150,17 @@ class Gate:
             return None
         if size not in self._joint:
             idx = self.engine.index
-            _, null, _ = self._frame_null(size)
-            n = null.scores.size
-            aligned = idx.calibration.size == n and idx.confidence.size == n
-            self._joint[size] = (
-                np.stack([own_p_values(idx.calibration, "upper"), own_p_values(idx.confidence, "lower"),
-                          own_p_values(null.scores, "upper")], axis=1)
-                if aligned else None
-            )  # fmt: skip
+            _, null, source = self._frame_null(size)
+            if not self._measured:
+                self._deviations, self._measured = null_frame_deviations(idx), True
+            self._joint[size] = None
+            if self._deviations is not None:
+                dev, of = self._deviations
+                # one frame per row: the frame test's null must be made of the frames the network's tests' is
+                if (of == source and dev.size == idx.confidence.size == null.scores.size
+                        and np.allclose(np.sort(dev), idx.calibration, rtol=0, atol=1e-9)):  # fmt: skip
+                    self._joint[size] = np.stack([own_p_values(dev, "upper"), own_p_values(idx.confidence, "lower"),
+                                                  own_p_values(null.scores, "upper")], axis=1)  # fmt: skip
         return self._joint[size]
 
     def judge(self, p: Proposal, data: bytes, accepted: Sequence[NDArray[np.float32]] = ()) -> dict[str, Any]:

@@ -23,7 +23,7 @@ from app.core.calibrated import corrected_coverages, correction_between, coverag
 from app.core.fusion import argmax_labels, template_mean, union_mask
 from app.core.methods import DEFAULT_K, DEFAULT_L
 from app.progress import Progress
-from app.store.format import window_entry
+from app.store.format import calibration_window, window_entry
 from app.store.reader import ReferenceIndex
 from app.store.search import AUTO_EXACT_MAX, build_search_index, choose_search
 
@@ -453,3 +453,25 @@ def geometry_null(logits: NDArray[np.floating], confidence: NDArray[np.floating]
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
     }
     return [np.sort(dev), np.sort(corr), np.asarray(confidence)], info
+
+
+def null_frame_deviations(idx: ReferenceIndex) -> tuple[NDArray[np.float64], str] | None:
+    """Each frame of the tests' null its coverage deviation, in that null's frame order, and what the frames are:
+    a calibration's tested frames (``"camera frames"``), else the references (``"references"``: through a
+    geometry calibration's window, or as built). The store keeps these values sorted, so they are measured
+    again from its rows; None where they cannot be (no per-reference rows, or references not calibrated).
+    Their sorted values are the stored null's."""
+    cam = idx.camera_calibration
+    window = calibration_window(cam) if cam else None
+    frame_rows = idx.camera_frame_rows()
+    if cam and frame_rows is not None:
+        return frames_null(FrameRows(*frame_rows), StoredSet.of_index(idx), window)[0], "camera frames"
+    rows = idx.statistics_rows()
+    if rows is None or (cam and cam.get("source") != "references"):
+        return None
+    cal = Calibration(rows["calibration_rows"], rows["calibration_neighbours"], rows["calibration_coverages"])
+    if np.isnan(cal.rows[:, 0]).any():
+        return None
+    if cam:
+        return null_through_window(idx.logits, cal, idx.fusion_classes, window)[0], "references"
+    return np.asarray(cal.rows[:, 0], dtype=np.float64).copy(), "references"
