@@ -20,7 +20,7 @@ from fastapi.testclient import TestClient
 from PIL import Image
 
 import app.cli
-from app.core.calibrated import p_value
+from app.core.calibrated import confidence_p_value, p_value
 from app.core.combination import joint_p_value
 from app.engine import Engine
 from app.main import create_app
@@ -30,7 +30,9 @@ from app.store.format import current_version
 from app.store.locks import WriterBusy, writer_lock
 from app.store.reader import ReferenceIndex
 from index_builder.build import build_index
+from index_builder.calibrate import calibrate_geometry
 from index_builder.ingest import PREFIX, Gate, IngestError, Retention, ingest
+from index_builder.statistics import null_frame_deviations
 from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
 from tests.servers import Server
 
@@ -305,6 +307,9 @@ def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
     assert "cannot reach 0.05" in report["not_ready"]  # too few to serve yet: the seed answers meanwhile
     taken = [v for v in map(s.verdict, ordinary) if v is not None and v["status"] == "accepted"]
     assert {v["details"]["frame_null"] for v in taken} == {"camera frames"}  # the camera's own, not the references'
+    assert {v["details"]["tests"] for v in taken} == {"joint"}  # each calibration frame's three statistics together
+    found = null_frame_deviations(ReferenceIndex(seed))
+    assert found is not None and found[1] == "camera frames" and found[0].size == 72
     assert current_version(wide) == 1
     built = ReferenceIndex(wide)
     assert abs(built.reference_aspect - 48 / 14) < 1e-9 and all(r.name.startswith(PREFIX) for r in built.references)
@@ -381,9 +386,17 @@ def test_the_gate_takes_its_three_tests_as_one_measured_on_the_references_own(
     size = (48, 64)
     null = joint.joint_null(size)
     assert null is not None and null.shape == (len(idx), 3)
-    # each reference's coverage p-value is the one a query with its deviation would get against the others
-    i = 5
-    assert null[i, 0] == pytest.approx(p_value(float(idx.calibration[i]), np.delete(idx.calibration, i)))
+    # one reference per row: its coverage deviation (the store keeps them sorted) and confidence, each against
+    # the other references' as a query's would be
+    found = null_frame_deviations(idx)
+    assert found is not None and found[1] == "references"
+    dev = found[0]
+    rows = idx.statistics_rows()
+    assert rows is not None and np.array_equal(dev, rows["calibration_rows"][:, 0])
+    assert np.allclose(np.sort(dev), idx.calibration)
+    for i in (0, 5, 40):
+        assert null[i, 0] == pytest.approx(p_value(float(dev[i]), np.delete(dev, i)))
+        assert null[i, 1] == pytest.approx(confidence_p_value(float(idx.confidence[i]), np.delete(idx.confidence, i)))
     assert separate.joint_null(size) is None
     p = Proposal("x", WHEN, "k", WHEN, "x.png", "0" * 64, 48, 64, place="placeZ")
     clear, dark = png(synthetic_scene(9300)), png(night(9301))
@@ -400,3 +413,10 @@ def test_the_gate_takes_its_three_tests_as_one_measured_on_the_references_own(
         assert r["status"] == "refused" and r["reason"] == "network_fails", r
     with pytest.raises(IngestError, match="tests must be one of joint, separate"):
         Gate(eng, tests="both")
+    # through a geometry calibration the references are measured through the band's window, still one per row
+    calibrate_geometry(index, (24, 64), progress=False)
+    banded = Engine.from_index(index)
+    found = null_frame_deviations(banded.index)
+    assert found is not None and found[1] == "references"
+    assert np.allclose(np.sort(found[0]), banded.index.calibration) and not np.allclose(found[0], dev)
+    assert Gate(banded).joint_null((24, 64)) is not None
