@@ -284,8 +284,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the gate's level: a proposal its tests (coverage, confidence, the frame's look) find "
                      "unlike the references at alpha is refused")  # fmt: skip
     ing.add_argument("--tests", choices=GATE_TESTS, default=DEFAULT_GATE_TESTS,
-                     help="joint: the three tests as one conformal Fisher test (where the null's frames carry all "
-                     "three); separate: each at alpha/3")  # fmt: skip
+                     help="separate: each of the three tests at alpha/3; joint: the three as one conformal Fisher "
+                     "test where the null's frames carry all three (measured worse: benchmarks/accuracy/"
+                     "TABLE.md)")  # fmt: skip
     ing.add_argument("--keep-per-place", type=int, default=0, help="ingested references kept per place, newest "
                      "first (0: all)")  # fmt: skip
     ing.add_argument("--keep-per-cell", type=int, default=0, help="ingested references kept per GPS cell, newest "

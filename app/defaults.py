@@ -9,7 +9,8 @@ DEFAULT_SEGMENTER = "espnetv2-s2.0-cityscapes"
 #: The product's descriptor: measured the better of the two with ESPNetv2 s2.0 on real dusk and on the wide
 #: camera's own frames (docs/RESULTS.md); `index build --descriptor thumbnail` keeps the other.
 DEFAULT_DESCRIPTOR = "encoder-grid"
-#: How the ingestion gate takes its three tests (index_builder/ingest.py): ``joint``, one conformal Fisher test
-#: where the null's frames carry all three; ``separate``, each at ``alpha / 3`` (Bonferroni).
-GATE_TESTS = ("joint", "separate")
-DEFAULT_GATE_TESTS = "joint"
+#: How the ingestion gate takes its three tests (index_builder/ingest.py): ``separate``, each at ``alpha / 3``
+#: (Bonferroni); ``joint``, one conformal Fisher test where the null's frames carry all three. Separate by
+#: measurement: joint accepted fewer clear frames and more under conditions (TABLE.md, "The fifth gate").
+GATE_TESTS = ("separate", "joint")
+DEFAULT_GATE_TESTS = "separate"

@@ -23,12 +23,13 @@ The gate takes a proposal only where it would be a good reference, by the statis
   place alike (benchmarks/accuracy/TABLE.md, the second gate: the encoder grid put a frame's own next
   exposure as far from it as a frame two seconds apart).
 
-The three tests are one test at the level ``alpha`` (``tests="joint"``, the default): Fisher's score
-``-sum log p`` of the proposal's three p-values, ranked among the same score of each frame of the tests' null
-(``app.core.combination``), so a frame a little unusual in every test is refused, as one extreme in one test
-is. Where the null's three statistics are not of the same frames (a camera calibration written before its
-frames' thumbnails were kept), and with ``tests="separate"``, each test is taken at ``alpha / 3``
-(Bonferroni). A refusal's reason is then the test with the smallest p-value.
+The three tests are taken at a family-wise level ``alpha``, each at ``alpha / 3`` (Bonferroni; ``tests=
+"separate"``, the default). ``tests="joint"`` takes them as one test at ``alpha`` instead: Fisher's score
+``-sum log p`` of the proposal's three p-values ranked among the same score of each frame of the tests' null
+(``app.core.combination``; where the null's three statistics are not of the same frames, the tests are taken
+apart), and a refusal's reason is then the test with the smallest p-value. On the ingestion protocol it
+accepted fewer clear frames and more under conditions than Bonferroni (benchmarks/accuracy/TABLE.md, "The
+fifth gate"), so it is not the default.
 
 Accepted frames are added as ``ingest/<id>`` with their place and GPS position; the new version equals a
 build of its set, as every add does. A fleet whose camera is not its index's starts that camera's own index
@@ -187,15 +188,17 @@ class Gate:
         details: dict[str, Any] = {"p_coverage": round(p_cov, 6), "p_confidence": round(p_conf, 6),
                                    "p_frame": round(p_frame, 6), "frame_null": frame_null, "frame": frame}  # fmt: skip
         joint = self.joint_null(size)
-        if joint is not None:
+        if joint is not None:  # one test: its reason is the test that is most unusual
             p_joint = joint_p_value([p_cov, p_conf, p_frame], joint)
             details.update(tests="joint", p_joint=round(p_joint, 6), level=round(self.alpha, 6))
-            fails = p_joint < self.alpha
+            if p_joint < self.alpha:
+                return refused("network_fails" if min(p_cov, p_conf) <= p_frame else "conditions", details)
         else:
             details.update(tests="separate", level=round(self.level, 6))
-            fails = min(p_cov, p_conf, p_frame) < self.level
-        if fails:
-            return refused("network_fails" if min(p_cov, p_conf) <= p_frame else "conditions", details)
+            if min(p_cov, p_conf) < self.level:
+                return refused("network_fails", details)
+            if p_frame < self.level:
+                return refused("conditions", details)
         small = self._small(img)
         nearest = self._nearest(small, p, accepted)
         if nearest is not None:  # something to duplicate: measure the frame against its own next exposure
@@ -289,6 +292,12 @@ def can_judge(idx: ReferenceIndex, alpha: float = DEFAULT_ALPHA) -> bool:
     return can_reach(judge_size(idx), alpha / TESTS)
 
 
+def can_judge_itself(idx: ReferenceIndex, alpha: float = DEFAULT_ALPHA) -> bool:
+    """Whether an index grown from a seed judges its own proposals: its tests reach the gate's level, and it is
+    ready to serve (``not_ready``). Until then the seed judges."""
+    return can_judge(idx, alpha) and not_ready(idx, alpha) is None
+
+
 def of_its_geometry(idx: ReferenceIndex, size: tuple[int, int]) -> bool:
     grid = (int(idx.manifest["store_resolution"][0]), int(idx.manifest["store_resolution"][1]))
     return same_geometry(grid, idx.reference_aspect, size)
@@ -335,7 +344,9 @@ def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit
         return report
     started = time.perf_counter()
     target = ReferenceIndex(index) if is_versioned(index) else None
-    judge_by = index if target is not None and (seed is None or can_judge(target, alpha)) else seed
+    # the index judges its own proposals once it could serve: its tests reach the gate's level and it holds two
+    # places (a one-place index's nulls are measured against its own drive, too tight for any newcomer's)
+    judge_by = index if target is not None and (seed is None or can_judge_itself(target, alpha)) else seed
     assert judge_by is not None
     eng = Engine.from_index(judge_by, weights_dir, threads)
     report["judged_by"] = str(judge_by)

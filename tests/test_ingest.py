@@ -31,7 +31,7 @@ from app.store.locks import WriterBusy, writer_lock
 from app.store.reader import ReferenceIndex
 from index_builder.build import build_index
 from index_builder.calibrate import calibrate_geometry
-from index_builder.ingest import PREFIX, Gate, IngestError, Retention, ingest
+from index_builder.ingest import PREFIX, Gate, IngestError, Retention, can_judge, ingest, not_ready
 from index_builder.statistics import null_frame_deviations
 from tests.helpers import synthetic_scene, synthetic_torchscript, write_scenes
 from tests.servers import Server
@@ -307,9 +307,10 @@ def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
     assert "cannot reach 0.05" in report["not_ready"]  # too few to serve yet: the seed answers meanwhile
     taken = [v for v in map(s.verdict, ordinary) if v is not None and v["status"] == "accepted"]
     assert {v["details"]["frame_null"] for v in taken} == {"camera frames"}  # the camera's own, not the references'
-    assert {v["details"]["tests"] for v in taken} == {"joint"}  # each calibration frame's three statistics together
-    found = null_frame_deviations(ReferenceIndex(seed))
+    assert {v["details"]["tests"] for v in taken} == {"separate"}  # the default: each at alpha / 3
+    found = null_frame_deviations(ReferenceIndex(seed))  # a joint test would pair each calibration frame's three
     assert found is not None and found[1] == "camera frames" and found[0].size == 72
+    assert Gate(Engine.from_index(seed), tests="joint").joint_null((28, 96)) is not None
     assert current_version(wide) == 1
     built = ReferenceIndex(wide)
     assert abs(built.reference_aspect - 48 / 14) < 1e-9 and all(r.name.startswith(PREFIX) for r in built.references)
@@ -377,12 +378,12 @@ def test_an_index_of_one_place_is_not_ready_to_serve_however_many_frames_it_hold
 def test_the_gate_takes_its_three_tests_as_one_measured_on_the_references_own(
     base: dict[str, Path], tmp_path: Path
 ) -> None:
-    """By default the gate ranks a proposal's Fisher score among the references' own (each reference's three
-    p-values against the others); `--tests separate` takes each test at alpha / 3. Both report what they did."""
+    """`--tests joint` ranks a proposal's Fisher score among the references' own (each reference's three
+    p-values against the others); the default takes each test at alpha / 3. Both report what they did."""
     index = _copy(base, tmp_path)
     eng = Engine.from_index(index)
     idx = eng.index
-    joint, separate = Gate(eng), Gate(eng, tests="separate")
+    joint, separate = Gate(eng, tests="joint"), Gate(eng)
     size = (48, 64)
     null = joint.joint_null(size)
     assert null is not None and null.shape == (len(idx), 3)
@@ -411,7 +412,7 @@ def test_the_gate_takes_its_three_tests_as_one_measured_on_the_references_own(
     for g in (joint, separate):  # the night frame fails, for the network's reason
         r = g.judge(p, dark)
         assert r["status"] == "refused" and r["reason"] == "network_fails", r
-    with pytest.raises(IngestError, match="tests must be one of joint, separate"):
+    with pytest.raises(IngestError, match="tests must be one of separate, joint"):
         Gate(eng, tests="both")
     # through a geometry calibration the references are measured through the band's window, still one per row
     calibrate_geometry(index, (24, 64), progress=False)
@@ -419,4 +420,20 @@ def test_the_gate_takes_its_three_tests_as_one_measured_on_the_references_own(
     found = null_frame_deviations(banded.index)
     assert found is not None and found[1] == "references"
     assert np.allclose(np.sort(found[0]), banded.index.calibration) and not np.allclose(found[0], dev)
-    assert Gate(banded).joint_null((24, 64)) is not None
+    assert Gate(banded, tests="joint").joint_null((24, 64)) is not None
+
+
+def test_a_grown_index_judges_its_own_proposals_only_once_it_could_serve(base: dict[str, Path], tmp_path: Path) -> None:
+    """An index of one place judges nothing while a seed can: its references' nulls are measured against their
+    own drive, however many frames it holds (72 here, enough values for the gate's level)."""
+    refs = tmp_path / "one-place"
+    write_scenes(refs, 72, "placeA", 500)
+    one = build_index(refs, tmp_path / "one", str(base["net"]), progress=False)
+    assert not_ready(ReferenceIndex(one)) is not None and can_judge(ReferenceIndex(one))
+    spool = tmp_path / "spool"
+    with TestClient(create_app(Settings(index=one, api_keys=KEYS, ingest_dir=spool))) as c:
+        assert _post(c, png(synthetic_scene(9400)), place="placeB").status_code == 202
+    report = ingest(one, spool, seed=base["index"], progress=False)
+    assert report["judged_by"] == str(base["index"]), report
+    assert report["pending"] == 1 and report["accepted"] + sum(report["refused"].values()) == 1
+    assert ReferenceIndex(one).places.tolist().count("placeB") == report["accepted"]
