@@ -34,10 +34,10 @@ fifth gate"), so it is not the default.
 Accepted frames are added as ``ingest/<id>`` with their place and GPS position; the new version equals a
 build of its set, as every add does. A fleet whose camera is not its index's starts that camera's own index
 from its traffic: ``--seed INDEX`` names an index calibrated for the camera (``index calibrate``) whose
-statistics judge the proposals until the new index can (its own tests reach the gate's level), and the first
-accepted batch builds the new index, with the seed's network and descriptor. A retention rule
-(``--keep-per-place``, ``--keep-per-cell``) then removes the oldest ingested references beyond it, by capture
-time. A batch is undone with ``index rollback``.
+statistics judge the proposals until the new index could serve (its own tests reach the gate's level and it
+holds two places: ``can_judge_itself``), and the first accepted batch builds the new index, with the seed's
+network and descriptor. A retention rule (``--keep-per-place``, ``--keep-per-cell``) then removes the oldest
+ingested references beyond it, by capture time. A batch is undone with ``index rollback``.
 """
 
 from __future__ import annotations
