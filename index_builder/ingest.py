@@ -335,7 +335,7 @@ def ingest(index: Path, spool_dir: Path, alpha: float = DEFAULT_ALPHA, retention
 
 def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit: int | None,
             weights_dir: Path | None, threads: int | None, progress: bool,
-            seed: Path | None, tests: str = DEFAULT_GATE_TESTS) -> dict[str, Any]:  # fmt: skip
+            seed: Path | None, tests: str) -> dict[str, Any]:  # fmt: skip
     if not is_versioned(index) and seed is None:
         raise IngestError(f"{index} is not an index: build one, or give --seed INDEX to start it from the proposals")
     pending = list(spool.pending())[:limit]

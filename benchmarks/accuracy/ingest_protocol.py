@@ -141,13 +141,17 @@ def leaks(work: Path, weights: Path) -> dict[str, Any]:
         mix[k] = mix.get(k, 0) + 1
     result: dict[str, Any] = {"references": dict(sorted(mix.items())),
                               "ingested": top_k_shares(work, work / "ingested", kinds, weights)}  # fmt: skip
-    clear_only = work / "ingested-clear-only"
-    shutil.rmtree(clear_only, ignore_errors=True)
-    shutil.copytree(work / "ingested", clear_only)
-    remove_references(clear_only, references=[n for n, k in kinds.items() if k != "clear"], progress=False)
-    result["clear_only"] = {"references": len(ReferenceIndex(clear_only)),
-                            "cells": cells(clear_only, work / "data", work, weights)}  # fmt: skip
+    result["clear_only"] = _cells_without(work, weights, "clear-only", [n for n, k in kinds.items() if k != "clear"])
     return result
+
+
+def _cells_without(work: Path, weights: Path, name: str, gone: list[str]) -> dict[str, Any]:
+    """The cells of a copy of the ingested index (``ingested-<name>``) without the references ``gone``."""
+    copy = work / f"ingested-{name}"
+    shutil.rmtree(copy, ignore_errors=True)
+    shutil.copytree(work / "ingested", copy)
+    remove_references(copy, references=gone, progress=False)
+    return {"references": len(ReferenceIndex(copy)), "cells": cells(copy, work / "data", work, weights)}
 
 
 def without(work: Path, weights: Path, kinds_out: list[str]) -> dict[str, Any]:
@@ -160,12 +164,7 @@ def without(work: Path, weights: Path, kinds_out: list[str]) -> dict[str, Any]:
         gone = [n for n, k in kinds.items() if k == kind]
         if not gone:
             raise SystemExit(f"no ingested reference was proposed as {kind!r}: {sorted(set(kinds.values()))}")
-        copy = work / f"ingested-without-{kind}"
-        shutil.rmtree(copy, ignore_errors=True)
-        shutil.copytree(work / "ingested", copy)
-        remove_references(copy, references=gone, progress=False)
-        result[kind] = {"removed": len(gone), "references": len(ReferenceIndex(copy)),
-                        "cells": cells(copy, work / "data", work, weights)}  # fmt: skip
+        result[kind] = {"removed": len(gone), **_cells_without(work, weights, f"without-{kind}", gone)}
         print(kind, json.dumps(result[kind]), flush=True)
     return result
 
