@@ -9,7 +9,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.defaults import DEFAULT_DESCRIPTOR, DEFAULT_GATE_TESTS, DEFAULT_SEGMENTER, GATE_TESTS
+from app.defaults import (
+    DEFAULT_DESCRIPTOR,
+    DEFAULT_GATE_TESTS,
+    DEFAULT_SEGMENTER,
+    GATE_TESTS,
+    SHEET_COLUMNS,
+    SHEET_MAX_FRAMES,
+)
 from app.execution import DEFAULT_PRECISION, DEFAULT_PRIORS, PRECISIONS, PRIORS_BACKENDS, RUNTIMES
 
 
@@ -67,6 +74,12 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
     from index_builder import ingest
 
     return ingest.main(args)
+
+
+def _cmd_sheet(args: argparse.Namespace) -> int:
+    from index_builder import sheet
+
+    return sheet.main(args)
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
@@ -299,6 +312,17 @@ def build_parser() -> argparse.ArgumentParser:
     ing.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
     _wait(ing)
     ing.set_defaults(func=_cmd_ingest)
+    sh = isub.add_parser("sheet", help="one picture of the references a version added (look at a batch before "
+                         "serving it)")  # fmt: skip
+    sh.add_argument("--index", required=True, type=Path, help="the versioned index")
+    sh.add_argument("--version", type=int, default=None, help="the version to show (default: the current one)")
+    sh.add_argument("--out", type=Path, default=Path("sheet.png"), help="the picture to write (.png or .jpg)")
+    sh.add_argument("--all", action="store_true", help="every reference the version holds, not only those it added")
+    sh.add_argument("--columns", type=int, default=SHEET_COLUMNS, help="thumbnails per row")
+    sh.add_argument("--max", type=int, default=SHEET_MAX_FRAMES, help="the most thumbnails on one sheet")
+    sh.add_argument("--first", type=int, default=1, help="the sheet number to start from (the next page of a large "
+                    "version)")  # fmt: skip
+    sh.set_defaults(func=_cmd_sheet)
     inf = isub.add_parser("info", help="summarise an index")
     inf.add_argument("index", type=Path, help="the index folder")
     inf.add_argument("--json", action="store_true", help="machine-readable output")

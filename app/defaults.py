@@ -14,3 +14,6 @@ DEFAULT_DESCRIPTOR = "encoder-grid"
 #: measurement: joint accepted fewer clear frames and more under conditions (TABLE.md, "The fifth gate").
 GATE_TESTS = ("separate", "joint")
 DEFAULT_GATE_TESTS = "separate"
+#: ``index sheet``'s layout (index_builder/sheet.py): thumbnails per row, and the most on one sheet.
+SHEET_COLUMNS = 10
+SHEET_MAX_FRAMES = 400

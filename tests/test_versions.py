@@ -299,3 +299,46 @@ def test_index_commands_show_versions_and_roll_back(sets: dict[str, Path], tmp_p
     removed = cli("remove", "--index", str(root), "--places", "placeA")
     assert removed.returncode == 0, removed.stderr
     assert "version 3 (remove +0 -12), 84 references" in removed.stdout
+
+
+def test_a_versions_sheet_shows_exactly_the_thumbnails_it_added(sets: dict[str, Path], tmp_path: Path) -> None:
+    from PIL import Image
+
+    from index_builder.sheet import GAP_PX, LABEL_PX, version_sheet
+
+    root = _build(sets["A"], tmp_path / "idx")
+    _add(root, sets["B"])  # version 2: the four references of placeX and placeY
+    idx = ReferenceIndex(root)
+    added = [i for i, r in enumerate(idx.references) if r.place in ("placeX", "placeY")]
+    picture, named, total = version_sheet(root, columns=3)
+    assert total == 4 and [k for k, _ in named] == [1, 2, 3, 4]
+    assert [n for _, n in named] == [idx.references[i].name for i in added]
+    assert picture is not None
+    th, tw = int(idx.thumbnails.shape[1]), int(idx.thumbnails.shape[2])
+    assert picture.size == (3 * (tw + GAP_PX) + GAP_PX, 2 * (th + LABEL_PX + GAP_PX) + GAP_PX)
+    pixels = np.asarray(picture)
+    for slot, ref_id in enumerate(added):  # each cell is the stored thumbnail, byte for byte
+        x, y = GAP_PX + (slot % 3) * (tw + GAP_PX), GAP_PX + (slot // 3) * (th + LABEL_PX + GAP_PX)
+        np.testing.assert_array_equal(pixels[y : y + th, x : x + tw], idx.thumbnails[ref_id])
+    # the build is version 1: all of its 96 are new; a window of them pages on
+    _, named1, total1 = version_sheet(root, number=1, max_frames=10, first=91)
+    assert total1 == 96 and [k for k, _ in named1] == [91, 92, 93, 94, 95, 96]
+    _, every, total_all = version_sheet(root, every=True, max_frames=500)
+    assert total_all == 100 and len(every) == 100
+    with pytest.raises(StoreError, match="keeps no version 7; it keeps: 1, 2"):
+        version_sheet(root, number=7)
+
+    def cli(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "app.cli", "index", "sheet", "--index", str(root), *args],
+                              cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
+
+    done = cli("--out", str(tmp_path / "batch.jpg"))
+    assert done.returncode == 0, done.stderr
+    assert "version 2, references it added 1-4 of 4" in done.stdout and named[0][1] in done.stdout
+    with Image.open(tmp_path / "batch.jpg") as im:
+        assert im.format == "JPEG" and im.size == (4 * (tw + GAP_PX) + GAP_PX, th + LABEL_PX + 2 * GAP_PX)
+    paged = cli("--version", "1", "--max", "50", "--out", str(tmp_path / "v1.png"))
+    assert paged.returncode == 0 and "... 46 more: --first 51" in paged.stdout
+    bad = cli("--out", str(tmp_path / "batch.gif"))
+    assert bad.returncode != 0 and "--out must name a .png, .jpg, .jpeg file" in bad.stderr
+    assert not (tmp_path / "batch.gif").exists()
