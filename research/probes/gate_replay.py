@@ -1,0 +1,107 @@
+"""Replay a finished ingestion protocol run's verdicts with another frame test (TABLE.md, "The sixth gate").
+
+    python -m research.probes.gate_replay --work /tmp/simplace-ingest-gate4 [--out gate-replay.json]
+
+Every verdict of the run's spool records the proposal's three p-values and its nine frame statistics, which the
+gate computes before it decides. The replay keeps the network's tests and the recorded duplicate verdicts, and
+takes the frame test again from the recorded statistics against the judge's null (the seed's reference
+thumbnails through the band's window, as the run judged both batches): ``mahalanobis`` (the run's own test:
+a check that the replay reproduces the run) and ``max`` (``app.core.photometry.fit_max_null``). Prints and
+writes, per kind of frame, what each accepts and refuses. A frame the run refused for its look and the variant
+passes was never measured for duplicates; it is counted apart (``accepted_unchecked``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.core.geometry import aspect_window
+from app.core.photometry import STATISTICS, fit_max_null, fit_null, frame_statistics
+from app.spool import Spool
+from app.store.reader import ReferenceIndex
+from benchmarks.accuracy.ingest_protocol import BAND, DRIVES, proposals
+
+VARIANTS = ("mahalanobis", "max")
+
+
+def null_statistics(seed: Path) -> np.ndarray:
+    """The seed's reference thumbnails' statistics through the band's window (the run's frame-test null)."""
+    idx = ReferenceIndex(seed, verify=False)
+    thumbs = idx.thumbnails
+    if thumbs is None or idx.camera_thumbnails() is not None:
+        raise SystemExit(f"{seed}: the replay needs a seed judging by its references' thumbnails")
+    rows, cols = aspect_window((int(thumbs.shape[1]), int(thumbs.shape[2])), idx.reference_aspect, BAND)
+    return np.stack([frame_statistics(np.asarray(t[rows, cols])) for t in thumbs])
+
+
+def replay(work: Path) -> dict[str, Any]:
+    spool = Spool(work / "spool")
+    kind_of = {hashlib.sha256(body).hexdigest(): kind for d in DRIVES for kind, _, body in proposals(work / "data", d)}
+    ref = null_statistics(work / "seed")
+    nulls = {"mahalanobis": fit_null(ref), "max": fit_max_null(ref)}
+    counts: dict[str, dict[str, dict[str, int]]] = {"run": {}, **{v: {} for v in VARIANTS}}
+    mismatched = 0
+    for p in spool.proposals():
+        v = spool.verdict(p.id)
+        if v is None:
+            continue
+        kind = kind_of.get(p.sha256, "unknown")
+        recorded = "accepted" if v["status"] == "accepted" else str(v["reason"])
+        _count(counts["run"], kind, recorded)
+        d = v.get("details", {})
+        if "p_coverage" not in d or d.get("tests") != "separate":  # decided before the tests: unchanged
+            for name in VARIANTS:
+                _count(counts[name], kind, recorded)
+            continue
+        stats = np.array([d["frame"][s] for s in STATISTICS])
+        level = float(d["level"])
+        for name in VARIANTS:
+            p_frame = nulls[name].p_value(stats)
+            if name == "mahalanobis" and (p_frame < level) != (float(d["p_frame"]) < level):
+                mismatched += 1
+            if min(float(d["p_coverage"]), float(d["p_confidence"])) < level:
+                out = "network_fails"
+            elif p_frame < level:
+                out = "conditions"
+            elif recorded in ("accepted", "duplicate"):
+                out = recorded
+            else:  # the run refused it for its look: its duplicate test never ran
+                out = "accepted_unchecked"
+            _count(counts[name], kind, out)
+    return {"work": str(work), "replay_disagrees_with_run": mismatched, "counts": counts}
+
+
+def _count(table: dict[str, dict[str, int]], kind: str, outcome: str) -> None:
+    row = table.setdefault(kind, {})
+    row[outcome] = row.get(outcome, 0) + 1
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, required=True, help="a finished ingest_protocol run's folder")
+    ap.add_argument("--out", default="gate-replay.json", help="the results file's name, in --work")
+    args = ap.parse_args()
+    found = replay(args.work)
+    (args.work / args.out).write_text(json.dumps(found, indent=2))
+    print(f"replayed frame test disagrees with the run on {found['replay_disagrees_with_run']} verdicts")
+    run = found["counts"]["run"]
+    print(f"{'kind':<22} {'proposed':>8} " + " ".join(f"{n + ' accepted':>22}" for n in ("run", *VARIANTS)))
+    for kind in sorted(run, key=lambda k: (k != "clear", k)):
+        total = sum(run[kind].values())
+        cells = []
+        for name in ("run", *VARIANTS):
+            row = found["counts"][name].get(kind, {})
+            took = row.get("accepted", 0)
+            extra = row.get("accepted_unchecked", 0)
+            cells.append(f"{took} (+{extra} unchecked)" if extra else f"{took}")
+        print(f"{kind:<22} {total:>8} " + " ".join(f"{c:>22}" for c in cells))
+
+
+if __name__ == "__main__":
+    main()
