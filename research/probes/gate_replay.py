@@ -40,26 +40,38 @@ def null_statistics(seed: Path) -> np.ndarray:
     return np.stack([frame_statistics(np.asarray(t[rows, cols])) for t in thumbs])
 
 
+def kinds(work: Path) -> dict[str, str]:
+    """A proposal's sha256 -> its kind (clear, or its condition), by rendering the protocol's proposals again;
+    kept in <work>/proposal-kinds.json (the rendering takes minutes)."""
+    cache = work / "proposal-kinds.json"
+    if cache.is_file():
+        return dict(json.loads(cache.read_text()))
+    found = {hashlib.sha256(body).hexdigest(): kind for d in DRIVES for kind, _, body in proposals(work / "data", d)}
+    cache.write_text(json.dumps(found))
+    return found
+
+
 def replay(work: Path) -> dict[str, Any]:
     spool = Spool(work / "spool")
-    kind_of = {hashlib.sha256(body).hexdigest(): kind for d in DRIVES for kind, _, body in proposals(work / "data", d)}
+    kind_of = kinds(work)
     ref = null_statistics(work / "seed")
     nulls = {"mahalanobis": fit_null(ref), "max": fit_max_null(ref)}
     counts: dict[str, dict[str, dict[str, int]]] = {"run": {}, **{v: {} for v in VARIANTS}}
-    mismatched = 0
-    for p in spool.proposals():
-        v = spool.verdict(p.id)
-        if v is None:
+    mismatched = replayed = 0
+    for f in sorted(spool.proposals.glob("*.json")):
+        p, v = spool.proposal(f.stem), spool.verdict(f.stem)
+        if p is None or v is None:
             continue
         kind = kind_of.get(p.sha256, "unknown")
         recorded = "accepted" if v["status"] == "accepted" else str(v["reason"])
         _count(counts["run"], kind, recorded)
         d = v.get("details", {})
-        if "p_coverage" not in d or d.get("tests") != "separate":  # decided before the tests: unchanged
+        if "frame" not in d or d.get("tests", "separate") != "separate":  # decided before the tests: unchanged
             for name in VARIANTS:
                 _count(counts[name], kind, recorded)
             continue
         stats = np.array([d["frame"][s] for s in STATISTICS])
+        replayed += 1
         level = float(d["level"])
         for name in VARIANTS:
             p_frame = nulls[name].p_value(stats)
@@ -74,7 +86,7 @@ def replay(work: Path) -> dict[str, Any]:
             else:  # the run refused it for its look: its duplicate test never ran
                 out = "accepted_unchecked"
             _count(counts[name], kind, out)
-    return {"work": str(work), "replay_disagrees_with_run": mismatched, "counts": counts}
+    return {"work": str(work), "replayed": replayed, "replay_disagrees_with_run": mismatched, "counts": counts}
 
 
 def _count(table: dict[str, dict[str, int]], kind: str, outcome: str) -> None:
@@ -89,7 +101,8 @@ def main() -> None:
     args = ap.parse_args()
     found = replay(args.work)
     (args.work / args.out).write_text(json.dumps(found, indent=2))
-    print(f"replayed frame test disagrees with the run on {found['replay_disagrees_with_run']} verdicts")
+    print(f"{found['replayed']} verdicts replayed; the fourth gate's own frame test, replayed, disagrees with the run "
+          f"on {found['replay_disagrees_with_run']}")
     run = found["counts"]["run"]
     print(f"{'kind':<22} {'proposed':>8} " + " ".join(f"{n + ' accepted':>22}" for n in ("run", *VARIANTS)))
     for kind in sorted(run, key=lambda k: (k != "clear", k)):
