@@ -43,6 +43,44 @@ def explore(work: Path, assets: Path) -> Path:
     return work / "explore"
 
 
+@pytest.fixture(scope="module")
+def gate_work(work: Path, assets: Path) -> Path:
+    """A finished ingestion run in small, as gate_replay reads one: a geometry-calibrated copy of the small index
+    as the seed, four band frames (two clear, two at night) judged by `index ingest`, and their kinds."""
+    import hashlib
+    import io
+    import json
+    import shutil
+
+    from PIL import Image
+
+    from app.evaluation.cameras import query_frame
+    from app.spool import Spool
+    from benchmarks.accuracy.ingest_protocol import BAND, CAMERA
+    from index_builder.calibrate import calibrate_geometry
+    from index_builder.ingest import ingest
+
+    g = work / "gate-replay"
+    if (g / "proposal-kinds.json").is_file():
+        return g
+    shutil.copytree(work / f"index-{NET}-thumbnail", g / "seed")
+    calibrate_geometry(g / "seed", BAND, "wide stand-in", progress=False)
+    spool, kinds = Spool(g / "spool").ensure(), {}
+    refs = sorted((work / "data" / "refs").iterdir())[:2]
+    for f in refs:
+        for kind in ("clear", "night"):
+            img = query_frame(f, work / "data" / "refs_labels" / f.name, f.name, CAMERA, "none" if kind == "clear"
+                              else kind, 3, 0)[0]  # fmt: skip
+            buf = io.BytesIO()
+            Image.fromarray(img).save(buf, "PNG")
+            body = buf.getvalue()
+            spool.propose(body, "PNG", img.shape[:2], "smoke", "2026-12-01T09:00:00+00:00", "elsewhere", None, CAMERA)
+            kinds[hashlib.sha256(body).hexdigest()] = kind
+    ingest(g / "ingested", g / "spool", weights_dir=assets / "weights", seed=g / "seed", progress=False)
+    (g / "proposal-kinds.json").write_text(json.dumps(kinds))
+    return g
+
+
 def _args(name: str, work: Path, assets: Path, explore: Path) -> list[str | Path]:
     w, a, e, idx = ["--work", work], ["--assets", assets], ["--explore", explore], work / f"index-{NET}-thumbnail"
     # fmt: off
@@ -58,6 +96,7 @@ def _args(name: str, work: Path, assets: Path, explore: Path) -> list[str | Path
         "drive_shift": [*w, *a, "--explore", f"main={explore}", "--networks", NET],
         "flip": [*w, *a, "--network", NET, "--limit", "6"],  # two forwards a frame: 6 references, 6 queries a column
         "frame_probes": [*w, *a, "--probe", "weights", "--cells", f"main/{NET}/clean_day"],
+        "gate_replay": ["--work", work / "gate-replay"],
         "gentle_fusion": [*w, *a, "--network", NET],
         "held_out_cells": ["--tag", "smoke", "--results", work / "results", *w, "--against", "smoke"],
         "layout": [*w, *a, "--network", NET],
@@ -78,13 +117,13 @@ SCRIPTS = sorted(p.stem for p in (REPO / "research" / "probes").glob("*.py") if 
 def test_every_script_has_a_smoke_run() -> None:
     """A new script comes with its arguments here (explore_evidence runs as the fixture)."""
     names = {"agreement", "confidence_calibration", "confidence_floor", "confidence_rules", "default_paths",
-             "diverse_template", "domain_signals", "drive_shift", "flip", "frame_probes", "gentle_fusion",
-             "held_out_cells", "layout", "partial_failure", "partition_tests", "road_coverage", "score_rules",
-             "sky_stage", "template_alignment", "window_retrieval"}  # fmt: skip
+             "diverse_template", "domain_signals", "drive_shift", "flip", "frame_probes", "gate_replay",
+             "gentle_fusion", "held_out_cells", "layout", "partial_failure", "partition_tests", "road_coverage",
+             "score_rules", "sky_stage", "template_alignment", "window_retrieval"}  # fmt: skip
     assert set(SCRIPTS) == names | {"explore_evidence"}
 
 
 @pytest.mark.parametrize("name", [s for s in SCRIPTS if s != "explore_evidence"])
-def test_the_script_runs(name: str, work: Path, assets: Path, explore: Path) -> None:
+def test_the_script_runs(name: str, work: Path, assets: Path, explore: Path, gate_work: Path) -> None:
     out = _run(f"research.probes.{name}", *_args(name, work, assets, explore))
     assert out.strip(), f"{name} printed nothing"

@@ -2,13 +2,13 @@
 
     python -m research.probes.gate_replay --work /tmp/simplace-ingest-gate4 [--out gate-replay.json]
 
-Every verdict of the run's spool records the proposal's three p-values and its nine frame statistics, which the
-gate computes before it decides. The replay keeps the network's tests and the recorded duplicate verdicts, and
-takes the frame test again from the recorded statistics against the judge's null (the seed's reference
-thumbnails through the band's window, as the run judged both batches): ``mahalanobis`` (the run's own test:
-a check that the replay reproduces the run) and ``max`` (``app.core.photometry.fit_max_null``). Prints and
-writes, per kind of frame, what each accepts and refuses. A frame the run refused for its look and the variant
-passes was never measured for duplicates; it is counted apart (``accepted_unchecked``).
+Every verdict the network's tests let through records the proposal's three p-values and its nine frame
+statistics. The replay keeps the network's tests and the recorded duplicate verdicts, and takes the frame test
+again from the recorded statistics against the judge's null (the seed's reference thumbnails through the band's
+window, as the run judged both batches): ``mahalanobis`` (the run's own test: a check that the replay
+reproduces the run) and ``max`` (``fit_max_null``: the frame's largest standardised deviation in any one
+statistic). Prints and writes, per kind of frame, what each accepts and refuses. A frame the run refused for its
+look and the variant passes was never measured for duplicates; it is counted apart (``accepted_unchecked``).
 """
 
 from __future__ import annotations
@@ -16,18 +16,63 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from app.core.calibrated import p_value
+from app.core.checks import CoreInputError
 from app.core.geometry import aspect_window
-from app.core.photometry import STATISTICS, fit_max_null, fit_null, frame_statistics
+from app.core.photometry import STATISTICS, PhotometryNull, fit_null, frame_statistics
 from app.spool import Spool
 from app.store.reader import ReferenceIndex
 from benchmarks.accuracy.ingest_protocol import BAND, DRIVES, proposals
 
 VARIANTS = ("mahalanobis", "max")
+
+
+def max_deviation_scores(stats: NDArray[np.floating]) -> NDArray[np.float64]:
+    """(N,) each reference's largest standardised deviation in any one statistic from the other references
+    (leave one out: their mean and standard deviation without it)."""
+    s = np.asarray(stats, dtype=np.float64)
+    n = s.shape[0] if s.ndim == 2 else 0
+    if s.ndim != 2 or n < 4:
+        raise CoreInputError(f"need (N, d) statistics with N >= 4, got shape {s.shape}")
+    total, squares = s.sum(axis=0), (s * s).sum(axis=0)
+    mean_i = (total[None] - s) / (n - 1)
+    var_i = np.maximum((squares[None] - s * s - (n - 1) * mean_i * mean_i) / (n - 2), 0.0)
+    scale = np.sqrt(var_i + 1e-9 * var_i + 1e-18)  # the same numerical guard as ``_guarded_inverse``
+    scores: NDArray[np.float64] = (np.abs(s - mean_i) / scale).max(axis=1)
+    return scores
+
+
+@dataclass(frozen=True)
+class MaxDeviationNull:
+    """The frame test as a test of its largest single deviation: the frame's greatest standardised distance from
+    the references in any one statistic, against each reference's own (leave one out). Each statistic is one
+    condition's trace, so a condition moves one or two of them a long way; a quadratic distance over all nine
+    spreads that over the seven it leaves alone."""
+
+    mean: NDArray[np.float64]
+    scale: NDArray[np.float64]
+    scores: NDArray[np.float64]  # ``max_deviation_scores``
+
+    def p_value(self, stats: NDArray[np.floating]) -> float:
+        x = np.asarray(stats, dtype=np.float64)
+        if x.shape != self.mean.shape:
+            raise CoreInputError(f"need {self.mean.shape} statistics against the references', got {x.shape}")
+        return p_value(float(np.max(np.abs(x - self.mean) / self.scale)), self.scores)
+
+
+def fit_max_null(reference_stats: NDArray[np.floating]) -> MaxDeviationNull:
+    """The largest-deviation frame test's null from (N, d) reference statistics."""
+    ref = np.asarray(reference_stats, dtype=np.float64)
+    scores = max_deviation_scores(ref)  # checks the shape
+    var = ref.var(axis=0, ddof=1)
+    return MaxDeviationNull(ref.mean(axis=0), np.sqrt(var + 1e-9 * var + 1e-18), scores)
 
 
 def null_statistics(seed: Path) -> np.ndarray:
@@ -55,7 +100,7 @@ def replay(work: Path) -> dict[str, Any]:
     spool = Spool(work / "spool")
     kind_of = kinds(work)
     ref = null_statistics(work / "seed")
-    nulls = {"mahalanobis": fit_null(ref), "max": fit_max_null(ref)}
+    nulls: dict[str, PhotometryNull | MaxDeviationNull] = {"mahalanobis": fit_null(ref), "max": fit_max_null(ref)}
     counts: dict[str, dict[str, dict[str, int]]] = {"run": {}, **{v: {} for v in VARIANTS}}
     mismatched = replayed = 0
     for f in sorted(spool.proposals.glob("*.json")):
@@ -101,8 +146,10 @@ def main() -> None:
     args = ap.parse_args()
     found = replay(args.work)
     (args.work / args.out).write_text(json.dumps(found, indent=2))
-    print(f"{found['replayed']} verdicts replayed; the fourth gate's own frame test, replayed, disagrees with the run "
-          f"on {found['replay_disagrees_with_run']}")
+    print(
+        f"{found['replayed']} verdicts replayed; the fourth gate's own frame test, replayed, disagrees with the run "
+        f"on {found['replay_disagrees_with_run']}"
+    )
     run = found["counts"]["run"]
     print(f"{'kind':<22} {'proposed':>8} " + " ".join(f"{n + ' accepted':>22}" for n in ("run", *VARIANTS)))
     for kind in sorted(run, key=lambda k: (k != "clear", k)):
