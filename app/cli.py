@@ -11,8 +11,10 @@ from typing import Any
 
 from app.defaults import (
     DEFAULT_DESCRIPTOR,
+    DEFAULT_GATE_FRAME_TESTS,
     DEFAULT_GATE_TESTS,
     DEFAULT_SEGMENTER,
+    GATE_FRAME_TESTS,
     GATE_TESTS,
     SHEET_COLUMNS,
     SHEET_MAX_FRAMES,
@@ -299,6 +301,10 @@ def build_parser() -> argparse.ArgumentParser:
     ing.add_argument("--tests", choices=GATE_TESTS, default=DEFAULT_GATE_TESTS,
                      help="separate: each of the three tests at alpha/3; joint: the three as one conformal Fisher "
                      "test where the null's frames carry all three (measured worse: benchmarks/accuracy/"
+                     "TABLE.md)")  # fmt: skip
+    ing.add_argument("--frame-tests", choices=GATE_FRAME_TESTS, default=DEFAULT_GATE_FRAME_TESTS,
+                     help="quadratic: the frame's look as one test (its nine statistics' Mahalanobis distance); "
+                     "both: that and their largest single deviation, four tests in all (benchmarks/accuracy/"
                      "TABLE.md)")  # fmt: skip
     ing.add_argument("--keep-per-place", type=int, default=0, help="ingested references kept per place, newest "
                      "first (0: all)")  # fmt: skip

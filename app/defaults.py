@@ -14,6 +14,11 @@ DEFAULT_DESCRIPTOR = "encoder-grid"
 #: measurement: joint accepted fewer clear frames and more under conditions (TABLE.md, "The fifth gate").
 GATE_TESTS = ("separate", "joint")
 DEFAULT_GATE_TESTS = "separate"
+#: The gate's test of the frame's look: ``quadratic``, the nine statistics' Mahalanobis distance (against a change
+#: spread over them); ``both``, that and their largest single standardised deviation (against a change of one),
+#: four tests in all (TABLE.md, "The sixth gate").
+GATE_FRAME_TESTS = ("quadratic", "both")
+DEFAULT_GATE_FRAME_TESTS = "quadratic"
 #: ``index sheet``'s layout (index_builder/sheet.py): thumbnails per row, and the most on one sheet.
 SHEET_COLUMNS = 10
 SHEET_MAX_FRAMES = 400

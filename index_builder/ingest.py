@@ -63,8 +63,8 @@ from app import imaging
 from app.core.calibrated import DEFAULT_ALPHA, can_reach, confidence_p_value
 from app.core.combination import joint_p_value, own_p_values
 from app.core.geometry import aspect_window, same_geometry
-from app.core.photometry import STATISTICS, PhotometryNull, fit_null, frame_statistics
-from app.defaults import DEFAULT_GATE_TESTS, GATE_TESTS
+from app.core.photometry import STATISTICS, MaxDeviationNull, PhotometryNull, fit_max_null, fit_null, frame_statistics
+from app.defaults import DEFAULT_GATE_FRAME_TESTS, DEFAULT_GATE_TESTS, GATE_FRAME_TESTS, GATE_TESTS
 from app.engine import DEFAULT_K, DEFAULT_L, Engine
 from app.errors import UserError
 from app.progress import Progress
@@ -96,8 +96,16 @@ class Retention:
     cell_m: float = 100.0
 
 
-#: The gate's tests (coverage, confidence, the frame's photometry), each at ``alpha / TESTS`` where taken apart.
+#: The gate's tests (coverage, confidence, the frame's photometry), each at ``alpha / TESTS`` where taken apart;
+#: with ``frame_tests="both"`` the frame's look is two tests, and there are ``TESTS + 1``.
 TESTS = 3
+
+
+def tests_of(frame_tests: str = DEFAULT_GATE_FRAME_TESTS) -> int:
+    """How many tests the gate takes with ``frame_tests`` (``GATE_FRAME_TESTS``)."""
+    return TESTS + (frame_tests == "both")
+
+
 #: The next exposure of a standing camera, against which a duplicate is measured: moved by this many pixels
 #: and saved again as a JPEG of this quality (the common encoders' default).
 RECAPTURE_SHIFT_PX = 1
@@ -114,15 +122,18 @@ class Gate:
     alpha: float = DEFAULT_ALPHA
     target: ReferenceIndex | None = None
     tests: str = DEFAULT_GATE_TESTS
+    frame_tests: str = DEFAULT_GATE_FRAME_TESTS
 
     def __post_init__(self) -> None:
         if self.tests not in GATE_TESTS:
             raise IngestError(f"tests must be one of {', '.join(GATE_TESTS)}, got {self.tests!r}")
-        idx = self.engine.index
-        if not can_judge(idx, self.alpha):
+        if self.frame_tests not in GATE_FRAME_TESTS:
+            raise IngestError(f"frame tests must be one of {', '.join(GATE_FRAME_TESTS)}, got {self.frame_tests!r}")
+        idx, n = self.engine.index, tests_of(self.frame_tests)
+        if not can_judge(idx, self.alpha, self.frame_tests):
             raise IngestError(
                 f"{idx.root} has {judge_size(idx)} calibration values and thumbnails; the gate tests at "
-                f"{self.alpha / TESTS:g} and needs at least {math.ceil(TESTS / self.alpha)}: grow the index by "
+                f"{self.alpha / n:g} and needs at least {math.ceil(n / self.alpha)}: grow the index by "
                 "hand, or judge by another index (--seed)"
             )
         if idx.thumbnails is None:
@@ -132,8 +143,9 @@ class Gate:
             raise IngestError(f"{self.target.root} keeps no thumbnails (built with --no-thumbnails), against which "
                               "the gate finds duplicates: rebuild it with them")  # fmt: skip
         self.known = set() if self.target is None else {r.sha256 for r in self.target.references if r.sha256}
-        # by frame size: the thumbnail shape, the null, and what it was made of ("camera frames", "references")
-        self._photometry: dict[tuple[int, int], tuple[tuple[int, int], PhotometryNull, str]] = {}
+        # by frame size: the thumbnail shape, the nulls (quadratic, largest deviation), and what they were made of
+        # ("camera frames", "references")
+        self._photometry: dict[tuple[int, int], tuple[tuple[int, int], FrameNulls, str]] = {}
         self._joint: dict[tuple[int, int], NDArray[np.float64] | None] = {}
         self._deviations: tuple[NDArray[np.float64], str] | None = None
         self._measured = False  # the null frames' deviations: the store keeps them sorted, not by frame
@@ -141,27 +153,30 @@ class Gate:
     @property
     def level(self) -> float:
         """The level of each test taken apart."""
-        return self.alpha / TESTS
+        return self.alpha / tests_of(self.frame_tests)
 
     def joint_null(self, size: tuple[int, int]) -> NDArray[np.float64] | None:
-        """(n, 3) each null frame's coverage, confidence and frame p-values against the other frames, for a
-        proposal of ``size`` (None: the tests are taken apart, by choice or because the frame test's null is
-        not made of the frames the network's tests' are)."""
+        """(n, 3) each null frame's coverage, confidence and frame p-values against the other frames (n, 4 with
+        both frame tests), for a proposal of ``size`` (None: the tests are taken apart, by choice or because the
+        frame test's null is not made of the frames the network's tests' are)."""
         if self.tests != "joint":
             return None
         if size not in self._joint:
             idx = self.engine.index
-            _, null, source = self._frame_null(size)
+            _, nulls, source = self._frame_null(size)
             if not self._measured:
                 self._deviations, self._measured = null_frame_deviations(idx), True
             self._joint[size] = None
             if self._deviations is not None:
                 dev, of = self._deviations
                 # one frame per row: the frame test's null must be made of the frames the network's tests' is
-                if (of == source and dev.size == idx.confidence.size == null.scores.size
+                if (of == source and dev.size == idx.confidence.size == nulls.quadratic.scores.size
                         and np.allclose(np.sort(dev), idx.calibration, rtol=0, atol=1e-9)):  # fmt: skip
+                    frame = [own_p_values(nulls.quadratic.scores, "upper")]
+                    if nulls.largest is not None:
+                        frame.append(own_p_values(nulls.largest.scores, "upper"))
                     self._joint[size] = np.stack([own_p_values(dev, "upper"), own_p_values(idx.confidence, "lower"),
-                                                  own_p_values(null.scores, "upper")], axis=1)  # fmt: skip
+                                                  *frame], axis=1)  # fmt: skip
         return self._joint[size]
 
     def judge(self, p: Proposal, data: bytes, accepted: Sequence[NDArray[np.float32]] = ()) -> dict[str, Any]:
@@ -186,18 +201,24 @@ class Gate:
         stats, p_frame, frame_null = self.frame_test(img)
         frame = {name: round(float(v), 4) for name, v in zip(STATISTICS, stats, strict=True)}
         details: dict[str, Any] = {"p_coverage": round(p_cov, 6), "p_confidence": round(p_conf, 6),
-                                   "p_frame": round(p_frame, 6), "frame_null": frame_null, "frame": frame}  # fmt: skip
+                                   "p_frame": round(p_frame, 6), "frame_null": frame_null, "frame": frame,
+                                   "frame_tests": self.frame_tests}  # fmt: skip
+        p_frames = [p_frame]
+        largest = self._frame_null(size)[1].largest
+        if largest is not None:  # the frame's look as two tests: its largest single deviation too
+            p_frames.append(largest.p_value(stats))
+            details["p_frame_largest"] = round(p_frames[1], 6)
         joint = self.joint_null(size)
         if joint is not None:  # one test: its reason is the test that is most unusual
-            p_joint = joint_p_value([p_cov, p_conf, p_frame], joint)
+            p_joint = joint_p_value([p_cov, p_conf, *p_frames], joint)
             details.update(tests="joint", p_joint=round(p_joint, 6), level=round(self.alpha, 6))
             if p_joint < self.alpha:
-                return refused("network_fails" if min(p_cov, p_conf) <= p_frame else "conditions", details)
+                return refused("network_fails" if min(p_cov, p_conf) <= min(p_frames) else "conditions", details)
         else:
             details.update(tests="separate", level=round(self.level, 6))
             if min(p_cov, p_conf) < self.level:
                 return refused("network_fails", details)
-            if p_frame < self.level:
+            if min(p_frames) < self.level:
                 return refused("conditions", details)
         small = self._small(img)
         nearest = self._nearest(small, p, accepted)
@@ -223,25 +244,29 @@ class Gate:
         colour are theirs; the geometry test has matched the frame to them), else against the references'
         thumbnails seen through the frame's window (the whole thumbnail for the references' geometry). Returns
         the statistics, the p-value and what the null was made of ("camera frames" or "references")."""
-        shape, null, source = self._frame_null((int(img.shape[0]), int(img.shape[1])))
+        shape, nulls, source = self._frame_null((int(img.shape[0]), int(img.shape[1])))
         stats = frame_statistics(thumbnail(img, shape))
-        return stats, null.p_value(stats), source
+        return stats, nulls.quadratic.p_value(stats), source
 
-    def _frame_null(self, size: tuple[int, int]) -> tuple[tuple[int, int], PhotometryNull, str]:
-        """The frame test's null for a proposal of ``size``: (thumbnail shape, null, what it is made of)."""
+    def _frame_null(self, size: tuple[int, int]) -> tuple[tuple[int, int], FrameNulls, str]:
+        """The frame tests' nulls for a proposal of ``size``: (thumbnail shape, nulls, what they are made of)."""
         idx = self.engine.index
         if size not in self._photometry:
             own = idx.camera_thumbnails()
             if own is not None and self.engine.tests_speak_for(size):
                 ref = np.stack([frame_statistics(t) for t in own])
-                self._photometry[size] = ((int(own.shape[1]), int(own.shape[2])), fit_null(ref), "camera frames")
+                self._photometry[size] = ((int(own.shape[1]), int(own.shape[2])), self._fit(ref), "camera frames")
             else:
                 thumbs = idx.thumbnails
                 assert thumbs is not None
                 rows, cols = aspect_window((int(thumbs.shape[1]), int(thumbs.shape[2])), idx.reference_aspect, size)
                 ref = np.stack([frame_statistics(np.asarray(t[rows, cols])) for t in thumbs])
-                self._photometry[size] = ((rows.stop - rows.start, cols.stop - cols.start), fit_null(ref), "references")
+                shape = (rows.stop - rows.start, cols.stop - cols.start)
+                self._photometry[size] = (shape, self._fit(ref), "references")
         return self._photometry[size]
+
+    def _fit(self, ref: NDArray[np.float64]) -> FrameNulls:
+        return FrameNulls(fit_null(ref), fit_max_null(ref) if self.frame_tests == "both" else None)
 
     def _nearest(self, small: NDArray[np.float32], p: Proposal,
                  accepted: Sequence[NDArray[np.float32]]) -> float | None:  # fmt: skip
@@ -281,21 +306,30 @@ def recaptured(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
     return imaging.decode(buf.getvalue())
 
 
+@dataclass(frozen=True)
+class FrameNulls:
+    """The frame tests' nulls: the quadratic one always, the largest deviation's where the gate takes both."""
+
+    quadratic: PhotometryNull
+    largest: MaxDeviationNull | None
+
+
 def judge_size(idx: ReferenceIndex) -> int:
     """The fewest values any of the gate's tests has: calibration, confidences, thumbnails."""
     thumbs = 0 if idx.thumbnails is None else len(idx.thumbnails)
     return min(idx.calibration.size, idx.confidence.size, thumbs)
 
 
-def can_judge(idx: ReferenceIndex, alpha: float = DEFAULT_ALPHA) -> bool:
-    """Whether an index's tests can reach the gate's level (``alpha / TESTS``) with the values it keeps."""
-    return can_reach(judge_size(idx), alpha / TESTS)
+def can_judge(idx: ReferenceIndex, alpha: float = DEFAULT_ALPHA, frame_tests: str = DEFAULT_GATE_FRAME_TESTS) -> bool:
+    """Whether an index's tests can reach the gate's level (``alpha`` over its tests) with the values it keeps."""
+    return can_reach(judge_size(idx), alpha / tests_of(frame_tests))
 
 
-def can_judge_itself(idx: ReferenceIndex, alpha: float = DEFAULT_ALPHA) -> bool:
+def can_judge_itself(idx: ReferenceIndex, alpha: float = DEFAULT_ALPHA,
+                     frame_tests: str = DEFAULT_GATE_FRAME_TESTS) -> bool:  # fmt: skip
     """Whether an index grown from a seed judges its own proposals: its tests reach the gate's level, and it is
     ready to serve (``not_ready``). Until then the seed judges."""
-    return can_judge(idx, alpha) and not_ready(idx, alpha) is None
+    return can_judge(idx, alpha, frame_tests) and not_ready(idx, alpha) is None
 
 
 def of_its_geometry(idx: ReferenceIndex, size: tuple[int, int]) -> bool:
@@ -321,21 +355,22 @@ def not_ready(idx: ReferenceIndex, alpha: float = DEFAULT_ALPHA) -> str | None:
 
 def ingest(index: Path, spool_dir: Path, alpha: float = DEFAULT_ALPHA, retention: Retention = Retention(),
            limit: int | None = None, weights_dir: Path | None = None, threads: int | None = None, wait_s: float = 0.0,
-           progress: bool = True, seed: Path | None = None,
-           tests: str = DEFAULT_GATE_TESTS) -> dict[str, Any]:  # fmt: skip
+           progress: bool = True, seed: Path | None = None, tests: str = DEFAULT_GATE_TESTS,
+           frame_tests: str = DEFAULT_GATE_FRAME_TESTS) -> dict[str, Any]:  # fmt: skip
     """Judge the pending proposals and add the accepted ones, all under ``index``'s writer lock; returns what
     was decided. A run stopped part-way is finished by the next (added frames are found in the index).
 
     ``seed``: the index whose statistics judge while ``index`` cannot (it does not exist yet, or its tests do
     not reach the gate's level); the first accepted batch then builds ``index``. ``tests``: how the gate takes
-    its three tests (``GATE_TESTS``)."""
+    its tests (``GATE_TESTS``); ``frame_tests``: which tests of the frame's look it takes (``GATE_FRAME_TESTS``)."""
     with writer_lock(index, "ingest", wait_s):
-        return _ingest(index, Spool(spool_dir), alpha, retention, limit, weights_dir, threads, progress, seed, tests)
+        return _ingest(index, Spool(spool_dir), alpha, retention, limit, weights_dir, threads, progress, seed, tests,
+                       frame_tests)  # fmt: skip
 
 
 def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit: int | None,
             weights_dir: Path | None, threads: int | None, progress: bool,
-            seed: Path | None, tests: str) -> dict[str, Any]:  # fmt: skip
+            seed: Path | None, tests: str, frame_tests: str) -> dict[str, Any]:  # fmt: skip
     if not is_versioned(index) and seed is None:
         raise IngestError(f"{index} is not an index: build one, or give --seed INDEX to start it from the proposals")
     pending = list(spool.pending())[:limit]
@@ -346,13 +381,13 @@ def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit
     target = ReferenceIndex(index) if is_versioned(index) else None
     # the index judges its own proposals once it could serve: its tests reach the gate's level and it holds two
     # places (a one-place index's nulls are measured against its own drive, too tight for any newcomer's)
-    judge_by = index if target is not None and (seed is None or can_judge_itself(target, alpha)) else seed
+    judge_by = index if target is not None and (seed is None or can_judge_itself(target, alpha, frame_tests)) else seed
     assert judge_by is not None
     eng = Engine.from_index(judge_by, weights_dir, threads)
     report["judged_by"] = str(judge_by)
     # a run stopped after its add and before its verdicts: those proposals are in the index already
     present = {r.name.removeprefix(PREFIX): r for r in target.references if r.name.startswith(PREFIX)} if target else {}
-    gate = Gate(eng, alpha, target, tests)
+    gate = Gate(eng, alpha, target, tests, frame_tests)
     verdicts: dict[str, dict[str, Any]] = {}
     accepted: list[Proposal] = []
     kept: list[NDArray[np.float32]] = []
@@ -465,7 +500,7 @@ def main(args: argparse.Namespace) -> int:
     retention = Retention(args.keep_per_place, args.keep_per_cell, args.cell_m)
     while True:
         report = ingest(args.index, args.spool, args.alpha, retention, args.max, args.weights_dir, args.threads,
-                        args.wait, seed=args.seed, tests=args.tests)  # fmt: skip
+                        args.wait, seed=args.seed, tests=args.tests, frame_tests=args.frame_tests)  # fmt: skip
         refusals = ", ".join(f"{n} {r}" for r, n in sorted(report["refused"].items())) or "none"
         if report["pending"] or not args.every:
             retired_note = f", {report['removed']} older ingested references retired" if report["removed"] else ""

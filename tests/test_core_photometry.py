@@ -9,7 +9,15 @@ import pytest
 from PIL import Image, ImageFilter
 
 from app.core.checks import CoreInputError
-from app.core.photometry import STATISTICS, frame_p_value, frame_statistics, reference_scores
+from app.core.photometry import (
+    STATISTICS,
+    fit_max_null,
+    fit_null,
+    frame_p_value,
+    frame_statistics,
+    max_deviation_scores,
+    reference_scores,
+)
 from tests.helpers import synthetic_scene
 
 
@@ -73,10 +81,34 @@ def test_the_p_value_refuses_exchangeable_frames_at_its_level_and_a_far_one_at_t
     assert frame_p_value(ref.mean(axis=0), ref) > 0.9
 
 
+def test_the_largest_deviation_is_leave_one_out_and_sees_what_the_quadratic_distance_spreads() -> None:
+    rng = np.random.default_rng(3)
+    ref = rng.normal(size=(400, 9)) * [1.0, 1.0, 2.0, 0.5, 1.0, 1.0, 1.0, 1.0, 3.0]
+    ref[:, 1] = ref[:, 0] + 0.1 * rng.normal(size=400)  # two statistics one trace moves together (luma, dark channel)
+    scores = max_deviation_scores(ref)
+    for i in (0, 9, 399):
+        others = np.delete(ref, i, axis=0)
+        assert scores[i] == pytest.approx(np.max(np.abs(ref[i] - others.mean(0)) / others.std(0, ddof=1)), rel=1e-6)
+    quadratic, largest = fit_null(ref), fit_max_null(ref)
+    # one trace moved four spreads along the references' own correlation: the quadratic distance finds it ordinary
+    one = ref.mean(0).copy()
+    one[[0, 1]] += 4 * ref[:, :2].std(0)
+    assert quadratic.p_value(one) > 0.05 and largest.p_value(one) < 0.01
+    # every statistic moved part of the way: the largest deviation finds it ordinary
+    spread = ref.mean(0) + 1.6 * ref.std(0)
+    assert largest.p_value(spread) > 0.3 and quadratic.p_value(spread) < 0.03
+    trials = [fit_max_null(rng.normal(size=(80, 9))).p_value(rng.normal(size=9)) for _ in range(400)]
+    assert 0.02 <= float(np.mean(np.asarray(trials) < 0.05)) <= 0.08  # exchangeable frames: refused at the level
+
+
 def test_bad_shapes_are_refused_by_name() -> None:
     with pytest.raises(CoreInputError, match="H, W, 3"):
         frame_statistics(np.zeros((4, 4), np.uint8))
     with pytest.raises(CoreInputError, match="N >= d \\+ 3"):
         reference_scores(np.zeros((5, 4)))
+    with pytest.raises(CoreInputError, match="N >= 4"):
+        max_deviation_scores(np.zeros((3, 4)))
+    with pytest.raises(CoreInputError, match="need \\(9,\\) statistics"):
+        fit_max_null(np.random.default_rng(0).normal(size=(20, 9))).p_value(np.zeros(4))
     with pytest.raises(CoreInputError, match="against"):
         frame_p_value(np.zeros(3), np.zeros((10, 4)))

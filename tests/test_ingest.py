@@ -437,3 +437,41 @@ def test_a_grown_index_judges_its_own_proposals_only_once_it_could_serve(base: d
     assert report["judged_by"] == str(base["index"]), report
     assert report["pending"] == 1 and report["accepted"] + sum(report["refused"].values()) == 1
     assert ReferenceIndex(one).places.tolist().count("placeB") == report["accepted"]
+
+
+def test_the_gate_may_take_the_frames_look_as_two_tests(base: dict[str, Path], tmp_path: Path) -> None:
+    """`--frame-tests both`: the quadratic frame test and the frame's largest single deviation, four tests at
+    alpha / 4 (three at alpha / 3 by default); each verdict says which and keeps both p-values."""
+    from app.core.photometry import STATISTICS, fit_max_null, frame_statistics
+    from index_builder.rows import thumbnail
+
+    with pytest.raises(IngestError, match=r"the gate tests at 0\.0125 and needs at least 80"):
+        Gate(Engine.from_index(base["index"]), frame_tests="both")  # 72 references: enough for three tests only
+    refs = tmp_path / "refs"
+    shutil.copytree(base["refs"], refs)
+    for j, place in enumerate("JK"):
+        write_scenes(refs, 8, f"place{place}", 700 + 37 * j)
+    index, spool = build_index(refs, tmp_path / "index", str(base["net"]), progress=False), tmp_path / "spool"
+    eng = Engine.from_index(index)
+    both, one = Gate(eng, frame_tests="both"), Gate(eng)
+    assert both.level == pytest.approx(0.05 / 4) and one.level == pytest.approx(0.05 / 3)
+    p = Proposal("x", WHEN, "k", WHEN, "x.png", "0" * 64, 48, 64, place="placeZ")
+    img = synthetic_scene(9300)
+    v = both.judge(p, png(img))
+    d = v["details"]
+    assert v["status"] == "accepted" and d["frame_tests"] == "both" and d["level"] == pytest.approx(0.0125)
+    thumbs = np.asarray(eng.index.thumbnails)
+    largest = fit_max_null(np.stack([frame_statistics(t) for t in thumbs]))
+    stats = frame_statistics(thumbnail(img, (int(thumbs.shape[1]), int(thumbs.shape[2]))))
+    assert d["p_frame_largest"] == pytest.approx(largest.p_value(stats), abs=1e-6)
+    assert [d["frame"][s] for s in STATISTICS] == pytest.approx(stats.tolist(), abs=1e-4)
+    assert "p_frame_largest" not in one.judge(p, png(img))["details"]
+    assert Gate(eng, tests="joint", frame_tests="both").joint_null((48, 64)).shape == (len(eng.index), 4)
+    with pytest.raises(IngestError, match="frame tests must be one of quadratic, both"):
+        Gate(eng, frame_tests="largest")
+    # through the batch writer's command
+    with TestClient(create_app(Settings(index=index, api_keys=KEYS, ingest_dir=spool))) as c:
+        pid = _post(c, png(synthetic_scene(9301)), place="placeW").json()["id"]
+    assert app.cli.main(["index", "ingest", "--index", str(index), "--spool", str(spool), "--frame-tests", "both"]) == 0
+    verdict = Spool(spool).verdict(pid)
+    assert verdict is not None and verdict["details"]["frame_tests"] == "both", verdict

@@ -26,7 +26,9 @@ unit-variance and Gaussian-like in a natural picture, and each degradation moves
 The test is conformal, like the coverage and confidence tests: the frame's Mahalanobis distance to the
 references' statistics against each reference's own distance to the others (leave one out),
 ``p = (1 + #{s_ref >= s}) / (n + 1)``. Nothing is fitted to a condition: the references' spread is the
-scale, and the level is the gate's.
+scale, and the level is the gate's. A quadratic distance is most powerful against a change spread over the
+statistics; against one that moves a single statistic far (a night frame's brightness) the frame's *largest*
+standardised deviation is (``fit_max_null``, conformal the same way), and the gate may take both.
 """
 
 from __future__ import annotations
@@ -154,3 +156,44 @@ def frame_p_value(stats: NDArray[np.floating], reference_stats: NDArray[np.float
     """The frame test's p-value against (N, d) reference statistics (``fit_null`` once where many frames are
     tested against the same references)."""
     return fit_null(reference_stats).p_value(stats)
+
+
+def max_deviation_scores(stats: NDArray[np.floating]) -> NDArray[np.float64]:
+    """(N,) each reference's largest standardised deviation in any one statistic from the other references
+    (leave one out: their mean and standard deviation without it)."""
+    s = np.asarray(stats, dtype=np.float64)
+    n = s.shape[0] if s.ndim == 2 else 0
+    if s.ndim != 2 or n < 4:
+        raise CoreInputError(f"need (N, d) statistics with N >= 4, got shape {s.shape}")
+    total, squares = s.sum(axis=0), (s * s).sum(axis=0)
+    mean_i = (total[None] - s) / (n - 1)
+    var_i = np.maximum((squares[None] - s * s - (n - 1) * mean_i * mean_i) / (n - 2), 0.0)
+    scale = np.sqrt(var_i + 1e-9 * var_i + 1e-18)  # the same numerical guard as ``_guarded_inverse``
+    scores: NDArray[np.float64] = (np.abs(s - mean_i) / scale).max(axis=1)
+    return scores
+
+
+@dataclass(frozen=True)
+class MaxDeviationNull:
+    """The frame test as a test of its largest single deviation: the frame's greatest standardised distance from
+    the references in any one statistic, against each reference's own (leave one out). Each statistic is one
+    condition's trace, so a condition moves one or two of them a long way; a quadratic distance over all nine
+    spreads that over the seven it leaves alone."""
+
+    mean: NDArray[np.float64]
+    scale: NDArray[np.float64]
+    scores: NDArray[np.float64]  # ``max_deviation_scores``
+
+    def p_value(self, stats: NDArray[np.floating]) -> float:
+        x = np.asarray(stats, dtype=np.float64)
+        if x.shape != self.mean.shape:
+            raise CoreInputError(f"need {self.mean.shape} statistics against the references', got {x.shape}")
+        return p_value(float(np.max(np.abs(x - self.mean) / self.scale)), self.scores)
+
+
+def fit_max_null(reference_stats: NDArray[np.floating]) -> MaxDeviationNull:
+    """The largest-deviation frame test's null from (N, d) reference statistics."""
+    ref = np.asarray(reference_stats, dtype=np.float64)
+    scores = max_deviation_scores(ref)  # checks the shape
+    var = ref.var(axis=0, ddof=1)
+    return MaxDeviationNull(ref.mean(axis=0), np.sqrt(var + 1e-9 * var + 1e-18), scores)

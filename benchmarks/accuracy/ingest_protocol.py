@@ -26,6 +26,7 @@ from typing import Any
 from fastapi.testclient import TestClient
 from PIL import Image
 
+from app.defaults import DEFAULT_GATE_FRAME_TESTS, GATE_FRAME_TESTS
 from app.engine import Engine
 from app.evaluation.cameras import query_frame
 from app.evaluation.evaluate import evaluate
@@ -53,6 +54,10 @@ HELD_OUT_4 = ("jpeg_compression", "pixelate", "elastic_transform", "shot_noise",
               "gaussian_blur", "glass_blur")  # fmt: skip
 #: Held out from the fifth gate's design (TABLE.md, "The fifth gate"): the combined conditions no gate was run on.
 HELD_OUT_5 = ("night+rain", "fog+gaussian_noise")
+#: Held out from the sixth gate's design (TABLE.md, "The sixth gate"): combined conditions no gate was run on, and
+#: in batch 2 every 2nd real dusk frame (drive 0001TP, a place no reference is of).
+HELD_OUT_6 = ("snow+motion_blur", "rain+contrast", "night+fog")
+DUSK = "real dusk"
 COLUMNS = (("clean day", "none"), ("night", "night"), ("snow", "snow"))
 KEY = "protocol-key"
 
@@ -74,9 +79,15 @@ def proposals(data: Path, drive: str) -> list[tuple[str, str, bytes]]:
             for cond in DECLARED:
                 out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, 0)[0])))
         if i % 6 == 0:
-            for cond in (*UNSEEN, *HELD_OUT, *HELD_OUT_4, *HELD_OUT_5):
+            for cond in (*UNSEEN, *HELD_OUT, *HELD_OUT_4, *HELD_OUT_5, *HELD_OUT_6):
                 out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, 0)[0])))
     return out
+
+
+def dusk_proposals(data: Path) -> list[tuple[str, str, bytes]]:
+    """(kind, name, PNG) of every 2nd real dusk frame through the band."""
+    frames = sorted((data / "dusk").iterdir())[::2]
+    return [(DUSK, f.name, _png(query_frame(f, data / "dusk_labels" / f.name, f.name, CAMERA)[0])) for f in frames]
 
 
 def cells(index: Path, data: Path, out: Path, weights: Path) -> dict[str, Any]:
@@ -102,7 +113,8 @@ def cells(index: Path, data: Path, out: Path, weights: Path) -> dict[str, Any]:
 
 def kinds_of(work: Path, index: ReferenceIndex) -> dict[str, str]:
     """Reference name -> the kind of frame it was proposed as (clear, or its condition)."""
-    by_hash = {hashlib.sha256(body).hexdigest(): kind for d in DRIVES for kind, _, body in proposals(work / "data", d)}
+    every = [*(x for d in DRIVES for x in proposals(work / "data", d)), *dusk_proposals(work / "data")]
+    by_hash = {hashlib.sha256(body).hexdigest(): kind for kind, _, body in every}
     spool = Spool(work / "spool")
     out = {}
     for r in index.references:
@@ -185,6 +197,12 @@ def main() -> None:
         help="only the cells of a finished run's ingested index without each named kind (comma-separated, e.g. "
         "night,saturate), one at a time (ingest-without.json)",
     )
+    ap.add_argument(
+        "--frame-tests",
+        choices=GATE_FRAME_TESTS,
+        default=DEFAULT_GATE_FRAME_TESTS,
+        help="the gate's frame tests (`index ingest --frame-tests`)",
+    )
     args = ap.parse_args()
     work, weights = args.work, args.assets / "weights"
     if args.without:
@@ -203,7 +221,7 @@ def main() -> None:
     if not (resolve_index(seed) / MANIFEST).is_file():
         build_index(data / "refs", seed, NETWORK, "encoder-grid", weights_dir=weights, progress=False)
         calibrate_geometry(seed, BAND, "wide stand-in", progress=False)
-    result: dict[str, Any] = {"network": NETWORK, "camera": CAMERA, "batches": []}
+    result: dict[str, Any] = {"network": NETWORK, "camera": CAMERA, "frame_tests": args.frame_tests, "batches": []}
     t0 = time.perf_counter()
     result["before"] = cells(seed, data, work, weights)
     print("before:", result["before"], flush=True)
@@ -212,15 +230,18 @@ def main() -> None:
     kinds: dict[str, str] = {}
     clock = _dt.datetime(2026, 12, 1, 9, 0, tzinfo=_dt.UTC)
     for b, drive in enumerate(DRIVES, start=1):
+        batch = [(drive, x) for x in proposals(data, drive)]
+        if b == len(DRIVES):  # the held-out real dusk frames, of their own place
+            batch += [("0001TP", x) for x in dusk_proposals(data)]
         with TestClient(app) as c:
-            for kind, _, body in proposals(data, drive):
+            for place, (kind, _, body) in batch:
                 clock += _dt.timedelta(seconds=1)
-                where = {"place": drive, "captured_at": clock.isoformat(), "camera": CAMERA}
+                where = {"place": place, "captured_at": clock.isoformat(), "camera": CAMERA}
                 r = c.post("/references", content=body, params=where,
                            headers={"Authorization": f"Bearer {KEY}", "Content-Type": "image/png"})  # fmt: skip
                 assert r.status_code == 202, r.text
                 kinds[r.json()["id"]] = kind
-        report = ingest(ingested, spool, weights_dir=weights, seed=seed, progress=False)
+        report = ingest(ingested, spool, weights_dir=weights, seed=seed, progress=False, frame_tests=args.frame_tests)
         gate: dict[str, dict[str, int]] = {}
         s = Spool(spool)
         for pid, kind in kinds.items():

@@ -2,13 +2,15 @@
 
     python -m research.probes.gate_replay --work /tmp/simplace-ingest-gate4 [--out gate-replay.json]
 
-Every verdict the network's tests let through records the proposal's three p-values and its nine frame
-statistics. The replay keeps the network's tests and the recorded duplicate verdicts, and takes the frame test
-again from the recorded statistics against the judge's null (the seed's reference thumbnails through the band's
-window, as the run judged both batches): ``mahalanobis`` (the run's own test: a check that the replay
-reproduces the run) and ``max`` (``fit_max_null``: the frame's largest standardised deviation in any one
-statistic). Prints and writes, per kind of frame, what each accepts and refuses. A frame the run refused for its
-look and the variant passes was never measured for duplicates; it is counted apart (``accepted_unchecked``).
+Every verdict that reached the network's tests records their p-values, and those its frame test reached the
+nine frame statistics. The replay keeps the recorded duplicate verdicts and decides again: the network's tests
+at the variant's level, and the frame tests from the statistics (computed again from the spool's copy of a frame
+the run refused before its frame test) against the judge's null (the seed's reference thumbnails through the
+band's window, as the run judged both batches). Variants: ``mahalanobis`` (the run's own three tests: a check
+that the replay reproduces the run), ``max`` (the frame test by ``photometry.fit_max_null``, the largest
+standardised deviation in any one statistic) and ``both`` (the two frame tests and the network's two, each at
+alpha / 4). Prints and writes, per kind of frame, what each accepts. A frame the run refused before its
+duplicate test ran and a variant passes is counted apart (``accepted_unchecked``).
 """
 
 from __future__ import annotations
@@ -16,63 +18,25 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-from app.core.calibrated import p_value
-from app.core.checks import CoreInputError
+from app import imaging
 from app.core.geometry import aspect_window
-from app.core.photometry import STATISTICS, PhotometryNull, fit_null, frame_statistics
+from app.core.photometry import STATISTICS, MaxDeviationNull, PhotometryNull, fit_max_null, fit_null, frame_statistics
 from app.spool import Spool
 from app.store.reader import ReferenceIndex
 from benchmarks.accuracy.ingest_protocol import BAND, DRIVES, proposals
+from index_builder.rows import thumbnail
 
-VARIANTS = ("mahalanobis", "max")
-
-
-def max_deviation_scores(stats: NDArray[np.floating]) -> NDArray[np.float64]:
-    """(N,) each reference's largest standardised deviation in any one statistic from the other references
-    (leave one out: their mean and standard deviation without it)."""
-    s = np.asarray(stats, dtype=np.float64)
-    n = s.shape[0] if s.ndim == 2 else 0
-    if s.ndim != 2 or n < 4:
-        raise CoreInputError(f"need (N, d) statistics with N >= 4, got shape {s.shape}")
-    total, squares = s.sum(axis=0), (s * s).sum(axis=0)
-    mean_i = (total[None] - s) / (n - 1)
-    var_i = np.maximum((squares[None] - s * s - (n - 1) * mean_i * mean_i) / (n - 2), 0.0)
-    scale = np.sqrt(var_i + 1e-9 * var_i + 1e-18)  # the same numerical guard as ``_guarded_inverse``
-    scores: NDArray[np.float64] = (np.abs(s - mean_i) / scale).max(axis=1)
-    return scores
-
-
-@dataclass(frozen=True)
-class MaxDeviationNull:
-    """The frame test as a test of its largest single deviation: the frame's greatest standardised distance from
-    the references in any one statistic, against each reference's own (leave one out). Each statistic is one
-    condition's trace, so a condition moves one or two of them a long way; a quadratic distance over all nine
-    spreads that over the seven it leaves alone."""
-
-    mean: NDArray[np.float64]
-    scale: NDArray[np.float64]
-    scores: NDArray[np.float64]  # ``max_deviation_scores``
-
-    def p_value(self, stats: NDArray[np.floating]) -> float:
-        x = np.asarray(stats, dtype=np.float64)
-        if x.shape != self.mean.shape:
-            raise CoreInputError(f"need {self.mean.shape} statistics against the references', got {x.shape}")
-        return p_value(float(np.max(np.abs(x - self.mean) / self.scale)), self.scores)
-
-
-def fit_max_null(reference_stats: NDArray[np.floating]) -> MaxDeviationNull:
-    """The largest-deviation frame test's null from (N, d) reference statistics."""
-    ref = np.asarray(reference_stats, dtype=np.float64)
-    scores = max_deviation_scores(ref)  # checks the shape
-    var = ref.var(axis=0, ddof=1)
-    return MaxDeviationNull(ref.mean(axis=0), np.sqrt(var + 1e-9 * var + 1e-18), scores)
+#: Each variant's frame tests; the gate takes the network's two and these at alpha / (2 + their number).
+VARIANTS: dict[str, tuple[str, ...]] = {
+    "mahalanobis": ("mahalanobis",),
+    "max": ("max",),
+    "both": ("mahalanobis", "max"),
+}
 
 
 def null_statistics(seed: Path) -> np.ndarray:
@@ -99,10 +63,14 @@ def kinds(work: Path) -> dict[str, str]:
 def replay(work: Path) -> dict[str, Any]:
     spool = Spool(work / "spool")
     kind_of = kinds(work)
+    seed = ReferenceIndex(work / "seed", verify=False)
     ref = null_statistics(work / "seed")
     nulls: dict[str, PhotometryNull | MaxDeviationNull] = {"mahalanobis": fit_null(ref), "max": fit_max_null(ref)}
+    assert seed.thumbnails is not None
+    window = aspect_window((int(seed.thumbnails.shape[1]), int(seed.thumbnails.shape[2])), seed.reference_aspect, BAND)
+    shape = (window[0].stop - window[0].start, window[1].stop - window[1].start)
     counts: dict[str, dict[str, dict[str, int]]] = {"run": {}, **{v: {} for v in VARIANTS}}
-    mismatched = replayed = 0
+    mismatched = replayed = measured = 0
     for f in sorted(spool.proposals.glob("*.json")):
         p, v = spool.proposal(f.stem), spool.verdict(f.stem)
         if p is None or v is None:
@@ -111,27 +79,34 @@ def replay(work: Path) -> dict[str, Any]:
         recorded = "accepted" if v["status"] == "accepted" else str(v["reason"])
         _count(counts["run"], kind, recorded)
         d = v.get("details", {})
-        if "frame" not in d or d.get("tests", "separate") != "separate":  # decided before the tests: unchanged
+        if "p_coverage" not in d or d.get("tests", "separate") != "separate":  # decided before the tests: unchanged
             for name in VARIANTS:
                 _count(counts[name], kind, recorded)
             continue
-        stats = np.array([d["frame"][s] for s in STATISTICS])
         replayed += 1
-        level = float(d["level"])
-        for name in VARIANTS:
-            p_frame = nulls[name].p_value(stats)
-            if name == "mahalanobis" and (p_frame < level) != (float(d["p_frame"]) < level):
+        alpha = float(d["level"]) * 3  # the run's three tests at alpha / 3
+        p_net = min(float(d["p_coverage"]), float(d["p_confidence"]))
+        stats: np.ndarray | None = np.array([d["frame"][s] for s in STATISTICS]) if "frame" in d else None
+        for name, frame_tests in VARIANTS.items():
+            level = alpha / (2 + len(frame_tests))
+            if p_net < level:
+                _count(counts[name], kind, "network_fails")
+                continue
+            if stats is None:  # refused by the network's tests before its frame test ran: measure it now
+                img = imaging.decode(spool.image_path(p).read_bytes())
+                stats, measured = frame_statistics(thumbnail(img, shape)), measured + 1
+            p_frames = [nulls[t].p_value(stats) for t in frame_tests]
+            if name == "mahalanobis" and "p_frame" in d and (p_frames[0] < level) != (float(d["p_frame"]) < level):
                 mismatched += 1
-            if min(float(d["p_coverage"]), float(d["p_confidence"])) < level:
-                out = "network_fails"
-            elif p_frame < level:
+            if min(p_frames) < level:
                 out = "conditions"
             elif recorded in ("accepted", "duplicate"):
                 out = recorded
-            else:  # the run refused it for its look: its duplicate test never ran
+            else:  # the run refused it before its duplicate test ran
                 out = "accepted_unchecked"
             _count(counts[name], kind, out)
-    return {"work": str(work), "replayed": replayed, "replay_disagrees_with_run": mismatched, "counts": counts}
+    return {"work": str(work), "replayed": replayed, "measured_again": measured,
+            "replay_disagrees_with_run": mismatched, "counts": counts}  # fmt: skip
 
 
 def _count(table: dict[str, dict[str, int]], kind: str, outcome: str) -> None:
