@@ -17,8 +17,9 @@ import numpy as np
 from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
+from app import imaging
 from app.core import fusion as fu
-from app.core import geometry, kernels, methods
+from app.core import geometry, kernels, methods, photometry
 from app.core.baselines import dataset_average_labels
 from app.core.calibrated import (
     CONFIDENCE_STRIDE,
@@ -69,6 +70,9 @@ class Analysis:
     _query_confidence: float | None = None
     _coverage_tests: dict[bool, tuple[float, float]] = field(default_factory=dict)  # gt -> (p, beta)
     _domain: ReferenceDomain | None = None
+    #: the frame itself, for a method that tests its picture (rule ``look``); not copied
+    image: Image | None = field(default=None, repr=False)
+    _look_p: float | None = None
 
     @property
     def query_logits(self) -> NDArray[np.float32]:
@@ -226,6 +230,9 @@ class Engine:
         self.road = index.road_class
         self.targets = index.fusion_classes  # road first; the road mask is always the road class's
         self.n_classes = len(index.class_names)
+        # the picture test (rule ``look``): its null per query size, and which statistics it reads
+        self._look_nulls: dict[tuple[int, int], tuple[tuple[int, int], photometry.PhotometryNull]] = {}
+        self._structure = [photometry.STATISTICS.index(s) for s in photometry.STRUCTURE]
         kernels.warm_up()  # compile the fusion's loops (or load them from the cache) before the first query
 
     @classmethod
@@ -325,7 +332,8 @@ class Engine:
             raise EngineError(str(e)) from e
         t3 = time.perf_counter()
         t.update(forward=(t1 - t0) * 1e3, descriptor=(t2 - t1) * 1e3, search=(t3 - t2) * 1e3)
-        return Analysis((h, w), logits, desc, neigh, k, l, t, retrieval="frame" if dims is None else "window")
+        return Analysis((h, w), logits, desc, neigh, k, l, t, retrieval="frame" if dims is None else "window",
+                        image=image)  # fmt: skip
 
     def _describe(
         self, image: Image, size: tuple[int, int], features: Any
@@ -430,6 +438,36 @@ class Engine:
             )
         return a._coverage_tests[gt]
 
+    def look_p_value(self, a: Analysis) -> float:
+        """The query's picture-structure test (rule ``look``, NOTES.md section 19): its four MSCN statistics against
+        the references' thumbnails' (a camera calibration's frames where it keeps them and speaks for the query),
+        through the query's window, by the gate's conformal Mahalanobis test."""
+        if a._look_p is None:
+            if a.image is None:
+                raise EngineError("this analysis keeps no image, which the picture test needs")
+            shape, null = self._look_null(a.image_size)
+            stats = photometry.frame_statistics(imaging.thumbnail(np.asarray(a.image), shape))
+            a._look_p = null.p_value(stats[self._structure])
+        return a._look_p
+
+    def _look_null(self, size: tuple[int, int]) -> tuple[tuple[int, int], photometry.PhotometryNull]:
+        if size not in self._look_nulls:
+            own = self.index.camera_thumbnails()
+            if own is not None and self.tests_speak_for(size):
+                shape, parts = (int(own.shape[1]), int(own.shape[2])), list(own)
+            else:
+                thumbs = self.index.thumbnails
+                if thumbs is None:
+                    raise EngineError("this index keeps no thumbnails (built with --no-thumbnails), which the picture "
+                                      "test needs")  # fmt: skip
+                grid = (int(thumbs.shape[1]), int(thumbs.shape[2]))
+                rows, cols = geometry.aspect_window(grid, self.index.reference_aspect, size)
+                shape = (rows.stop - rows.start, cols.stop - cols.start)
+                parts = [np.asarray(t[rows, cols]) for t in thumbs]
+            ref = np.stack([photometry.frame_statistics(p)[self._structure] for p in parts])
+            self._look_nulls[size] = (shape, photometry.fit_null(ref))
+        return self._look_nulls[size]
+
     def _tests_confidence(self, m: Method, a: Analysis) -> bool:
         """Whether the confidence test may run: the least-weight methods, on a query their trigger leaves.
 
@@ -517,6 +555,7 @@ class Engine:
                 query_confidence=self.query_confidence(a) if conf_test else None,
                 reference_corrections=self.index.corrections if m.triggers_on_correction else None,
                 coverage_evidence=self._coverage_evidence(m, a),
+                look_p_value=self.look_p_value(a) if m.rule == "look" else None,
             )
         else:
             r = fu.similar_place_fusion(a.query_logits, s, ck, cl, self.targets, sigma_fallback=self.index.sigma_ref,
@@ -548,7 +587,8 @@ class Engine:
         if self._tests_confidence(m, a):
             p_conf = confidence_p_value(self.query_confidence(a), self.index.confidence)
         triggered = beta > 0 and self._coverage_evidence(m, a)
-        if triggered or (p_conf is not None and confidence_fails(p_conf, self.index.confidence.size)):
+        looks = m.rule == "look" and self.look_p_value(a) < self.alpha
+        if triggered or looks or (p_conf is not None and confidence_fails(p_conf, self.index.confidence.size)):
             a.spent("fusion", t0)  # the tests are part of the fusion that follows
             return None
         ones = np.ones(self.n_classes)

@@ -152,6 +152,12 @@ def _shrink(img: Image.Image, h: int, w: int) -> Image.Image:
     return img.resize((w, h), Image.Resampling.BILINEAR, reducing_gap=gap)
 
 
+def thumbnail(image: NDArray[np.uint8], size: tuple[int, int]) -> NDArray[np.uint8]:
+    """A small copy of a frame at ``size`` (H, W), as an index keeps its references' (bilinear)."""
+    h, w = size
+    return np.asarray(Image.fromarray(image).resize((w, h), Image.Resampling.BILINEAR), dtype=np.uint8)
+
+
 def resize_mask(mask: NDArray[np.bool_], h: int, w: int) -> NDArray[np.bool_]:
     """(h0, w0) bool -> (h, w) bool by nearest neighbour (pixel centres): the mask of a shrunk analysis."""
     mh, mw = mask.shape

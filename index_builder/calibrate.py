@@ -39,6 +39,7 @@ from app import imaging
 from app.core.fusion import argmax_labels
 from app.engine import Engine
 from app.errors import UserError
+from app.imaging import thumbnail
 from app.progress import Progress
 from app.store.failpoints import failpoint
 from app.store.format import window_entry
@@ -46,7 +47,7 @@ from app.store.locks import writer_lock
 from app.store.reader import ReferenceIndex
 from app.store.writer import write_camera_calibration
 from index_builder.build import refused, scan_sources, thumbnail_size
-from index_builder.rows import downsample_logits, thumbnail
+from index_builder.rows import downsample_logits
 from index_builder.statistics import (
     CALIBRATION_K,
     CALIBRATION_L,

@@ -67,6 +67,7 @@ from app.core.photometry import STATISTICS, MaxDeviationNull, PhotometryNull, fi
 from app.defaults import DEFAULT_GATE_FRAME_TESTS, DEFAULT_GATE_TESTS, GATE_FRAME_TESTS, GATE_TESTS
 from app.engine import DEFAULT_K, DEFAULT_L, Engine
 from app.errors import UserError
+from app.imaging import thumbnail
 from app.progress import Progress
 from app.spool import Proposal, Spool
 from app.store.format import current_version, is_versioned
@@ -74,7 +75,6 @@ from app.store.locks import writer_lock
 from app.store.reader import ReferenceIndex, haversine_m
 from index_builder.build import build_index, thumbnail_size
 from index_builder.grow import add_references, remove_references
-from index_builder.rows import thumbnail
 from index_builder.statistics import null_frame_deviations
 
 #: Ingested references are named under this prefix (retention touches only them).

@@ -7,11 +7,11 @@ from typing import Any
 import numpy as np
 import torch
 from numpy.typing import NDArray
-from PIL import Image as PILImage
 from torch.nn import functional as F
 
 from app.core.calibrated import CONFIDENCE_STRIDE, mean_confidence
 from app.core.fusion import argmax_labels, coverage
+from app.imaging import thumbnail
 from app.models.descriptors import Descriptor
 from app.models.segmenter import Segmenter
 from app.store.writer import BuildPlan
@@ -23,11 +23,6 @@ def downsample_logits(logits: NDArray[np.float32], size: tuple[int, int]) -> NDA
     if tuple(t.shape[2:]) != size:
         t = F.interpolate(t, size=size, mode="area")
     return t.numpy().astype(np.float16)
-
-
-def thumbnail(image: NDArray[np.uint8], size: tuple[int, int]) -> NDArray[np.uint8]:
-    h, w = size
-    return np.asarray(PILImage.fromarray(image).resize((w, h), PILImage.Resampling.BILINEAR), dtype=np.uint8)
 
 
 def process_batch(imgs: list[NDArray[np.uint8]], seg: Segmenter, desc: Descriptor, plan: BuildPlan) -> dict[str, Any]:

@@ -73,6 +73,14 @@ RELATIVE = replace(
     rule="relative",
 )
 
+LOOK = replace(
+    DEFAULT,
+    name="prior+query-look",
+    description="the product's fusion, and where it leaves a frame whose picture structure (its MSCN statistics) is "
+    "unlike the references' at alpha, step 6's per-pixel answer (a candidate, NOTES.md section 19)",
+    rule="look",
+)
+
 #: What ``SIMPLACE_METHOD_MODULES`` reads from this module.
 METHODS: tuple[Method, ...] = tuple(
     register(m)
@@ -86,5 +94,6 @@ METHODS: tuple[Method, ...] = tuple(
         TYPICAL,
         TYPICAL_COVERAGE,
         RELATIVE,
+        LOOK,
     )
 )

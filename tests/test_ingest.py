@@ -443,7 +443,7 @@ def test_the_gate_may_take_the_frames_look_as_two_tests(base: dict[str, Path], t
     """`--frame-tests both`: the quadratic frame test and the frame's largest single deviation, four tests at
     alpha / 4 (three at alpha / 3 by default); each verdict says which and keeps both p-values."""
     from app.core.photometry import STATISTICS, fit_max_null, frame_statistics
-    from index_builder.rows import thumbnail
+    from app.imaging import thumbnail
 
     with pytest.raises(IngestError, match=r"the gate tests at 0\.0125 and needs at least 80"):
         Gate(Engine.from_index(base["index"]), frame_tests="both")  # 72 references: enough for three tests only

@@ -244,7 +244,7 @@ def fused_labels(
 #: not refined further: the exact crossing is where the answer only just passes, with the road still
 #: mostly the failed query's (NOTES.md, section 4), and one step of the grid leaves a margin.
 WEIGHT_GRID = 8
-WEIGHT_RULES = ("least", "both", "evidence", "typical", "typical-coverage", "relative")
+WEIGHT_RULES = ("least", "both", "evidence", "typical", "typical-coverage", "relative", "look")
 #: Rule ``"typical"`` (a variant, NOTES.md section 17): the answer's coverage deviation must be no larger than
 #: the references' median one (p >= 1/2), not merely not significant (p >= alpha).
 TYPICAL_LEVEL = 0.5
@@ -501,6 +501,7 @@ def calibrated_fusion(
     query_confidence: float | None = None,
     reference_corrections: NDArray[np.floating] | None = None,
     coverage_evidence: bool = True,
+    look_p_value: float | None = None,
 ) -> FusionResult:
     """The product's Prior+Query (module docstring). Shapes as in ``similar_place_fusion``.
 
@@ -518,7 +519,9 @@ def calibrated_fusion(
             ``"evidence"`` (beta straight from the query's p-value, step 3), ``"typical"`` (a variant: the
             least weight whose answer is as typical as the references' median, ``TYPICAL_LEVEL``) or
             ``"typical-coverage"`` (the same only where the coverage test fails), ``"relative"`` (a
-            variant: ``"least"``, and a query it would leave is pooled per pixel by ``relative_labels``).
+            variant: ``"least"``, and a query it would leave is pooled per pixel by ``relative_labels``),
+            ``"look"`` (a variant: ``"least"``, and a query it would leave whose picture is unlike the references'
+            at ``alpha``, ``look_p_value``, takes step 6's answer).
         reference_confidences, query_confidence: the references' ``mean_confidence`` values (stored in the
             index) and the query's, with the same stride. With both, rules ``"least"`` and ``"both"`` run the
             confidence test (step 6) on a query the prior is not used for (``query_confidence`` is
@@ -526,6 +529,8 @@ def calibrated_fusion(
         reference_corrections: the references' ``prior_correction`` values (stored in the index). With
             them, rules ``"least"`` and ``"both"`` use the prior where the correction test fires (step 7) instead of
             where the coverage test does.
+        look_p_value: rule ``"look"``: the query's picture-structure test against the references' thumbnails
+            (``app.core.photometry``; NOTES.md section 19).
         coverage_evidence: False where the references' coverage statistics do not speak for this query
             (another camera geometry): neither the coverage nor the correction test may use the prior, so
             only the confidence test (step 6) can; ``p_value`` is still reported.
@@ -597,7 +602,8 @@ def calibrated_fusion(
         labels = fused_labels(q, s, beta, union, pooling, a_q)
     if searches and passes and reference_confidences is not None and query_confidence is not None:
         p_conf = confidence_p_value(query_confidence, reference_confidences)
-        if confidence_fails(p_conf, np.asarray(reference_confidences).size):
+        looks_degraded = rule == "look" and look_p_value is not None and look_p_value < alpha
+        if confidence_fails(p_conf, np.asarray(reference_confidences).size) or looks_degraded:
             labels, pixel_weights = uncertainty_labels(q, s, union, a_q)
             beta = float(pixel_weights[union].mean()) if union.any() else 0.0
         elif rule == "relative":  # where the default leaves the frame: each source by the other's uncertainty

@@ -21,10 +21,10 @@ from app.core.checks import CoreInputError
 Prior = Literal["none", "dataset", "references", "gt"]
 Fusion = Literal["none", "paper", "calibrated"]
 Trigger = Literal["coverage", "correction"]
-Rule = Literal["least", "both", "evidence", "typical", "typical-coverage", "relative"]
+Rule = Literal["least", "both", "evidence", "typical", "typical-coverage", "relative", "look"]
 Pooling = Literal["log-linear", "product"]
 #: The rules that search a weight (and so may run the confidence step).
-SEARCHING_RULES = ("least", "both", "typical", "typical-coverage", "relative")
+SEARCHING_RULES = ("least", "both", "typical", "typical-coverage", "relative", "look")
 PaperForm = Literal["bayes", "paper-literal"]
 
 #: References averaged into the template (the paper's k) and retrieved for the coverage statistics (l).

@@ -46,6 +46,8 @@ STATISTICS = (
     "brightness", "contrast", "haze", "colourfulness",
     "mscn_variance", "mscn_kurtosis", "mscn_horizontal", "mscn_vertical", "gradient",
 )  # fmt: skip
+#: The statistics of the picture's structure normalised for its exposure: the MSCN coefficients' four moments.
+STRUCTURE = ("mscn_variance", "mscn_kurtosis", "mscn_horizontal", "mscn_vertical")
 #: BRISQUE's local window: 7x7 taps of a Gaussian of this standard deviation (pixels).
 MSCN_SIGMA = 7 / 6
 #: ... and the constant that keeps the normalisation finite on flat patches (one grey level).

@@ -26,10 +26,10 @@ import numpy as np
 from app import imaging
 from app.core.geometry import aspect_window
 from app.core.photometry import STATISTICS, MaxDeviationNull, PhotometryNull, fit_max_null, fit_null, frame_statistics
+from app.imaging import thumbnail
 from app.spool import Spool
 from app.store.reader import ReferenceIndex
 from benchmarks.accuracy.ingest_protocol import BAND, DRIVES, proposals
-from index_builder.rows import thumbnail
 
 #: Each variant's frame tests; the gate takes the network's two and these at alpha / (2 + their number).
 VARIANTS: dict[str, tuple[str, ...]] = {

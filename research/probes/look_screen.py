@@ -20,14 +20,13 @@ from typing import Any
 import numpy as np
 
 from app.core.calibrated import DEFAULT_ALPHA
-from app.core.photometry import STATISTICS, fit_null, frame_statistics
+from app.core.photometry import STATISTICS, STRUCTURE, fit_null, frame_statistics
 from app.evaluation.cameras import query_frame
+from app.imaging import thumbnail
 from app.store.reader import ReferenceIndex
 from benchmarks.accuracy.run_table import COLUMNS, HELD_OUT_COLUMNS
-from index_builder.rows import thumbnail
 
-#: The exposure-normalised statistics: the MSCN coefficients' four moments.
-STRUCTURE = tuple(i for i, s in enumerate(STATISTICS) if s.startswith("mscn_"))
+STRUCTURE_AT = [STATISTICS.index(s) for s in STRUCTURE]
 #: Where the networks work and a milder confidence level cost (NOTES.md section 5): flagged at most ``QUIET``.
 WORKING = ("clean day", "real dusk", "rain")
 QUIET = 0.10
@@ -42,7 +41,7 @@ def screen(work: Path, index: Path, severities: list[int], alpha: float) -> dict
         raise SystemExit(f"{index} keeps no thumbnails")
     thumbs = np.asarray(idx.thumbnails)
     shape = (int(thumbs.shape[1]), int(thumbs.shape[2]))
-    null = fit_null(np.stack([frame_statistics(t)[list(STRUCTURE)] for t in thumbs]))
+    null = fit_null(np.stack([frame_statistics(t)[STRUCTURE_AT] for t in thumbs]))
     cells: dict[str, dict[str, float]] = {}
     for severity in severities:
         for name, group, condition in (*COLUMNS, *HELD_OUT_COLUMNS):
@@ -54,7 +53,7 @@ def screen(work: Path, index: Path, severities: list[int], alpha: float) -> dict
                 img = query_frame(
                     f, work / "data" / f"{group}_labels" / f.name, f.name, "none", condition, severity, 0
                 )[0]
-                p.append(null.p_value(frame_statistics(thumbnail(img, shape))[list(STRUCTURE)]))
+                p.append(null.p_value(frame_statistics(thumbnail(img, shape))[STRUCTURE_AT]))
             key = name if condition == "none" else f"{name} @{severity}"
             cells[key] = {"frames": len(frames), "flagged": round(float(np.mean(np.asarray(p) < alpha)), 3)}
             print(f"{key:<22} {len(frames):>4} frames  flagged {cells[key]['flagged']:.1%}", flush=True)
