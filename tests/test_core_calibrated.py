@@ -354,6 +354,27 @@ def test_rule_relative_weighs_each_map_by_the_others_uncertainty_where_the_defau
     assert least.prior_weight == 0.0 and np.array_equal(least.labels, qq.argmax(0))  # the default leaves it
 
 
+def test_rule_look_takes_step_6s_answer_where_the_picture_is_unlike_the_references_and_only_there() -> None:
+    rng = np.random.default_rng(5)
+    q = rng.normal(size=(3, 12, 16)).astype(np.float32)
+    s = rng.normal(size=(3, 12, 16)).astype(np.float32) * 3
+    cov = np.bincount(q.argmax(0).ravel(), minlength=3) / q[0].size
+    conf = mean_confidence(q)
+    refs = np.linspace(conf - 0.1, conf + 0.1, 50)  # as confident as the references: step 6 leaves it
+    kw = {"reference_confidences": refs, "query_confidence": conf, "rule": "look"}
+    degraded = calibrated_fusion(q, s, cov, cov, 0, REF, look_p_value=0.01, **kw)  # type: ignore[arg-type]
+    want, wmap = uncertainty_labels(q, s, degraded.union)
+    assert np.array_equal(degraded.labels, want) and not np.array_equal(want, q.argmax(0))
+    assert degraded.prior_weight == pytest.approx(float(wmap[degraded.union].mean())) and degraded.prior_weight > 0
+    for p_look in (0.05, 0.5, None):  # a picture like the references' (or none measured): left as it is
+        left = calibrated_fusion(q, s, cov, cov, 0, REF, look_p_value=p_look, **kw)  # type: ignore[arg-type]
+        assert left.prior_weight == 0.0 and np.array_equal(left.labels, q.argmax(0)), p_look
+    # the default ignores the picture test
+    least = calibrated_fusion(q, s, cov, cov, 0, REF, reference_confidences=refs, query_confidence=conf,
+                              look_p_value=0.01)  # fmt: skip
+    assert least.prior_weight == 0.0
+
+
 def test_the_confidence_test_acts_only_on_a_passing_query_less_sure_than_every_reference() -> None:
     rng = np.random.default_rng(5)
     q = rng.normal(size=(3, 12, 16)).astype(np.float32) * 0.3  # an unsure network

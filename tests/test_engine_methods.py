@@ -498,3 +498,31 @@ def test_a_ground_truth_method_on_the_coverage_trigger_tests_and_pictures_with_t
     np.testing.assert_allclose(got.coverage_k, cov[:K].mean(0), atol=1e-9)
     np.testing.assert_allclose(got.coverage_l, cov.mean(0), atol=1e-9)
     assert np.abs(got.coverage_l - engine.apply(w, net_cov).coverage_l).max() > 1e-3  # told apart
+
+
+def test_the_picture_test_reads_the_frames_structure_against_the_references_thumbnails(engine: Engine) -> None:
+    """Rule ``look`` (NOTES.md section 19): the query's four MSCN statistics against the same of every reference
+    thumbnail, by the conformal Mahalanobis test; a clean scene passes it, a noisy one does not."""
+    import research.variants  # noqa: F401  (registers prior+query-look)
+    from app.core import photometry
+
+    thumbs = np.asarray(engine.index.thumbnails)
+    at = [photometry.STATISTICS.index(s) for s in photometry.STRUCTURE]
+    null = photometry.fit_null(np.stack([photometry.frame_statistics(t)[at] for t in thumbs]))
+    rng = np.random.default_rng(0)
+    clean = synthetic_scene(4006)  # the references' own frame size
+    noisy = np.clip(clean + rng.normal(0, 25, clean.shape), 0, 255).astype(np.uint8)
+    p = {}
+    for name, img in (("clean", clean), ("noisy", noisy)):
+        a = engine.analyse(img, K, L, place="placeA")
+        p[name] = engine.look_p_value(a)
+        small = imaging.thumbnail(img, (int(thumbs.shape[1]), int(thumbs.shape[2])))
+        assert p[name] == pytest.approx(null.p_value(photometry.frame_statistics(small)[at]))
+        look, default = engine.apply(a, "prior+query-look"), engine.apply(a, "prior+query")
+        if p[name] >= engine.alpha:  # the picture passes: the candidate answers as the default
+            assert np.array_equal(look.labels, default.labels)
+    assert p["clean"] > 0.5 and p["noisy"] == pytest.approx(1 / (len(thumbs) + 1))
+    b = engine.analyse(clean, K, L, place="placeA")
+    b.image = None
+    with pytest.raises(EngineError, match="keeps no image"):
+        engine.look_p_value(b)
