@@ -100,6 +100,7 @@ def _args(name: str, work: Path, assets: Path, explore: Path) -> list[str | Path
         "gentle_fusion": [*w, *a, "--network", NET],
         "held_out_cells": ["--tag", "smoke", "--results", work / "results", *w, "--against", "smoke"],
         "layout": [*w, *a, "--network", NET],
+        "look_screen": [*w, "--index", idx, "--severities", "1", "--columns", "clean day,real dusk,fog"],
         "partial_failure": ["--tags", "smoke", "--results", work / "results", *w],
         "partition_tests": [*w, *a, "--network", NET, "--cells", "dusk:none,day:night", "--limit", "3"],
         "road_coverage": [*w, *a, "--network", NET],
@@ -118,7 +119,8 @@ def test_every_script_has_a_smoke_run() -> None:
     """A new script comes with its arguments here (explore_evidence runs as the fixture)."""
     names = {"agreement", "confidence_calibration", "confidence_floor", "confidence_rules", "default_paths",
              "diverse_template", "domain_signals", "drive_shift", "flip", "frame_probes", "gate_replay",
-             "gentle_fusion", "held_out_cells", "layout", "partial_failure", "partition_tests", "road_coverage",
+             "gentle_fusion", "held_out_cells", "layout", "look_screen", "partial_failure", "partition_tests",
+             "road_coverage",
              "score_rules", "sky_stage", "template_alignment", "window_retrieval"}  # fmt: skip
     assert set(SCRIPTS) == names | {"explore_evidence"}
 

@@ -35,7 +35,8 @@ MISSED = ("frost", "speckle noise", "jpeg", "motion blur", "defocus blur", "zoom
           "glass blur", "fog", "low contrast", "noise", "shot noise")  # fmt: skip
 
 
-def screen(work: Path, index: Path, severities: list[int], alpha: float) -> dict[str, Any]:
+def screen(work: Path, index: Path, severities: list[int], alpha: float,
+           columns: list[str] | None = None) -> dict[str, Any]:  # fmt: skip
     idx = ReferenceIndex(index, verify=False)
     if idx.thumbnails is None:
         raise SystemExit(f"{index} keeps no thumbnails")
@@ -45,6 +46,8 @@ def screen(work: Path, index: Path, severities: list[int], alpha: float) -> dict
     cells: dict[str, dict[str, float]] = {}
     for severity in severities:
         for name, group, condition in (*COLUMNS, *HELD_OUT_COLUMNS):
+            if columns is not None and name not in columns:
+                continue
             if condition == "none" and severity != severities[0]:
                 continue  # clean day and real dusk have no severity
             frames = sorted((work / "data" / group).iterdir())
@@ -70,9 +73,11 @@ def main() -> None:
     ap.add_argument("--index", type=Path, required=True, help="an index of the queries' geometry, with thumbnails")
     ap.add_argument("--severities", default="1,2")
     ap.add_argument("--alpha", type=float, default=DEFAULT_ALPHA)
+    ap.add_argument("--columns", default=None, help="only these columns (comma-separated; default: all)")
     ap.add_argument("--out", default="look-screen.json", help="the results file's name, in --work")
     args = ap.parse_args()
-    found = screen(args.work, args.index, [int(s) for s in args.severities.split(",")], args.alpha)
+    columns = None if args.columns is None else [c.strip() for c in args.columns.split(",")]
+    found = screen(args.work, args.index, [int(s) for s in args.severities.split(",")], args.alpha, columns)
     (args.work / args.out).write_text(json.dumps(found, indent=2))
     print(
         f"quiet where the network works: {found['quiet_where_the_network_works']}; missed cells flagged at half "
