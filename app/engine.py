@@ -452,21 +452,28 @@ class Engine:
 
     def _look_null(self, size: tuple[int, int]) -> tuple[tuple[int, int], photometry.PhotometryNull]:
         if size not in self._look_nulls:
-            own = self.index.camera_thumbnails()
-            if own is not None and self.tests_speak_for(size):
-                shape, parts = (int(own.shape[1]), int(own.shape[2])), list(own)
-            else:
-                thumbs = self.index.thumbnails
-                if thumbs is None:
-                    raise EngineError("this index keeps no thumbnails (built with --no-thumbnails), which the picture "
-                                      "test needs")  # fmt: skip
-                grid = (int(thumbs.shape[1]), int(thumbs.shape[2]))
-                rows, cols = geometry.aspect_window(grid, self.index.reference_aspect, size)
-                shape = (rows.stop - rows.start, cols.stop - cols.start)
-                parts = [np.asarray(t[rows, cols]) for t in thumbs]
+            shape, parts, _ = self.null_thumbnails(size)
             ref = np.stack([photometry.frame_statistics(p)[self._structure] for p in parts])
             self._look_nulls[size] = (shape, photometry.fit_null(ref))
         return self._look_nulls[size]
+
+    def null_thumbnails(self, size: tuple[int, int]) -> tuple[tuple[int, int], list[NDArray[np.uint8]], str]:
+        """The pictures a frame of ``size`` (H, W) is compared with by a test of its picture (the ingestion gate's,
+        rule ``look``): a camera calibration's frames where it keeps their thumbnails and speaks for the frame (the
+        camera's own resolution and optics), else the references' thumbnails through the frame's window. Returns
+        the thumbnail shape to reduce the frame to, the thumbnails, and what they are ("camera frames",
+        "references")."""
+        own = self.index.camera_thumbnails()
+        if own is not None and self.tests_speak_for(size):
+            return (int(own.shape[1]), int(own.shape[2])), list(own), "camera frames"
+        thumbs = self.index.thumbnails
+        if thumbs is None:
+            raise EngineError("this index keeps no thumbnails (built with --no-thumbnails), which a test of the "
+                              "frame's picture needs")  # fmt: skip
+        grid = (int(thumbs.shape[1]), int(thumbs.shape[2]))
+        rows, cols = geometry.aspect_window(grid, self.index.reference_aspect, size)
+        parts = [np.asarray(t[rows, cols]) for t in thumbs]
+        return (rows.stop - rows.start, cols.stop - cols.start), parts, "references"
 
     def _tests_confidence(self, m: Method, a: Analysis) -> bool:
         """Whether the confidence test may run: the least-weight methods, on a query their trigger leaves.

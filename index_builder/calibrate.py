@@ -39,7 +39,6 @@ from app import imaging
 from app.core.fusion import argmax_labels
 from app.engine import Engine
 from app.errors import UserError
-from app.imaging import thumbnail
 from app.progress import Progress
 from app.store.failpoints import failpoint
 from app.store.format import window_entry
@@ -115,7 +114,7 @@ def calibrate(index: Path, images: Path, meta: Path | None = None, place_pattern
             if i in picked:
                 kept.append((d, cov, lab))
                 places.append(src.place)
-                thumbs.append(thumbnail(img, thumb_size))
+                thumbs.append(imaging.thumbnail(img, thumb_size))
             bar.update(1)
         bar.close()
         descs, covs, labs = (np.stack([r[i] for r in kept]) for i in range(3))

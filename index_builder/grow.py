@@ -32,7 +32,6 @@ from app.store.format import (
     CAMERA_FILES,
     CAMERA_FRAME_FILES,
     CAMERA_FRAME_THUMBNAILS,
-    CHANGES,
     MANIFEST,
     Reference,
     StoreError,
@@ -51,6 +50,7 @@ from app.store.versions import (
     prune_versions,
     set_current,
     unswitched_version,
+    version_changes,
     version_numbers,
     version_summary,
 )
@@ -291,10 +291,7 @@ def _made_by(parent: ReferenceIndex, operation: str, what: dict[str, Any], chang
     made = parent.manifest.get("version", {})
     if made.get("operation") != operation or any(made.get(k) != v for k, v in what.items()):
         return False
-    try:
-        return bool(json.loads((parent.path / CHANGES).read_text()) == changes)
-    except (OSError, json.JSONDecodeError):
-        return False
+    return version_changes(parent.path) == changes
 
 
 def _already_done(index: Path, parent: ReferenceIndex, keep_versions: int | None) -> Path:

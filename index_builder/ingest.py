@@ -62,12 +62,11 @@ from PIL import Image as PILImage
 from app import imaging
 from app.core.calibrated import DEFAULT_ALPHA, can_reach, confidence_p_value
 from app.core.combination import joint_p_value, own_p_values
-from app.core.geometry import aspect_window, same_geometry
+from app.core.geometry import same_geometry
 from app.core.photometry import STATISTICS, MaxDeviationNull, PhotometryNull, fit_max_null, fit_null, frame_statistics
 from app.defaults import DEFAULT_GATE_FRAME_TESTS, DEFAULT_GATE_TESTS, GATE_FRAME_TESTS, GATE_TESTS
 from app.engine import DEFAULT_K, DEFAULT_L, Engine
 from app.errors import UserError
-from app.imaging import thumbnail
 from app.progress import Progress
 from app.spool import Proposal, Spool
 from app.store.format import current_version, is_versioned
@@ -236,7 +235,7 @@ class Gate:
             size = (int(self.target.thumbnails.shape[1]), int(self.target.thumbnails.shape[2]))
         else:  # the first batch of a new index: the size its build will keep
             size = thumbnail_size((int(img.shape[0]), int(img.shape[1])))
-        return thumbnail(img, size).astype(np.float32) / 255.0
+        return imaging.thumbnail(img, size).astype(np.float32) / 255.0
 
     def frame_test(self, img: NDArray[np.uint8]) -> tuple[NDArray[np.float64], float, str]:
         """The frame's photometric statistics and their p-value against those of the judge's camera calibration's
@@ -245,28 +244,17 @@ class Gate:
         thumbnails seen through the frame's window (the whole thumbnail for the references' geometry). Returns
         the statistics, the p-value and what the null was made of ("camera frames" or "references")."""
         shape, nulls, source = self._frame_null((int(img.shape[0]), int(img.shape[1])))
-        stats = frame_statistics(thumbnail(img, shape))
+        stats = frame_statistics(imaging.thumbnail(img, shape))
         return stats, nulls.quadratic.p_value(stats), source
 
     def _frame_null(self, size: tuple[int, int]) -> tuple[tuple[int, int], FrameNulls, str]:
         """The frame tests' nulls for a proposal of ``size``: (thumbnail shape, nulls, what they are made of)."""
-        idx = self.engine.index
         if size not in self._photometry:
-            own = idx.camera_thumbnails()
-            if own is not None and self.engine.tests_speak_for(size):
-                ref = np.stack([frame_statistics(t) for t in own])
-                self._photometry[size] = ((int(own.shape[1]), int(own.shape[2])), self._fit(ref), "camera frames")
-            else:
-                thumbs = idx.thumbnails
-                assert thumbs is not None
-                rows, cols = aspect_window((int(thumbs.shape[1]), int(thumbs.shape[2])), idx.reference_aspect, size)
-                ref = np.stack([frame_statistics(np.asarray(t[rows, cols])) for t in thumbs])
-                shape = (rows.stop - rows.start, cols.stop - cols.start)
-                self._photometry[size] = (shape, self._fit(ref), "references")
+            shape, parts, source = self.engine.null_thumbnails(size)
+            ref = np.stack([frame_statistics(t) for t in parts])
+            nulls = FrameNulls(fit_null(ref), fit_max_null(ref) if self.frame_tests == "both" else None)
+            self._photometry[size] = (shape, nulls, source)
         return self._photometry[size]
-
-    def _fit(self, ref: NDArray[np.float64]) -> FrameNulls:
-        return FrameNulls(fit_null(ref), fit_max_null(ref) if self.frame_tests == "both" else None)
 
     def _nearest(self, small: NDArray[np.float32], p: Proposal,
                  accepted: Sequence[NDArray[np.float32]]) -> float | None:  # fmt: skip

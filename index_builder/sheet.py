@@ -11,7 +11,6 @@ its number in the sheet; the printed list maps the numbers to reference names, w
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -20,9 +19,9 @@ from numpy.typing import NDArray
 from PIL import Image, ImageDraw
 
 from app.defaults import SHEET_COLUMNS, SHEET_MAX_FRAMES
-from app.store.format import CHANGES, StoreError, current_version, is_versioned, version_dir
+from app.store.format import StoreError, current_version, is_versioned, version_dir
 from app.store.reader import ReferenceIndex, version_thumbnails
-from app.store.versions import version_numbers
+from app.store.versions import version_changes, version_numbers
 
 #: Pixels between thumbnails, and the height of the strip under each that carries its number.
 GAP_PX = 4
@@ -53,12 +52,11 @@ def contact_sheet(thumbnails: NDArray[np.uint8], numbers: Sequence[int], columns
 
 def added_ids(index: ReferenceIndex) -> list[int]:
     """The reference ids a version added to its parent, in row order (every reference for a build)."""
-    names = {r.name: i for i, r in enumerate(index.references)}
-    changes = index.path / CHANGES
-    if not changes.is_file():  # a build, or a version from before changes were kept: all of it is new
+    changes = version_changes(index.path)
+    if changes is None:  # a build, or a version from before changes were kept: all of it is new
         return list(range(len(index.references)))
-    added = json.loads(changes.read_text()).get("added", [])
-    return sorted(names[n] for n in added if n in names)
+    names = {r.name: i for i, r in enumerate(index.references)}
+    return sorted(names[n] for n in changes.get("added", []) if n in names)
 
 
 def version_sheet(root: Path, number: int | None = None, columns: int = SHEET_COLUMNS,
@@ -76,7 +74,7 @@ def version_sheet(root: Path, number: int | None = None, columns: int = SHEET_CO
         raise StoreError(f"{root} keeps no version {number}; it keeps: {have}")
     if max_frames < 1 or first < 1:
         raise StoreError(f"--max and --first must be at least 1, got {max_frames} and {first}")
-    index = ReferenceIndex(version_dir(root, number))
+    index = ReferenceIndex(version_dir(root, number), verify=False)  # its thumbnails are verified below
     thumbs = version_thumbnails(root, number)
     ids = list(range(len(index.references))) if every else added_ids(index)
     shown = list(enumerate(ids, start=1))[first - 1 : first - 1 + max_frames]

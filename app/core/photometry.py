@@ -160,6 +160,11 @@ def frame_p_value(stats: NDArray[np.floating], reference_stats: NDArray[np.float
     return fit_null(reference_stats).p_value(stats)
 
 
+def _guarded_scale(var: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Standard deviations from variances, raised as ``_guarded_inverse`` raises them (a constant statistic)."""
+    return np.asarray(np.sqrt(var + 1e-9 * var + 1e-18), dtype=np.float64)
+
+
 def max_deviation_scores(stats: NDArray[np.floating]) -> NDArray[np.float64]:
     """(N,) each reference's largest standardised deviation in any one statistic from the other references
     (leave one out: their mean and standard deviation without it)."""
@@ -170,8 +175,7 @@ def max_deviation_scores(stats: NDArray[np.floating]) -> NDArray[np.float64]:
     total, squares = s.sum(axis=0), (s * s).sum(axis=0)
     mean_i = (total[None] - s) / (n - 1)
     var_i = np.maximum((squares[None] - s * s - (n - 1) * mean_i * mean_i) / (n - 2), 0.0)
-    scale = np.sqrt(var_i + 1e-9 * var_i + 1e-18)  # the same numerical guard as ``_guarded_inverse``
-    scores: NDArray[np.float64] = (np.abs(s - mean_i) / scale).max(axis=1)
+    scores: NDArray[np.float64] = (np.abs(s - mean_i) / _guarded_scale(var_i)).max(axis=1)
     return scores
 
 
@@ -197,5 +201,4 @@ def fit_max_null(reference_stats: NDArray[np.floating]) -> MaxDeviationNull:
     """The largest-deviation frame test's null from (N, d) reference statistics."""
     ref = np.asarray(reference_stats, dtype=np.float64)
     scores = max_deviation_scores(ref)  # checks the shape
-    var = ref.var(axis=0, ddof=1)
-    return MaxDeviationNull(ref.mean(axis=0), np.sqrt(var + 1e-9 * var + 1e-18), scores)
+    return MaxDeviationNull(ref.mean(axis=0), _guarded_scale(ref.var(axis=0, ddof=1)), scores)

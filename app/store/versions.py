@@ -68,6 +68,16 @@ def set_current(root: Path | str, number: int) -> None:
         failpoint("current")
 
 
+def version_changes(folder: Path | str) -> dict[str, list[str]] | None:
+    """The names a version folder's change added and removed (``CHANGES``), or None where it keeps none (a build,
+    a version from before changes were kept) or the file cannot be read."""
+    try:
+        changes = json.loads((Path(folder) / CHANGES).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return changes if isinstance(changes, dict) else None
+
+
 def unswitched_version(root: Path | str, origin: dict[str, Any], changes: dict[str, list[str]]) -> int | None:
     """A finished version newer than CURRENT that made exactly this change (``origin``: its ``lineage`` record,
     ``changes``: the names added and removed) from the current version: what a run leaves when it is stopped
@@ -80,10 +90,9 @@ def unswitched_version(root: Path | str, origin: dict[str, Any], changes: dict[s
         folder = version_dir(root, n)
         try:
             made = json.loads((folder / MANIFEST).read_text()).get("version", {})
-            made_changes = json.loads((folder / CHANGES).read_text())
         except (OSError, json.JSONDecodeError):
             continue
-        if {k: made.get(k) for k in origin} == origin and made_changes == changes:
+        if {k: made.get(k) for k in origin} == origin and version_changes(folder) == changes:
             return n
     return None
 
