@@ -13,6 +13,7 @@ from app.defaults import (
     DEFAULT_DESCRIPTOR,
     DEFAULT_GATE_FRAME_TESTS,
     DEFAULT_GATE_TESTS,
+    DEFAULT_MIN_SUN_ELEVATION_DEG,
     DEFAULT_SEGMENTER,
     GATE_FRAME_TESTS,
     GATE_TESTS,
@@ -140,6 +141,19 @@ def _execution(parser: argparse.ArgumentParser, runtime: str, priors: bool = Tru
     parser.add_argument("--priors", default=DEFAULT_PRIORS, choices=PRIORS_BACKENDS,
                         help="where the priors' passes over every pixel run: numpy (host), torch (the network's "
                         "device), or auto (torch on a GPU, NumPy on the CPU); the answers agree")  # fmt: skip
+
+
+def _sun_elevation(text: str) -> float | None:
+    """Degrees of sun elevation in [-90, 90], or ``off`` (no daylight test)."""
+    if text.strip().lower() == "off":
+        return None
+    try:
+        deg = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected degrees such as -0.833 or 6, or off; got {text!r}") from None
+    if not -90.0 <= deg <= 90.0:
+        raise argparse.ArgumentTypeError(f"a sun elevation lies in [-90, 90] degrees, got {deg:g}")
+    return deg
 
 
 def _wait(parser: argparse.ArgumentParser) -> None:
@@ -306,6 +320,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="quadratic: the frame's look as one test (its nine statistics' Mahalanobis distance); "
                      "both: that and their largest single deviation, four tests in all (benchmarks/accuracy/"
                      "TABLE.md)")  # fmt: skip
+    ing.add_argument("--min-sun-elevation", type=_sun_elevation, default=DEFAULT_MIN_SUN_ELEVATION_DEG,
+                     metavar="DEG", help="refuse a proposal with a GPS position taken with the sun lower than DEG "
+                     f"degrees (default {DEFAULT_MIN_SUN_ELEVATION_DEG}: sunrise to sunset; 6 leaves out the "
+                     "low sun too; off: no daylight test)")  # fmt: skip
     ing.add_argument("--keep-per-place", type=int, default=0, help="ingested references kept per place, newest "
                      "first (0: all)")  # fmt: skip
     ing.add_argument("--keep-per-cell", type=int, default=0, help="ingested references kept per GPS cell, newest "

@@ -19,6 +19,12 @@ DEFAULT_GATE_TESTS = "separate"
 #: four tests in all (TABLE.md, "The sixth gate").
 GATE_FRAME_TESTS = ("quadratic", "both")
 DEFAULT_GATE_FRAME_TESTS = "quadratic"
+#: The ingestion gate's daylight test: a proposal with a GPS position and a capture time with a UTC offset is
+#: refused (``sun_down``) where the sun's centre lay further below the horizon than this, in degrees of
+#: geometric elevation: -0.833 is sunrise and sunset as almanacs define them (the upper limb on the horizon
+#: under standard refraction). References are daytime frames (METHOD.md); dusk frames that pass every other
+#: test are what night queries retrieve first (TABLE.md, "The sixth gate").
+DEFAULT_MIN_SUN_ELEVATION_DEG = -0.833
 #: ``index sheet``'s layout (index_builder/sheet.py): thumbnails per row, and the most on one sheet.
 SHEET_COLUMNS = 10
 SHEET_MAX_FRAMES = 400

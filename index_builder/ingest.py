@@ -7,6 +7,9 @@ The gate takes a proposal only where it would be a good reference, by the statis
 - ``geometry``: the index's tests do not speak for it (the service's reference domain: it is not of the
   references' geometry, nor of their camera calibration's), or it is not of the geometry of the index it would
   join: every row is stored on its references' grid (`index add` refuses such a frame too);
+- ``sun_down``: it was taken with the sun below the horizon (``min_sun_elevation``: sunrise to sunset by default),
+  by its GPS position and capture time (``index_builder.daylight``); untested where it has no GPS position or
+  its time no UTC offset. References are daytime frames, and a dusk frame can pass every test below;
 - ``network_fails``: the default's own tests find the network failing on it: its class coverage deviates from
   its look-alikes' more than the references' own do (the coverage test against the index's calibration), or
   it is less confident than the references are (the confidence test against their confidences);
@@ -64,7 +67,13 @@ from app.core.calibrated import DEFAULT_ALPHA, can_reach, confidence_p_value
 from app.core.combination import joint_p_value, own_p_values
 from app.core.geometry import same_geometry
 from app.core.photometry import STATISTICS, MaxDeviationNull, PhotometryNull, fit_max_null, fit_null, frame_statistics
-from app.defaults import DEFAULT_GATE_FRAME_TESTS, DEFAULT_GATE_TESTS, GATE_FRAME_TESTS, GATE_TESTS
+from app.defaults import (
+    DEFAULT_GATE_FRAME_TESTS,
+    DEFAULT_GATE_TESTS,
+    DEFAULT_MIN_SUN_ELEVATION_DEG,
+    GATE_FRAME_TESTS,
+    GATE_TESTS,
+)
 from app.engine import DEFAULT_K, DEFAULT_L, Engine
 from app.errors import UserError
 from app.progress import Progress
@@ -73,6 +82,7 @@ from app.store.format import current_version, is_versioned
 from app.store.locks import writer_lock
 from app.store.reader import ReferenceIndex, haversine_m
 from index_builder.build import build_index, thumbnail_size
+from index_builder.daylight import daylight
 from index_builder.grow import add_references, remove_references
 from index_builder.statistics import null_frame_deviations
 
@@ -115,13 +125,15 @@ RECAPTURE_JPEG_QUALITY = 75
 class Gate:
     """The quality gate: the statistics of ``engine``'s index judge a proposal (its tests, its geometry or its
     camera calibration's, its references' thumbnails), the index it would join (``target``, None for the
-    first batch of a new index) sets the geometry it must have and what it would duplicate."""
+    first batch of a new index) sets the geometry it must have and what it would duplicate.
+    ``min_sun_elevation``: the daylight test's least sun elevation in degrees (None: not taken)."""
 
     engine: Engine
     alpha: float = DEFAULT_ALPHA
     target: ReferenceIndex | None = None
     tests: str = DEFAULT_GATE_TESTS
     frame_tests: str = DEFAULT_GATE_FRAME_TESTS
+    min_sun_elevation: float | None = DEFAULT_MIN_SUN_ELEVATION_DEG
 
     def __post_init__(self) -> None:
         if self.tests not in GATE_TESTS:
@@ -192,6 +204,9 @@ class Gate:
             by = str((eng.index.camera_calibration or {}).get("name", "references"))
             measured = {"aspect": round(size[1] / size[0], 4), "references_aspect": round(joins.reference_aspect, 4)}
             return refused("geometry", {**measured, "judged_by": by})
+        lit, sun = daylight(p.lat, p.lon, p.captured_at, self.min_sun_elevation)
+        if not lit:  # before the network: the clock needs no forward pass
+            return refused("sun_down", sun)
         gps = (p.lat, p.lon) if p.lat is not None and p.lon is not None else None
         k, l = min(DEFAULT_K, len(eng.index) - 1), min(DEFAULT_L, len(eng.index))
         a = eng.analyse(img, k, l, place=p.place, gps=gps)
@@ -201,7 +216,7 @@ class Gate:
         frame = {name: round(float(v), 4) for name, v in zip(STATISTICS, stats, strict=True)}
         details: dict[str, Any] = {"p_coverage": round(p_cov, 6), "p_confidence": round(p_conf, 6),
                                    "p_frame": round(p_frame, 6), "frame_null": frame_null, "frame": frame,
-                                   "frame_tests": self.frame_tests}  # fmt: skip
+                                   "frame_tests": self.frame_tests, **sun}  # fmt: skip
         p_frames = [p_frame]
         largest = self._frame_null(size)[1].largest
         if largest is not None:  # the frame's look as two tests: its largest single deviation too
@@ -344,21 +359,23 @@ def not_ready(idx: ReferenceIndex, alpha: float = DEFAULT_ALPHA) -> str | None:
 def ingest(index: Path, spool_dir: Path, alpha: float = DEFAULT_ALPHA, retention: Retention = Retention(),
            limit: int | None = None, weights_dir: Path | None = None, threads: int | None = None, wait_s: float = 0.0,
            progress: bool = True, seed: Path | None = None, tests: str = DEFAULT_GATE_TESTS,
-           frame_tests: str = DEFAULT_GATE_FRAME_TESTS) -> dict[str, Any]:  # fmt: skip
+           frame_tests: str = DEFAULT_GATE_FRAME_TESTS,
+           min_sun_elevation: float | None = DEFAULT_MIN_SUN_ELEVATION_DEG) -> dict[str, Any]:  # fmt: skip
     """Judge the pending proposals and add the accepted ones, all under ``index``'s writer lock; returns what
     was decided. A run stopped part-way is finished by the next (added frames are found in the index).
 
     ``seed``: the index whose statistics judge while ``index`` cannot (it does not exist yet, or its tests do
     not reach the gate's level); the first accepted batch then builds ``index``. ``tests``: how the gate takes
-    its tests (``GATE_TESTS``); ``frame_tests``: which tests of the frame's look it takes (``GATE_FRAME_TESTS``)."""
+    its tests (``GATE_TESTS``); ``frame_tests``: which tests of the frame's look it takes (``GATE_FRAME_TESTS``);
+    ``min_sun_elevation``: the daylight test's least sun elevation in degrees (None: not taken)."""
     with writer_lock(index, "ingest", wait_s):
         return _ingest(index, Spool(spool_dir), alpha, retention, limit, weights_dir, threads, progress, seed, tests,
-                       frame_tests)  # fmt: skip
+                       frame_tests, min_sun_elevation)  # fmt: skip
 
 
 def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit: int | None,
-            weights_dir: Path | None, threads: int | None, progress: bool,
-            seed: Path | None, tests: str, frame_tests: str) -> dict[str, Any]:  # fmt: skip
+            weights_dir: Path | None, threads: int | None, progress: bool, seed: Path | None, tests: str,
+            frame_tests: str, min_sun_elevation: float | None) -> dict[str, Any]:  # fmt: skip
     if not is_versioned(index) and seed is None:
         raise IngestError(f"{index} is not an index: build one, or give --seed INDEX to start it from the proposals")
     pending = list(spool.pending())[:limit]
@@ -375,7 +392,7 @@ def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit
     report["judged_by"] = str(judge_by)
     # a run stopped after its add and before its verdicts: those proposals are in the index already
     present = {r.name.removeprefix(PREFIX): r for r in target.references if r.name.startswith(PREFIX)} if target else {}
-    gate = Gate(eng, alpha, target, tests, frame_tests)
+    gate = Gate(eng, alpha, target, tests, frame_tests, min_sun_elevation)
     verdicts: dict[str, dict[str, Any]] = {}
     accepted: list[Proposal] = []
     kept: list[NDArray[np.float32]] = []
@@ -488,7 +505,8 @@ def main(args: argparse.Namespace) -> int:
     retention = Retention(args.keep_per_place, args.keep_per_cell, args.cell_m)
     while True:
         report = ingest(args.index, args.spool, args.alpha, retention, args.max, args.weights_dir, args.threads,
-                        args.wait, seed=args.seed, tests=args.tests, frame_tests=args.frame_tests)  # fmt: skip
+                        args.wait, seed=args.seed, tests=args.tests, frame_tests=args.frame_tests,
+                        min_sun_elevation=args.min_sun_elevation)  # fmt: skip
         refusals = ", ".join(f"{n} {r}" for r, n in sorted(report["refused"].items())) or "none"
         if report["pending"] or not args.every:
             retired_note = f", {report['removed']} older ingested references retired" if report["removed"] else ""

@@ -475,3 +475,59 @@ def test_the_gate_may_take_the_frames_look_as_two_tests(base: dict[str, Path], t
     assert app.cli.main(["index", "ingest", "--index", str(index), "--spool", str(spool), "--frame-tests", "both"]) == 0
     verdict = Spool(spool).verdict(pid)
     assert verdict is not None and verdict["details"]["frame_tests"] == "both", verdict
+
+
+def test_a_frame_taken_after_sunset_is_refused_by_its_gps_position_and_capture_time(
+    base: dict[str, Path], tmp_path: Path
+) -> None:
+    """References are daytime frames: a proposal with a GPS position is refused (``sun_down``) where the sun was
+    below the horizon when it was taken, before the network runs; the same scene at noon passes. Untested (and
+    said so) without a GPS position or a UTC offset; ``--min-sun-elevation off`` takes no such test."""
+    from index_builder.daylight import sun_elevation
+
+    cambridge = (52.2053, 0.1218)
+    # the winter solstice's noon sun stands 90 - latitude - 23.44 degrees high; before sunrise it is below
+    assert sun_elevation(*cambridge, "2026-12-21T12:00:00+00:00") == pytest.approx(90 - 52.2053 - 23.44, abs=0.3)
+    assert sun_elevation(*cambridge, "2026-12-24T07:30:00+00:00") < -5  # sunrise 08:08 UTC
+    assert sun_elevation(*cambridge, "2026-12-24T08:30:00+01:00") < -5  # the same instant, another offset
+    assert sun_elevation(*cambridge, "2026-12-24T12:00:00") is None  # local to where? no offset
+    index, spool = _copy(base, tmp_path), tmp_path / "spool"
+    gps = {"lat": str(cambridge[0]), "lon": str(cambridge[1])}
+    with TestClient(create_app(Settings(index=index, api_keys=KEYS, ingest_dir=spool))) as c:
+        ids = {
+            "dark": _post(c, png(synthetic_scene(9400)), **gps, captured_at="2026-12-24T16:40:00Z").json()["id"],
+            "noon": _post(c, png(synthetic_scene(9401)), **gps, captured_at="2026-12-24T12:00:00Z").json()["id"],
+            "naive": _post(c, png(synthetic_scene(9402)), **gps, captured_at="2026-12-24T16:40:00").json()["id"],
+            "place": _post(c, png(synthetic_scene(9403)), place="placeQ", captured_at="2026-12-24T16:40:00Z").json()[
+                "id"
+            ],
+        }
+    report = ingest(index, spool, progress=False)
+    s = Spool(spool)
+    v = {name: s.verdict(pid) for name, pid in ids.items()}
+    assert report["refused"].get("sun_down") == 1 and v["dark"]["reason"] == "sun_down", v["dark"]
+    assert v["dark"]["details"]["sun_elevation_deg"] < -0.833 and "p_coverage" not in v["dark"]["details"]
+    assert v["dark"]["details"]["min_sun_elevation_deg"] == -0.833
+    assert v["noon"]["status"] == "accepted" and v["noon"]["details"]["sun_elevation_deg"] > 14
+    assert v["naive"]["status"] == "accepted" and "no UTC offset" in v["naive"]["details"]["daylight"]
+    assert v["place"]["status"] == "accepted" and "no GPS position" in v["place"]["details"]["daylight"]
+    with TestClient(create_app(Settings(index=index, api_keys=KEYS, ingest_dir=spool))) as c:
+        assert 'simplace_ingest_verdicts_total{outcome="refused",reason="sun_down"} 1.0' in c.get("/metrics").text
+        looked = c.get(f"/references/proposals/{ids['dark']}", headers={"Authorization": f"Bearer {ING}"}).json()
+    assert looked["reason"] == "sun_down" and looked["details"]["sun_elevation_deg"] < 0
+    # the test can be set, or left out
+    eng = Engine.from_index(index)
+    p = Proposal("y", WHEN, "k", "2026-12-24T08:30:00Z", "y.png", "0" * 64, 48, 64, lat=cambridge[0], lon=cambridge[1])
+    at_sunrise = png(synthetic_scene(9404))  # 22 minutes after sunrise: the sun 1.7 degrees up
+    assert Gate(eng).judge(p, at_sunrise)["status"] == "accepted"
+    assert Gate(eng, min_sun_elevation=6.0).judge(p, at_sunrise)["reason"] == "sun_down"
+    off = Gate(eng, min_sun_elevation=None).judge(p, at_sunrise)["details"]
+    assert "sun_elevation_deg" not in off and "daylight" not in off
+    with TestClient(create_app(Settings(index=index, api_keys=KEYS, ingest_dir=spool))) as c:
+        late = _post(c, png(synthetic_scene(9405)), **gps, captured_at="2026-12-24T17:00:00Z").json()["id"]
+    assert app.cli.main(["index", "ingest", "--index", str(index), "--spool", str(spool),
+                         "--min-sun-elevation", "off"]) == 0  # fmt: skip
+    assert s.verdict(late)["reason"] != "sun_down"
+    with pytest.raises(SystemExit) as bad:
+        app.cli.main(["index", "ingest", "--index", str(index), "--spool", str(spool), "--min-sun-elevation", "low"])
+    assert bad.value.code == 2
