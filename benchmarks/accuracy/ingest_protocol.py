@@ -7,8 +7,10 @@ on a held-out drive after each batch.
 Everything through the product's public interfaces: the service's app (its endpoint, in process), the index
 commands' functions, `evaluate`. Writes <work>/ingest-protocol.json (``--out``) and prints TABLE.md's rows.
 ``--leaks`` then measures what the condition frames that passed the gate do, on a finished run's folder
-(<work>/ingest-leaks.json), and ``--without night,saturate`` what each named kind does alone
-(<work>/ingest-without.json).
+(<work>/ingest-leaks.json), ``--without night,saturate`` what each named kind does alone
+(<work>/ingest-without.json), and ``--curve 60,110,160`` how the cells grow with the frames ingested: the
+ingested index cut to its first N references in capture order, as the traffic brought them
+(<work>/ingest-curve.json).
 """
 
 from __future__ import annotations
@@ -181,6 +183,41 @@ def without(work: Path, weights: Path, kinds_out: list[str]) -> dict[str, Any]:
     return result
 
 
+def curve(work: Path, weights: Path, sizes: list[int]) -> dict[str, Any]:
+    """The cells of the ingested index cut to its first N ingested references by capture time (the order the
+    traffic brought them), per N; where a cut is not ready to serve (one place) the seed serves, as declared."""
+    ingested = ReferenceIndex(work / "ingested")
+    kinds = kinds_of(work, ingested)
+    spool = Spool(work / "spool")
+    when = {}
+    for r in ingested.references:
+        p = spool.proposal(Path(r.name).stem)
+        assert p is not None, r.name
+        when[r.name] = p.captured_at
+    order = sorted(when, key=lambda n: when[n])
+    result: dict[str, Any] = {}
+    for n in sizes:
+        if not 0 < n < len(order):
+            raise SystemExit(f"a cut keeps 1 to {len(order) - 1} of the {len(order)} ingested references, got {n}")
+        kept = order[:n]
+        mix: dict[str, int] = {}
+        for name in kept:
+            mix[kinds[name]] = mix.get(kinds[name], 0) + 1
+        copy = work / f"ingested-first-{n}"
+        shutil.rmtree(copy, ignore_errors=True)
+        shutil.copytree(work / "ingested", copy)
+        remove_references(copy, references=order[n:], progress=False)
+        idx = ReferenceIndex(copy)
+        why = not_ready(idx)
+        row: dict[str, Any] = {"references": len(idx), "places": len(set(idx.places.tolist())),
+                               "by_kind": dict(sorted(mix.items())), "not_ready": why,
+                               "serving": "seed" if why else copy.name}  # fmt: skip
+        row["cells"] = cells(work / "seed" if why else copy, work / "data", work, weights)
+        result[str(n)] = row
+        print(n, json.dumps(row), flush=True)
+    return result
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--assets", type=Path, required=True)
@@ -198,6 +235,12 @@ def main() -> None:
         "night,saturate), one at a time (ingest-without.json)",
     )
     ap.add_argument(
+        "--curve",
+        metavar="SIZES",
+        help="only the cells of a finished run's ingested index cut to its first N references in capture order, "
+        "per N (comma-separated, e.g. 60,110,160; ingest-curve.json)",
+    )
+    ap.add_argument(
         "--frame-tests",
         choices=GATE_FRAME_TESTS,
         default=DEFAULT_GATE_FRAME_TESTS,
@@ -208,6 +251,10 @@ def main() -> None:
     if args.without:
         found = without(work, weights, [k.strip() for k in args.without.split(",") if k.strip()])
         (work / "ingest-without.json").write_text(json.dumps(found, indent=2))
+        return
+    if args.curve:
+        found = curve(work, weights, [int(n) for n in args.curve.split(",") if n.strip()])
+        (work / "ingest-curve.json").write_text(json.dumps(found, indent=2))
         return
     if args.leaks:
         found = leaks(work, weights)
