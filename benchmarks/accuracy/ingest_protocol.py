@@ -70,8 +70,13 @@ def _png(img: Any) -> bytes:
     return buf.getvalue()
 
 
-def proposals(data: Path, drive: str) -> list[tuple[str, str, bytes]]:
-    """(kind, name, PNG) of one drive's proposals: clear, the declared conditions, the unseen ones."""
+#: Where a run keeps how its proposals were made (``--proposal-seed``, ``--dusk-offset``), for the later modes.
+PROPOSING = "proposal-settings.json"
+
+
+def proposals(data: Path, drive: str, seed: int = 0) -> list[tuple[str, str, bytes]]:
+    """(kind, name, PNG) of one drive's proposals: clear, the declared conditions, the unseen ones (rendered with
+    ``seed``)."""
     frames = sorted(f for f in (data / "refs").iterdir() if f.name.startswith(drive))
     out = []
     for i, f in enumerate(frames):
@@ -79,16 +84,16 @@ def proposals(data: Path, drive: str) -> list[tuple[str, str, bytes]]:
         if i % 2 == 0:
             out.append(("clear", f.name, _png(query_frame(f, label, f.name, CAMERA)[0])))
             for cond in DECLARED:
-                out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, 0)[0])))
+                out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, seed)[0])))
         if i % 6 == 0:
             for cond in (*UNSEEN, *HELD_OUT, *HELD_OUT_4, *HELD_OUT_5, *HELD_OUT_6):
-                out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, 0)[0])))
+                out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, seed)[0])))
     return out
 
 
-def dusk_proposals(data: Path) -> list[tuple[str, str, bytes]]:
-    """(kind, name, PNG) of every 2nd real dusk frame through the band."""
-    frames = sorted((data / "dusk").iterdir())[::2]
+def dusk_proposals(data: Path, offset: int = 0) -> list[tuple[str, str, bytes]]:
+    """(kind, name, PNG) of every 2nd real dusk frame through the band, from the ``offset``-th (0 or 1)."""
+    frames = sorted((data / "dusk").iterdir())[offset::2]
     return [(DUSK, f.name, _png(query_frame(f, data / "dusk_labels" / f.name, f.name, CAMERA)[0])) for f in frames]
 
 
@@ -115,7 +120,9 @@ def cells(index: Path, data: Path, out: Path, weights: Path) -> dict[str, Any]:
 
 def kinds_of(work: Path, index: ReferenceIndex) -> dict[str, str]:
     """Reference name -> the kind of frame it was proposed as (clear, or its condition)."""
-    every = [*(x for d in DRIVES for x in proposals(work / "data", d)), *dusk_proposals(work / "data")]
+    made = json.loads((work / PROPOSING).read_text()) if (work / PROPOSING).is_file() else {}
+    seed, offset = int(made.get("proposal_seed", 0)), int(made.get("dusk_offset", 0))
+    every = [*(x for d in DRIVES for x in proposals(work / "data", d, seed)), *dusk_proposals(work / "data", offset)]
     by_hash = {hashlib.sha256(body).hexdigest(): kind for kind, _, body in every}
     spool = Spool(work / "spool")
     out = {}
@@ -240,6 +247,14 @@ def main() -> None:
         help="only the cells of a finished run's ingested index cut to its first N references in capture order, "
         "per N (comma-separated, e.g. 60,110,160; ingest-curve.json)",
     )
+    ap.add_argument("--proposal-seed", type=int, default=0, help="the seed the conditions' renderings are made with")
+    ap.add_argument(
+        "--dusk-offset",
+        type=int,
+        choices=(0, 1),
+        default=0,
+        help="which half of the real dusk frames is proposed: every 2nd from the first (0) or second (1)",
+    )
     ap.add_argument(
         "--frame-tests",
         choices=GATE_FRAME_TESTS,
@@ -268,7 +283,10 @@ def main() -> None:
     if not (resolve_index(seed) / MANIFEST).is_file():
         build_index(data / "refs", seed, NETWORK, "encoder-grid", weights_dir=weights, progress=False)
         calibrate_geometry(seed, BAND, "wide stand-in", progress=False)
-    result: dict[str, Any] = {"network": NETWORK, "camera": CAMERA, "frame_tests": args.frame_tests, "batches": []}
+    made = {"proposal_seed": args.proposal_seed, "dusk_offset": args.dusk_offset}
+    (work / PROPOSING).write_text(json.dumps(made))
+    result: dict[str, Any] = {"network": NETWORK, "camera": CAMERA, "frame_tests": args.frame_tests, **made,
+                              "batches": []}  # fmt: skip
     t0 = time.perf_counter()
     result["before"] = cells(seed, data, work, weights)
     print("before:", result["before"], flush=True)
@@ -277,9 +295,9 @@ def main() -> None:
     kinds: dict[str, str] = {}
     clock = _dt.datetime(2026, 12, 1, 9, 0, tzinfo=_dt.UTC)
     for b, drive in enumerate(DRIVES, start=1):
-        batch = [(drive, x) for x in proposals(data, drive)]
+        batch = [(drive, x) for x in proposals(data, drive, args.proposal_seed)]
         if b == len(DRIVES):  # the held-out real dusk frames, of their own place
-            batch += [("0001TP", x) for x in dusk_proposals(data)]
+            batch += [("0001TP", x) for x in dusk_proposals(data, args.dusk_offset)]
         with TestClient(app) as c:
             for place, (kind, _, body) in batch:
                 clock += _dt.timedelta(seconds=1)
