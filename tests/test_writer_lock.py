@@ -253,8 +253,9 @@ def test_two_adds_started_together_one_is_refused_and_the_version_is_a_build_of_
 def test_a_second_add_with_wait_goes_on_from_the_first_ones_version(drives: dict[str, Path], tmp_path: Path) -> None:
     index = tmp_path / "index"
     shutil.copytree(drives["base"], index)
+    # paused long enough that the second command's own start (seconds on a loaded machine) falls inside the hold
     first = _cli("index", "add", "--index", str(index), "--images", str(drives["B"]),
-                 env={"SIMPLACE_FAILPOINT": "rows:sleep=2"})  # fmt: skip
+                 env={"SIMPLACE_FAILPOINT": "rows:sleep=8"})  # fmt: skip
     deadline = time.monotonic() + 30
     while lock_holder(index) is None and time.monotonic() < deadline:
         time.sleep(0.05)
