@@ -317,8 +317,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "test where the null's frames carry all three (measured worse: benchmarks/accuracy/"
                      "TABLE.md)")  # fmt: skip
     ing.add_argument("--frame-tests", choices=GATE_FRAME_TESTS, default=DEFAULT_GATE_FRAME_TESTS,
-                     help="quadratic: the frame's look as one test (its nine statistics' Mahalanobis distance); "
-                     "both: that and their largest single deviation, four tests in all (benchmarks/accuracy/"
+                     help="both (default): the frame's look as two tests, its nine statistics' Mahalanobis "
+                     "distance and their largest single deviation, four tests in all (the judging index needs 80 "
+                     "values); quadratic: the first alone, three tests (60 values; benchmarks/accuracy/"
                      "TABLE.md)")  # fmt: skip
     ing.add_argument("--min-sun-elevation", type=_sun_elevation, default=DEFAULT_MIN_SUN_ELEVATION_DEG,
                      metavar="DEG", help="refuse a proposal with a GPS position taken with the sun lower than DEG "

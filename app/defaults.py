@@ -16,9 +16,11 @@ GATE_TESTS = ("separate", "joint")
 DEFAULT_GATE_TESTS = "separate"
 #: The gate's test of the frame's look: ``quadratic``, the nine statistics' Mahalanobis distance (against a change
 #: spread over them); ``both``, that and their largest single standardised deviation (against a change of one),
-#: four tests in all (TABLE.md, "The sixth gate").
+#: four tests in all (TABLE.md, "The sixth gate"). Both by the rule declared before their comparison on proposals
+#: neither gate had judged (fewer condition frames accepted, night and snow within 0.5: TABLE.md, "The two gates
+#: on fresh proposals"). Four tests at 0.05 / 4 need 80 values in the judging index; quadratic needs 60.
 GATE_FRAME_TESTS = ("quadratic", "both")
-DEFAULT_GATE_FRAME_TESTS = "quadratic"
+DEFAULT_GATE_FRAME_TESTS = "both"
 #: The ingestion gate's daylight test: a proposal with a GPS position and a capture time with a UTC offset is
 #: refused (``sun_down``) where the sun's centre lay further below the horizon than this, in degrees of
 #: geometric elevation: -0.833 is sunrise and sunset as almanacs define them (the upper limb on the horizon

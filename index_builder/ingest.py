@@ -142,10 +142,15 @@ class Gate:
             raise IngestError(f"frame tests must be one of {', '.join(GATE_FRAME_TESTS)}, got {self.frame_tests!r}")
         idx, n = self.engine.index, tests_of(self.frame_tests)
         if not can_judge(idx, self.alpha, self.frame_tests):
+            fewer = ""
+            if self.frame_tests == "both" and can_judge(idx, self.alpha, "quadratic"):
+                fewer = (
+                    f", or take the frame's look as one test (--frame-tests quadratic: {math.ceil(TESTS / self.alpha)})"
+                )
             raise IngestError(
                 f"{idx.root} has {judge_size(idx)} calibration values and thumbnails; the gate tests at "
                 f"{self.alpha / n:g} and needs at least {math.ceil(n / self.alpha)}: grow the index by "
-                "hand, or judge by another index (--seed)"
+                f"hand, or judge by another index (--seed){fewer}"
             )
         if idx.thumbnails is None:
             raise IngestError(f"{idx.root} keeps no thumbnails (built with --no-thumbnails), which the gate's frame "

@@ -56,7 +56,7 @@ def night(seed: int, h: int = 48, w: int = 64) -> np.ndarray:
 def base(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("ingest")
     net = synthetic_torchscript(root / "net")
-    for j, place in enumerate("ABCDEFGHI"):  # 72 references: the gate tests at 0.05 / 3
+    for j, place in enumerate("ABCDEFGHIJK"):  # 88 references: the gate's four tests at 0.05 / 4 need 80
         write_scenes(root / "refs", 8, f"place{place}", 37 * j)
     return {"root": root, "net": net, "refs": root / "refs",
             "index": build_index(root / "refs", root / "index", str(net), progress=False)}  # fmt: skip
@@ -183,7 +183,7 @@ def test_the_batch_writer_gates_adds_a_version_equal_to_a_build_and_says_why(
     report = ingest(index, spool, progress=False)
     assert report["accepted"] == 3 and report["refused"] == {"network_fails": 1, "geometry": 1, "duplicate": 1}
     assert report["version"] == current_version(index) == 2
-    assert report["not_ready"] is None  # 72 references of several places: the default can answer with it
+    assert report["not_ready"] is None  # 88 references of several places: the default can answer with it
     s = Spool(spool)
     verdicts = {name: s.verdict(pid) for name, pid in ids.items()}
     assert all(
@@ -282,7 +282,7 @@ def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
     seed = _copy(base, tmp_path)
     frames = tmp_path / "camera-frames"  # ordinary frames of that camera calibrate the seed for it
     frames.mkdir()
-    for i in range(72):
+    for i in range(84):
         Image.fromarray(band(synthetic_scene(5000 + i, 96, 128))).save(frames / f"drive{i % 3}_{i:04d}.png")
     calibrate(seed, frames, name="wide", progress=False)
     # its frame test compares proposals with these frames, not with the references (another pixel scale)
@@ -307,9 +307,9 @@ def test_a_camera_the_index_does_not_have_starts_its_own_index_from_its_traffic(
     assert "cannot reach 0.05" in report["not_ready"]  # too few to serve yet: the seed answers meanwhile
     taken = [v for v in map(s.verdict, ordinary) if v is not None and v["status"] == "accepted"]
     assert {v["details"]["frame_null"] for v in taken} == {"camera frames"}  # the camera's own, not the references'
-    assert {v["details"]["tests"] for v in taken} == {"separate"}  # the default: each at alpha / 3
+    assert {v["details"]["tests"] for v in taken} == {"separate"}  # the default: each at alpha / 4
     found = null_frame_deviations(ReferenceIndex(seed))  # a joint test would pair each calibration frame's three
-    assert found is not None and found[1] == "camera frames" and found[0].size == 72
+    assert found is not None and found[1] == "camera frames" and found[0].size == 84
     assert Gate(Engine.from_index(seed), tests="joint").joint_null((28, 96)) is not None
     assert current_version(wide) == 1
     built = ReferenceIndex(wide)
@@ -379,11 +379,11 @@ def test_the_gate_takes_its_three_tests_as_one_measured_on_the_references_own(
     base: dict[str, Path], tmp_path: Path
 ) -> None:
     """`--tests joint` ranks a proposal's Fisher score among the references' own (each reference's three
-    p-values against the others); the default takes each test at alpha / 3. Both report what they did."""
+    p-values against the others); taken apart, each test is at alpha / 3 (one frame test). Both report what they did."""
     index = _copy(base, tmp_path)
     eng = Engine.from_index(index)
     idx = eng.index
-    joint, separate = Gate(eng, tests="joint"), Gate(eng)
+    joint, separate = (Gate(eng, tests="joint", frame_tests="quadratic"), Gate(eng, frame_tests="quadratic"))
     size = (48, 64)
     null = joint.joint_null(size)
     assert null is not None and null.shape == (len(idx), 3)
@@ -425,9 +425,9 @@ def test_the_gate_takes_its_three_tests_as_one_measured_on_the_references_own(
 
 def test_a_grown_index_judges_its_own_proposals_only_once_it_could_serve(base: dict[str, Path], tmp_path: Path) -> None:
     """An index of one place judges nothing while a seed can: its references' nulls are measured against their
-    own drive, however many frames it holds (72 here, enough values for the gate's level)."""
+    own drive, however many frames it holds (88 here, enough values for the gate's level)."""
     refs = tmp_path / "one-place"
-    write_scenes(refs, 72, "placeA", 500)
+    write_scenes(refs, 88, "placeA", 500)
     one = build_index(refs, tmp_path / "one", str(base["net"]), progress=False)
     assert not_ready(ReferenceIndex(one)) is not None and can_judge(ReferenceIndex(one))
     spool = tmp_path / "spool"
@@ -439,21 +439,34 @@ def test_a_grown_index_judges_its_own_proposals_only_once_it_could_serve(base: d
     assert ReferenceIndex(one).places.tolist().count("placeB") == report["accepted"]
 
 
-def test_the_gate_may_take_the_frames_look_as_two_tests(base: dict[str, Path], tmp_path: Path) -> None:
-    """`--frame-tests both`: the quadratic frame test and the frame's largest single deviation, four tests at
-    alpha / 4 (three at alpha / 3 by default); each verdict says which and keeps both p-values."""
+def test_the_gate_takes_the_frames_look_as_two_tests(
+    base: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`--frame-tests both` (the default): the quadratic frame test and the frame's largest single deviation,
+    four tests at alpha / 4 (`quadratic`: three at alpha / 3); each verdict says which and keeps both p-values.
+    An index with enough values for three tests only is told so, and judges with one frame test."""
     from app.core.photometry import STATISTICS, fit_max_null, frame_statistics
     from app.imaging import thumbnail
 
-    with pytest.raises(IngestError, match=r"the gate tests at 0\.0125 and needs at least 80"):
-        Gate(Engine.from_index(base["index"]), frame_tests="both")  # 72 references: enough for three tests only
-    refs = tmp_path / "refs"
-    shutil.copytree(base["refs"], refs)
-    for j, place in enumerate("JK"):
-        write_scenes(refs, 8, f"place{place}", 700 + 37 * j)
-    index, spool = build_index(refs, tmp_path / "index", str(base["net"]), progress=False), tmp_path / "spool"
+    few = tmp_path / "few"  # 72 references: enough for three tests only
+    few.mkdir()
+    for f in sorted(base["refs"].glob("place[A-I]_*.png")):
+        shutil.copy(f, few / f.name)
+    small = Engine.from_index(build_index(few, tmp_path / "small", str(base["net"]), progress=False))
+    with pytest.raises(
+        IngestError, match=r"the gate tests at 0\.0125 and needs at least 80.*--frame-tests quadratic: 60"
+    ):
+        Gate(small)
+    assert Gate(small, frame_tests="quadratic").level == pytest.approx(0.05 / 3)
+    Spool(tmp_path / "s0").ensure().propose(
+        png(synthetic_scene(9299)), "PNG", (48, 64), "k", WHEN, "placeZ", None, None
+    )
+    capsys.readouterr()
+    assert app.cli.main(["index", "ingest", "--index", str(small.index.root), "--spool", str(tmp_path / "s0")]) == 2
+    assert "--frame-tests quadratic: 60" in capsys.readouterr().err
+    index, spool = _copy(base, tmp_path), tmp_path / "spool"
     eng = Engine.from_index(index)
-    both, one = Gate(eng, frame_tests="both"), Gate(eng)
+    both, one = Gate(eng), Gate(eng, frame_tests="quadratic")
     assert both.level == pytest.approx(0.05 / 4) and one.level == pytest.approx(0.05 / 3)
     p = Proposal("x", WHEN, "k", WHEN, "x.png", "0" * 64, 48, 64, place="placeZ")
     img = synthetic_scene(9300)
@@ -472,7 +485,7 @@ def test_the_gate_may_take_the_frames_look_as_two_tests(base: dict[str, Path], t
     # through the batch writer's command
     with TestClient(create_app(Settings(index=index, api_keys=KEYS, ingest_dir=spool))) as c:
         pid = _post(c, png(synthetic_scene(9301)), place="placeW").json()["id"]
-    assert app.cli.main(["index", "ingest", "--index", str(index), "--spool", str(spool), "--frame-tests", "both"]) == 0
+    assert app.cli.main(["index", "ingest", "--index", str(index), "--spool", str(spool)]) == 0
     verdict = Spool(spool).verdict(pid)
     assert verdict is not None and verdict["details"]["frame_tests"] == "both", verdict
 
