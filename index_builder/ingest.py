@@ -26,13 +26,17 @@ The gate takes a proposal only where it would be a good reference, by the statis
   place alike (benchmarks/accuracy/TABLE.md, the second gate: the encoder grid put a frame's own next
   exposure as far from it as a frame two seconds apart).
 
-The three tests are taken at a family-wise level ``alpha``, each at ``alpha / 3`` (Bonferroni; ``tests=
-"separate"``, the default). ``tests="joint"`` takes them as one test at ``alpha`` instead: Fisher's score
-``-sum log p`` of the proposal's three p-values ranked among the same score of each frame of the tests' null
-(``app.core.combination``; where the null's three statistics are not of the same frames, the tests are taken
-apart), and a refusal's reason is then the test with the smallest p-value. On the ingestion protocol it
-accepted fewer clear frames and more under conditions than Bonferroni (benchmarks/accuracy/TABLE.md, "The
-fifth gate"), so it is not the default.
+The frame's look is two tests by default (``frame_tests="both"``): the photometry's quadratic score, which
+sees a frame whose statistics all drift a little, and its largest single deviation, which sees one that drifts
+far on one (TABLE.md, "The sixth gate"); ``frame_tests="quadratic"`` takes the first alone. The tests (four by
+default, three with ``quadratic``) are taken at a family-wise level ``alpha``, each at ``alpha`` over their
+count (Bonferroni; ``tests="separate"``, the default), so the judging index needs 80 values (60 with
+``quadratic``). ``tests="joint"`` takes coverage, confidence and the quadratic score as one test at ``alpha``
+instead: Fisher's score ``-sum log p`` of the proposal's three p-values ranked among the same score of each
+frame of the tests' null (``app.core.combination``; where the null's three statistics are not of the same
+frames, the tests are taken apart), and a refusal's reason is then the test with the smallest p-value. On the
+ingestion protocol it accepted fewer clear frames and more under conditions than Bonferroni
+(benchmarks/accuracy/TABLE.md, "The fifth gate"), so it is not the default.
 
 Accepted frames are added as ``ingest/<id>`` with their place and GPS position; the new version equals a
 build of its set, as every add does. A fleet whose camera is not its index's starts that camera's own index
