@@ -10,6 +10,10 @@ from pathlib import Path
 from typing import Any
 
 from app.defaults import (
+    DEFAULT_CHECK_CONDITIONS,
+    DEFAULT_CHECK_ROUNDS,
+    DEFAULT_CHECK_SEVERITY,
+    DEFAULT_CHECK_TOLERANCE,
     DEFAULT_DESCRIPTOR,
     DEFAULT_GATE_FRAME_TESTS,
     DEFAULT_GATE_TESTS,
@@ -330,6 +334,48 @@ def build_parser() -> argparse.ArgumentParser:
     ing.add_argument("--keep-per-cell", type=int, default=0, help="ingested references kept per GPS cell, newest "
                      "first (0: all)")  # fmt: skip
     ing.add_argument("--cell-m", type=float, default=100.0, help="the side of a GPS cell in metres")
+    ck = ing.add_argument_group(
+        "publish check",
+        "labelled frames of the fleet's camera a batch must not make the "
+        "default worse on: the batch is staged, checked against the version serving now, and "
+        "published only where no condition falls by more than the tolerance (docs/INDEXES.md)",
+    )
+    ck.add_argument(
+        "--check-queries",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="the check's frames (never propose them as references); off without it",
+    )
+    ck.add_argument("--check-labels", type=Path, default=None, metavar="DIR", help="their labels, as `evaluate` reads")
+    ck.add_argument("--check-label-map", default=None, help="the labels' encoding (as `evaluate --label-map`)")
+    ck.add_argument(
+        "--check-conditions",
+        default=",".join(DEFAULT_CHECK_CONDITIONS),
+        help=f"conditions the frames are checked in (default {','.join(DEFAULT_CHECK_CONDITIONS)}; fog "
+        "and snow need simplace[eval])",
+    )
+    ck.add_argument("--check-severity", type=int, default=DEFAULT_CHECK_SEVERITY, help="their severity, 1-5")
+    ck.add_argument(
+        "--check-tolerance",
+        type=float,
+        default=DEFAULT_CHECK_TOLERANCE,
+        help="how far a condition's road IoU may fall below the version serving now",
+    )
+    ck.add_argument(
+        "--check-rounds",
+        type=int,
+        default=DEFAULT_CHECK_ROUNDS,
+        help="how often a harming batch is staged again without the references its worse-off frames "
+        "retrieved, before it is held",
+    )
+    ck.add_argument(
+        "--check-place-pattern",
+        default=None,
+        metavar="REGEX",
+        help="the frames' place rule (a regex on the file stem; its first group): references of a "
+        "frame's own place are left out of its retrieval",
+    )
     ing.add_argument("--max", type=int, default=None, help="judge at most this many proposals (oldest first)")
     ing.add_argument("--every", type=float, default=0.0, metavar="SECONDS",
                      help="keep running, a batch every SECONDS (a worker; 0: one batch, then exit)")  # fmt: skip

@@ -33,7 +33,7 @@ PROPOSALS = "proposals"
 VERDICTS = "verdicts"
 COUNTS = "counts.json"
 #: Why the gate refuses a proposal (counted by reason; docs/INDEXES.md, "From the fleet's traffic").
-REASONS = ("unreadable", "geometry", "sun_down", "network_fails", "conditions", "duplicate")
+REASONS = ("unreadable", "geometry", "sun_down", "network_fails", "conditions", "duplicate", "batch_harms")
 EXTENSIONS = {"PNG": "png", "JPEG": "jpg"}
 
 

@@ -187,6 +187,24 @@ def add_references(
 ) -> Path:
     """A new version of ``index`` with the images under ``images`` added (names ``prefix`` + relative path),
     under the index's writer lock (waiting up to ``wait_s`` seconds for another writer)."""
+    return _add(index, images, meta, place_pattern, prefix, batch_size, weights_dir, threads, checkpoint_every,
+                progress, seg, desc, engine, workers, ray_address, keep_versions, wait_s, switch=True)[0]  # fmt: skip
+
+
+def stage_references(index: Path, images: Path, meta: Path | None = None, prefix: str = "",
+                     weights_dir: Path | None = None, threads: int | None = None,
+                     progress: bool = True) -> int:  # fmt: skip
+    """``add_references`` without pointing CURRENT at the new version: its number, for a check to decide on
+    (``switch_to`` publishes it). Run again after a stop, it finds the version it finished (or, where CURRENT
+    already holds the change, returns CURRENT)."""
+    return _add(index, images, meta, None, prefix, 8, weights_dir, threads, 32, progress, None, None, "local",
+                DEFAULT_RAY_WORKERS, None, None, 0.0, switch=False)[1]  # fmt: skip
+
+
+def _add(index: Path, images: Path, meta: Path | None, place_pattern: str | None, prefix: str, batch_size: int,
+         weights_dir: Path | None, threads: int | None, checkpoint_every: int, progress: bool, seg: Segmenter | None,
+         desc: Descriptor | None, engine: str, workers: int, ray_address: str | None, keep_versions: int | None,
+         wait_s: float, switch: bool) -> tuple[Path, int]:  # fmt: skip
     with writer_lock(index, "add", wait_s):
         if batch_size < 1:
             raise BuildError("--batch-size must be at least 1")
@@ -204,7 +222,7 @@ def add_references(
             s.name = prefix + s.name
         changes = {"added": [s.name for s in sources], "removed": []}
         if _made_by(parent, "add", {"images": str(images), "prefix": prefix}, changes):
-            return _already_done(index, parent, keep_versions)
+            return _already_done(index, parent, keep_versions), int(parent.version or 0)
         taken = {r.name for r in parent.references}
         clash = [s.name for s in sources if s.name in taken]
         if clash:
@@ -216,8 +234,10 @@ def add_references(
         refs = list(parent.references) + [s.reference(n_old + j) for j, s in enumerate(sources)]
         origin = lineage(parent.version, parent.identity["manifest_sha256"], "add", len(sources), 0, images=str(images),
                          prefix=prefix)  # fmt: skip
+        if not switch and (found := unswitched_version(index, origin, changes)) is not None:
+            return index, found  # verified where it is published
         if (done_before := _switch_to_unswitched(index, origin, changes, keep_versions)) is not None:
-            return done_before
+            return done_before, current_version(index)
         plan = plan_like(parent, refs, origin)
         writer = IndexWriter(next_version_dir(index), plan)
         done = writer.open()
@@ -260,9 +280,13 @@ def add_references(
         _carry_camera_calibration(parent, writer, plan, extra, manifest, progress)
         failpoint("calibration")
         skipped_all = list(parent.manifest.get("skipped", [])) + skipped
-        return publish(
+        if not switch:
+            out = writer.finish(extra, manifest, parent.manifest["search"]["requested"], skipped_all, changes)
+            return index, int(out.name)
+        root = publish(
             writer, extra, manifest, parent.manifest["search"]["requested"], skipped_all, changes, keep_versions
         )
+        return root, current_version(root)
 
 
 def _of_the_references_geometry(

@@ -82,12 +82,13 @@ from app.engine import DEFAULT_K, DEFAULT_L, Engine
 from app.errors import UserError
 from app.progress import Progress
 from app.spool import Proposal, Spool
-from app.store.format import current_version, is_versioned
+from app.store.format import current_version, is_versioned, resolve_index, version_dir
 from app.store.locks import writer_lock
 from app.store.reader import ReferenceIndex, haversine_m
-from index_builder.build import build_index, thumbnail_size
+from index_builder.build import build_index, switch_to, thumbnail_size
+from index_builder.check import PublishCheck, blamed, figures, harmed
 from index_builder.daylight import daylight
-from index_builder.grow import add_references, remove_references
+from index_builder.grow import add_references, remove_references, stage_references
 from index_builder.statistics import null_frame_deviations
 
 #: Ingested references are named under this prefix (retention touches only them).
@@ -369,22 +370,27 @@ def ingest(index: Path, spool_dir: Path, alpha: float = DEFAULT_ALPHA, retention
            limit: int | None = None, weights_dir: Path | None = None, threads: int | None = None, wait_s: float = 0.0,
            progress: bool = True, seed: Path | None = None, tests: str = DEFAULT_GATE_TESTS,
            frame_tests: str = DEFAULT_GATE_FRAME_TESTS,
-           min_sun_elevation: float | None = DEFAULT_MIN_SUN_ELEVATION_DEG) -> dict[str, Any]:  # fmt: skip
+           min_sun_elevation: float | None = DEFAULT_MIN_SUN_ELEVATION_DEG,
+           check: PublishCheck | None = None) -> dict[str, Any]:  # fmt: skip
     """Judge the pending proposals and add the accepted ones, all under ``index``'s writer lock; returns what
     was decided. A run stopped part-way is finished by the next (added frames are found in the index).
 
     ``seed``: the index whose statistics judge while ``index`` cannot (it does not exist yet, or its tests do
     not reach the gate's level); the first accepted batch then builds ``index``. ``tests``: how the gate takes
     its tests (``GATE_TESTS``); ``frame_tests``: which tests of the frame's look it takes (``GATE_FRAME_TESTS``);
-    ``min_sun_elevation``: the daylight test's least sun elevation in degrees (None: not taken)."""
+    ``min_sun_elevation``: the daylight test's least sun elevation in degrees (None: not taken); ``check``: the
+    publish check a batch must pass before CURRENT points at it (``index_builder.check``; None: none)."""
+    if check is not None:
+        check.validate()
     with writer_lock(index, "ingest", wait_s):
         return _ingest(index, Spool(spool_dir), alpha, retention, limit, weights_dir, threads, progress, seed, tests,
-                       frame_tests, min_sun_elevation)  # fmt: skip
+                       frame_tests, min_sun_elevation, check)  # fmt: skip
 
 
 def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit: int | None,
             weights_dir: Path | None, threads: int | None, progress: bool, seed: Path | None, tests: str,
-            frame_tests: str, min_sun_elevation: float | None) -> dict[str, Any]:  # fmt: skip
+            frame_tests: str, min_sun_elevation: float | None,
+            check: PublishCheck | None) -> dict[str, Any]:  # fmt: skip
     if not is_versioned(index) and seed is None:
         raise IngestError(f"{index} is not an index: build one, or give --seed INDEX to start it from the proposals")
     pending = list(spool.pending())[:limit]
@@ -421,10 +427,15 @@ def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit
     bar.close()
     version = current_version(index) if target is not None else None
     if accepted:
-        batch, meta = _batch_folder(spool, accepted)
-        if target is not None:
+        if target is not None and check is not None:
+            report["check"] = _checked_add(index, target, seed, spool, accepted, check, verdicts, alpha, weights_dir,
+                                           threads, progress)  # fmt: skip
+        elif target is not None:
+            batch, meta = _batch_folder(spool, accepted)
             add_references(index, batch / PREFIX, meta=meta, prefix=PREFIX, progress=progress)
-        else:  # the first batch of a new index: built from the frames, with the seed's network and descriptor
+        else:
+            # the first batch of a new index: built from the frames, with the seed's network and descriptor
+            batch, meta = _batch_folder(spool, accepted)
             built = eng.index.manifest["build_settings"]
             build_index(batch, index, str(built["segmenter"]), str(built["descriptor"]), meta=meta,
                         weights_dir=weights_dir, threads=threads, input_short_side=built.get("input_short_side"),
@@ -448,6 +459,45 @@ def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit
         report["not_ready"] = not_ready(ReferenceIndex(index), alpha)
     report["seconds"] = round(time.perf_counter() - started, 1)
     return report
+
+
+def _checked_add(index: Path, target: ReferenceIndex, seed: Path | None, spool: Spool, accepted: list[Proposal],
+                 check: PublishCheck, verdicts: dict[str, dict[str, Any]], alpha: float, weights_dir: Path | None,
+                 threads: int | None, progress: bool) -> dict[str, Any]:  # fmt: skip
+    """Stage the batch, check it against the version serving now, and publish it, or refuse the references the
+    worse-off frames retrieved and stage the rest again (``check.rounds`` times), or hold it. Refusals are written
+    into ``verdicts``; returns what the check found."""
+    # what serves now: the index once it could serve (``not_ready``), the seed until then
+    serving = resolve_index(index) if not_ready(target, alpha) is None else resolve_index(seed) if seed else None
+    cache = spool.root / "checks"
+    kept, before = list(accepted), None
+    rounds: list[dict[str, Any]] = []
+    while True:
+        batch, meta = _batch_folder(spool, kept)
+        number = stage_references(index, batch / PREFIX, meta=meta, prefix=PREFIX, weights_dir=weights_dir,
+                                  threads=threads, progress=progress)  # fmt: skip
+        staged = version_dir(index, number)
+        why = "nothing serves to compare with" if serving is None else not_ready(ReferenceIndex(staged), alpha)
+        if serving is None or why is not None:  # it will not serve yet: nothing to check it against
+            switch_to(index, number)
+            return {"published": number, "skipped": why, "rounds": rounds}
+        before = before or figures(check, serving, cache, weights_dir, threads, progress)
+        after = figures(check, staged, cache, weights_dir, threads, progress)
+        harm = harmed(before, after, check.tolerance)
+        rounds.append({"version": number, "references": len(kept), "before": before.road_iou,
+                       "after": after.road_iou, "harmed": sorted(harm)})  # fmt: skip
+        if not harm:
+            switch_to(index, number)
+            return {"published": number, "rounds": rounds}
+        names = {PREFIX + p.image: p for p in kept}
+        blame = blamed(before, after, sorted(harm), set(names), check.tolerance)
+        for name, why_ref in blame.items():
+            verdicts[names[name].id] = refused("batch_harms", {"check": why_ref, "staged_version": number})
+        kept = [p for p in kept if PREFIX + p.image not in blame]
+        if not blame or not kept or len(rounds) == check.rounds:
+            for p in kept:
+                verdicts[p.id] = refused("batch_harms", {"held_version": number, "harmed": harm})
+            return {"published": None, "held": number, "rounds": rounds}
 
 
 def _batch_folder(spool: Spool, accepted: Sequence[Proposal]) -> tuple[Path, Path]:
@@ -510,17 +560,33 @@ def retired(idx: ReferenceIndex, spool: Spool, retention: Retention) -> list[str
 # ----------------------------------------------------------------------------- CLI
 
 
+def check_of(args: argparse.Namespace) -> PublishCheck | None:
+    """The publish check the command line asks for (None: none)."""
+    if args.check_queries is None and args.check_labels is None:
+        return None
+    if args.check_queries is None or args.check_labels is None:
+        raise IngestError("the publish check needs both --check-queries and --check-labels")
+    conditions = tuple(c.strip() for c in args.check_conditions.split(",") if c.strip())
+    return PublishCheck(args.check_queries, args.check_labels, args.check_label_map, conditions, args.check_severity,
+                        args.check_tolerance, args.check_rounds, args.check_place_pattern)  # fmt: skip
+
+
 def main(args: argparse.Namespace) -> int:
     retention = Retention(args.keep_per_place, args.keep_per_cell, args.cell_m)
+    check = check_of(args)
     while True:
         report = ingest(args.index, args.spool, args.alpha, retention, args.max, args.weights_dir, args.threads,
                         args.wait, seed=args.seed, tests=args.tests, frame_tests=args.frame_tests,
-                        min_sun_elevation=args.min_sun_elevation)  # fmt: skip
+                        min_sun_elevation=args.min_sun_elevation, check=check)  # fmt: skip
         refusals = ", ".join(f"{n} {r}" for r, n in sorted(report["refused"].items())) or "none"
         if report["pending"] or not args.every:
             retired_note = f", {report['removed']} older ingested references retired" if report["removed"] else ""
             print(f"{args.index}: {report['pending']} proposals judged: {report['accepted']} accepted, refused: "
                   f"{refusals}; version {report['version']}{retired_note}")  # fmt: skip
+            if (held := report.get("check", {}).get("held")) is not None:
+                anyway = f"`simplace index rollback --index {args.index} --to {held}` serves it anyway"
+                print(f"{args.index}: the batch harms the publish check and is held as version {held} (not "
+                      f"published; {anyway})")  # fmt: skip
             if report.get("not_ready"):
                 keep = "the seed" if args.seed else "the index it served before"
                 print(f"{args.index} is not ready to serve: {report['not_ready']}; keep the service on {keep}")

@@ -544,3 +544,105 @@ def test_a_frame_taken_after_sunset_is_refused_by_its_gps_position_and_capture_t
     with pytest.raises(SystemExit) as bad:
         app.cli.main(["index", "ingest", "--index", str(index), "--spool", str(spool), "--min-sun-elevation", "low"])
     assert bad.value.code == 2
+
+
+def _check_frames(root: Path, n: int = 6) -> tuple[Path, Path]:
+    """Labelled frames of a place no reference is of (the check's frames, never proposed)."""
+    from tests.helpers import scene_and_truth
+
+    q, lab = root / "check" / "queries", root / "check" / "labels"
+    q.mkdir(parents=True)
+    lab.mkdir(parents=True)
+    for i in range(n):
+        img, truth = scene_and_truth(7700 + i)
+        Image.fromarray(img).save(q / f"checkQ_{i:04d}.png")
+        Image.fromarray(truth).save(lab / f"checkQ_{i:04d}.png")
+    return q, lab
+
+
+def test_a_batch_is_published_only_where_the_check_finds_the_default_no_worse(
+    base: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The publish check stages the batch, measures the default on the check's frames with the version serving
+    now and with the staged one, and points CURRENT at the staged one only where no condition falls by more than
+    the tolerance; a batch that harms is held (its references refused as ``batch_harms``, the version kept for a
+    rollback), and a rollback serves it anyway."""
+    from app.core.methods import DEFAULT_METHOD
+    from app.evaluation.evaluate import evaluate
+    from app.store.format import version_dir
+    from index_builder.check import CheckError, PublishCheck
+
+    queries, labels = _check_frames(tmp_path)
+    conditions = ("none", "night")
+    # a strict check: the batch must gain 100 road IoU under each condition, so it harms and is held
+    index, spool = _copy(base, tmp_path), tmp_path / "spool"
+    ids = _propose_batch(base, spool)
+    strict = PublishCheck(queries, labels, "synthetic", conditions, tolerance=-100.0, rounds=2)
+    report = ingest(index, spool, progress=False, check=strict)
+    held = report["check"]["held"]
+    assert report["check"]["published"] is None and current_version(index) == 1 and held >= 2
+    assert report["accepted"] == 0 and report["refused"]["batch_harms"] == 3
+    s = Spool(spool)
+    clear = [s.verdict(ids[n]) for n in ("clear1", "clear2", "clear3")]
+    assert all(v is not None and v["reason"] == "batch_harms" for v in clear), clear
+    # the figures are `evaluate`'s, with each version
+    first = report["check"]["rounds"][0]
+    for version, side in ((1, "before"), (first["version"], "after")):
+        eng = Engine.from_index(version_dir(index, version))
+        for c in conditions:
+            r = evaluate(eng, queries, labels, tmp_path / f"eval-{version}-{c}", methods=[DEFAULT_METHOD],
+                         condition=c, label_map="synthetic", figures=False, progress=False)  # fmt: skip
+            assert first[side][c] == r["methods"][DEFAULT_METHOD]["road_iou"], (side, c)
+    assert first["harmed"] == sorted(conditions) and first["references"] == 3
+    blamed = [v for v in clear if "check" in v["details"]]  # retrieved by the check's frames
+    for v in blamed:
+        assert v["details"]["check"]["mean_change"] < 100.0 and v["details"]["check"]["retrieved_by"] >= 1
+    assert all("held_version" in v["details"] for v in clear if v not in blamed)
+    assert app.cli.main(["index", "rollback", "--index", str(index), "--to", str(held)]) == 0
+    assert current_version(index) == held
+    # a loose one publishes the batch
+    index, spool = tmp_path / "index2", tmp_path / "spool2"
+    shutil.copytree(base["index"], index)
+    _propose_batch(base, spool)
+    loose = PublishCheck(queries, labels, "synthetic", conditions, tolerance=100.0)
+    report = ingest(index, spool, progress=False, check=loose)
+    assert report["check"]["published"] == current_version(index) == 2 and report["accepted"] == 3
+    assert report["check"]["rounds"][0]["before"] == first["before"]  # the serving version's, as measured before
+    # the command line: a check that could not run is refused before anything is staged
+    spool3 = tmp_path / "spool3"
+    for i in range(2):  # frames no version holds yet
+        Spool(spool3).ensure().propose(png(synthetic_scene(9310 + i)), "PNG", (48, 64), "k", WHEN, "placeV", None, None)
+    with pytest.raises(CheckError, match="unknown condition 'dusk'"):
+        ingest(index, spool3, progress=False, check=PublishCheck(queries, labels, conditions=("dusk",)))
+    assert len(list(Spool(spool3).pending())) == 2 and current_version(index) == 2
+    capsys.readouterr()
+    argv = ["index", "ingest", "--index", str(index), "--spool", str(spool3), "--check-queries", str(queries)]
+    assert app.cli.main(argv) == 2 and "needs both --check-queries and --check-labels" in capsys.readouterr().err
+    argv += ["--check-labels", str(labels), "--check-label-map", "synthetic", "--check-conditions", "none,night",
+             "--check-tolerance", "-100", "--check-rounds", "1"]  # fmt: skip
+    assert app.cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "harms the publish check and is held as version" in out and current_version(index) == 2, out
+
+
+def test_the_check_blames_the_references_its_worse_off_frames_retrieved() -> None:
+    """A batch reference is refused where the frames that retrieved it lost on average more than the tolerance
+    under a harmed condition; one retrieved by frames that gained, or by none, is kept."""
+    from index_builder.check import Figures, blamed, harmed
+
+    before = Figures({"night": 50.0, "none": 80.0}, {"night": {"q1": 50.0, "q2": 60.0, "q3": 40.0},
+                                                      "none": {"q1": 80.0, "q2": 80.0, "q3": 80.0}})  # fmt: skip
+    after = Figures({"night": 45.0, "none": 80.2},
+                    {"night": {"q1": 40.0, "q2": 61.0, "q3": 39.0}, "none": {"q1": 80.0, "q2": 80.5, "q3": 80.0}},
+                    {"night": {"q1": ["ingest/a", "ingest/b", "old"], "q2": ["ingest/b", "ingest/c"],
+                               "q3": ["ingest/d"]},
+                     "none": {"q1": ["ingest/c"], "q2": [], "q3": []}})  # fmt: skip
+    assert harmed(before, after, 0.5) == {"night": {"before": 50.0, "after": 45.0}}
+    assert harmed(before, after, 5.0) == {}
+    found = blamed(before, after, ["night"], {"ingest/a", "ingest/b", "ingest/c", "ingest/d"}, 0.5)
+    # a: q1 alone (-10); b: q1 and q2 (-10, +1: -4.5); c: q2 (+1); d: q3 (-1)
+    assert found == {"ingest/a": {"condition": "night", "mean_change": -10.0, "retrieved_by": 1},
+                     "ingest/b": {"condition": "night", "mean_change": -4.5, "retrieved_by": 2},
+                     "ingest/d": {"condition": "night", "mean_change": -1.0, "retrieved_by": 1}}  # fmt: skip
+    assert set(blamed(before, after, ["night"], {"ingest/a", "ingest/b", "ingest/d"}, 2.0)) == {"ingest/a", "ingest/b"}
+    assert "old" not in blamed(before, after, ["night"], {"ingest/a"}, 0.5)  # only the batch's references

@@ -161,8 +161,8 @@ class ProposalResponse(BaseModel):
     sha256: str
     reason: str | None = Field(
         None,
-        description="why refused: unreadable, geometry, sun_down, network_fails, conditions or duplicate "
-        "(docs/INDEXES.md)",
+        description="why refused: unreadable, geometry, sun_down, network_fails, conditions, duplicate (the gate) "
+        "or batch_harms (the publish check; docs/INDEXES.md)",
     )
     details: dict[str, object] | None = Field(None, description="what the gate measured")
     version: int | None = Field(None, description="the index version an accepted proposal went into")

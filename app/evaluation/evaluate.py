@@ -93,9 +93,10 @@ def labelled_queries(
     return pairs
 
 
-def place_of(engine: Engine, name: str) -> str | None:
-    """The query's place id by the rule the index used for its references (so its own place is excluded)."""
-    pattern = engine.index.manifest.get("build_settings", {}).get("place_pattern")
+def place_of(engine: Engine, name: str, pattern: str | None = None) -> str | None:
+    """The query's place id by ``pattern``, or the rule the index used for its references (so its own place is
+    excluded)."""
+    pattern = pattern or engine.index.manifest.get("build_settings", {}).get("place_pattern")
     if not pattern:
         return None
     m = re.search(pattern, Path(name).stem)
@@ -122,11 +123,15 @@ def evaluate(
     figures: bool = True,
     progress: bool = True,
     camera: str = "none",
+    place_pattern: str | None = None,
 ) -> dict[str, Any]:
     """Score ``methods`` on the labelled ``queries``; write results.json, results.md and figures to ``out``.
 
     ``label_map``: the labels' encoding (``Segmenter.label_map``; None: the network's first).
     ``camera``: the queries as another camera would take them (``cameras``), before the condition.
+    ``place_pattern``: the queries' place rule (a regex on the file stem, as ``index build --place-pattern``),
+    whose references are left out of their retrieval; None: the index's own rule (none for an index whose
+    places came from a CSV).
     """
     seg = engine.segmenter
     try:
@@ -169,7 +174,7 @@ def evaluate(
         name = f.relative_to(queries).as_posix()
         img, truth = query_frame(f, lab_path, name, camera, condition, severity, seed)
         truth = scored_truth(truth, table, void)
-        a = engine.analyse(img, k, l, place=place_of(engine, name))
+        a = engine.analyse(img, k, l, place=place_of(engine, name, place_pattern))
         row: dict[str, Any] = {"name": name, "neighbours": [n.id for n in a.neighbours[:k]],
                                "top1_similarity": round(a.neighbours[0].similarity, 4),
                                "same_geometry": engine.reference_domain(a).same}  # fmt: skip
@@ -203,7 +208,7 @@ def evaluate(
 
         scatter_figure(results, out / "scatter.png")
         example_grid(engine, results, pairs, queries, out / "examples.png", condition, severity, seed, k, l,
-                     table, void, place_of, camera)  # fmt: skip
+                     table, void, lambda e, n: place_of(e, n, place_pattern), camera)  # fmt: skip
     return results
 
 

@@ -10,7 +10,9 @@ commands' functions, `evaluate`. Writes <work>/ingest-protocol.json (``--out``) 
 (<work>/ingest-leaks.json), ``--without night,saturate`` what each named kind does alone
 (<work>/ingest-without.json), and ``--curve 60,110,160`` how the cells grow with the frames ingested: the
 ingested index cut to its first N references in capture order, as the traffic brought them
-(<work>/ingest-curve.json).
+(<work>/ingest-curve.json). ``--check`` runs the protocol with the publish check (``index ingest --check-queries``):
+the frames of the proposed drives that are never proposed (every 6th from the 4th), through the band, labelled,
+under the check's default conditions (TABLE.md, "The publish check").
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from app.store.reader import ReferenceIndex
 from benchmarks.accuracy import prepare
 from index_builder.build import build_index
 from index_builder.calibrate import calibrate_geometry
+from index_builder.check import PublishCheck
 from index_builder.grow import remove_references
 from index_builder.ingest import ingest, not_ready
 
@@ -89,6 +92,22 @@ def proposals(data: Path, drive: str, seed: int = 0) -> list[tuple[str, str, byt
             for cond in (*UNSEEN, *HELD_OUT, *HELD_OUT_4, *HELD_OUT_5, *HELD_OUT_6):
                 out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, seed)[0])))
     return out
+
+
+def check_frames(data: Path, out: Path) -> PublishCheck:
+    """The publish check's frames: of each proposed drive, every 6th frame from the 4th (never proposed: the
+    proposals are the even frames), through the band, with their labels; their place is their drive."""
+    queries, labels = out / "queries", out / "labels"
+    if not queries.is_dir():
+        queries.mkdir(parents=True)
+        labels.mkdir(parents=True)
+        for drive in DRIVES:
+            frames = sorted(f for f in (data / "refs").iterdir() if f.name.startswith(drive))
+            for f in frames[3::6]:
+                img, truth = query_frame(f, data / "refs_labels" / f.name, f.name, CAMERA)
+                Image.fromarray(img).save(queries / f.name)
+                Image.fromarray(truth.astype("uint8")).save(labels / f.name)
+    return PublishCheck(queries, labels, label_map="camvid", place_pattern="^(.+?)_")
 
 
 def dusk_proposals(data: Path, offset: int = 0) -> list[tuple[str, str, bytes]]:
@@ -261,6 +280,9 @@ def main() -> None:
         default=DEFAULT_GATE_FRAME_TESTS,
         help="the gate's frame tests (`index ingest --frame-tests`)",
     )
+    ap.add_argument(
+        "--check", action="store_true", help='ingest with the publish check (TABLE.md, "The publish check")'
+    )
     args = ap.parse_args()
     work, weights = args.work, args.assets / "weights"
     if args.without:
@@ -285,7 +307,9 @@ def main() -> None:
         calibrate_geometry(seed, BAND, "wide stand-in", progress=False)
     made = {"proposal_seed": args.proposal_seed, "dusk_offset": args.dusk_offset}
     (work / PROPOSING).write_text(json.dumps(made))
+    check = check_frames(data, work / "check") if args.check else None
     result: dict[str, Any] = {"network": NETWORK, "camera": CAMERA, "frame_tests": args.frame_tests, **made,
+                              "check": None if check is None else len(list(check.queries.iterdir())),
                               "batches": []}  # fmt: skip
     t0 = time.perf_counter()
     result["before"] = cells(seed, data, work, weights)
@@ -306,7 +330,8 @@ def main() -> None:
                            headers={"Authorization": f"Bearer {KEY}", "Content-Type": "image/png"})  # fmt: skip
                 assert r.status_code == 202, r.text
                 kinds[r.json()["id"]] = kind
-        report = ingest(ingested, spool, weights_dir=weights, seed=seed, progress=False, frame_tests=args.frame_tests)
+        report = ingest(ingested, spool, weights_dir=weights, seed=seed, progress=False, frame_tests=args.frame_tests,
+                        check=check)  # fmt: skip
         gate: dict[str, dict[str, int]] = {}
         s = Spool(spool)
         for pid, kind in kinds.items():
