@@ -35,7 +35,7 @@ from app.defaults import (
 )
 from app.engine import DEFAULT_K, DEFAULT_L, Engine
 from app.errors import UserError
-from app.evaluation.conditions import ConditionError, apply_condition
+from app.evaluation.conditions import ConditionError, require
 from app.evaluation.evaluate import EvaluationError, evaluate, labelled_queries
 from app.store.reader import ReferenceIndex
 
@@ -69,9 +69,9 @@ class PublishCheck:
             raise CheckError(f"--check-rounds must be at least 1, got {self.rounds}")
         if not self.conditions:
             raise CheckError("--check-conditions names no condition")
-        for c in self.conditions:  # each rendered once: an unknown name, or fog without its library, fails here
+        for c in self.conditions:  # an unknown name, or fog without its library, fails here
             try:
-                apply_condition(np.full((8, 8, 3), 128, np.uint8), c, self.severity)
+                require(c, self.severity)
             except ConditionError as e:
                 raise CheckError(f"--check-conditions: {e}") from e
         try:

@@ -127,6 +127,19 @@ def image_seed(seed: int, name: str) -> int:
     return (zlib.crc32(name.encode()) ^ (seed * 0x9E3779B1)) & 0x7FFFFFFF
 
 
+def require(condition: str, severity: int = 3) -> None:
+    """Refuse, before any frame is rendered, a condition that cannot be here: an unknown name, a severity out of
+    range, or a library condition without its library."""
+    parts = condition.split("+")
+    for part in parts:
+        if part not in CONDITIONS:
+            raise ConditionError(f"unknown condition {part!r}; choose one of {', '.join(CONDITIONS)}")
+    if severity not in SEVERITIES:
+        raise ConditionError(f"severity must be 1..5, got {severity}")
+    if any(part in LIBRARY_CONDITIONS for part in parts):
+        _imagecorruptions()
+
+
 def apply_condition(
     img: NDArray[np.uint8], condition: str, severity: int = 3, seed: int = 0, name: str = ""
 ) -> NDArray[np.uint8]:
