@@ -44,7 +44,9 @@ from its traffic: ``--seed INDEX`` names an index calibrated for the camera (``i
 statistics judge the proposals until the new index could serve (its own tests reach the gate's level and it
 holds two places: ``can_judge_itself``), and the first accepted batch builds the new index, with the seed's
 network and descriptor. A retention rule (``--keep-per-place``, ``--keep-per-cell``) then removes the oldest
-ingested references beyond it, by capture time. A batch is undone with ``index rollback``.
+ingested references beyond it, by capture time. A batch is undone with ``index rollback``. With a publish check
+(``check``, ``index_builder.check``) a batch is staged and published only where the default on the check's
+labelled frames is nowhere worse than with the version serving now; what harms is refused as ``batch_harms``.
 """
 
 from __future__ import annotations
