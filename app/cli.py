@@ -443,6 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--camera", default="none",
                    help="the queries as another camera takes them, before the condition: none, wide, narrow, half, "
                    "double, colour, mirror (app/evaluation/cameras.py)")  # fmt: skip
+    e.add_argument("--place-pattern", default=None, metavar="REGEX",
+                   help="the queries' place rule (a regex on the file stem; its first group): references of a "
+                   "query's own place are left out of its retrieval (default: the index's own rule)")  # fmt: skip
     e.add_argument("--severity", type=int, default=3, help="condition severity, 1..5")
     e.add_argument("--seed", type=int, default=0, help="seed of the condition's random draws")
     e.add_argument("--k", type=int, default=5, help="references averaged into the template")

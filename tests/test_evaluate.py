@@ -434,3 +434,26 @@ def test_compare_runs_puts_each_cell_beside_its_counterpart_and_finds_the_larges
     assert "| 0.03 | fp16: decided otherwise 2, moved > 1 IoU 2 of 4 |" in framed.stdout
     night = "| net | night | prior+query | 10.09 (mIoU 9.00) | - | 0.00 | fp16: no records of fp32 and fp16 in --work |"
     assert night in framed.stdout
+
+
+def test_a_place_rule_for_the_queries_leaves_their_own_places_references_out(tmp_path: Path) -> None:
+    """`evaluate --place-pattern`: where the queries' names carry their place in another way than the
+    references', the rule given finds it, and that place's references are never retrieved for them."""
+    import app.cli
+
+    eng, q, lab = _synthetic_set(tmp_path, 0)  # the queries are placeA's own first frames, renamed
+    for f in sorted(q.iterdir()):
+        f.rename(q / f.name.replace("placeQ_", "placeA-q"))
+        (lab / f.name).rename(lab / f.name.replace("placeQ_", "placeA-q"))
+    place_a = {r.id for r in eng.index.references if r.place == "placeA"}
+    kw = dict(methods=["prior+query"], k=2, l=4, label_map="synthetic", figures=False, progress=False)
+    plain = evaluate(eng, q, lab, tmp_path / "plain", **kw)  # type: ignore[arg-type]
+    ruled = evaluate(eng, q, lab, tmp_path / "ruled", place_pattern="^(placeA)", **kw)  # type: ignore[arg-type]
+    assert any(set(fr["neighbours"]) & place_a for fr in plain["per_frame"])  # its own frames, found
+    assert all(not set(fr["neighbours"]) & place_a for fr in ruled["per_frame"])
+    out = tmp_path / "cli"
+    assert app.cli.main(["evaluate", "--index", str(eng.index.root), "--queries", str(q), "--labels", str(lab),
+                         "--label-map", "synthetic", "--k", "2", "--l", "4", "--no-figures", "--methods",
+                         "prior+query", "--place-pattern", "^(placeA)", "--out", str(out)]) == 0  # fmt: skip
+    saved = json.loads((out / "results.json").read_text())["per_frame"]
+    assert [fr["neighbours"] for fr in saved] == [fr["neighbours"] for fr in ruled["per_frame"]]

@@ -304,7 +304,8 @@ def main(args: argparse.Namespace) -> int:
     engine.prepare()
     methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
     res = evaluate(engine, args.queries, args.labels, args.out, methods, args.condition, args.severity, args.seed,
-                   args.k, args.l, args.label_map, args.limit, not args.no_figures, camera=args.camera)  # fmt: skip
+                   args.k, args.l, args.label_map, args.limit, not args.no_figures, camera=args.camera,
+                   place_pattern=args.place_pattern)  # fmt: skip
     print(results_markdown(res))
     print(f"wrote {args.out}/results.json, results.md" + ("" if args.no_figures else ", scatter.png, examples.png"))
     return 0
