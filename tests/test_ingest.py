@@ -613,7 +613,7 @@ def test_a_batch_is_published_only_where_the_check_finds_the_default_no_worse(
     for i in range(2):  # frames no version holds yet
         Spool(spool3).ensure().propose(png(synthetic_scene(9310 + i)), "PNG", (48, 64), "k", WHEN, "placeV", None, None)
     PublishCheck(queries, labels).validate()  # the default conditions, fog and snow among them, can be rendered
-    with pytest.raises(CheckError, match="unknown condition .dusk."):
+    with pytest.raises(CheckError, match=r"unknown condition 'dusk'"):
         ingest(index, spool3, progress=False, check=PublishCheck(queries, labels, conditions=("dusk",)))
     assert len(list(Spool(spool3).pending())) == 2 and current_version(index) == 2
     capsys.readouterr()
