@@ -77,20 +77,76 @@ def _png(img: Any) -> bytes:
 PROPOSING = "proposal-settings.json"
 
 
-def proposals(data: Path, drive: str, seed: int = 0) -> list[tuple[str, str, bytes]]:
+def proposals(data: Path, drive: str, seed: int = 0, kinds: set[str] | None = None) -> list[tuple[str, str, bytes]]:
     """(kind, name, PNG) of one drive's proposals: clear, the declared conditions, the unseen ones (rendered with
-    ``seed``)."""
+    ``seed``); only those of ``kinds`` where given."""
     frames = sorted(f for f in (data / "refs").iterdir() if f.name.startswith(drive))
     out = []
     for i, f in enumerate(frames):
         label = data / "refs_labels" / f.name
-        if i % 2 == 0:
-            out.append(("clear", f.name, _png(query_frame(f, label, f.name, CAMERA)[0])))
-            for cond in DECLARED:
-                out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, seed)[0])))
-        if i % 6 == 0:
-            for cond in (*UNSEEN, *HELD_OUT, *HELD_OUT_4, *HELD_OUT_5, *HELD_OUT_6):
-                out.append((cond, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, seed)[0])))
+        made = [*(["clear", *DECLARED] if i % 2 == 0 else [])]
+        made += [*UNSEEN, *HELD_OUT, *HELD_OUT_4, *HELD_OUT_5, *HELD_OUT_6] if i % 6 == 0 else []
+        for kind in made:
+            if kinds is None or kind in kinds:
+                cond = "none" if kind == "clear" else kind
+                out.append((kind, f.name, _png(query_frame(f, label, f.name, CAMERA, cond, 3, seed)[0])))
+    return out
+
+
+def check_details(work: Path, out_name: str, weights: Path) -> dict[str, Any]:
+    """What the publish check of a finished ``--check`` run (its results file ``out_name``) did: per staged
+    round, its figures, which frames it refused (by kind) and, per condition and check drive, the check frames'
+    mean change of frame road IoU, and the held-out drive's cells with each staged version (never used by the
+    check: what publishing it would have given)."""
+    made = json.loads((work / PROPOSING).read_text())
+    spool = Spool(work / "spool")
+    refused = {}
+    for f in sorted(spool.verdicts.glob("*.json")):
+        v = json.loads(f.read_text())
+        if v.get("reason") == "batch_harms":
+            refused[f.stem] = v["details"]
+    result = json.loads((work / out_name).read_text())
+    wanted = {kind for b in result["batches"] for kind, g in b["gate"].items() if "batch_harms" in g}
+    by_hash: dict[str, str] = {}
+    for drive in DRIVES:
+        for kind, _, body in proposals(work / "data", drive, int(made["proposal_seed"]), wanted):
+            by_hash[hashlib.sha256(body).hexdigest()] = kind
+    for kind, _, body in dusk_proposals(work / "data", int(made["dusk_offset"])):
+        by_hash[hashlib.sha256(body).hexdigest()] = kind
+    kinds = {}
+    for pid in refused:
+        p = spool.proposal(pid)
+        kinds[pid] = by_hash.get(p.sha256, "unknown") if p is not None else "unknown"
+    rounds = []
+    for b in result["batches"]:
+        rounds += b["report"].get("check", {}).get("rounds", [])
+    cache = next((work / "spool" / "checks").iterdir())
+    seed_sha = ReferenceIndex(work / "seed", verify=False).identity["manifest_sha256"][:16]
+    before = json.loads((cache / f"{seed_sha}.json").read_text())
+    out: dict[str, Any] = {"rounds": []}
+    for r in rounds:
+        sha = ReferenceIndex(work / "ingested" / "versions" / str(r["version"]), verify=False).identity[
+            "manifest_sha256"][:16]  # fmt: skip
+        after = json.loads((cache / f"{sha}.json").read_text())
+        change: dict[str, dict[str, float]] = {}
+        for c, frames in after["frames"].items():
+            for drive in DRIVES:
+                d = [a - before["frames"][c][n] for n, a in frames.items()
+                     if n.startswith(drive) and a is not None and before["frames"][c][n] is not None]  # fmt: skip
+                change.setdefault(c, {})[drive] = round(sum(d) / max(len(d), 1), 2)
+        blamed: dict[str, int] = {}
+        for pid, det in refused.items():
+            if det.get("staged_version") == r["version"]:
+                blamed[kinds[pid]] = blamed.get(kinds[pid], 0) + 1
+        # diagnostic only: what the staged version would have given on the held-out drive, had it been published
+        staged = cells(work / "ingested" / "versions" / str(r["version"]), work / "data", work, weights)
+        out["rounds"].append({**r, "refused_by_kind": dict(sorted(blamed.items())), "mean_frame_change": change,
+                              "held_out_cells_if_published": staged})  # fmt: skip
+    held: dict[str, int] = {}
+    for pid, det in refused.items():
+        if "held_version" in det:
+            held[kinds[pid]] = held.get(kinds[pid], 0) + 1
+    out["held_by_kind"] = dict(sorted(held.items()))
     return out
 
 
@@ -283,6 +339,11 @@ def main() -> None:
     ap.add_argument(
         "--check", action="store_true", help='ingest with the publish check (TABLE.md, "The publish check")'
     )
+    ap.add_argument(
+        "--check-details",
+        action="store_true",
+        help="only what a finished --check run's publish check did, per round (ingest-check-details.json)",
+    )
     args = ap.parse_args()
     work, weights = args.work, args.assets / "weights"
     if args.without:
@@ -292,6 +353,11 @@ def main() -> None:
     if args.curve:
         found = curve(work, weights, [int(n) for n in args.curve.split(",") if n.strip()])
         (work / "ingest-curve.json").write_text(json.dumps(found, indent=2))
+        return
+    if args.check_details:
+        found = check_details(work, args.out, weights)
+        (work / "ingest-check-details.json").write_text(json.dumps(found, indent=2))
+        print(json.dumps(found, indent=2))
         return
     if args.leaks:
         found = leaks(work, weights)
