@@ -129,3 +129,24 @@ def test_every_script_has_a_smoke_run() -> None:
 def test_the_script_runs(name: str, work: Path, assets: Path, explore: Path, gate_work: Path) -> None:
     out = _run(f"research.probes.{name}", *_args(name, work, assets, explore))
     assert out.strip(), f"{name} printed nothing"
+
+
+def test_the_protocols_proposals_of_some_kinds_are_those_of_the_whole_set(tmp_path: Path) -> None:
+    """`ingest_protocol --check-details` renders only the kinds it needs to name the frames the check refused;
+    they are byte for byte the proposals the run made, so a refused frame's kind is found by its hash."""
+    from PIL import Image
+
+    from benchmarks.accuracy.ingest_protocol import proposals
+    from tests.helpers import scene_and_truth
+
+    (tmp_path / "refs").mkdir()
+    (tmp_path / "refs_labels").mkdir()
+    for i in range(7):  # frames 0 and 6 carry every kind, 2 and 4 the clear and declared ones
+        img, truth = scene_and_truth(40 + i, 120, 160)
+        Image.fromarray(img).save(tmp_path / "refs" / f"0006R0_f{i:05d}.png")
+        Image.fromarray(truth).save(tmp_path / "refs_labels" / f"0006R0_f{i:05d}.png")
+    every = proposals(tmp_path, "0006R0", seed=1)
+    some = proposals(tmp_path, "0006R0", seed=1, kinds={"clear", "saturate", "night+fog"})
+    assert some == [p for p in every if p[0] in {"clear", "saturate", "night+fog"}]
+    assert [k for k, _, _ in some].count("clear") == 4 and [k for k, _, _ in some].count("saturate") == 2
+    assert len({body for _, _, body in every}) == len(every)  # no two proposals alike
