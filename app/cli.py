@@ -78,7 +78,10 @@ def _cmd_index(args: argparse.Namespace) -> int:
 
 
 def _cmd_ingest(args: argparse.Namespace) -> int:
+    from app.evaluation.check import check_of
     from index_builder import ingest
+
+    args.check = check_of(args)  # measured by the evaluation, staged and published by the builder
 
     return ingest.main(args)
 

@@ -30,7 +30,7 @@ DEFAULT_MIN_SUN_ELEVATION_DEG = -0.833
 #: ``index sheet``'s layout (index_builder/sheet.py): thumbnails per row, and the most on one sheet.
 SHEET_COLUMNS = 10
 SHEET_MAX_FRAMES = 400
-#: The publish check of an ingested batch (index_builder/check.py, `index ingest --check-queries`): the conditions
+#: The publish check of an ingested batch (app/evaluation/check.py, `index ingest --check-queries`): the conditions
 #: its labelled frames are rendered in (the product's headline ones; fog and snow need `simplace[eval]`), their
 #: severity, how far below the version serving now a condition's road IoU may fall, and how often a harming
 #: batch is staged again without the references its worse-off frames retrieved before it is held.

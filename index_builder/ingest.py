@@ -45,7 +45,7 @@ statistics judge the proposals until the new index could serve (its own tests re
 holds two places: ``can_judge_itself``), and the first accepted batch builds the new index, with the seed's
 network and descriptor. A retention rule (``--keep-per-place``, ``--keep-per-cell``) then removes the oldest
 ingested references beyond it, by capture time. A batch is undone with ``index rollback``. With a publish check
-(``check``, ``index_builder.check``) a batch is staged and published only where the default on the check's
+(``check``, ``app.evaluation.check``) a batch is staged and published only where the default on the check's
 labelled frames is nowhere worse than with the version serving now; what harms is refused as ``batch_harms``.
 """
 
@@ -62,7 +62,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -88,7 +88,6 @@ from app.store.format import current_version, is_versioned, resolve_index, versi
 from app.store.locks import writer_lock
 from app.store.reader import ReferenceIndex, haversine_m
 from index_builder.build import build_index, switch_to, thumbnail_size
-from index_builder.check import PublishCheck, blamed, figures, harmed
 from index_builder.daylight import daylight
 from index_builder.grow import add_references, remove_references, stage_references
 from index_builder.statistics import null_frame_deviations
@@ -101,6 +100,25 @@ DUPLICATE_RADIUS_M = 25.0
 
 class IngestError(UserError):
     code = "ingest_error"
+
+
+class Check(Protocol):
+    """A publish check (``app.evaluation.check.PublishCheck``): it measures the default with a version folder and
+    says which conditions a staged version harms and which of its references are to blame. The builder stages and
+    publishes; the check measures and decides."""
+
+    @property
+    def rounds(self) -> int: ...
+
+    def validate(self) -> None: ...
+
+    def measure(self, version: Path, cache: Path, weights_dir: Path | None = None, threads: int | None = None,
+                progress: bool = True) -> Any: ...  # fmt: skip
+
+    def harmed(self, before: Any, after: Any) -> dict[str, dict[str, float]]: ...
+
+    def blamed(self, before: Any, after: Any, conditions: Sequence[str],
+               candidates: set[str]) -> dict[str, dict[str, Any]]: ...  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -373,7 +391,7 @@ def ingest(index: Path, spool_dir: Path, alpha: float = DEFAULT_ALPHA, retention
            progress: bool = True, seed: Path | None = None, tests: str = DEFAULT_GATE_TESTS,
            frame_tests: str = DEFAULT_GATE_FRAME_TESTS,
            min_sun_elevation: float | None = DEFAULT_MIN_SUN_ELEVATION_DEG,
-           check: PublishCheck | None = None) -> dict[str, Any]:  # fmt: skip
+           check: Check | None = None) -> dict[str, Any]:  # fmt: skip
     """Judge the pending proposals and add the accepted ones, all under ``index``'s writer lock; returns what
     was decided. A run stopped part-way is finished by the next (added frames are found in the index).
 
@@ -381,7 +399,7 @@ def ingest(index: Path, spool_dir: Path, alpha: float = DEFAULT_ALPHA, retention
     not reach the gate's level); the first accepted batch then builds ``index``. ``tests``: how the gate takes
     its tests (``GATE_TESTS``); ``frame_tests``: which tests of the frame's look it takes (``GATE_FRAME_TESTS``);
     ``min_sun_elevation``: the daylight test's least sun elevation in degrees (None: not taken); ``check``: the
-    publish check a batch must pass before CURRENT points at it (``index_builder.check``; None: none)."""
+    publish check a batch must pass before CURRENT points at it (``app.evaluation.check``; None: none)."""
     if check is not None:
         check.validate()
     with writer_lock(index, "ingest", wait_s):
@@ -392,7 +410,7 @@ def ingest(index: Path, spool_dir: Path, alpha: float = DEFAULT_ALPHA, retention
 def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit: int | None,
             weights_dir: Path | None, threads: int | None, progress: bool, seed: Path | None, tests: str,
             frame_tests: str, min_sun_elevation: float | None,
-            check: PublishCheck | None) -> dict[str, Any]:  # fmt: skip
+            check: Check | None) -> dict[str, Any]:  # fmt: skip
     if not is_versioned(index) and seed is None:
         raise IngestError(f"{index} is not an index: build one, or give --seed INDEX to start it from the proposals")
     pending = list(spool.pending())[:limit]
@@ -464,7 +482,7 @@ def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit
 
 
 def _checked_add(index: Path, target: ReferenceIndex, seed: Path | None, spool: Spool, accepted: list[Proposal],
-                 check: PublishCheck, verdicts: dict[str, dict[str, Any]], alpha: float, weights_dir: Path | None,
+                 check: Check, verdicts: dict[str, dict[str, Any]], alpha: float, weights_dir: Path | None,
                  threads: int | None, progress: bool) -> dict[str, Any]:  # fmt: skip
     """Stage the batch, check it against the version serving now, and publish it, or refuse the references the
     worse-off frames retrieved and stage the rest again (``check.rounds`` times), or hold it. Refusals are written
@@ -483,16 +501,16 @@ def _checked_add(index: Path, target: ReferenceIndex, seed: Path | None, spool: 
         if serving is None or why is not None:  # it will not serve yet: nothing to check it against
             switch_to(index, number)
             return {"published": number, "skipped": why, "rounds": rounds}
-        before = before or figures(check, serving, cache, weights_dir, threads, progress)
-        after = figures(check, staged, cache, weights_dir, threads, progress)
-        harm = harmed(before, after, check.tolerance)
+        before = before or check.measure(serving, cache, weights_dir, threads, progress)
+        after = check.measure(staged, cache, weights_dir, threads, progress)
+        harm = check.harmed(before, after)
         rounds.append({"version": number, "references": len(kept), "before": before.road_iou,
                        "after": after.road_iou, "harmed": sorted(harm)})  # fmt: skip
         if not harm:
             switch_to(index, number)
             return {"published": number, "rounds": rounds}
         names = {PREFIX + p.image: p for p in kept}
-        blame = blamed(before, after, sorted(harm), set(names), check.tolerance)
+        blame = check.blamed(before, after, sorted(harm), set(names))
         for name, why_ref in blame.items():
             verdicts[names[name].id] = refused("batch_harms", {"check": why_ref, "staged_version": number})
         kept = [p for p in kept if PREFIX + p.image not in blame]
@@ -562,20 +580,9 @@ def retired(idx: ReferenceIndex, spool: Spool, retention: Retention) -> list[str
 # ----------------------------------------------------------------------------- CLI
 
 
-def check_of(args: argparse.Namespace) -> PublishCheck | None:
-    """The publish check the command line asks for (None: none)."""
-    if args.check_queries is None and args.check_labels is None:
-        return None
-    if args.check_queries is None or args.check_labels is None:
-        raise IngestError("the publish check needs both --check-queries and --check-labels")
-    conditions = tuple(c.strip() for c in args.check_conditions.split(",") if c.strip())
-    return PublishCheck(args.check_queries, args.check_labels, args.check_label_map, conditions, args.check_severity,
-                        args.check_tolerance, args.check_rounds, args.check_place_pattern)  # fmt: skip
-
-
 def main(args: argparse.Namespace) -> int:
     retention = Retention(args.keep_per_place, args.keep_per_cell, args.cell_m)
-    check = check_of(args)
+    check = getattr(args, "check", None)  # the command line's publish check (app.cli builds it)
     while True:
         report = ingest(args.index, args.spool, args.alpha, retention, args.max, args.weights_dir, args.threads,
                         args.wait, seed=args.seed, tests=args.tests, frame_tests=args.frame_tests,

@@ -568,9 +568,9 @@ def test_a_batch_is_published_only_where_the_check_finds_the_default_no_worse(
     the tolerance; a batch that harms is held (its references refused as ``batch_harms``, the version kept for a
     rollback), and a rollback serves it anyway."""
     from app.core.methods import DEFAULT_METHOD
+    from app.evaluation.check import CheckError, PublishCheck
     from app.evaluation.evaluate import evaluate
     from app.store.format import version_dir
-    from index_builder.check import CheckError, PublishCheck
 
     queries, labels = _check_frames(tmp_path)
     conditions = ("none", "night")
@@ -629,7 +629,7 @@ def test_a_batch_is_published_only_where_the_check_finds_the_default_no_worse(
 def test_the_check_blames_the_references_its_worse_off_frames_retrieved() -> None:
     """A batch reference is refused where the frames that retrieved it lost on average more than the tolerance
     under a harmed condition; one retrieved by frames that gained, or by none, is kept."""
-    from index_builder.check import Figures, blamed, harmed
+    from app.evaluation.check import Figures, blamed, harmed
 
     before = Figures({"night": 50.0, "none": 80.0}, {"night": {"q1": 50.0, "q2": 60.0, "q3": 40.0},
                                                       "none": {"q1": 80.0, "q2": 80.0, "q3": 80.0}})  # fmt: skip

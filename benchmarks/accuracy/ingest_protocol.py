@@ -33,6 +33,7 @@ from PIL import Image
 from app.defaults import DEFAULT_GATE_FRAME_TESTS, GATE_FRAME_TESTS
 from app.engine import Engine
 from app.evaluation.cameras import query_frame
+from app.evaluation.check import PublishCheck
 from app.evaluation.evaluate import evaluate
 from app.main import create_app
 from app.settings import Settings
@@ -42,7 +43,6 @@ from app.store.reader import ReferenceIndex
 from benchmarks.accuracy import prepare
 from index_builder.build import build_index
 from index_builder.calibrate import calibrate_geometry
-from index_builder.check import PublishCheck
 from index_builder.grow import remove_references
 from index_builder.ingest import ingest, not_ready
 

@@ -12,6 +12,9 @@ checked against its own copy measures nothing.
 Blame is by retrieval: a batch reference is refused where the frames that retrieved it (its top-k neighbours,
 those the template averages) lost, on average, more than the tolerance under a harmed condition. A reference no
 worse-off frame retrieved is not touched.
+
+The index builder stages and publishes (``index_builder.ingest``); this module only measures and decides, so the
+builder takes a check without importing the evaluation (``index_builder.ingest.Check``).
 """
 
 from __future__ import annotations
@@ -78,6 +81,18 @@ class PublishCheck:
             labelled_queries(self.queries, self.labels, None, None)
         except EvaluationError as e:
             raise CheckError(f"--check-queries: {e}") from e
+
+    def measure(self, version: Path, cache: Path, weights_dir: Path | None = None, threads: int | None = None,
+                progress: bool = True) -> Figures:  # fmt: skip
+        """The default's figures with the index version folder ``version`` (``figures``)."""
+        return figures(self, version, cache, weights_dir, threads, progress)
+
+    def harmed(self, before: Figures, after: Figures) -> dict[str, dict[str, float]]:
+        return harmed(before, after, self.tolerance)
+
+    def blamed(self, before: Figures, after: Figures, conditions: Sequence[str],
+               candidates: set[str]) -> dict[str, dict[str, Any]]:  # fmt: skip
+        return blamed(before, after, conditions, candidates, self.tolerance)
 
     def key(self) -> str:
         """What the figures depend on besides the index: the settings and the frames (names, sizes, times)."""
@@ -156,3 +171,14 @@ def blamed(before: Figures, after: Figures, conditions: Sequence[str], candidate
             if mean < -tolerance and (ref not in out or mean < out[ref]["mean_change"]):
                 out[ref] = {"condition": c, "mean_change": round(mean, 2), "retrieved_by": len(d)}
     return out
+
+
+def check_of(args: Any) -> PublishCheck | None:
+    """The publish check `index ingest`'s command line asks for (None: none)."""
+    if args.check_queries is None and args.check_labels is None:
+        return None
+    if args.check_queries is None or args.check_labels is None:
+        raise CheckError("the publish check needs both --check-queries and --check-labels")
+    conditions = tuple(c.strip() for c in args.check_conditions.split(",") if c.strip())
+    return PublishCheck(args.check_queries, args.check_labels, args.check_label_map, conditions, args.check_severity,
+                        args.check_tolerance, args.check_rounds, args.check_place_pattern)  # fmt: skip
