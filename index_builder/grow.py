@@ -197,8 +197,10 @@ def stage_references(index: Path, images: Path, meta: Path | None = None, prefix
     """``add_references`` without pointing CURRENT at the new version: its number, for a check to decide on
     (``switch_to`` publishes it). Run again after a stop, it finds the version it finished (or, where CURRENT
     already holds the change, returns CURRENT)."""
-    return _add(index, images, meta, None, prefix, 8, weights_dir, threads, 32, progress, None, None, "local",
-                DEFAULT_RAY_WORKERS, None, None, 0.0, switch=False)[1]  # fmt: skip
+    return _add(index, images, meta, place_pattern=None, prefix=prefix, batch_size=8, weights_dir=weights_dir,
+                threads=threads, checkpoint_every=32, progress=progress, seg=None, desc=None, engine="local",
+                workers=DEFAULT_RAY_WORKERS, ray_address=None, keep_versions=None, wait_s=0.0,
+                switch=False)[1]  # as add_references' defaults, locally  # fmt: skip
 
 
 def _add(index: Path, images: Path, meta: Path | None, place_pattern: str | None, prefix: str, batch_size: int,

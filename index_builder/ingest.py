@@ -447,19 +447,18 @@ def _ingest(index: Path, spool: Spool, alpha: float, retention: Retention, limit
     bar.close()
     version = current_version(index) if target is not None else None
     if accepted:
-        if target is not None and check is not None:
+        if target is not None and check is not None:  # staged, checked, then published or held
             report["check"] = _checked_add(index, target, seed, spool, accepted, check, verdicts, alpha, weights_dir,
                                            threads, progress)  # fmt: skip
-        elif target is not None:
-            batch, meta = _batch_folder(spool, accepted)
-            add_references(index, batch / PREFIX, meta=meta, prefix=PREFIX, progress=progress)
         else:
-            # the first batch of a new index: built from the frames, with the seed's network and descriptor
             batch, meta = _batch_folder(spool, accepted)
-            built = eng.index.manifest["build_settings"]
-            build_index(batch, index, str(built["segmenter"]), str(built["descriptor"]), meta=meta,
-                        weights_dir=weights_dir, threads=threads, input_short_side=built.get("input_short_side"),
-                        progress=progress)  # fmt: skip
+            if target is not None:
+                add_references(index, batch / PREFIX, meta=meta, prefix=PREFIX, progress=progress)
+            else:  # the first batch of a new index: built from the frames, with the seed's network and descriptor
+                built = eng.index.manifest["build_settings"]
+                build_index(batch, index, str(built["segmenter"]), str(built["descriptor"]), meta=meta,
+                            weights_dir=weights_dir, threads=threads, input_short_side=built.get("input_short_side"),
+                            progress=progress)  # fmt: skip
         version = current_version(index)
     decided = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     for v in verdicts.values():
